@@ -1,0 +1,1 @@
+"""The ``convoy`` command line (``convoy_runtime.cli.main:main``)."""

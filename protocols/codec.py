@@ -1,0 +1,183 @@
+"""Wire codecs: JSON for small messages, a compact binary form for scans and grids.
+
+JSON payloads are the model's JSON (UTF-8), readable by any Zenoh tool.
+
+Binary payloads (``LaserScan``, ``OccupancyGrid``) are little-endian::
+
+    offset size  field
+    0      2     magic b"CV"
+    2      1     body kind: 1 = LaserScan, 2 = OccupancyGrid
+    3      1     schema_version (1)
+    4      8     stamp_ns   u64
+    12     4     seq        u32
+    16     1     sender length n (0..64), then n bytes UTF-8
+
+    LaserScan body (after the sender):
+           4×5   angle_min_rad, angle_increment_rad, range_min_m, range_max_m, scan_time_s  f32
+           4×3   odom_pose x_m, y_m, yaw_rad  f32
+           2     beam count N  u16 (≤ 4096)
+           2×N   ranges in millimetres u16 (0 = no return; ranges are rounded to 1 mm and
+                 clipped to 65.535 m)
+
+    OccupancyGrid body:
+           4     resolution_m f32
+           2+2   width, height u16
+           8+8   origin_x_m, origin_y_m f64
+           rest  zlib-compressed cells, width*height signed bytes (-1 unknown, 0..100)
+
+A 682-beam scan is 1,408 bytes plus the sender id. Every decoding failure — malformed,
+truncated, oversized, wrong magic or wrong schema version — raises
+:class:`protocols.errors.DecodeError` with a ``reason``; nothing else escapes.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from typing import TypeVar
+
+from pydantic import ValidationError
+
+from protocols.errors import DecodeError
+from protocols.messages import SCHEMA_VERSION, LaserScan, Message, OccupancyGrid, Pose2D
+
+M = TypeVar("M", bound=Message)
+
+MAX_JSON_BYTES = 1 << 20
+"""Largest JSON payload accepted (1 MiB): a path of 10,000 poses fits, a flood does not."""
+MAX_BINARY_BYTES = 16 << 20
+"""Largest binary payload accepted (16 MiB, a compressed 8192×8192 grid)."""
+
+_MAGIC = b"CV"
+_KIND_SCAN = 1
+_KIND_GRID = 2
+_HEAD = struct.Struct("<2sBBQIB")
+_SCAN = struct.Struct("<8fH")
+_GRID = struct.Struct("<fHHdd")
+_MM = 1000.0
+
+
+def encode(msg: Message) -> bytes:
+    """Encode a message in its wire form (JSON or binary, by its type)."""
+    if isinstance(msg, LaserScan):
+        return _encode_scan(msg)
+    if isinstance(msg, OccupancyGrid):
+        return _encode_grid(msg)
+    return msg.model_dump_json().encode()
+
+
+def decode(data: bytes | bytearray | memoryview, msg_type: type[M]) -> M:
+    """Decode ``data`` as a ``msg_type``; raise :class:`DecodeError` on any bad input."""
+    raw = bytes(data)
+    try:
+        if msg_type.ENCODING == "binary":
+            if len(raw) > MAX_BINARY_BYTES:
+                raise DecodeError(f"{msg_type.KIND}: {len(raw)} bytes is oversized",
+                                  reason="oversized")
+            if msg_type is LaserScan:
+                return _decode_scan(raw)  # type: ignore[return-value]
+            if msg_type is OccupancyGrid:
+                return _decode_grid(raw)  # type: ignore[return-value]
+            raise DecodeError(f"no binary codec for {msg_type.__name__}", reason="malformed")
+        if len(raw) > MAX_JSON_BYTES:
+            raise DecodeError(f"{msg_type.KIND}: {len(raw)} bytes is oversized",
+                              reason="oversized")
+        return msg_type.model_validate_json(raw)
+    except DecodeError:
+        raise
+    except ValidationError as exc:
+        raise DecodeError(f"{msg_type.KIND}: {_summarise(exc)}", reason=_reason(exc)) from None
+    except (ValueError, TypeError, struct.error, zlib.error, UnicodeDecodeError,
+            OverflowError) as exc:
+        raise DecodeError(f"{msg_type.KIND}: {exc}", reason="malformed") from None
+
+
+def _reason(exc: ValidationError) -> str:
+    for err in exc.errors():
+        if err.get("loc") and err["loc"][0] == "schema_version":
+            return "version"
+        if err.get("type") == "json_invalid":
+            return "malformed"
+    return "invalid"
+
+
+def _summarise(exc: ValidationError) -> str:
+    errors = exc.errors()
+    first = errors[0]
+    loc = ".".join(str(p) for p in first.get("loc", ())) or "payload"
+    more = f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""
+    return f"{loc}: {first.get('msg', 'invalid')}{more}"
+
+
+def _head(msg: Message, kind: int) -> bytes:
+    sender = msg.sender.encode()
+    return _HEAD.pack(_MAGIC, kind, SCHEMA_VERSION, msg.stamp_ns, msg.seq, len(sender)) + sender
+
+
+def _read_head(raw: bytes, kind: int) -> tuple[dict[str, object], int]:
+    if len(raw) < _HEAD.size:
+        raise DecodeError(f"{len(raw)} bytes is shorter than the header", reason="truncated")
+    magic, got_kind, version, stamp_ns, seq, n = _HEAD.unpack_from(raw)
+    if magic != _MAGIC:
+        raise DecodeError("bad magic: not a convoy binary payload", reason="malformed")
+    if got_kind != kind:
+        raise DecodeError(f"body kind {got_kind}, expected {kind}", reason="malformed")
+    if version != SCHEMA_VERSION:
+        raise DecodeError(f"schema version {version} is not {SCHEMA_VERSION}", reason="version")
+    end = _HEAD.size + n
+    if len(raw) < end:
+        raise DecodeError("truncated sender id", reason="truncated")
+    sender = raw[_HEAD.size:end].decode()
+    return {"stamp_ns": stamp_ns, "seq": seq, "sender": sender}, end
+
+
+def _encode_scan(msg: LaserScan) -> bytes:
+    ranges = [min(65535, max(0, round(r * _MM))) for r in msg.ranges_m]
+    o = msg.odom_pose
+    body = _SCAN.pack(msg.angle_min_rad, msg.angle_increment_rad, msg.range_min_m,
+                      msg.range_max_m, msg.scan_time_s, o.x_m, o.y_m, o.yaw_rad, len(ranges))
+    return _head(msg, _KIND_SCAN) + body + struct.pack(f"<{len(ranges)}H", *ranges)
+
+
+def _decode_scan(raw: bytes) -> LaserScan:
+    head, offset = _read_head(raw, _KIND_SCAN)
+    if len(raw) < offset + _SCAN.size:
+        raise DecodeError("truncated scan body", reason="truncated")
+    a_min, a_inc, r_min, r_max, t_scan, ox, oy, oyaw, n = _SCAN.unpack_from(raw, offset)
+    offset += _SCAN.size
+    if n > 4096:
+        raise DecodeError(f"{n} beams is oversized (max 4096)", reason="oversized")
+    if len(raw) != offset + 2 * n:
+        reason = "truncated" if len(raw) < offset + 2 * n else "malformed"
+        raise DecodeError(f"scan body holds {len(raw) - offset} bytes for {n} beams",
+                          reason=reason)
+    ranges = tuple(r / _MM for r in struct.unpack_from(f"<{n}H", raw, offset))
+    return LaserScan(
+        **head,  # type: ignore[arg-type]
+        angle_min_rad=a_min, angle_increment_rad=a_inc, range_min_m=r_min, range_max_m=r_max,
+        scan_time_s=t_scan, ranges_m=ranges, odom_pose=Pose2D(x_m=ox, y_m=oy, yaw_rad=oyaw),
+    )
+
+
+def _encode_grid(msg: OccupancyGrid) -> bytes:
+    body = _GRID.pack(msg.resolution_m, msg.width, msg.height, msg.origin_x_m, msg.origin_y_m)
+    return _head(msg, _KIND_GRID) + body + zlib.compress(msg.cells, 6)
+
+
+def _decode_grid(raw: bytes) -> OccupancyGrid:
+    head, offset = _read_head(raw, _KIND_GRID)
+    if len(raw) < offset + _GRID.size:
+        raise DecodeError("truncated grid body", reason="truncated")
+    res, width, height, ox, oy = _GRID.unpack_from(raw, offset)
+    offset += _GRID.size
+    expected = width * height
+    inflater = zlib.decompressobj()
+    # max_length bounds the output, so a compression bomb cannot exhaust memory.
+    cells = inflater.decompress(raw[offset:], expected + 1)
+    if len(cells) != expected or not inflater.eof:
+        raise DecodeError(
+            f"grid cells decompress to {len(cells)} bytes, expected {expected}",
+            reason="truncated" if len(cells) < expected else "oversized",
+        )
+    return OccupancyGrid(**head, resolution_m=res, width=width,  # type: ignore[arg-type]
+                         height=height, origin_x_m=ox, origin_y_m=oy, cells=cells)

@@ -1,0 +1,444 @@
+"""Every message the fleet exchanges, as pydantic v2 models.
+
+Conventions (see ``protocols/README.md``):
+
+- Units are in field names: ``_m``, ``_rad``, ``_mps``, ``_radps``, ``_s``, ``_ms``, ``_ns``.
+- Poses are in the ``map`` frame unless a ``frame`` field says otherwise; yaw is
+  counter-clockwise from +x, in radians, wrapped to (-pi, pi].
+- Every payload starts with the same header: ``schema_version`` (the payload's schema; a
+  receiver rejects versions it does not know), ``stamp_ns`` (integer nanoseconds of the
+  *sender's* clock, ``time.time_ns()``; clocks of different robots are not assumed to agree),
+  ``seq`` (per publisher, wraps at 2**32) and ``sender`` (node id of the publisher).
+- Models are immutable (``frozen``) and reject unknown fields, so a typo on the wire is an
+  error rather than a silently dropped value.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from enum import StrEnum
+from typing import Annotated, ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+SCHEMA_VERSION = 1
+"""The schema version every payload of this release carries."""
+
+_U32 = 2**32
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+NodeId = Annotated[str, Field(max_length=64)]
+
+
+def now_ns() -> int:
+    """Wall-clock time in integer nanoseconds, the clock ``stamp_ns`` uses."""
+    return time.time_ns()
+
+
+class Message(BaseModel):
+    """Base of every payload: the common header.
+
+    Subclasses set ``KIND`` (a short stable name used in the spec and in recordings) and
+    ``ENCODING`` (``"json"`` or ``"binary"``; see :mod:`protocols.codec`).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", ser_json_inf_nan="null")
+
+    KIND: ClassVar[str] = "message"
+    ENCODING: ClassVar[Literal["json", "binary"]] = "json"
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    stamp_ns: int = Field(default_factory=now_ns, ge=0, lt=2**63)
+    seq: int = Field(default=0, ge=0, lt=_U32)
+    sender: NodeId = ""
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry
+# --------------------------------------------------------------------------------------------
+
+
+class Pose2D(BaseModel):
+    """A planar pose."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    x_m: FiniteFloat = 0.0
+    y_m: FiniteFloat = 0.0
+    yaw_rad: FiniteFloat = 0.0
+
+
+class Twist2D(BaseModel):
+    """Body-frame velocity of a unicycle: forward speed and yaw rate."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    v_mps: FiniteFloat = 0.0
+    omega_radps: FiniteFloat = 0.0
+
+
+def _identity_cov() -> tuple[float, ...]:
+    return (1e-4, 0.0, 0.0, 0.0, 1e-4, 0.0, 0.0, 0.0, 1e-4)
+
+
+Covariance3 = Annotated[tuple[FiniteFloat, ...], Field(min_length=9, max_length=9)]
+
+
+# --------------------------------------------------------------------------------------------
+# Per-robot streams
+# --------------------------------------------------------------------------------------------
+
+
+class PoseEstimate(Message):
+    """A robot's estimate of its own pose and velocity, with uncertainty.
+
+    ``covariance`` is the 3x3 covariance of (x_m, y_m, yaw_rad), row-major, in m² / rad².
+    ``odom_stamp_ns`` is the sender-clock time of the odometry sample the estimate is for.
+    """
+
+    KIND: ClassVar[str] = "pose"
+
+    pose: Pose2D
+    twist: Twist2D = Twist2D()
+    covariance: Covariance3 = Field(default_factory=_identity_cov)
+    frame: Literal["map", "odom"] = "map"
+
+
+class Odometry(Message):
+    """Wheel odometry integrated on the robot, in its ``odom`` frame.
+
+    ``left_m`` / ``right_m`` are the cumulative distances rolled by each wheel since the agent
+    started; they never jump across a board reset.
+    """
+
+    KIND: ClassVar[str] = "odom"
+
+    pose: Pose2D
+    twist: Twist2D = Twist2D()
+    left_m: FiniteFloat = 0.0
+    right_m: FiniteFloat = 0.0
+
+
+class LaserScan(Message):
+    """One sweep of a planar laser scanner, beams evenly spaced counter-clockwise.
+
+    ``ranges_m[i]`` is the range of the beam at ``angle_min_rad + i * angle_increment_rad`` in
+    the scanner frame; ``0.0`` means *no return* (error reading, nothing within range). On the
+    wire it is the compact binary form documented in :mod:`protocols.codec` (millimetres).
+    ``odom_pose`` is the robot's odometry pose at the scan's time, which lets the mapper seed
+    its registration with wheel odometry without joining two streams.
+    """
+
+    KIND: ClassVar[str] = "scan"
+    ENCODING: ClassVar[Literal["json", "binary"]] = "binary"
+
+    angle_min_rad: FiniteFloat
+    angle_increment_rad: FiniteFloat
+    range_min_m: FiniteFloat = 0.02
+    range_max_m: FiniteFloat = 5.6
+    scan_time_s: FiniteFloat = 0.1
+    ranges_m: tuple[FiniteFloat, ...] = Field(max_length=4096)
+    odom_pose: Pose2D = Pose2D()
+
+
+class VelocityCommand(Message):
+    """A velocity command to one robot, valid for ``ttl_ms`` after it is *received*.
+
+    The expiry is relative to the receiver's clock on arrival, so clock offsets between
+    robots never make a command live longer; ``ttl_ms`` is capped at 300 ms by the safety chain.
+    """
+
+    KIND: ClassVar[str] = "cmd"
+
+    v_mps: FiniteFloat
+    omega_radps: FiniteFloat
+    ttl_ms: int = Field(default=300, ge=1, le=1000)
+
+
+class Path(Message):
+    """A planned path (for the leader to track), in the map frame."""
+
+    KIND: ClassVar[str] = "plan"
+
+    poses: tuple[Pose2D, ...] = Field(default=(), max_length=20000)
+    goal_name: str = Field(default="", max_length=64)
+
+
+class Goal(BaseModel):
+    """An operator goal: a named point the leader must pass within ``tolerance_m``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str = Field(min_length=1, max_length=64)
+    x_m: FiniteFloat
+    y_m: FiniteFloat
+    tolerance_m: FiniteFloat = Field(default=0.2, gt=0)
+
+
+class GoalList(Message):
+    """The ordered goals the leader must pass; a new list replaces the old one."""
+
+    KIND: ClassVar[str] = "goals"
+
+    goals: tuple[Goal, ...] = Field(default=(), max_length=256)
+
+
+class GoalState(StrEnum):
+    """Progress of one goal, as reported by the planner."""
+
+    ACTIVE = "active"
+    REACHED = "reached"
+    UNREACHABLE = "unreachable"
+    CANCELLED = "cancelled"
+
+
+class GoalStatus(Message):
+    """The planner's report on a goal: reached, or unreachable with the reason."""
+
+    KIND: ClassVar[str] = "goal_status"
+
+    goal_name: str = Field(max_length=64)
+    state: GoalState
+    reason: str = Field(default="", max_length=256)
+
+
+class MapCorrection(Message):
+    """The mapper's map→odom transform for one robot: ``map_pose = correction ∘ odom_pose``."""
+
+    KIND: ClassVar[str] = "correction"
+
+    map_from_odom: Pose2D
+    odom_stamp_ns: int = Field(default=0, ge=0)
+
+
+class RobotState(StrEnum):
+    """The safety state machine of a robot (documented in the README, "Safety and security")."""
+
+    BOOT = "BOOT"
+    READY = "READY"
+    RUNNING = "RUNNING"
+    DEGRADED = "DEGRADED"
+    HOLD = "HOLD"
+    ESTOP = "ESTOP"
+    FAULT = "FAULT"
+
+
+class Role(StrEnum):
+    """What a node does in the fleet."""
+
+    LEADER = "leader"
+    FOLLOWER = "follower"
+
+
+class RobotStatus(Message):
+    """A robot's health: state machine state, faults, link ages and rejection counters.
+
+    ``link_ages_s`` maps a link name (``"predecessor"``, ``"arduino"``, ``"scan"``, ``"plan"``,
+    ``"router"``) to the age in seconds of the last valid data on it. ``rejected`` counts
+    rejected inputs by source and reason (``"serial:crc"``, ``"bus:pose:malformed"``, ...).
+    """
+
+    KIND: ClassVar[str] = "status"
+
+    robot_id: NodeId
+    role: Role
+    state: RobotState
+    index: int = Field(default=-1, ge=-1)
+    predecessor: NodeId | None = None
+    convoy_id: str = Field(default="", max_length=64)
+    topology_version: int = Field(default=0, ge=0)
+    faults: tuple[str, ...] = Field(default=(), max_length=64)
+    link_ages_s: dict[str, FiniteFloat] = Field(default_factory=dict, max_length=32)
+    rejected: dict[str, int] = Field(default_factory=dict, max_length=128)
+    pose: Pose2D = Pose2D()
+    v_mps: FiniteFloat = 0.0
+    gap_m: FiniteFloat | None = None
+    controller: str = Field(default="", max_length=32)
+
+
+class Column(BaseModel):
+    """One convoy: an ordered list of robot ids, index 0 leads."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    convoy_id: str = Field(default="main", min_length=1, max_length=64)
+    robots: tuple[NodeId, ...] = Field(default=(), max_length=256)
+
+    @field_validator("robots")
+    @classmethod
+    def _unique(cls, robots: tuple[str, ...]) -> tuple[str, ...]:
+        if len(set(robots)) != len(robots):
+            raise ValueError("a robot appears twice in one column")
+        return robots
+
+
+class ConvoyTopology(Message):
+    """Who follows whom: one or more columns, with a monotonically increasing ``version``.
+
+    Robots act only on a version newer than the one they hold, so a late or repeated message
+    never reorders the column.
+    """
+
+    KIND: ClassVar[str] = "topology"
+
+    version: int = Field(ge=0)
+    columns: tuple[Column, ...] = Field(default=(), max_length=64)
+
+    @field_validator("columns")
+    @classmethod
+    def _disjoint(cls, columns: tuple[Column, ...]) -> tuple[Column, ...]:
+        seen: set[str] = set()
+        for column in columns:
+            for robot in column.robots:
+                if robot in seen:
+                    raise ValueError(f"robot {robot!r} is in two columns")
+                seen.add(robot)
+        return columns
+
+    def locate(self, robot_id: str) -> tuple[Column, int] | None:
+        """The column holding ``robot_id`` and its index in it, or ``None`` if absent."""
+        for column in self.columns:
+            if robot_id in column.robots:
+                return column, column.robots.index(robot_id)
+        return None
+
+    def predecessor_of(self, robot_id: str) -> str | None:
+        """The robot ``robot_id`` follows, or ``None`` if it leads or is not in the topology."""
+        found = self.locate(robot_id)
+        if found is None or found[1] == 0:
+            return None
+        column, index = found
+        return column.robots[index - 1]
+
+
+class OccupancyGrid(Message):
+    """A 2D occupancy grid in the map frame, row-major from the origin cell.
+
+    ``cells`` holds one signed byte per cell: ``-1`` unknown, ``0..100`` occupancy probability
+    in percent. ``origin_*`` is the map-frame position of cell (0, 0)'s corner. On the wire it
+    is the compact binary form of :mod:`protocols.codec` (zlib-compressed cells).
+    """
+
+    KIND: ClassVar[str] = "map"
+    ENCODING: ClassVar[Literal["json", "binary"]] = "binary"
+
+    resolution_m: FiniteFloat = Field(gt=0)
+    width: int = Field(ge=0, le=8192)
+    height: int = Field(ge=0, le=8192)
+    origin_x_m: FiniteFloat = 0.0
+    origin_y_m: FiniteFloat = 0.0
+    cells: bytes
+
+    def model_post_init(self, __context: object) -> None:
+        if len(self.cells) != self.width * self.height:
+            raise ValueError(
+                f"cells has {len(self.cells)} bytes, expected width*height = "
+                f"{self.width * self.height}"
+            )
+
+
+class OperatorAction(StrEnum):
+    """What an operator asks of the fleet."""
+
+    ESTOP = "estop"
+    RESUME = "resume"
+    HOLD = "hold"
+
+
+class OperatorCommand(Message):
+    """An operator's command: emergency stop, hold, or resume (clear a latched HOLD/ESTOP).
+
+    ``targets`` empty means every robot of the fleet.
+    """
+
+    KIND: ClassVar[str] = "operator"
+
+    action: OperatorAction
+    targets: tuple[NodeId, ...] = Field(default=(), max_length=256)
+    reason: str = Field(default="", max_length=256)
+
+    def applies_to(self, robot_id: str) -> bool:
+        """Whether this command addresses ``robot_id``."""
+        return not self.targets or robot_id in self.targets
+
+
+class GroundTruth(Message):
+    """Simulation only: a robot's true pose and velocity, published by the world simulator."""
+
+    KIND: ClassVar[str] = "truth"
+
+    robot_id: NodeId
+    pose: Pose2D
+    twist: Twist2D = Twist2D()
+    sim_time_s: FiniteFloat = 0.0
+
+
+class SimEventKind(StrEnum):
+    """What the world simulator reports."""
+
+    COLLISION_ROBOT = "collision_robot"
+    COLLISION_WALL = "collision_wall"
+    STARTED = "started"
+
+
+class SimEvent(Message):
+    """Simulation only: a collision (robot–robot or robot–wall) or a lifecycle event."""
+
+    KIND: ClassVar[str] = "sim_event"
+
+    kind: SimEventKind
+    robots: tuple[NodeId, ...] = Field(default=(), max_length=8)
+    x_m: FiniteFloat = 0.0
+    y_m: FiniteFloat = 0.0
+    sim_time_s: FiniteFloat = 0.0
+
+
+class SimAction(StrEnum):
+    """Fault injection and control of the world simulator (simulation only)."""
+
+    UNPLUG = "unplug"
+    """Close the robot's virtual Arduino socket and refuse connections (device gone)."""
+    REPLUG = "replug"
+    """Accept connections again (device back; it boots with a new HELLO)."""
+    RESET_BOARD = "reset_board"
+    """Reset the robot's virtual Arduino mid-run (new HELLO, motors disarmed)."""
+    UNPLUG_LIDAR = "unplug_lidar"
+    REPLUG_LIDAR = "replug_lidar"
+
+
+class SimControl(Message):
+    """Simulation only: an order to the world simulator, e.g. unplug a robot's Arduino."""
+
+    KIND: ClassVar[str] = "sim_control"
+
+    action: SimAction
+    robot_id: NodeId
+
+
+MESSAGE_TYPES: tuple[type[Message], ...] = (
+    PoseEstimate,
+    Odometry,
+    LaserScan,
+    VelocityCommand,
+    Path,
+    GoalList,
+    GoalStatus,
+    MapCorrection,
+    RobotStatus,
+    ConvoyTopology,
+    OccupancyGrid,
+    OperatorCommand,
+    GroundTruth,
+    SimEvent,
+    SimControl,
+)
+"""Every payload type, for codecs, fuzzing and recording."""
+
+MESSAGE_BY_KIND: dict[str, type[Message]] = {m.KIND: m for m in MESSAGE_TYPES}
+
+
+def wrap_angle(angle_rad: float) -> float:
+    """Wrap an angle to (-pi, pi]."""
+    wrapped = math.remainder(angle_rad, math.tau)
+    return math.pi if wrapped == -math.pi else wrapped
