@@ -1,0 +1,496 @@
+"""Arduino serial link: frames between the robot's host (Raspberry Pi) and its Uno.
+
+Pure data, no I/O. The byte-level specification is ``docs/arduino-link.md``; the firmware's
+``robots/firmware/link.c`` implements the same layout and both are checked against
+``protocols/golden/arduino_frames.json``.
+
+Wire format, one frame::
+
+    raw     = [type u8][seq u8][payload ...][crc16 u16 little-endian]
+    on wire = COBS(raw) 0x00
+
+The CRC is CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, not reflected, no final xor; check
+value 0x29B1 over ASCII ``123456789``) computed over ``type``, ``seq`` and ``payload``. All
+multi-byte fields are little-endian, like the AVR.
+"""
+
+from __future__ import annotations
+
+import enum
+import struct
+from collections.abc import Iterable
+from dataclasses import dataclass, fields
+from typing import ClassVar
+
+from protocols.errors import DecodeError, ProtocolError
+
+__all__ = [
+    "MAX_ENCODED_FRAME_BYTES",
+    "MAX_RAW_FRAME_BYTES",
+    "MAX_TTL_MS",
+    "PROTOCOL_VERSION",
+    "Ack",
+    "Arm",
+    "Estop",
+    "Frame",
+    "FrameDecoder",
+    "FrameType",
+    "FrameValueError",
+    "Hello",
+    "Nack",
+    "NackStatus",
+    "Ping",
+    "ReceivedFrame",
+    "ResetCause",
+    "SetParams",
+    "SetWheels",
+    "Telemetry",
+    "TelemetryFlags",
+    "cobs_decode",
+    "cobs_encode",
+    "crc16_ccitt_false",
+    "decode_frame",
+    "encode_frame",
+    "frame_from_fields",
+    "frame_to_fields",
+]
+
+PROTOCOL_VERSION = 1
+"""Sent in HELLO; bumped on any incompatible change of the frame layouts below."""
+
+MAX_TTL_MS = 300
+"""The board never lets a SET_WHEELS run longer than this, whatever ttl the host asks for."""
+
+MAX_RAW_FRAME_BYTES = 32
+"""Largest un-encoded frame (type + seq + payload + crc) either end accepts."""
+
+MAX_ENCODED_FRAME_BYTES = MAX_RAW_FRAME_BYTES + 1
+"""Largest COBS-encoded frame without its 0x00 delimiter (one overhead byte below 254 bytes)."""
+
+
+class FrameValueError(ProtocolError, ValueError):
+    """A frame was built with a field outside its wire range (a programming error)."""
+
+
+class FrameType(enum.IntEnum):
+    """Frame type byte. Host→board types have bit 7 clear, board→host types have it set."""
+
+    SET_WHEELS = 0x01
+    SET_PARAMS = 0x02
+    ARM = 0x03
+    ESTOP = 0x04
+    PING = 0x05
+    HELLO = 0x81
+    TELEMETRY = 0x82
+    ACK = 0x83
+    NACK = 0x84
+
+
+class ResetCause(enum.IntFlag):
+    """Reset cause bits of the AVR's MCUSR register, reported unchanged in HELLO."""
+
+    POWER_ON = 0x01
+    EXTERNAL = 0x02
+    BROWN_OUT = 0x04
+    WATCHDOG = 0x08
+
+
+class TelemetryFlags(enum.IntFlag):
+    """Board state bits reported in every TELEMETRY frame."""
+
+    ARMED = 0x01
+    WATCHDOG_TRIPPED = 0x02
+    ESTOP_LATCHED = 0x04
+    SATURATED = 0x08
+    HW_WATCHDOG_RESET = 0x10
+
+
+class NackStatus(enum.IntEnum):
+    """Status byte of an ACK (always ``OK``) or NACK (the reason the command was refused)."""
+
+    OK = 0
+    UNKNOWN_TYPE = 1
+    BAD_LENGTH = 2
+    BAD_VALUE = 3
+    NOT_ARMED = 4
+    ESTOP_LATCHED = 5
+
+
+def _check_range(name: str, value: int, low: int, high: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
+        raise FrameValueError(f"{name}={value!r} outside [{low}, {high}]")
+
+
+_RANGES = {
+    "B": (0, 0xFF),
+    "H": (0, 0xFFFF),
+    "h": (-0x8000, 0x7FFF),
+    "I": (0, 0xFFFFFFFF),
+    "i": (-0x80000000, 0x7FFFFFFF),
+}
+
+
+@dataclass(frozen=True)
+class Frame:
+    """Base of every frame; subclasses declare ``TYPE`` and the payload's struct ``LAYOUT``.
+
+    ``LAYOUT`` holds one struct code per dataclass field, in field order; it is the whole
+    payload, so a frame's payload length is fixed by its type.
+    """
+
+    TYPE: ClassVar[FrameType]
+    LAYOUT: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        for code, field in zip(self.LAYOUT, fields(self), strict=True):
+            low, high = _RANGES[code]
+            _check_range(field.name, getattr(self, field.name), low, high)
+
+    def payload(self) -> bytes:
+        """The payload bytes (little-endian fields in declaration order)."""
+        return struct.pack("<" + self.LAYOUT, *(getattr(self, f.name) for f in fields(self)))
+
+
+@dataclass(frozen=True)
+class SetWheels(Frame):
+    """Host→board: wheel angular speed setpoints.
+
+    Attributes:
+        left_mradps: left wheel setpoint in milliradians per second (int16, ±32.767 rad/s);
+            positive drives the robot forward.
+        right_mradps: right wheel setpoint, same unit.
+        ttl_ms: how long the setpoint stays valid; the board uses ``min(ttl_ms, watchdog_ms,
+            300)``, and ``0`` means "the watchdog period".
+    """
+
+    TYPE: ClassVar[FrameType] = FrameType.SET_WHEELS
+    LAYOUT: ClassVar[str] = "hhH"
+    left_mradps: int
+    right_mradps: int
+    ttl_ms: int
+
+
+@dataclass(frozen=True)
+class SetParams(Frame):
+    """Host→board: encoder resolution, wheel-speed PID gains and the motor watchdog period.
+
+    Gains are unsigned Q8.8 fixed point (value = raw / 256) in PWM counts (0..255 full scale)
+    per rad/s of speed error (``kp``), per rad of integrated error (``ki``, i.e. per rad/s·s),
+    per rad/s² of error derivative (``kd``) and per rad/s of setpoint (feed-forward ``kff``).
+
+    Attributes:
+        ticks_per_rev: encoder counts per wheel revolution as the board counts them (> 0).
+        kp_q8, ki_q8, kd_q8, kff_q8: gains, Q8.8.
+        watchdog_ms: motor watchdog period; the board clamps it to 1..300 ms.
+    """
+
+    TYPE: ClassVar[FrameType] = FrameType.SET_PARAMS
+    LAYOUT: ClassVar[str] = "HHHHHH"
+    ticks_per_rev: int
+    kp_q8: int
+    ki_q8: int
+    kd_q8: int
+    kff_q8: int
+    watchdog_ms: int
+
+
+@dataclass(frozen=True)
+class Arm(Frame):
+    """Host→board: clear the watchdog and ESTOP latches and accept SET_WHEELS again."""
+
+    TYPE: ClassVar[FrameType] = FrameType.ARM
+
+
+@dataclass(frozen=True)
+class Estop(Frame):
+    """Host→board: stop both motors now and latch the stop until the next ARM."""
+
+    TYPE: ClassVar[FrameType] = FrameType.ESTOP
+
+
+@dataclass(frozen=True)
+class Ping(Frame):
+    """Host→board: liveness probe, answered by an ACK carrying its seq; motors unaffected."""
+
+    TYPE: ClassVar[FrameType] = FrameType.PING
+
+
+@dataclass(frozen=True)
+class Hello(Frame):
+    """Board→host boot banner, sent once on every boot.
+
+    Attributes:
+        protocol_version: :data:`PROTOCOL_VERSION` of the firmware.
+        fw_major, fw_minor, fw_patch: firmware version.
+        reset_flags: :class:`ResetCause` bits (MCUSR); 0 if the bootloader hid them.
+    """
+
+    TYPE: ClassVar[FrameType] = FrameType.HELLO
+    LAYOUT: ClassVar[str] = "BBBBB"
+    protocol_version: int
+    fw_major: int
+    fw_minor: int
+    fw_patch: int
+    reset_flags: int
+
+    @property
+    def reset_causes(self) -> tuple[str, ...]:
+        """Lower-case names of the reset causes set in ``reset_flags`` (may be empty)."""
+        return tuple(
+            cause.name.lower() for cause in ResetCause if cause.name and self.reset_flags & cause
+        )
+
+
+@dataclass(frozen=True)
+class Telemetry(Frame):
+    """Board→host state, sent at 50 Hz.
+
+    Attributes:
+        millis_ms: board time since boot in ms (u32, wraps after ~49.7 days).
+        left_count, right_count: cumulative encoder counts since boot (int32, wrapping),
+            positive forward.
+        left_pwm, right_pwm: motor drive applied, -255..255 (int16 on the wire).
+        flags: :class:`TelemetryFlags` bits.
+    """
+
+    TYPE: ClassVar[FrameType] = FrameType.TELEMETRY
+    LAYOUT: ClassVar[str] = "IiihhB"
+    millis_ms: int
+    left_count: int
+    right_count: int
+    left_pwm: int
+    right_pwm: int
+    flags: int
+
+    @property
+    def armed(self) -> bool:
+        """The board accepts SET_WHEELS."""
+        return bool(self.flags & TelemetryFlags.ARMED)
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        """The motor watchdog stopped the motors; latched until ARM."""
+        return bool(self.flags & TelemetryFlags.WATCHDOG_TRIPPED)
+
+    @property
+    def estop_latched(self) -> bool:
+        """An ESTOP stopped the motors; latched until ARM."""
+        return bool(self.flags & TelemetryFlags.ESTOP_LATCHED)
+
+    @property
+    def saturated(self) -> bool:
+        """At least one motor is at full PWM in the last control period."""
+        return bool(self.flags & TelemetryFlags.SATURATED)
+
+
+@dataclass(frozen=True)
+class Ack(Frame):
+    """Board→host: the command with seq ``acked_seq`` was accepted (``status`` is 0)."""
+
+    TYPE: ClassVar[FrameType] = FrameType.ACK
+    LAYOUT: ClassVar[str] = "BB"
+    acked_seq: int
+    status: int
+
+
+@dataclass(frozen=True)
+class Nack(Frame):
+    """Board→host: the command with seq ``acked_seq`` was refused for :class:`NackStatus`."""
+
+    TYPE: ClassVar[FrameType] = FrameType.NACK
+    LAYOUT: ClassVar[str] = "BB"
+    acked_seq: int
+    status: int
+
+
+_FRAME_CLASSES: dict[int, type[Frame]] = {
+    cls.TYPE: cls
+    for cls in (SetWheels, SetParams, Arm, Estop, Ping, Hello, Telemetry, Ack, Nack)
+}
+
+
+@dataclass(frozen=True)
+class ReceivedFrame:
+    """A decoded frame with the sender's sequence number (u8, wrapping)."""
+
+    seq: int
+    frame: Frame
+
+
+def crc16_ccitt_false(data: bytes | bytearray | memoryview) -> int:
+    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor."""
+    crc = 0xFFFF
+    for byte in bytes(data):
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def cobs_encode(data: bytes | bytearray) -> bytes:
+    """Consistent Overhead Byte Stuffing: the result holds no 0x00 (delimiter not added)."""
+    out = bytearray()
+    block = bytearray()
+    for byte in bytes(data):
+        if byte == 0:
+            out.append(len(block) + 1)
+            out += block
+            block.clear()
+        else:
+            block.append(byte)
+            if len(block) == 254:
+                out.append(255)
+                out += block
+                block.clear()
+    out.append(len(block) + 1)
+    out += block
+    return bytes(out)
+
+
+def cobs_decode(data: bytes | bytearray) -> bytes:
+    """Invert :func:`cobs_encode` (input without the 0x00 delimiter).
+
+    Raises:
+        DecodeError: reason ``"cobs"`` if a code byte is zero or points past the end.
+    """
+    out = bytearray()
+    i = 0
+    n = len(data)
+    while i < n:
+        code = data[i]
+        if code == 0:
+            raise DecodeError("zero byte inside a COBS frame", reason="cobs")
+        end = i + code
+        if end > n:
+            raise DecodeError(f"COBS block of {code} runs past the frame end", reason="cobs")
+        block = data[i + 1 : end]
+        if 0 in block:
+            raise DecodeError("zero byte inside a COBS frame", reason="cobs")
+        out += block
+        i = end
+        if code != 255 and i < n:
+            out.append(0)
+    return bytes(out)
+
+
+def encode_frame(frame: Frame, seq: int) -> bytes:
+    """Encode ``frame`` with sequence number ``seq`` (0..255) into wire bytes, delimiter included."""
+    _check_range("seq", seq, 0, 0xFF)
+    raw = bytes((frame.TYPE, seq)) + frame.payload()
+    raw += struct.pack("<H", crc16_ccitt_false(raw))
+    return cobs_encode(raw) + b"\x00"
+
+
+def decode_frame(data: bytes | bytearray) -> ReceivedFrame:
+    """Decode one COBS-encoded frame (a trailing 0x00 delimiter is allowed).
+
+    Raises:
+        DecodeError: with reason ``"oversized"``, ``"cobs"``, ``"truncated"``, ``"crc"``,
+            ``"unknown_type"`` or ``"length"``.
+    """
+    body = bytes(data[:-1]) if data[-1:] == b"\x00" else bytes(data)
+    if len(body) > MAX_ENCODED_FRAME_BYTES:
+        raise DecodeError(f"frame of {len(body)} encoded bytes is too long", reason="oversized")
+    raw = cobs_decode(body)
+    if len(raw) < 4:
+        raise DecodeError(f"frame of {len(raw)} bytes is shorter than 4", reason="truncated")
+    (crc,) = struct.unpack_from("<H", raw, len(raw) - 2)
+    if crc != crc16_ccitt_false(raw[:-2]):
+        raise DecodeError("frame CRC mismatch", reason="crc")
+    cls = _FRAME_CLASSES.get(raw[0])
+    if cls is None:
+        raise DecodeError(f"unknown frame type 0x{raw[0]:02x}", reason="unknown_type")
+    payload = raw[2:-2]
+    expected = struct.calcsize("<" + cls.LAYOUT)
+    if len(payload) != expected:
+        raise DecodeError(
+            f"{cls.TYPE.name} payload of {len(payload)} bytes, expected {expected}",
+            reason="length",
+        )
+    values = struct.unpack("<" + cls.LAYOUT, payload)
+    return ReceivedFrame(seq=raw[1], frame=cls(*values))
+
+
+def frame_to_fields(frame: Frame) -> dict[str, int]:
+    """The frame's fields as a plain dict (the golden-vector representation)."""
+    return {f.name: getattr(frame, f.name) for f in fields(frame)}
+
+
+def frame_from_fields(type_name: str, values: dict[str, int]) -> Frame:
+    """Build a frame from its :class:`FrameType` name and field dict.
+
+    Raises:
+        FrameValueError: unknown type name, missing/extra field or a value out of range.
+    """
+    try:
+        cls = _FRAME_CLASSES[FrameType[type_name]]
+    except KeyError:
+        raise FrameValueError(f"unknown frame type {type_name!r}") from None
+    names = {f.name for f in fields(cls)}
+    if set(values) != names:
+        raise FrameValueError(f"{type_name} needs fields {sorted(names)}, got {sorted(values)}")
+    return cls(**values)
+
+
+class FrameDecoder:
+    """Incremental decoder: feed it bytes as they arrive, get the complete valid frames back.
+
+    Bytes are collected up to each 0x00 delimiter. A frame that fails to decode (garbage, bad
+    CRC, bad COBS block, a dropped byte, unknown type, wrong length) or grows beyond
+    :data:`MAX_ENCODED_FRAME_BYTES` is discarded up to the next delimiter and counted under its
+    reason in :attr:`rejected`; decoding resumes with the next frame. Empty frames (two
+    delimiters in a row) are how a sender flushes the line and are not counted. ``feed`` never
+    raises on any input.
+    """
+
+    def __init__(self) -> None:
+        self._buffer = bytearray()
+        self._overflowed = False
+        self.frames_ok = 0
+        """Frames decoded successfully since construction."""
+        self.rejected: dict[str, int] = {}
+        """Rejected frames by :attr:`DecodeError.reason`."""
+        self.last_error: DecodeError | None = None
+        """The most recent rejection."""
+
+    @property
+    def resyncs(self) -> int:
+        """How many times the decoder discarded bytes up to the next delimiter."""
+        return sum(self.rejected.values())
+
+    def reset(self) -> None:
+        """Drop any partial frame (e.g. after reopening the port); counters are kept."""
+        self._buffer.clear()
+        self._overflowed = False
+
+    def _reject(self, error: DecodeError) -> None:
+        self.rejected[error.reason] = self.rejected.get(error.reason, 0) + 1
+        self.last_error = error
+
+    def feed(self, data: Iterable[int] | bytes | bytearray) -> list[ReceivedFrame]:
+        """Consume ``data``; return the frames completed by it, in order of arrival."""
+        frames: list[ReceivedFrame] = []
+        for byte in bytes(data):
+            if byte != 0:
+                if self._overflowed:
+                    continue
+                self._buffer.append(byte)
+                if len(self._buffer) > MAX_ENCODED_FRAME_BYTES:
+                    self._overflowed = True
+                    self._buffer.clear()
+                    self._reject(
+                        DecodeError("frame longer than the maximum", reason="oversized")
+                    )
+                continue
+            if self._overflowed:
+                self._overflowed = False
+                continue
+            if not self._buffer:
+                continue
+            try:
+                frames.append(decode_frame(self._buffer))
+                self.frames_ok += 1
+            except DecodeError as error:
+                self._reject(error)
+            self._buffer.clear()
+        return frames

@@ -1,0 +1,263 @@
+"""The Arduino host driver against the virtual Arduino over TCP, and against ``loop://``."""
+
+from __future__ import annotations
+
+import itertools
+import math
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+import pytest
+
+from convoy_runtime.errors import DeviceError
+from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
+from protocols.arduino_link import FrameDecoder, FrameType, Hello, Telemetry
+from robots.arduino import ArduinoLink, LinkState
+
+pytestmark = pytest.mark.timeout(60)
+
+WHEEL_RADIUS_M = 0.03
+WHEEL_BASE_M = 0.15
+TICKS_PER_REV = 360
+
+
+def wait_for(condition: Callable[[], bool], timeout_s: float = 3.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.005)
+    return condition()
+
+
+class World:
+    """A minimal world: steps the board at 200 Hz and turns its setpoints into encoder counts."""
+
+    def __init__(self, arduino: VirtualArduino) -> None:
+        self.arduino = arduino
+        self.stop = threading.Event()
+        self.counts_f = [0.0, 0.0]
+        self.thread = threading.Thread(target=self.run, daemon=True)
+
+    def run(self) -> None:
+        last_s = time.monotonic()
+        while not self.stop.wait(0.005):
+            now_s = time.monotonic()
+            left, right = self.arduino.wheel_setpoints_radps
+            for i, speed in enumerate((left, right)):
+                self.counts_f[i] += speed * (now_s - last_s) * TICKS_PER_REV / (2 * math.pi)
+            last_s = now_s
+            self.arduino.set_encoder_counts(int(self.counts_f[0]), int(self.counts_f[1]))
+            self.arduino.step(now_s)
+
+
+@pytest.fixture
+def board() -> Iterator[tuple[VirtualArduino, VirtualArduinoServer]]:
+    arduino = VirtualArduino(ticks_per_rev=TICKS_PER_REV, boot_delay_s=0.05)
+    world = World(arduino)
+    world.thread.start()
+    server = VirtualArduinoServer(arduino)
+    server.start()
+    try:
+        yield arduino, server
+    finally:
+        server.close()
+        world.stop.set()
+        world.thread.join(timeout=2.0)
+
+
+def make_link(url: str, **kwargs: object) -> ArduinoLink:
+    return ArduinoLink(
+        url,
+        wheel_radius_m=WHEEL_RADIUS_M,
+        wheel_base_m=WHEEL_BASE_M,
+        ticks_per_rev=TICKS_PER_REV,
+        hello_timeout_s=2.0,
+        reconnect_backoff_s=0.05,
+        reconnect_backoff_max_s=0.2,
+        **kwargs,  # type: ignore[arg-type]
+    )
+
+
+def test_open_waits_for_hello_then_arms(board: tuple[VirtualArduino, VirtualArduinoServer]) -> None:
+    arduino, server = board
+    with make_link(server.url) as link:
+        status = link.status
+        assert status.state is LinkState.CONNECTED and status.connected
+        assert status.hello is not None and status.hello.reset_causes == ("external",)
+        assert arduino.armed and arduino.ticks_per_rev == TICKS_PER_REV
+        assert wait_for(lambda: link.status.armed)
+        assert link.ping() < 0.5
+
+
+def test_commands_reach_setpoints_and_odometry_follows(
+    board: tuple[VirtualArduino, VirtualArduinoServer],
+) -> None:
+    arduino, server = board
+    sent: list[tuple[FrameType, int, int]] = []
+    with make_link(server.url, on_frame_sent=lambda t, s, ns: sent.append((t, s, ns))) as link:
+        v_mps, omega_radps = 0.1, 0.5
+        expected_left = (v_mps - omega_radps * WHEEL_BASE_M / 2) / WHEEL_RADIUS_M
+        expected_right = (v_mps + omega_radps * WHEEL_BASE_M / 2) / WHEEL_RADIUS_M
+        start_s = time.monotonic()
+        while time.monotonic() - start_s < 1.0:
+            link.set_velocity(v_mps, omega_radps, ttl_ms=200)
+            time.sleep(0.02)
+        left, right = arduino.wheel_setpoints_radps
+        assert left == pytest.approx(expected_left, abs=1e-3)
+        assert right == pytest.approx(expected_right, abs=1e-3)
+        odo = link.odometry
+        assert odo.v_mps == pytest.approx(v_mps, rel=0.3)
+        assert odo.omega_radps == pytest.approx(omega_radps, rel=0.3)
+        # ~1 s at 0.1 m/s, 0.5 rad/s.
+        assert 0.07 < odo.x_m < 0.11 and 0.0 < odo.y_m < 0.04
+        assert odo.yaw_rad == pytest.approx(0.5, abs=0.15), odo
+    types = [t for t, _, _ in sent]
+    assert types[:2] == [FrameType.SET_PARAMS, FrameType.ARM]
+    assert FrameType.SET_WHEELS in types
+    seqs = [s for _, s, _ in sent]
+    assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(seqs))
+    stamps_ns = [ns for _, _, ns in sent]
+    assert stamps_ns == sorted(stamps_ns)
+
+
+def test_watchdog_stops_motors_within_300_ms(
+    board: tuple[VirtualArduino, VirtualArduinoServer],
+) -> None:
+    arduino, server = board
+    with make_link(server.url) as link:
+        link.set_wheels(3.0, 3.0, ttl_ms=1000)  # clamped to 300
+        assert wait_for(lambda: arduino.wheel_setpoints_radps == (3.0, 3.0))
+        last_command_s = time.monotonic()
+        assert wait_for(lambda: arduino.wheel_setpoints_radps == (0.0, 0.0), 1.0)
+        stopped_after_s = time.monotonic() - last_command_s
+        assert stopped_after_s <= 0.3 + 0.02  # one world step of slack
+        assert wait_for(lambda: link.status.watchdog_tripped)
+        # Latched: further commands are refused until ARM.
+        link.set_wheels(1.0, 1.0)
+        assert wait_for(lambda: link.stats.nacks.get("NOT_ARMED", 0) >= 1)
+        assert arduino.wheel_setpoints_radps == (0.0, 0.0)
+        link.arm()
+        link.set_wheels(1.0, 1.0)
+        assert wait_for(lambda: arduino.wheel_setpoints_radps == (1.0, 1.0))
+
+
+def test_estop_latches_until_arm(board: tuple[VirtualArduino, VirtualArduinoServer]) -> None:
+    arduino, server = board
+    with make_link(server.url) as link:
+        link.set_wheels(2.0, 2.0)
+        assert wait_for(lambda: arduino.wheel_setpoints_radps == (2.0, 2.0))
+        link.estop()
+        assert wait_for(lambda: arduino.estop_latched)
+        assert arduino.wheel_setpoints_radps == (0.0, 0.0)
+        link.set_wheels(2.0, 2.0)
+        assert wait_for(lambda: link.stats.nacks.get("ESTOP_LATCHED", 0) == 1)
+        link.arm()
+        assert not arduino.estop_latched
+
+
+def test_garbage_on_the_line_is_survived(
+    board: tuple[VirtualArduino, VirtualArduinoServer],
+) -> None:
+    arduino, server = board
+    with make_link(server.url) as link:
+        for _ in range(20):
+            arduino.inject_line_noise(bytes(range(1, 200)) + b"\x00\x13\x37\x00")
+            time.sleep(0.01)
+        frames_before = link.stats.frames_ok
+        assert wait_for(lambda: link.stats.frames_ok > frames_before + 10)
+        stats = link.stats
+        assert stats.resyncs >= 20 and sum(stats.rejected.values()) == stats.resyncs
+        assert link.status.connected and link.status.last_telemetry_age_s is not None
+        assert link.status.last_telemetry_age_s < 0.1
+
+
+def test_board_reset_is_detected_and_rearmed_without_pose_jump(
+    board: tuple[VirtualArduino, VirtualArduinoServer],
+) -> None:
+    arduino, server = board
+    with make_link(server.url) as link:
+        for _ in range(25):
+            link.set_wheels(5.0, 5.0)
+            time.sleep(0.02)
+        x_before_m = link.odometry.x_m
+        assert x_before_m > 0.05
+        arduino.reset("watchdog")
+        assert wait_for(lambda: link.stats.board_resets == 1)
+        assert wait_for(lambda: arduino.armed)
+        hello = link.status.hello
+        assert hello is not None and hello.reset_causes == ("watchdog",)
+        # The board's counters restarted at 0; the pose must continue, not jump back.
+        time.sleep(0.1)
+        assert link.odometry.x_m == pytest.approx(x_before_m, abs=0.01)
+        link.set_wheels(5.0, 5.0)
+        assert wait_for(lambda: arduino.wheel_setpoints_radps == (5.0, 5.0))
+
+
+def test_client_dropped_driver_reconnects(
+    board: tuple[VirtualArduino, VirtualArduinoServer],
+) -> None:
+    arduino, server = board
+    with make_link(server.url) as link:
+        assert server.drop_client()
+        assert wait_for(lambda: link.stats.reconnects == 1, 3.0)
+        assert wait_for(lambda: link.status.connected and link.status.armed, 3.0)
+        assert link.stats.board_resets == 0
+        link.set_wheels(1.0, -1.0)
+        assert wait_for(lambda: arduino.wheel_setpoints_radps == (1.0, -1.0))
+
+
+def test_device_gone_for_a_while_then_back(
+    board: tuple[VirtualArduino, VirtualArduinoServer],
+) -> None:
+    _, server = board
+    with make_link(server.url) as link:
+        server.close()
+        assert wait_for(lambda: link.status.state is LinkState.RECONNECTING)
+        with pytest.raises(DeviceError):
+            link.set_wheels(1.0, 1.0)
+        time.sleep(0.5)
+        server.start()
+        assert wait_for(lambda: link.status.connected and link.status.armed, 5.0)
+        assert link.stats.reconnects >= 1
+
+
+def test_missing_device_raises_device_error_naming_it() -> None:
+    with pytest.raises(DeviceError, match="/dev/ttyNOSUCHARDUINO"):
+        make_link("/dev/ttyNOSUCHARDUINO").open()
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    with pytest.raises(DeviceError, match=f"socket://127.0.0.1:{port}"):
+        make_link(f"socket://127.0.0.1:{port}").open()
+
+
+def test_silent_port_raises_no_hello() -> None:
+    # loop:// echoes what the host writes and never says HELLO.
+    link = ArduinoLink(
+        "loop://",
+        wheel_radius_m=WHEEL_RADIUS_M,
+        wheel_base_m=WHEEL_BASE_M,
+        ticks_per_rev=TICKS_PER_REV,
+        hello_timeout_s=0.3,
+        ack_timeout_s=0.1,
+    )
+    with pytest.raises(DeviceError, match=r"no HELLO.*loop://"):
+        link.open()
+    assert link.status.state is LinkState.CLOSED
+
+
+def test_virtual_arduino_without_server_boot_and_counts() -> None:
+    arduino = VirtualArduino(ticks_per_rev=100)
+    decoder = FrameDecoder()
+    frames = decoder.feed(arduino.step(10.0))
+    assert isinstance(frames[0].frame, Hello) and frames[0].frame.reset_causes == ("power_on",)
+    arduino.set_encoder_counts(1000, 2000)
+    arduino.reset("external")
+    arduino.set_encoder_counts(1010, 2020)
+    out = arduino.step(10.1) + arduino.step(10.2)
+    tel = [r.frame for r in decoder.feed(out) if isinstance(r.frame, Telemetry)]
+    assert tel and (tel[-1].left_count, tel[-1].right_count) == (10, 20)
+    assert tel[-1].millis_ms == 100
