@@ -83,8 +83,8 @@ def run_doctor(*, endpoint: str | None, timeout_s: float = 3.0) -> dict[str, Any
     if endpoint:
         reach = _reach(endpoint, timeout_s)
         report["router"] = reach
-        report["ok"] = report["ok"] and bool(reach["zenoh"] or reach["tcp"] and
-                                             endpoint.startswith("tls/"))
+        report["ok"] = report["ok"] and bool(reach["zenoh"] or (reach["tcp"] and
+                                             endpoint.startswith("tls/")))
     return report
 
 

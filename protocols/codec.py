@@ -177,7 +177,7 @@ def _decode_grid(raw: bytes) -> OccupancyGrid:
     if len(cells) != expected or not inflater.eof:
         raise DecodeError(
             f"grid cells decompress to {len(cells)} bytes, expected {expected}",
-            reason="truncated" if len(cells) < expected else "oversized",
+            reason="oversized" if len(cells) > expected else "truncated",
         )
     return OccupancyGrid(**head, resolution_m=res, width=width,  # type: ignore[arg-type]
                          height=height, origin_x_m=ox, origin_y_m=oy, cells=cells)

@@ -424,9 +424,9 @@ class Agent:
         else:
             v_lead, w_lead, planner_age = self._leader_command(now_s)
         start_allowed = True
-        if self.role is Role.LEADER and self.s.leader.source == "course":
-            if self._course_start_mono_s is None:
-                start_allowed = self._course_may_start()
+        if (self.role is Role.LEADER and self.s.leader.source == "course"
+                and self._course_start_mono_s is None):
+            start_allowed = self._course_may_start()
         with self._lock:
             out = self.supervisor.step(SafetyInputs(
                 arduino_ok=bool(st.connected), loop_late_s=late_s,

@@ -1,3 +1,172 @@
-"""Commands registered on the ``convoy`` app beyond the setup ones in :mod:`.main`."""
+"""Commands registered on the ``convoy`` app beyond the setup ones in :mod:`.main`.
+
+Imported by :func:`convoy_runtime.cli.main.main` before the app runs; each command imports its
+implementation lazily.
+"""
 
 from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from convoy_runtime.cli.main import RUN, app, bench_app, fail, setup_logging
+from convoy_runtime.errors import ConvoyError
+
+
+@app.command(
+    rich_help_panel=RUN,
+    context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+    add_help_option=False,
+)
+def agent(ctx: typer.Context) -> None:
+    """Run one robot's agent (Arduino link, Zenoh, leader or follower control).
+
+    Example: convoy agent --config /etc/convoy/r1.toml   (convoy agent --help for options)
+    """
+    from robots.agent import main as agent_main
+
+    raise typer.Exit(agent_main(list(ctx.args)))
+
+
+@app.command(rich_help_panel=RUN)
+def world(
+    config: Annotated[Path | None, typer.Option(help="The world's TOML file.")] = None,
+) -> None:
+    """Run the world simulator: robots with virtual Arduinos (and URGs), ground truth.
+
+    Example: convoy world --config world.toml   (convoy config dump --role world > world.toml)
+    """
+    from convoy_runtime.config import load_settings
+    from convoy_runtime.proc import install_stop_signals
+    from convoy_runtime.sim.world import run_world
+    from convoy_runtime.sim.world_config import WorldSettings
+
+    try:
+        settings = load_settings(WorldSettings, config)
+    except ConvoyError as exc:
+        fail(str(exc))
+    setup_logging(settings.log_level)
+    stop = threading.Event()
+    install_stop_signals(stop)
+    try:
+        run_world(settings, stop=stop)
+    except ConvoyError as exc:
+        fail(str(exc), code=3)
+
+
+@app.command(rich_help_panel=RUN)
+def demo(
+    followers: Annotated[int, typer.Option(min=1, max=10, help="Followers behind the leader.")] = 4,
+    duration: Annotated[
+        float | None, typer.Option(help="Stop after this many seconds (default: course end).")
+    ] = None,
+    headless: Annotated[bool, typer.Option(help="No live table; progress lines only.")] = False,
+    out: Annotated[
+        Path | None, typer.Option(help="Output folder (default: ./convoy-run-<time>).")
+    ] = None,
+    controller: Annotated[
+        str, typer.Option(help="Follower law: default, paper or direct.")
+    ] = "default",
+    delay: Annotated[float, typer.Option(help="The time delay T (s).")] = 3.0,
+    k1: Annotated[float, typer.Option(help="Paper law gain k1.")] = 1.0,
+    k2: Annotated[float, typer.Option(help="Paper law gain k2.")] = 1.0,
+    seed: Annotated[int, typer.Option(help="Seed of the world's noise.")] = 0,
+    check: Annotated[
+        bool, typer.Option(help="Exit 1 unless every follower met the targets.")
+    ] = False,
+) -> None:
+    """Run a whole convoy on this machine: router, world, leader and followers as processes.
+
+    Examples:
+
+      convoy demo
+
+      convoy demo --headless --duration 30 --out /tmp/run1
+
+      convoy demo --controller paper --check
+    """
+    from convoy_runtime.demo import DemoOptions, demo_ok, run_demo
+    from convoy_runtime.proc import install_stop_signals
+
+    setup_logging("WARNING")
+    stop = threading.Event()
+    install_stop_signals(stop)
+    opts = DemoOptions(followers=followers, duration_s=duration, headless=headless, out_dir=out,
+                       controller=controller, delay_s=delay, k1=k1, k2=k2, seed=seed)
+    try:
+        report = run_demo(opts, stop=stop)
+    except (ConvoyError, RuntimeError) as exc:
+        fail(str(exc), code=3)
+    if check and not demo_ok(report):
+        fail("the convoy missed its targets (cross-track ≤ 0.15 m, gap ≥ 0.15 m, no collision)",
+             code=1)
+
+
+@bench_app.command("bus")
+def bench_bus(
+    samples: Annotated[int, typer.Option(help="Messages per measurement.")] = 2000,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Bus latency against raw Zenoh through a router on loopback, codec costs, wire sizes.
+
+    Example: convoy bench bus --json
+    """
+    from convoy_runtime.bench.bus import print_bus_bench, run_bus_bench
+
+    result = run_bus_bench(samples=samples)
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+    else:
+        print_bus_bench(result)
+
+
+@bench_app.command("control")
+def bench_control(
+    scenario: Annotated[
+        str, typer.Option(help="A shipped scenario (figure8, figure8-noisy, corner, s-bend, "
+                          "stop-and-go) or a path to a scenario TOML file.")
+    ] = "figure8",
+    controller: Annotated[
+        str, typer.Option(help="default, paper, direct, or all (side-by-side table).")
+    ] = "default",
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    plot: Annotated[
+        Path | None, typer.Option(help="Draw paths and the last robot's speed to this PNG.")
+    ] = None,
+) -> None:
+    """Lockstep simulation of the follower laws (no Zenoh): tracking, gaps, string stability.
+
+    Examples:
+
+      convoy bench control --scenario figure8 --controller all
+
+      convoy bench control --scenario my-course.toml --controller paper --json --plot out.png
+    """
+    from convoy_runtime.bench.control import main as control_main
+
+    try:
+        control_main(scenario, controller, as_json=as_json, plot=plot)
+    except ConvoyError as exc:
+        fail(str(exc))
+
+
+@bench_app.command("localization")
+def bench_localization(
+    followers: Annotated[int, typer.Option(min=1, max=50, help="Followers in the column.")] = 10,
+    error_bound: Annotated[
+        float, typer.Option(help="Largest acceptable position error of the last robot (m).")
+    ] = 0.1,
+    seed: Annotated[int, typer.Option(help="Noise seed.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Follower EKFs down the column (the paper's Fig. 4): error per robot index.
+
+    Example: convoy bench localization --followers 10 --error-bound 0.05
+    """
+    from convoy_runtime.bench.localization import main as loc_main
+
+    loc_main(followers, error_bound, seed, as_json=as_json)

@@ -237,4 +237,8 @@ def _register_optional_commands() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    # Run the importable module's app (not this __main__ copy), so that the commands
+    # registered by convoy_runtime.cli.commands are on it.
+    from convoy_runtime.cli.main import main as _main
+
+    _main()

@@ -1,0 +1,336 @@
+"""Follower control laws and the guarded controller the agent and the benchmark step.
+
+Every law maps (predecessor history, own pose, time on the predecessor's time line) to a raw
+``(v, omega)``; :class:`FollowerController` wraps a law, the predecessor's
+:class:`~convoy_runtime.control.history.PoseHistory` and one
+:class:`~convoy_runtime.control.guard.SafetyGuard`, so every law runs under the same distance
+guard and saturation. Laws by name (:func:`make_controller`):
+
+``paper``
+    The paper's law (4)/(5) exactly: reference = predecessor pose at ``t - T``;
+    ``v = k1((x*-x)cos θ + (y*-y)sin θ)``, ``ω = k2 wrap(θ*-θ)``.
+``direct``
+    The paper's method 1: chase the predecessor's *current* position keeping a distance gap
+    (``max(gap_min_m, v_pred T)``), with the predecessor's speed fed forward.
+``default``
+    Trajectory tracking (Kanayama-style) of the predecessor's path. The reference is the
+    predecessor's pose ``T`` seconds of *moving time* ago (moving time stops while the
+    predecessor stands, so the time gap does not collapse into the predecessor when the leader
+    stops longer than T, and the follower restarts as soon as its predecessor does). Feed-forward
+    of the reference speed and yaw rate, averaged over a window (low-pass without lag, because
+    the history already holds the samples after the reference point) and taken
+    ``preview_s`` ahead to cancel the actuation lag; feedback on the longitudinal, lateral and
+    heading errors with speed-scheduled gains so the lateral error decays like a second-order
+    system of natural frequency ``omega_n_radps`` at any speed.
+
+Pure Python, no numpy, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields
+from typing import Any, ClassVar, NamedTuple
+
+from convoy_runtime.control.guard import GuardLimits, SafetyGuard
+from convoy_runtime.control.history import Coverage, PoseHistory, wrap_angle
+from convoy_runtime.errors import ConfigError
+
+__all__ = [
+    "CONTROLLER_NAMES",
+    "DirectLaw",
+    "FollowerCommand",
+    "FollowerController",
+    "FollowerInputs",
+    "FollowerLaw",
+    "PaperLaw",
+    "TrackingLaw",
+    "make_controller",
+]
+
+
+class FollowerInputs(NamedTuple):
+    """What a follower knows about itself at one control tick."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    """Own pose estimate, in the same world frame as the predecessor's broadcast poses."""
+    v_mps: float = 0.0
+    omega_radps: float = 0.0
+    """Own measured speed and yaw rate (odometry)."""
+    gap_m: float | None = None
+    """Measured centre-to-centre distance to the robot ahead (relative sensor), or None to
+    derive it from the predecessor's newest broadcast pose."""
+
+
+class FollowerCommand(NamedTuple):
+    """A guarded wheel command plus why it is what it is."""
+
+    v_mps: float
+    omega_radps: float
+    gap_limited: bool
+    """The distance guard lowered the speed."""
+    stale: bool
+    """No (recent) predecessor data: the guard commanded a stop."""
+    coverage: Coverage
+    """Where the law's reference time fell in the predecessor's history."""
+    raw_v_mps: float
+    raw_omega_radps: float
+    """The law's output before the guard."""
+
+
+class FollowerLaw:
+    """Base of the follower laws: a pure function of history, own pose and time."""
+
+    name: ClassVar[str] = ""
+
+    def __init__(self, *, delay_s: float) -> None:
+        """``delay_s``: the time gap T to the predecessor (s)."""
+        if not delay_s > 0.0:
+            raise ValueError("delay_s must be > 0")
+        self.delay_s = float(delay_s)
+
+    def command(
+        self, history: PoseHistory, own: FollowerInputs, t_s: float
+    ) -> tuple[float, float, Coverage]:
+        """Raw ``(v_mps, omega_radps, coverage)`` for time ``t_s`` on the predecessor's time
+        line. ``history`` is not empty."""
+        raise NotImplementedError
+
+
+class PaperLaw(FollowerLaw):
+    """The paper's law (4)/(5): proportional pursuit of the predecessor's pose at ``t - T``."""
+
+    name = "paper"
+
+    def __init__(self, *, delay_s: float, k1: float = 1.0, k2: float = 1.0) -> None:
+        """``k1`` (1/s) gain on the distance to the reference, ``k2`` (1/s) on its heading."""
+        super().__init__(delay_s=delay_s)
+        self.k1 = float(k1)
+        self.k2 = float(k2)
+
+    def command(
+        self, history: PoseHistory, own: FollowerInputs, t_s: float
+    ) -> tuple[float, float, Coverage]:
+        ref = history.at(t_s - self.delay_s)
+        yaw = own.yaw_rad
+        v = self.k1 * ((ref.x_m - own.x_m) * math.cos(yaw) + (ref.y_m - own.y_m) * math.sin(yaw))
+        w = self.k2 * wrap_angle(ref.yaw_rad - yaw)
+        return v, w, ref.coverage
+
+
+class DirectLaw(FollowerLaw):
+    """The paper's method 1: steer at the predecessor's current position, keep a gap."""
+
+    name = "direct"
+
+    def __init__(
+        self, *, delay_s: float, k1: float = 1.0, k2: float = 2.0, gap_min_m: float = 0.3
+    ) -> None:
+        """``k1`` (1/s) on the gap error, ``k2`` (1/s) on the bearing; the kept distance is
+        ``max(gap_min_m, v_pred * delay_s)`` (m)."""
+        super().__init__(delay_s=delay_s)
+        self.k1 = float(k1)
+        self.k2 = float(k2)
+        self.gap_min_m = float(gap_min_m)
+
+    def command(
+        self, history: PoseHistory, own: FollowerInputs, t_s: float
+    ) -> tuple[float, float, Coverage]:
+        pred = history.at(t_s)
+        dx = pred.x_m - own.x_m
+        dy = pred.y_m - own.y_m
+        dist = math.hypot(dx, dy)
+        bearing = wrap_angle(math.atan2(dy, dx) - own.yaw_rad) if dist > 1e-9 else 0.0
+        gap_m = max(self.gap_min_m, abs(pred.v_mps) * self.delay_s)
+        v = pred.v_mps * math.cos(bearing) + self.k1 * (dist - gap_m)
+        return v, self.k2 * bearing, pred.coverage
+
+
+class TrackingLaw(FollowerLaw):
+    """Tracking of the predecessor's path with moving-time delay, preview feed-forward and
+    speed-scheduled lateral feedback (the ``default`` law)."""
+
+    name = "default"
+
+    def __init__(
+        self,
+        *,
+        delay_s: float,
+        omega_n_radps: float = 1.5,
+        zeta: float = 0.9,
+        kx_per_s: float = 1.0,
+        preview_s: float = 0.1,
+        ff_window_s: float = 0.4,
+        v_schedule_mps: float = 0.02,
+    ) -> None:
+        """Create the law.
+
+        Args:
+            delay_s: time gap T, counted in the predecessor's moving time (s).
+            omega_n_radps: natural frequency of the lateral error dynamics (rad/s).
+            zeta: damping ratio of the lateral error dynamics.
+            kx_per_s: gain on the longitudinal error (1/s).
+            preview_s: how far ahead of the reference the feed-forward is read; set it to the
+                robot's actuation lag plus one control period (s).
+            ff_window_s: width of the centred averaging window of the feed-forward (s).
+            v_schedule_mps: below about this reference speed the lateral gain fades out (m/s).
+        """
+        super().__init__(delay_s=delay_s)
+        self.omega_n_radps = float(omega_n_radps)
+        self.zeta = float(zeta)
+        self.kx_per_s = float(kx_per_s)
+        self.preview_s = float(preview_s)
+        self.ff_window_s = float(ff_window_s)
+        self.v_schedule_mps = float(v_schedule_mps)
+        self._wn2 = self.omega_n_radps**2
+        self._kth = 2.0 * self.zeta * self.omega_n_radps
+        self._v0_sq = self.v_schedule_mps**2
+
+    def command(
+        self, history: PoseHistory, own: FollowerInputs, t_s: float
+    ) -> tuple[float, float, Coverage]:
+        m_ref = history.moving_time_at(t_s) - self.delay_s
+        ref = history.at(history.time_at_moving_time(m_ref))
+        t_ff = history.time_at_moving_time(m_ref + self.preview_s)
+        half = 0.5 * self.ff_window_s
+        v_r, w_r = history.mean_rates(t_ff - half, t_ff + half)
+        # The reference point runs through the predecessor's past at (moving rate now) /
+        # (moving rate back then) of real time: it halts when the predecessor halts, even
+        # though the predecessor was at full speed where the reference stands.
+        rate_ref = history.moving_rate(v_r)
+        if rate_ref > 0.0:
+            scale = min(1.0, history.moving_rate(history.newest_v_mps) / rate_ref)
+            v_r *= scale
+            w_r *= scale
+        yaw = own.yaw_rad
+        c = math.cos(yaw)
+        s = math.sin(yaw)
+        dx = ref.x_m - own.x_m
+        dy = ref.y_m - own.y_m
+        ex = c * dx + s * dy
+        ey = c * dy - s * dx
+        eth = wrap_angle(ref.yaw_rad - yaw)
+        v = v_r * math.cos(eth) + self.kx_per_s * ex
+        w = w_r + self._wn2 * v_r / (v_r * v_r + self._v0_sq) * ey + self._kth * math.sin(eth)
+        return v, w, ref.coverage
+
+
+_LAWS: dict[str, type[FollowerLaw]] = {
+    PaperLaw.name: PaperLaw,
+    DirectLaw.name: DirectLaw,
+    TrackingLaw.name: TrackingLaw,
+}
+CONTROLLER_NAMES: tuple[str, ...] = tuple(_LAWS)
+"""Names :func:`make_controller` accepts."""
+
+
+class FollowerController:
+    """A follower law under the distance guard, owning the predecessor's history.
+
+    The agent feeds every predecessor sample into :attr:`history` (stamps on the predecessor's
+    clock) and calls :meth:`step` at its control rate with its own pose estimate and its
+    current time mapped onto the predecessor's time line.
+    """
+
+    __slots__ = ("guard", "history", "law")
+
+    def __init__(self, law: FollowerLaw, guard: SafetyGuard, history: PoseHistory) -> None:
+        self.law = law
+        self.guard = guard
+        self.history = history
+
+    @property
+    def name(self) -> str:
+        """The law's registry name."""
+        return self.law.name
+
+    def step(self, inputs: FollowerInputs, t_s: float) -> FollowerCommand:
+        """One control tick.
+
+        Args:
+            inputs: own pose estimate and speeds, optional measured gap.
+            t_s: now, on the predecessor's time line (s).
+
+        Returns:
+            The guarded command. With no predecessor sample yet the command is a stop (stale).
+        """
+        history = self.history
+        newest_t_s = history.newest_t_s
+        if newest_t_s is None:
+            out = self.guard.apply(0.0, 0.0, t_s=t_s, gap_m=None, data_age_s=math.inf)
+            return FollowerCommand(out.v_mps, 0.0, out.gap_limited, True, Coverage.EMPTY, 0.0, 0.0)
+        v_raw, w_raw, coverage = self.law.command(history, inputs, t_s)
+        gap_m = inputs.gap_m
+        if gap_m is None:
+            pred = history.at(t_s)
+            dx = pred.x_m - inputs.x_m
+            dy = pred.y_m - inputs.y_m
+            # Only a robot in front limits forward speed.
+            if dx * math.cos(inputs.yaw_rad) + dy * math.sin(inputs.yaw_rad) > 0.0:
+                gap_m = math.hypot(dx, dy)
+        out = self.guard.apply(
+            v_raw, w_raw, t_s=t_s, gap_m=gap_m, data_age_s=t_s - newest_t_s
+        )
+        return FollowerCommand(
+            out.v_mps, out.omega_radps, out.gap_limited, out.stale, coverage, v_raw, w_raw
+        )
+
+
+_HISTORY_KEYS = ("max_duration_s", "max_samples", "max_extrapolation_s", "moving_speed_mps")
+_GUARD_KEYS = tuple(f.name for f in fields(GuardLimits))
+
+
+def _law_keys(cls: type[FollowerLaw]) -> tuple[str, ...]:
+    code = cls.__init__.__code__
+    return code.co_varnames[1 : code.co_argcount + code.co_kwonlyargcount]
+
+
+def make_controller(name: str, **params: Any) -> FollowerController:
+    """Build a guarded follower controller by law name.
+
+    Args:
+        name: one of :data:`CONTROLLER_NAMES` (``paper``, ``direct``, ``default``).
+        **params: the law's parameters (``delay_s`` is required; ``k1``, ``k2`` for ``paper``;
+            see each law), the guard's :class:`GuardLimits` fields (``safety_distance_m``,
+            ``v_max_mps``, ``omega_max_radps``, ``a_max_mps2``, ``alpha_max_radps2``,
+            ``allow_reverse``, ...), and the history's (``max_duration_s``, ``max_samples``,
+            ``max_extrapolation_s``, ``moving_speed_mps``). A ``None`` value means "default".
+
+    Raises:
+        ConfigError: unknown name, unknown parameter (named) or invalid value.
+    """
+    cls = _LAWS.get(name)
+    if cls is None:
+        raise ConfigError(f"unknown controller {name!r}; expected one of {list(CONTROLLER_NAMES)}")
+    law_keys = _law_keys(cls)
+    law_p: dict[str, Any] = {}
+    guard_p: dict[str, Any] = {}
+    hist_p: dict[str, Any] = {}
+    for key, value in params.items():
+        if value is None:
+            continue
+        if key in law_keys:
+            law_p[key] = value
+        elif key in _GUARD_KEYS:
+            guard_p[key] = value
+        elif key in _HISTORY_KEYS:
+            hist_p[key] = value
+        else:
+            raise ConfigError(
+                f"controller {name!r}: unknown parameter {key!r}; accepted: "
+                f"{sorted((*law_keys, *_GUARD_KEYS, *_HISTORY_KEYS))}"
+            )
+    if "delay_s" not in law_p:
+        raise ConfigError(f"controller {name!r}: parameter 'delay_s' is required")
+    try:
+        law = cls(**law_p)
+        guard = SafetyGuard(GuardLimits(**guard_p))
+        delay_s = float(law_p["delay_s"])
+        hist_p.setdefault("max_duration_s", 3.0 * delay_s + 30.0)
+        hist_p.setdefault("max_samples", 8192)
+        history = PoseHistory(**hist_p)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"controller {name!r}: {exc}") from exc
+    return FollowerController(law, guard, history)

@@ -1,0 +1,96 @@
+"""Tests for the predecessor pose history."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from convoy_runtime.control.history import Coverage, PoseHistory, wrap_angle
+
+pytestmark = pytest.mark.timeout(20)
+
+
+def _line(h: PoseHistory, n: int, v: float = 1.0, dt: float = 0.1) -> None:
+    for k in range(n):
+        h.add(k * dt, v * k * dt, 0.0, 0.0, v, 0.0)
+
+
+def test_interpolates_inside_and_flags_outside() -> None:
+    h = PoseHistory(max_extrapolation_s=0.2)
+    _line(h, 11)
+    mid = h.at(0.55)
+    assert mid.coverage is Coverage.INSIDE
+    assert mid.x_m == pytest.approx(0.55)
+    before = h.at(-1.0)
+    assert before.coverage is Coverage.BEFORE and before.x_m == 0.0
+    after = h.at(5.0)
+    assert after.coverage is Coverage.AFTER
+    assert after.x_m == pytest.approx(1.0 + 0.2)  # extrapolation stops at the bound
+    assert PoseHistory().at(1.0).coverage is Coverage.EMPTY
+
+
+def test_yaw_interpolates_along_the_shortest_arc() -> None:
+    h = PoseHistory()
+    h.add(0.0, 0.0, 0.0, math.pi - 0.1)
+    h.add(1.0, 0.0, 0.0, -math.pi + 0.1)
+    assert abs(wrap_angle(h.at(0.5).yaw_rad - math.pi)) < 1e-9
+
+
+def test_out_of_order_and_duplicates() -> None:
+    h = PoseHistory()
+    for t in (0.0, 0.2, 0.1, 0.3):
+        assert h.add(t, t, 0.0, 0.0, 1.0, 0.0)
+    assert not h.add(0.2, 5.0, 5.0, 0.0)
+    assert len(h) == 4
+    assert h.at(0.15).x_m == pytest.approx(0.15)
+    assert h.distance_at(0.3) == pytest.approx(0.3)
+    assert not h.add(float("nan"), 0.0, 0.0, 0.0)
+
+
+def test_bounds_by_duration_and_count() -> None:
+    h = PoseHistory(max_duration_s=1.0, max_samples=1000)
+    _line(h, 2000, dt=0.01)
+    assert h.newest_t_s is not None and h.oldest_t_s is not None
+    assert h.newest_t_s - h.oldest_t_s <= 1.0 + 1e-9
+    h2 = PoseHistory(max_duration_s=100.0, max_samples=50)
+    _line(h2, 200)
+    assert len(h2) == 50
+    assert h2.at(h2.newest_t_s).x_m == pytest.approx(19.9)
+
+
+def test_distance_and_moving_time_lookups() -> None:
+    h = PoseHistory(moving_speed_mps=0.02)
+    # 1 s at 1 m/s, 2 s stopped, 1 s at 1 m/s; the speed steps between samples, so the
+    # integrated distance is off by up to one sample interval at each step.
+    for k in range(41):
+        t = k * 0.1
+        if t <= 1.0:
+            x, v = t, 1.0
+        elif t < 3.0:
+            x, v = 1.0, 0.0
+        else:
+            x, v = 1.0 + (t - 3.0), 1.0
+        h.add(t, x, 0.0, 0.0, v, 0.0)
+    assert h.at_distance(1.5).x_m == pytest.approx(1.5, abs=0.11)
+    assert h.arc_length_m() == pytest.approx(2.0, abs=0.11)
+    # Moving time does not advance while stopped.
+    assert h.moving_time_at(2.5) == pytest.approx(h.moving_time_at(1.5), abs=1e-9)
+    assert h.moving_time_at(4.0) == pytest.approx(2.1, abs=0.11)
+    v_mean, w_mean = h.mean_rates(0.2, 0.8)
+    assert v_mean == pytest.approx(1.0) and w_mean == 0.0
+
+
+@given(st.lists(st.floats(0.0, 100.0, allow_nan=False), min_size=2, max_size=60))
+def test_any_insertion_order_keeps_time_sorted(stamps: list[float]) -> None:
+    h = PoseHistory(max_duration_s=1000.0)
+    for t in stamps:
+        h.add(t, t, 2.0 * t, 0.0, 1.0, 0.0)
+    ts = h._t[h._head :]
+    assert ts == sorted(ts)
+    lo, hi = ts[0], ts[-1]
+    probe = 0.5 * (lo + hi)
+    assert h.at(probe).x_m == pytest.approx(probe, abs=1e-6)
+    assert h.at(probe).y_m == pytest.approx(2.0 * probe, abs=1e-6)

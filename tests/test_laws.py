@@ -1,0 +1,79 @@
+"""Tests for the follower laws, the registry and the paper's steady-state circle."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from convoy_runtime.bench.control import steady_state_radii
+from convoy_runtime.control import CONTROLLER_NAMES, FollowerInputs, make_controller
+from convoy_runtime.control.history import Coverage
+from convoy_runtime.errors import ConfigError
+from convoy_runtime.sim.scenario import load_scenario
+
+pytestmark = pytest.mark.timeout(20)
+
+
+def test_registry_and_errors() -> None:
+    assert set(CONTROLLER_NAMES) == {"paper", "direct", "default"}
+    with pytest.raises(ConfigError, match="unknown controller"):
+        make_controller("nope", delay_s=1.0)
+    with pytest.raises(ConfigError, match="'k9'"):
+        make_controller("paper", delay_s=1.0, k9=2.0)
+    with pytest.raises(ConfigError, match="delay_s"):
+        make_controller("paper")
+
+
+def test_paper_law_is_equation_4() -> None:
+    ctrl = make_controller("paper", delay_s=1.0, k1=2.0, k2=3.0, v_max_mps=100.0,
+                           omega_max_radps=100.0, a_max_mps2=1e6, alpha_max_radps2=1e6)
+    ctrl.history.add(0.0, 1.0, 0.5, 0.4, 1.0, 0.0)
+    ctrl.history.add(2.0, 9.0, 9.0, 0.4, 1.0, 0.0)
+    yaw = 0.1
+    cmd = ctrl.step(FollowerInputs(0.0, 0.0, yaw), 1.0)  # reference at t - T = 0
+    assert cmd.raw_v_mps == pytest.approx(2.0 * (1.0 * math.cos(yaw) + 0.5 * math.sin(yaw)))
+    assert cmd.raw_omega_radps == pytest.approx(3.0 * 0.3)
+    assert cmd.coverage is Coverage.INSIDE
+
+
+def test_empty_history_stops() -> None:
+    ctrl = make_controller("default", delay_s=1.0)
+    cmd = ctrl.step(FollowerInputs(0.0, 0.0, 0.0), 0.0)
+    assert cmd.stale and cmd.v_mps == 0.0
+
+
+@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+def test_every_law_tracks_a_straight_line(name: str) -> None:
+    ctrl = make_controller(name, delay_s=2.0, v_max_mps=0.3, a_max_mps2=10.0)
+    for k in range(-200, 1):
+        ctrl.history.add(k * 0.02, 0.2 * k * 0.02 + 0.4, 0.0, 0.0, 0.2, 0.0)
+    # The paper's law settles v / k1 behind the reference (its known extra lag of 1/k1).
+    x0 = -0.2 if name == "paper" else 0.0
+    cmd = ctrl.step(FollowerInputs(x0, 0.0, 0.0, 0.2, 0.0), 0.0)
+    assert cmd.v_mps == pytest.approx(0.2, abs=0.05)
+    assert abs(cmd.omega_radps) < 1e-6
+
+
+def test_clock_offset_changes_nothing() -> None:
+    """Stamps and "now" on the predecessor's time line: a shifted clock gives the same output."""
+    outs = []
+    for offset in (0.0, 0.2):
+        ctrl = make_controller("default", delay_s=1.0)
+        for k in range(100):
+            t = k * 0.02
+            ctrl.history.add(t + offset, 0.2 * t, 0.05 * t * t, 0.1 * t, 0.2, 0.1)
+        outs.append(ctrl.step(FollowerInputs(0.1, 0.0, 0.0, 0.2, 0.0), 1.98 + offset))
+    assert outs[0].raw_v_mps == pytest.approx(outs[1].raw_v_mps)
+    assert outs[0].raw_omega_radps == pytest.approx(outs[1].raw_omega_radps)
+
+
+def test_paper_steady_state_radius_matches_formula() -> None:
+    """On a circle each follower of law (4) settles on R·(k1/ω)·sin(ω/k2) (lockstep harness)."""
+    sc = load_scenario("figure8").model_copy(update={"followers": 2})
+    out = steady_state_radii(sc, 0.1, circle_s=600.0)
+    assert out["radius_m"][0] == pytest.approx(50.0, abs=1e-6)
+    expected_1 = 50.0 * (1.0 / 0.1) * math.sin(0.1 / 1.0)
+    assert out["radius_m"][1] == pytest.approx(expected_1, abs=0.01)
+    for err in out["error_m"]:
+        assert abs(err) < 0.01

@@ -1,0 +1,75 @@
+"""Tests for the lockstep harness and scenario files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from convoy_runtime.errors import ConfigError
+from convoy_runtime.sim.lockstep import leader_commands, run_lockstep
+from convoy_runtime.sim.scenario import load_scenario, scenario_names
+
+pytestmark = pytest.mark.timeout(20)
+
+
+def test_shipped_scenarios_load() -> None:
+    names = scenario_names()
+    for name in ("figure8", "figure8-noisy", "corner", "s-bend", "stop-and-go"):
+        assert name in names
+        assert load_scenario(name).name == name
+    fig8 = load_scenario("figure8")
+    assert fig8.followers == 10 and fig8.delay_s == 1.0
+    assert fig8.duration_s == pytest.approx(185.66)
+
+
+def test_deterministic_for_a_seed() -> None:
+    sc = load_scenario("figure8-noisy").model_copy(update={"followers": 2})
+    sc = sc.model_copy(update={"leader": [s.model_copy(update={"duration_s": 5.0})
+                                          for s in sc.leader]})
+    a = run_lockstep(sc, "default")
+    b = run_lockstep(sc, "default")
+    assert np.array_equal(a.x_m, b.x_m) and np.array_equal(a.y_m, b.y_m)
+    c = run_lockstep(sc.model_copy(update={"seed": sc.seed + 1}), "default")
+    assert not np.array_equal(a.x_m, c.x_m)
+
+
+def test_leader_follows_its_profile() -> None:
+    sc = load_scenario("corner")
+    v, w = leader_commands(sc)
+    assert len(v) == len(w) == round(sc.duration_s / sc.dt_s)
+    assert max(w) == 1.5
+    res = run_lockstep(sc, "paper")
+    # 90° left turn: the leader ends heading +y.
+    assert res.yaw_rad[0, -1] == pytest.approx(np.pi / 2, abs=0.01)
+    assert res.x_m.shape == (sc.followers + 1, len(v) + 1)
+
+
+def test_scenario_errors_name_key_and_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="unknown scenario"):
+        load_scenario("no-such-scenario")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(Path(load_scenario.__code__.co_filename).with_name("scenarios")
+                   .joinpath("corner.toml").read_text() + "\nbogus_key = 1\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml.*bogus_key"):
+        load_scenario(bad)
+    broken = tmp_path / "broken.toml"
+    broken.write_text("name = ")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_scenario(broken)
+    neg = tmp_path / "neg.toml"
+    neg.write_text('name = "x"\nfollowers = 0\ndelay_s = 1.0\n[limits]\nv_max_mps = 1\n'
+                   'omega_max_radps = 1\na_max_mps2 = 1\nalpha_max_radps2 = 1\n'
+                   '[[leader]]\nv_mps = 1\nduration_s = 1\n')
+    with pytest.raises(ConfigError, match="followers"):
+        load_scenario(neg)
+
+
+def test_guard_keeps_distance_when_leader_stops() -> None:
+    sc = load_scenario("stop-and-go")
+    for name in ("paper", "direct", "default"):
+        res = run_lockstep(sc, name)
+        gaps = np.hypot(res.x_m[1:] - res.x_m[:-1], res.y_m[1:] - res.y_m[:-1])
+        assert gaps.min() >= sc.safety_distance_m, name
+        assert res.v_mps.min() >= -1e-9, name
