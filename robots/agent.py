@@ -29,11 +29,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from convoy_runtime.bus import Bus, Received, Subscription
-from convoy_runtime.clock import ClockMap
+from convoy_runtime.bus import Bus, Received
 from convoy_runtime.config import AgentSettings, load_settings
 from convoy_runtime.errors import ConvoyError
-from convoy_runtime.safety import SafetyInputs, SafetyLimits, SafetyOutput, SafetySupervisor
+from convoy_runtime.safety import SafetyInputs, SafetyLimits, SafetySupervisor
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
     ConvoyTopology,
@@ -47,9 +46,10 @@ from protocols.messages import (
     RobotStatus,
     Role,
     Twist2D,
-    VelocityCommand,
     wrap_angle,
 )
+from robots.follower import FollowerRole
+from robots.leader import LeaderRole
 
 log = logging.getLogger("convoy.agent")
 
@@ -84,6 +84,9 @@ class LatencyLog:
 class Agent:
     """One robot's agent. ``run(stop)`` blocks until ``stop`` is set or a fatal error.
 
+    The robot leads when the topology puts it at index 0 of its column and follows
+    otherwise; before any topology arrives, ``role`` in its config decides.
+
     Args:
         settings: the robot's configuration.
         bus: an open bus (tests pass a MemoryBus); by default a Zenoh session is opened.
@@ -111,27 +114,17 @@ class Agent:
         self._wake = threading.Condition(self._lock)
         self._new_pose = False
         self._topology: ConvoyTopology | None = None
-        self._predecessor: str | None = None
-        self._pred_sub: Subscription | None = None
-        self._pred_clock = ClockMap()
-        self._pred_last_mono_ns: int | None = None
-        self._pred_latest: PoseEstimate | None = None
-        self._controller: Any = None
         self._map_from_odom = Pose2D()
-        self._cmd: tuple[VelocityCommand, int] | None = None  # (command, expiry mono ns)
-        self._cmd_last_mono_ns: int | None = None
         self._own_history: collections.deque[PoseEstimate] = collections.deque(
             maxlen=max(10, int(settings.control.history_s * settings.publish.pose_rate_hz))
         )
-        self._course: Any = None
-        self._course_start_mono_s: float | None = None
         self._present: set[str] = set()
         self._last_cmd = (0.0, 0.0)
-        self._gap_m: float | None = None
         self._faults: tuple[str, ...] = ()
         self._estop_sent = False
         self._status_seq = 0
-        self._stop_event: threading.Event | None = None
+        self.leader: LeaderRole | None = None
+        self.follower: FollowerRole | None = None
 
     # -- wiring ---------------------------------------------------------------------------
 
@@ -157,32 +150,9 @@ class Agent:
                 watchdog_ms=s.safety.cmd_ttl_ms,
                 on_frame_sent=self._on_frame_sent,
             )
+        self.leader = LeaderRole(s, self._bus)
+        self.follower = FollowerRole(s, self._bus, self._on_pred_pose)
         self._link.open()
-        if self.role is Role.FOLLOWER:
-            self._controller = self._make_controller()
-        elif s.leader.source == "course":
-            from convoy_runtime.course import load_course
-
-            self._course = load_course(s.leader.course)
-
-    def _make_controller(self) -> Any:
-        from convoy_runtime.control import make_controller
-
-        c, g = self.s.control, self.s.geometry
-        params: dict[str, Any] = {
-            # The guard works centre to centre; the config's safety distance is body to body.
-            "delay_s": c.delay_s,
-            "safety_distance_m": c.safety_distance_m + 2.0 * g.radius_m,
-            "v_max_mps": g.max_v_mps,
-            "omega_max_radps": g.max_omega_radps,
-            "a_max_mps2": g.max_accel_mps2,
-            "alpha_max_radps2": g.max_alpha_radps2,
-            "stale_after_s": self.s.safety.predecessor_hold_s,
-            "max_duration_s": c.history_s,
-        }
-        if c.controller == "paper":
-            params.update(k1=c.k1, k2=c.k2)
-        return make_controller(c.controller, **params)
 
     def _declare(self) -> None:
         bus = self._bus
@@ -190,7 +160,6 @@ class Agent:
         bus.declare_token(self._key("alive"))
         bus.subscribe(fleet_key(self.fleet, "topology"), ConvoyTopology, self._on_topology)
         bus.subscribe(fleet_key(self.fleet, "operator"), OperatorCommand, self._on_operator)
-        bus.subscribe(self._key("cmd"), VelocityCommand, self._on_cmd)
         bus.subscribe(self._key("correction"), MapCorrection, self._on_correction)
         bus.serve(self._key("history"), self._on_history_query)
         bus.watch_presence(f"convoy/@v1/{self.fleet}/*/alive", self._on_presence)
@@ -200,6 +169,12 @@ class Agent:
     def _on_frame_sent(self, frame_type: Any, seq: int, t_ns: int) -> None:
         if getattr(frame_type, "name", str(frame_type)) == "SET_WHEELS":
             self.latency.frame_sent(time.time_ns())
+
+    def _on_pred_pose(self, stamp_ns: int, arrival_ns: int) -> None:
+        with self._wake:
+            self.latency.pending = (stamp_ns, arrival_ns)
+            self._new_pose = True
+            self._wake.notify()
 
     def _on_presence(self, key: str, alive: bool) -> None:
         robot = key.split("/")[3]
@@ -215,66 +190,12 @@ class Agent:
             if self._topology is not None and topo.version <= self._topology.version:
                 return  # late or repeated: never reorder on an old version
             self._topology = topo
-            new_pred = topo.predecessor_of(self.robot_id)
-            changed = new_pred != self._predecessor and self.role is Role.FOLLOWER
-        if changed:
-            self._retarget(new_pred)
-
-    def _retarget(self, predecessor: str | None) -> None:
-        log.info("following %s", predecessor or "nobody")
-        if self._pred_sub is not None:
-            self._pred_sub.close()
-            self._pred_sub = None
-        with self._lock:
-            self._predecessor = predecessor
-            self._pred_clock.reset()
-            self._pred_last_mono_ns = None
-            self._pred_latest = None
-            if self._controller is not None:
-                self._controller = self._make_controller()
-        if predecessor is None or self._bus is None:
-            return
-        self._pred_sub = self._bus.subscribe(
-            robot_key(self.fleet, predecessor, "pose"), PoseEstimate, self._on_pred_pose
-        )
-        threading.Thread(target=self._backfill, args=(predecessor,), name="backfill",
-                         daemon=True).start()
-
-    def _backfill(self, predecessor: str) -> None:
-        """Join late: fill the history from the predecessor's queryable."""
-        assert self._bus is not None
-        selector = robot_key(self.fleet, predecessor, "history") + \
-            f"?seconds={self.s.control.delay_s * 3 + 5:.1f}"
-        try:
-            samples = self._bus.query(selector, PoseEstimate, timeout_s=2.0)
-        except ConvoyError as exc:
-            log.warning("history query to %s failed: %s", predecessor, exc)
-            return
-        with self._lock:
-            if self._predecessor != predecessor or self._controller is None:
-                return
-            for msg in samples:
-                self._add_pred_sample(msg)
-        log.info("history of %s: %d samples", predecessor, len(samples))
-
-    def _add_pred_sample(self, msg: PoseEstimate) -> None:
-        p, tw = msg.pose, msg.twist
-        self._controller.history.add(msg.stamp_ns * 1e-9, p.x_m, p.y_m, p.yaw_rad,
-                                     tw.v_mps, tw.omega_radps)
-
-    def _on_pred_pose(self, rec: Received[PoseEstimate]) -> None:
-        msg = rec.msg
-        with self._wake:
-            if msg.sender and msg.sender != self._predecessor:
-                return
-            self._pred_clock.observe(msg.stamp_ns, rec.recv_mono_ns)
-            self._pred_last_mono_ns = rec.recv_mono_ns
-            self._pred_latest = msg
-            if self._controller is not None:
-                self._add_pred_sample(msg)
-            self.latency.pending = (msg.stamp_ns, rec.recv_ns)
-            self._new_pose = True
-            self._wake.notify()
+            found = topo.locate(self.robot_id)
+            if found is not None:
+                self.role = Role.LEADER if found[1] == 0 else Role.FOLLOWER
+        if self.follower is not None:
+            pred = topo.predecessor_of(self.robot_id) if self.role is Role.FOLLOWER else None
+            self.follower.retarget(pred)
 
     def _on_operator(self, rec: Received[OperatorCommand]) -> None:
         cmd = rec.msg
@@ -287,22 +208,17 @@ class Agent:
                 self.supervisor.hold(cmd.reason or "operator hold")
             elif cmd.action is OperatorAction.RESUME and self.supervisor.resume():
                 self._estop_sent = False
-                if self._controller is not None:
-                    self._controller.guard.reset()
         log.warning("operator %s (%s)", cmd.action.value, cmd.reason or "no reason given")
         if cmd.action is OperatorAction.ESTOP and self._link is not None:
             self._link.estop()
-        elif cmd.action is OperatorAction.RESUME and self._link is not None:
-            try:
-                self._link.arm()
-            except ConvoyError as exc:
-                log.warning("re-arm after resume failed: %s", exc)
-
-    def _on_cmd(self, rec: Received[VelocityCommand]) -> None:
-        ttl_ns = min(rec.msg.ttl_ms, self.s.safety.cmd_ttl_ms) * 1_000_000
-        with self._lock:
-            self._cmd = (rec.msg, rec.recv_mono_ns + ttl_ns)
-            self._cmd_last_mono_ns = rec.recv_mono_ns
+        elif cmd.action is OperatorAction.RESUME:
+            if self.follower is not None:
+                self.follower.reset_guard()
+            if self._link is not None:
+                try:
+                    self._link.arm()
+                except ConvoyError as exc:
+                    log.warning("re-arm after resume failed: %s", exc)
 
     def _on_correction(self, rec: Received[MapCorrection]) -> None:
         with self._lock:
@@ -325,8 +241,9 @@ class Agent:
         ip = self.s.initial_pose
         start = Pose2D(x_m=ip.x_m, y_m=ip.y_m, yaw_rad=ip.yaw_rad)
         x, y, yaw = compose(start, odo.x_m, odo.y_m, odo.yaw_rad)
-        if self.role is Role.LEADER:
-            x, y, yaw = compose(self._map_from_odom, x, y, yaw)
+        with self._lock:
+            correction = self._map_from_odom
+        x, y, yaw = compose(correction, x, y, yaw)
         return Pose2D(x_m=x, y_m=y, yaw_rad=yaw), Twist2D(v_mps=odo.v_mps,
                                                           omega_radps=odo.omega_radps), odo
 
@@ -349,24 +266,8 @@ class Agent:
         with self._lock:
             self._own_history.append(msg)
 
-    def _leader_command(self, now_mono_s: float) -> tuple[float, float, float | None]:
-        """(v, ω, planner age) for the leader this tick."""
-        if self.s.leader.source == "course":
-            if self._course_start_mono_s is None:
-                return 0.0, 0.0, None
-            v, w = self._course.command_at(now_mono_s - self._course_start_mono_s)
-            return v, w, None
-        now_ns = int(now_mono_s * 1e9)
-        with self._lock:
-            cmd = self._cmd
-            last = self._cmd_last_mono_ns
-        age = None if last is None else (now_ns - last) * 1e-9
-        if cmd is None or now_ns > cmd[1]:
-            return 0.0, 0.0, age if age is not None else math.inf
-        return cmd[0].v_mps, cmd[0].omega_radps, age
-
-    def _course_may_start(self) -> bool:
-        """The leader starts its course once every robot of its column is present."""
+    def _column_present(self) -> bool:
+        """Every robot of this robot's column is on the bus (a course leader waits for it)."""
         with self._lock:
             topo = self._topology
             present = set(self._present)
@@ -374,28 +275,6 @@ class Agent:
             return False
         found = topo.locate(self.robot_id)
         return found is not None and set(found[0].robots) <= present
-
-    def _follower_command(self, pose: Pose2D, twist: Twist2D, out: SafetyOutput,
-                          now_mono_ns: int) -> tuple[float, float]:
-        from convoy_runtime.control import FollowerInputs
-
-        with self._lock:
-            t_pred = self._pred_clock.to_remote_s(now_mono_ns)
-            latest = self._pred_latest
-            ctrl = self._controller
-        if t_pred is None or latest is None or ctrl is None:
-            self._gap_m = None
-            return 0.0, 0.0
-        dx = latest.pose.x_m - pose.x_m
-        dy = latest.pose.y_m - pose.y_m
-        centre_m = math.hypot(dx, dy)
-        self._gap_m = centre_m - 2.0 * self.s.geometry.radius_m
-        ahead = dx * math.cos(pose.yaw_rad) + dy * math.sin(pose.yaw_rad) > 0.0
-        gap_in = centre_m - out.extra_gap_m if ahead else None
-        with self._lock:
-            cmd = ctrl.step(FollowerInputs(pose.x_m, pose.y_m, pose.yaw_rad, twist.v_mps,
-                                           twist.omega_radps, gap_in), t_pred)
-        return cmd.v_mps, cmd.omega_radps
 
     def _stopping(self, dt_s: float) -> tuple[float, float]:
         """A controlled stop: ramp the last command down at the configured deceleration."""
@@ -407,26 +286,16 @@ class Agent:
 
     def _tick(self, now_mono_ns: int, dt_s: float, late_s: float, seq: int) -> None:
         link = self._link
+        leader, follower = self.leader, self.follower
+        assert leader is not None and follower is not None
         st = link.status
         pose, twist, odo = self._own_pose()
         self._publish_pose(pose, twist, odo, seq)
 
-        now_s = now_mono_ns * 1e-9
-        pred_age = None
-        planner_age = None
-        if self.role is Role.FOLLOWER:
-            with self._lock:
-                last = self._pred_last_mono_ns
-                has_pred = self._predecessor is not None
-            pred_age = math.inf if last is None else (now_mono_ns - last) * 1e-9
-            if not has_pred:
-                pred_age = math.inf
-        else:
-            v_lead, w_lead, planner_age = self._leader_command(now_s)
-        start_allowed = True
-        if (self.role is Role.LEADER and self.s.leader.source == "course"
-                and self._course_start_mono_s is None):
-            start_allowed = self._course_may_start()
+        leading = self.role is Role.LEADER
+        pred_age = None if leading else follower.predecessor_age_s(now_mono_ns)
+        planner_age = leader.command_age_s(now_mono_ns) if leading else None
+        start_allowed = not (leading and leader.waiting_to_start) or self._column_present()
         with self._lock:
             out = self.supervisor.step(SafetyInputs(
                 arduino_ok=bool(st.connected), loop_late_s=late_s,
@@ -434,10 +303,8 @@ class Agent:
                 start_allowed=start_allowed,
             ))
         self._faults = out.faults
-        if (self.role is Role.LEADER and self._course is not None
-                and self._course_start_mono_s is None and out.state is RobotState.RUNNING):
-            self._course_start_mono_s = now_s + self.s.leader.start_delay_s
-            log.info("course %s starts in %.1f s", self._course.name, self.s.leader.start_delay_s)
+        if leading and out.state is RobotState.RUNNING:
+            leader.start_course(now_mono_ns * 1e-9)
 
         if out.estop:
             if not self._estop_sent:
@@ -445,15 +312,15 @@ class Agent:
                 self._estop_sent = True
             v, w = 0.0, 0.0
         elif out.state in (RobotState.RUNNING, RobotState.DEGRADED):
-            if self.role is Role.FOLLOWER:
-                v, w = self._follower_command(pose, twist, out, now_mono_ns)
+            if leading:
+                v, w = leader.command(pose, now_mono_ns=now_mono_ns)
             else:
-                v, w = v_lead, w_lead
+                v, w = follower.command(pose, twist, extra_gap_m=out.extra_gap_m,
+                                        now_mono_ns=now_mono_ns)
             v *= out.speed_scale
         else:
             v, w = self._stopping(dt_s)
-            if self.role is Role.FOLLOWER and self._controller is not None:
-                self._controller.guard.reset(v_mps=v, omega_radps=w)
+            follower.reset_guard(v, w)
         self._last_cmd = (v, w)
         if st.connected and not out.estop:
             try:
@@ -462,41 +329,44 @@ class Agent:
                 log.debug("SET_WHEELS not sent: %s", exc)
 
     def _publish_status(self, now_mono_ns: int) -> None:
-        assert self._bus is not None
+        assert self._bus is not None and self.follower is not None
         st = self._link.status
         ages: dict[str, float] = {}
         if st.last_telemetry_age_s is not None:
             ages["arduino"] = round(st.last_telemetry_age_s, 3)
+        leading = self.role is Role.LEADER
+        if not leading:
+            age = self.follower.predecessor_age_s(now_mono_ns)
+            if math.isfinite(age):
+                ages["predecessor"] = round(age, 3)
+        elif self.leader is not None:
+            age = self.leader.command_age_s(now_mono_ns)
+            if age is not None and math.isfinite(age):
+                ages["cmd"] = round(age, 3)
         with self._lock:
-            if self._pred_last_mono_ns is not None:
-                ages["predecessor"] = round((now_mono_ns - self._pred_last_mono_ns) * 1e-9, 3)
-            if self._cmd_last_mono_ns is not None:
-                ages["cmd"] = round((now_mono_ns - self._cmd_last_mono_ns) * 1e-9, 3)
             topo = self._topology
-            pred = self._predecessor
             state = self.supervisor.state
         rejected = {f"bus:{k}": v for k, v in self._bus.stats.snapshot().items()}
-        link_stats = self._link.stats
-        for reason, count in link_stats.rejected.items():
+        for reason, count in self._link.stats.rejected.items():
             rejected[f"serial:{reason}"] = count
         found = topo.locate(self.robot_id) if topo is not None else None
         pose, twist, _ = self._own_pose()
-        gap = self._gap_m
+        gap = None if leading else self.follower.gap_m
         self._status_seq += 1
         self._bus.publish(self._key("status"), RobotStatus(
             robot_id=self.robot_id, role=self.role, state=state,
-            index=found[1] if found else -1, predecessor=pred,
+            index=found[1] if found else -1,
+            predecessor=None if leading else self.follower.predecessor,
             convoy_id=found[0].convoy_id if found else "",
             topology_version=topo.version if topo else 0,
             faults=self._faults, link_ages_s=ages, rejected=rejected, pose=pose,
             v_mps=twist.v_mps, gap_m=gap if gap is not None and math.isfinite(gap) else None,
-            controller=self.s.control.controller if self.role is Role.FOLLOWER else "",
+            controller="" if leading else self.s.control.controller,
             seq=self._status_seq % 2**32, sender=self.robot_id,
         ))
 
     def run(self, stop: threading.Event) -> int:
         """Run until ``stop`` is set. Returns the process exit code."""
-        self._stop_event = stop
         try:
             self._open()
             self._declare()
@@ -547,8 +417,8 @@ class Agent:
             except ConvoyError as exc:
                 log.debug("stop on shutdown: %s", exc)
             self._link.close()
-        if self._pred_sub is not None:
-            self._pred_sub.close()
+        if self.follower is not None:
+            self.follower.close()
         if self._bus is not None:
             self._bus.close()
         log.info("%s stopped", self.robot_id)
