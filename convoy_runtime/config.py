@@ -346,17 +346,27 @@ def dump_default_toml(
     return "\n".join(out).rstrip() + "\n"
 
 
-def _dump_section(model: BaseModel, path: list[str], out: list[str]) -> None:
+def _dump_section(model: BaseModel, path: list[str], out: list[str], *,
+                  array: bool = False) -> None:
     fields = type(model).model_fields
-    scalars = [(n, f) for n, f in fields.items() if not isinstance(getattr(model, n), BaseModel)]
-    tables = [(n, f) for n, f in fields.items() if isinstance(getattr(model, n), BaseModel)]
+
+    def kind(name: str) -> str:
+        value = getattr(model, name)
+        if isinstance(value, BaseModel):
+            return "table"
+        if isinstance(value, list) and value and all(isinstance(v, BaseModel) for v in value):
+            return "array"
+        return "scalar"
+
     if path:
         doc = (type(model).__doc__ or "").strip().splitlines()
         out.append("")
         if doc:
             out.append(f"# {doc[0]}")
-        out.append(f"[{'.'.join(path)}]")
-    for name, info in scalars:
+        out.append(f"[[{'.'.join(path)}]]" if array else f"[{'.'.join(path)}]")
+    for name, info in fields.items():
+        if kind(name) != "scalar":
+            continue
         value = getattr(model, name)
         if info.description:
             out.append(f"# {info.description}")
@@ -364,8 +374,42 @@ def _dump_section(model: BaseModel, path: list[str], out: list[str]) -> None:
             out.append(f"# {name} =")
         else:
             out.append(f"{name} = {_toml_value(value)}")
-    for name, _info in tables:
-        _dump_section(getattr(model, name), [*path, name], out)
+    for name in fields:
+        if kind(name) == "table":
+            _dump_section(getattr(model, name), [*path, name], out)
+        elif kind(name) == "array":
+            for item in getattr(model, name):
+                _dump_section(item, [*path, name], out, array=True)
+
+
+def to_toml(data: Mapping[str, Any]) -> str:
+    """Write a plain nested dict as TOML: dicts become tables, lists of dicts arrays of tables.
+
+    Used to write the config files a launcher generates (demo, tests); the result is checked
+    by parsing it back.
+    """
+    out: list[str] = []
+    _write_table(data, [], out)
+    text = "\n".join(out).strip() + "\n"
+    tomllib.loads(text)
+    return text
+
+
+def _write_table(data: Mapping[str, Any], path: list[str], out: list[str]) -> None:
+    def is_tables(v: Any) -> bool:
+        return isinstance(v, list) and bool(v) and all(isinstance(i, Mapping) for i in v)
+
+    for key, value in data.items():
+        if not isinstance(value, Mapping) and not is_tables(value):
+            out.append(f"{key} = {_toml_value(value)}")
+    for key, value in data.items():
+        if isinstance(value, Mapping):
+            out.extend(["", f"[{'.'.join([*path, key])}]"])
+            _write_table(value, [*path, key], out)
+        elif is_tables(value):
+            for item in value:
+                out.extend(["", f"[[{'.'.join([*path, key])}]]"])
+                _write_table(item, [*path, key], out)
 
 
 def _toml_value(value: Any) -> str:

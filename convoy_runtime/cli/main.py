@@ -154,6 +154,11 @@ def config_dump(
         overrides = {"role": "leader", "robot_id": "r0"}
     elif role == "follower":
         overrides = {"role": "follower", "robot_id": "r1"}
+    elif role == "world":
+        overrides = {"map_file": "lab", "robots": [
+            {"id": "r0", "x_m": 3.0, "y_m": 1.0, "arduino_port": 7101},
+            {"id": "r1", "x_m": 2.55, "y_m": 1.0, "arduino_port": 7102},
+        ]}
     cls = _settings_class(role)
     header = (
         f"convoy-runtime {__version__}: {role} configuration.\n"
@@ -230,10 +235,17 @@ def main() -> None:
     app()
 
 
+_COMMAND_MODULES: tuple[str, ...] = ("convoy_runtime.cli.commands", "convoy_runtime.cli.security", "convoy_runtime.cli.deploy")
+"""Modules whose import registers more commands on :data:`app` (one per topic)."""
+
+
 def _register_optional_commands() -> None:
-    # Commands defined in other modules register themselves on import; keeping the imports
-    # here (not at module top) keeps `convoy --help` fast.
-    from convoy_runtime.cli import commands  # noqa: F401
+    # Commands defined in other modules register themselves on import; importing them here
+    # (not at module top) keeps the command modules free to import this one.
+    import importlib
+
+    for name in _COMMAND_MODULES:
+        importlib.import_module(name)
 
 
 if __name__ == "__main__":
