@@ -1,0 +1,132 @@
+"""Tests for the grid planner."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from convoy_runtime.bench.planner import make_obstacle_map, run_planner_bench
+from offboard.grid import GridExport, OccupancyGrid
+from offboard.planner import Planner, PlannerConfig, PlanStatus, is_path_blocked
+
+pytestmark = pytest.mark.timeout(60)
+
+RES = 0.05
+
+
+def _maze() -> GridExport:
+    """10 m × 10 m, two walls with gaps at opposite ends: the path must zig-zag."""
+    n = 200
+    data = np.zeros((n, n), dtype=np.int8)
+    data[:2, :] = data[-2:, :] = data[:, :2] = data[:, -2:] = 100
+    data[60:63, :160] = 100  # wall at y = 3 m, gap on the right (x > 8 m)
+    data[130:133, 40:] = 100  # wall at y = 6.5 m, gap on the left (x < 2 m)
+    return GridExport(data=data, origin_xy_m=(0.0, 0.0), resolution_m=RES)
+
+
+def _clearance_along(path: np.ndarray, grid: GridExport) -> float:
+    occ = np.argwhere(grid.data >= 65)
+    occ_xy = (occ[:, ::-1] + 0.5) * grid.resolution_m + np.asarray(grid.origin_xy_m)
+    seg = np.diff(path, axis=0)
+    samples = np.concatenate(
+        [
+            path[i] + seg[i] * t[:, None]
+            for i in range(len(seg))
+            for t in [np.linspace(0, 1, max(2, int(np.hypot(*seg[i]) / 0.01)))]
+        ]
+    )
+    d = np.min(np.hypot(*(samples[:, None, :] - occ_xy[None, ::7, :]).transpose(2, 0, 1)), 1)
+    return float(d.min())
+
+
+def test_maze_path_found_and_clear_of_inflated_obstacles() -> None:
+    grid = _maze()
+    cfg = PlannerConfig(robot_radius_m=0.15, inflation_margin_m=0.05)
+    result = Planner(cfg).plan(grid, (1.0, 1.0), (1.0, 9.0))
+    assert result.status is PlanStatus.OK, result.reason
+    path = result.path_xy_m
+    assert np.allclose(path[0], (1.0, 1.0)) and np.allclose(path[-1], (1.0, 9.0))
+    # It has to go through the right gap, then the left one.
+    assert path[:, 0].max() > 8.0
+    assert result.length_m > 14.0
+    # Every point of the polyline keeps the robot radius plus most of the margin clear.
+    assert _clearance_along(path, grid) > cfg.inflation_radius_m - 1.5 * RES
+    assert not is_path_blocked(path, grid, clearance_m=cfg.robot_radius_m)
+
+
+def test_unknown_space_is_free() -> None:
+    grid = _maze()
+    data = grid.data.copy()
+    data[70:120, :] = -1  # a band of unknown between the walls
+    unknown = GridExport(data=data, origin_xy_m=grid.origin_xy_m, resolution_m=RES)
+    result = Planner().plan(unknown, (9.0, 5.0), (1.0, 5.0))
+    assert result.ok, result.reason
+    assert result.length_m == pytest.approx(8.0, abs=0.3)  # straight across the unknown
+    # A goal outside the map is unknown space too: reachable.
+    beyond = GridExport(data=np.zeros((40, 40), np.int8), origin_xy_m=(0.0, 0.0), resolution_m=RES)
+    assert Planner().plan(beyond, (1.0, 1.0), (5.0, -3.0)).ok
+
+
+def test_blocked_goal_and_start_report_reasons() -> None:
+    grid = _maze()
+    planner = Planner(PlannerConfig(robot_radius_m=0.15, inflation_margin_m=0.05))
+    goal = planner.plan(grid, (1.0, 1.0), (5.0, 3.08))  # on the wall
+    assert goal.status is PlanStatus.GOAL_BLOCKED
+    assert "goal" in goal.reason and "inflation" in goal.reason
+    near = planner.plan(grid, (1.0, 1.0), (5.0, 3.3))  # 0.15 m from the wall: in inflation
+    assert near.status is PlanStatus.GOAL_BLOCKED
+    start = planner.plan(grid, (5.0, 3.05), (1.0, 1.0))
+    assert start.status is PlanStatus.START_BLOCKED
+    assert "robot radius" in start.reason
+    assert start.path_xy_m.shape == (0, 2)
+
+
+def test_start_inside_inflation_may_leave_it() -> None:
+    grid = _maze()
+    planner = Planner(PlannerConfig(robot_radius_m=0.15, inflation_margin_m=0.1))
+    result = planner.plan(grid, (5.0, 3.35), (5.0, 1.5))  # 0.2 m from the wall
+    assert result.ok, result.reason
+
+
+def test_no_path_when_enclosed() -> None:
+    data = np.zeros((100, 100), dtype=np.int8)
+    data[40:60, 40] = data[40:60, 59] = data[40, 40:60] = data[59, 40:60] = 100
+    grid = GridExport(data=data, origin_xy_m=(0.0, 0.0), resolution_m=RES)
+    result = Planner().plan(grid, (1.0, 1.0), (2.5, 2.5))
+    assert result.status is PlanStatus.NO_PATH
+    assert "no path" in result.reason
+
+
+def test_is_path_blocked_detects_new_obstacle_ahead() -> None:
+    grid = _maze()
+    result = Planner().plan(grid, (1.0, 1.0), (9.0, 1.0))
+    assert result.ok
+    assert not is_path_blocked(result.path_xy_m, grid)
+    data = grid.data.copy()
+    data[18:23, 98:103] = 100  # a box on the straight path at (5, 1)
+    blocked = GridExport(data=data, origin_xy_m=grid.origin_xy_m, resolution_m=RES)
+    assert is_path_blocked(result.path_xy_m, blocked)
+    assert not is_path_blocked(result.path_xy_m, blocked, lookahead_m=2.0)
+    replanned = Planner().plan(blocked, (1.0, 1.0), (9.0, 1.0))
+    assert replanned.ok and not is_path_blocked(replanned.path_xy_m, blocked)
+
+
+def test_plans_on_occupancy_grid_directly() -> None:
+    grid = OccupancyGrid(resolution_m=RES, initial_size_m=6.0)
+    angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    ranges = np.full(360, 10.0)
+    ranges[np.abs(angles) < 0.2] = 1.5  # an obstacle 1.5 m ahead
+    for _ in range(3):
+        grid.integrate_ranges((0.0, 0.0, 0.0), ranges, angles, max_range_m=2.5)
+    result = Planner().plan(grid, (0.0, 0.0), (2.5, 0.0))
+    assert result.ok, result.reason
+    assert np.abs(result.path_xy_m[:, 1]).max() > 0.2  # goes around the obstacle
+
+
+def test_planner_bench_40m_map_within_budget() -> None:
+    grid = make_obstacle_map(seed=3)
+    assert grid.shape == (800, 800)
+    figures = run_planner_bench(seed=0, n_plans=5)
+    assert figures["paths_found"] >= 4
+    # The target is 100 ms; the test leaves room for a loaded CI machine.
+    assert figures["plan_ms_mean"] < 300.0
