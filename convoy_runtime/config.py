@@ -84,10 +84,13 @@ class ZenohSettings(Section):
                           "declared gone after this long.")
     keep_alive: int = Field(4, ge=1, le=20, description="Keep-alive messages per lease.")
     connect_timeout_ms: int = Field(
-        -1, ge=-1, description="How long a client waits for the router at start (-1: forever)."
+        -1, ge=-1,
+        description="How long a client waits for the router at start (-1: until it answers, "
+        "retrying every 2 s; SIGTERM still stops the wait).",
     )
     exit_on_connect_failure: bool = Field(
-        False, description="Fail at start instead of waiting when the router is unreachable."
+        False, description="Tools: fail at start (after one attempt) instead of waiting "
+        "for an unreachable router.",
     )
     tls: TlsSettings = Field(default_factory=TlsSettings)
     access_control_file: Path | None = Field(
@@ -134,6 +137,11 @@ class LidarSettings(Section):
     port: str = Field("", description="'/dev/convoy-lidar', 'socket://HOST:PORT', or '' (none).")
     baudrate: int = Field(115200, gt=0, description="Serial speed (ignored for socket://).")
     mount_x_m: float = Field(0.05, description="Scanner position ahead of the wheel axle.")
+    scan_latency_s: float = Field(
+        0.1, ge=0, le=1.0,
+        description="From a scan's measurement to its arrival (one scan period on a URG-04LX); "
+        "the odometry pose sent with the scan is taken this far back.",
+    )
 
 
 class ControlSettings(Section):
@@ -181,6 +189,25 @@ class LeaderSettings(Section):
     )
     start_delay_s: float = Field(
         3.0, ge=0, description="Wait this long after the convoy is ready before moving."
+    )
+    cruise_mps: float = Field(0.2, gt=0, description="'planner': speed along the path.")
+    lookahead_m: float = Field(
+        0.35, gt=0, description="'planner': pure-pursuit lookahead distance along the path."
+    )
+    plan_slow_s: float = Field(
+        0.8, gt=0, description="'planner': a plan this old makes the leader slow down..."
+    )
+    plan_stop_s: float = Field(
+        1.5, gt=0, description="...and this old, stop (before the supervisor's HOLD)."
+    )
+    correction_blend_s: float = Field(
+        1.0, ge=0, description="A new map correction is blended into the pose over this long."
+    )
+    obstacle_margin_m: float = Field(
+        0.1, ge=0, description="Stop when a scan return ahead is within v²/(2a) + this."
+    )
+    corridor_margin_m: float = Field(
+        0.03, ge=0, description="Half-width of the checked corridor: body radius + this."
     )
 
 

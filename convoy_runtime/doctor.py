@@ -50,8 +50,7 @@ def _reach(endpoint: str, timeout_s: float) -> dict[str, Any]:
     from convoy_runtime.config import ZenohSettings
     from convoy_runtime.errors import BusError
 
-    settings = ZenohSettings(connect=[endpoint], connect_timeout_ms=int(timeout_s * 1000),
-                             exit_on_connect_failure=True)
+    settings = ZenohSettings(connect=[endpoint], connect_timeout_ms=int(timeout_s * 1000))
     try:
         bus = ZenohBus(settings, node_id="doctor")
     except BusError as exc:

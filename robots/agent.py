@@ -23,6 +23,7 @@ import collections
 import json
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -56,6 +57,21 @@ log = logging.getLogger("convoy.agent")
 EXIT_OK = 0
 EXIT_CONFIG = 2
 EXIT_RUNTIME = 3
+
+CLOCK_OFFSET_ENV = "CONVOY_TEST_CLOCK_OFFSET_S"
+"""Test-only: seconds added to every stamp this agent puts on the bus (its "wall clock").
+
+Simulates robots whose clocks disagree (``docs/safety.md``, clock offset); a follower must
+behave the same whatever its predecessor's offset. Unset (0) on real robots."""
+
+
+def clock_offset_ns_from_env() -> int:
+    """The test clock offset of :data:`CLOCK_OFFSET_ENV` in ns (0 when unset or not a number)."""
+    try:
+        offset_s = float(os.environ.get(CLOCK_OFFSET_ENV, "0") or "0")
+    except ValueError:
+        return 0
+    return int(offset_s * 1e9) if math.isfinite(offset_s) else 0
 
 
 def compose(base: Pose2D, rel_x: float, rel_y: float, rel_yaw: float) -> tuple[float, float, float]:
@@ -123,8 +139,11 @@ class Agent:
         self._faults: tuple[str, ...] = ()
         self._estop_sent = False
         self._status_seq = 0
+        self._clock_offset_ns = clock_offset_ns_from_env()
+        self._board_resets_seen = 0
         self.leader: LeaderRole | None = None
         self.follower: FollowerRole | None = None
+        self._stop = threading.Event()
 
     # -- wiring ---------------------------------------------------------------------------
 
@@ -133,10 +152,8 @@ class Agent:
 
     def _open(self) -> None:
         s = self.s
-        if self._bus is None:
-            from convoy_runtime.bus.zenoh_bus import ZenohBus
-
-            self._bus = ZenohBus(s.zenoh, node_id=self.robot_id)
+        # The Arduino first: a missing device is reported at once, while the router may
+        # legitimately come up later (the bus waits for it).
         if self._link is None:
             from robots.arduino import ArduinoLink
 
@@ -150,9 +167,18 @@ class Agent:
                 watchdog_ms=s.safety.cmd_ttl_ms,
                 on_frame_sent=self._on_frame_sent,
             )
-        self.leader = LeaderRole(s, self._bus)
-        self.follower = FollowerRole(s, self._bus, self._on_pred_pose)
         self._link.open()
+        if self._bus is None:
+            from convoy_runtime.bus.zenoh_bus import ZenohBus
+
+            self._bus = ZenohBus(s.zenoh, node_id=self.robot_id, stop=self._stop)
+        self.leader = LeaderRole(s, self._bus, link=self._link)
+        self.follower = FollowerRole(s, self._bus, self._on_pred_pose)
+        self.leader.open()
+        if self._link.status.watchdog_tripped:
+            # The board's watchdog tripped while the bus waited for its router; nothing has
+            # moved yet, so arming again here is what the operator would do.
+            self._link.arm()
 
     def _declare(self) -> None:
         bus = self._bus
@@ -221,6 +247,9 @@ class Agent:
                     log.warning("re-arm after resume failed: %s", exc)
 
     def _on_correction(self, rec: Received[MapCorrection]) -> None:
+        # The leader blends each correction in over ~1 s, so the pose never jumps.
+        if self.leader is not None:
+            self.leader.on_correction(rec.msg, rec.recv_mono_ns)
         with self._lock:
             self._map_from_odom = rec.msg.map_from_odom
 
@@ -229,20 +258,27 @@ class Agent:
             seconds = float(params.get("seconds", "30"))
         except ValueError:
             seconds = 30.0
-        cutoff = time.time_ns() - int(seconds * 1e9)
+        cutoff = self._stamp_ns() - int(seconds * 1e9)
         with self._lock:
             samples = [m for m in self._own_history if m.stamp_ns >= cutoff]
         return [(key, m) for m in samples]
 
     # -- control loop -----------------------------------------------------------------------
 
+    def _stamp_ns(self) -> int:
+        """This robot's wall clock for message stamps (shifted by the test clock offset)."""
+        return time.time_ns() + self._clock_offset_ns
+
     def _own_pose(self) -> tuple[Pose2D, Twist2D, Any]:
         odo = self._link.odometry
         ip = self.s.initial_pose
         start = Pose2D(x_m=ip.x_m, y_m=ip.y_m, yaw_rad=ip.yaw_rad)
         x, y, yaw = compose(start, odo.x_m, odo.y_m, odo.yaw_rad)
-        with self._lock:
-            correction = self._map_from_odom
+        if self.leader is not None:
+            correction = self.leader.map_from_odom(time.monotonic_ns())
+        else:
+            with self._lock:
+                correction = self._map_from_odom
         x, y, yaw = compose(correction, x, y, yaw)
         return Pose2D(x_m=x, y_m=y, yaw_rad=yaw), Twist2D(v_mps=odo.v_mps,
                                                           omega_radps=odo.omega_radps), odo
@@ -254,7 +290,7 @@ class Agent:
         var_xy = (0.005 + 0.005 * dist) ** 2
         var_yaw = (0.01 + 0.01 * dist) ** 2
         msg = PoseEstimate(
-            pose=pose, twist=twist, seq=seq, sender=self.robot_id,
+            pose=pose, twist=twist, seq=seq, sender=self.robot_id, stamp_ns=self._stamp_ns(),
             covariance=(var_xy, 0.0, 0.0, 0.0, var_xy, 0.0, 0.0, 0.0, var_yaw),
         )
         self._bus.publish(self._key("pose"), msg)
@@ -289,6 +325,11 @@ class Agent:
         leader, follower = self.leader, self.follower
         assert leader is not None and follower is not None
         st = link.status
+        # A board reset (new HELLO, or its clock going back) is re-armed by the driver, but the
+        # board dropped its motors and its state: the supervisor treats it as a fault.
+        resets = link.stats.board_resets
+        board_reset = resets != self._board_resets_seen
+        self._board_resets_seen = resets
         pose, twist, odo = self._own_pose()
         self._publish_pose(pose, twist, odo, seq)
 
@@ -298,8 +339,9 @@ class Agent:
         start_allowed = not (leading and leader.waiting_to_start) or self._column_present()
         with self._lock:
             out = self.supervisor.step(SafetyInputs(
-                arduino_ok=bool(st.connected), loop_late_s=late_s,
+                arduino_ok=bool(st.connected), loop_late_s=late_s, arduino_reset=board_reset,
                 predecessor_age_s=pred_age, planner_age_s=planner_age,
+                scan_age_s=leader.scan_age_s(now_mono_ns) if leading else None,
                 start_allowed=start_allowed,
             ))
         self._faults = out.faults
@@ -362,11 +404,12 @@ class Agent:
             faults=self._faults, link_ages_s=ages, rejected=rejected, pose=pose,
             v_mps=twist.v_mps, gap_m=gap if gap is not None and math.isfinite(gap) else None,
             controller="" if leading else self.s.control.controller,
-            seq=self._status_seq % 2**32, sender=self.robot_id,
+            seq=self._status_seq % 2**32, sender=self.robot_id, stamp_ns=self._stamp_ns(),
         ))
 
     def run(self, stop: threading.Event) -> int:
         """Run until ``stop`` is set. Returns the process exit code."""
+        self._stop = stop
         try:
             self._open()
             self._declare()
@@ -417,6 +460,8 @@ class Agent:
             except ConvoyError as exc:
                 log.debug("stop on shutdown: %s", exc)
             self._link.close()
+        if self.leader is not None:
+            self.leader.close()
         if self.follower is not None:
             self.follower.close()
         if self._bus is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -42,6 +43,10 @@ _PRIORITY = {
 }
 
 
+_ATTEMPT_MS = 2000
+"""One attempt of a client waiting for its router (retried while ``connect_timeout_ms`` < 0)."""
+
+
 def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     """Turn the ``[zenoh]`` settings section into a ``zenoh.Config``.
 
@@ -64,10 +69,11 @@ def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     put("transport/link/tx/lease", settings.lease_ms)
     put("transport/link/tx/keep_alive", settings.keep_alive)
     if settings.mode == "client":
-        # A robot must come up before the router does and wait for it, not exit; and keep
-        # retrying (capped backoff) after the router goes away.
-        put("connect/timeout_ms", settings.connect_timeout_ms)
-        put("connect/exit_on_failure", settings.exit_on_connect_failure)
+        # Keep retrying (capped backoff) after the router goes away; the wait at start is
+        # bounded per attempt so that a process waiting for its router still stops on SIGTERM
+        # (ZenohBus retries the open).
+        timeout_ms = settings.connect_timeout_ms
+        put("connect/timeout_ms", _ATTEMPT_MS if timeout_ms < 0 else timeout_ms)
         put("connect/retry", {"period_init_ms": 250, "period_max_ms": 2000,
                               "period_increase_factor": 2})
     if settings.mode == "router":
@@ -119,21 +125,34 @@ class _ZenohPublisher(Publisher):
 class ZenohBus(Bus):
     """A :class:`Bus` on a Zenoh session opened from ``settings``.
 
+    A client whose ``connect_timeout_ms`` is -1 waits for its router, retrying every 2 s
+    (logging each miss) until it answers or ``stop`` is set.
+
     Raises:
         BusError: the session could not be opened (bad endpoint, TLS files missing, router
-            refused us when ``exit_on_connect_failure`` is set).
+            unreachable within ``connect_timeout_ms``, or ``stop`` set while waiting).
     """
 
-    def __init__(self, settings: ZenohSettings, *, node_id: str) -> None:
+    def __init__(self, settings: ZenohSettings, *, node_id: str,
+                 stop: threading.Event | None = None) -> None:
         super().__init__(node_id)
         self.settings = settings
-        try:
-            self.session = zenoh.open(build_zenoh_config(settings))
-        except zenoh.ZError as exc:
-            endpoints = ", ".join(settings.connect or settings.listen) or "(none)"
-            raise BusError(
-                f"cannot open a Zenoh {settings.mode} session (endpoints: {endpoints}): {exc}"
-            ) from None
+        endpoints = ", ".join(settings.connect or settings.listen) or "(none)"
+        wait = (settings.mode == "client" and settings.connect_timeout_ms < 0
+                and not settings.exit_on_connect_failure)
+        config = build_zenoh_config(settings)
+        while True:
+            try:
+                self.session = zenoh.open(config)
+                break
+            except zenoh.ZError as exc:
+                if not wait or (stop is not None and stop.is_set()):
+                    raise BusError(
+                        f"cannot open a Zenoh {settings.mode} session (endpoints: {endpoints}): "
+                        f"{exc}"
+                    ) from None
+                log.warning("no Zenoh router at %s yet; retrying", endpoints)
+                config = build_zenoh_config(settings)
         self._closed = False
         self._declared: list[Subscription] = []
 

@@ -1,0 +1,104 @@
+"""End to end over loopback: router + world + a leader and two followers as processes.
+
+The followers must track the leader's path, keep the safety distance, and stop (motors
+commanded to zero, the board's watchdog covering) when the leader's stream stops.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from convoy_runtime.launch import ROBOT_RADIUS_M, Fleet, FleetOptions, plan_fleet
+from convoy_runtime.report import build_report
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+
+
+@pytest.fixture(scope="module")
+def convoy_run(tmp_path_factory: pytest.TempPathFactory):
+    """One short run of leader + 2 followers; the leader is SIGSTOPped at the end."""
+    out = tmp_path_factory.mktemp("e2e")
+    plan = plan_fleet(FleetOptions(followers=2, delay_s=2.5, controller="default"), out)
+    fleet = Fleet(plan)
+    try:
+        fleet.start()
+        ids = plan.robot_ids
+        assert fleet.wait_for(lambda: fleet.view.states().get("r0") == "RUNNING"
+                              and len(fleet.view.states()) == 3, timeout_s=40.0), (
+            f"convoy did not start: {fleet.view.states()}; logs in {out / 'logs'}")
+        # Drive ~22 s of the course: a straight, a 90° left turn, a straight and the stop.
+        fleet.wait_for(lambda: False, timeout_s=22.0)
+        moving = {rid: fleet.view.speed(rid) for rid in ids}
+        tracks_before = fleet.view.snapshot()
+        # The leader's stream stops: freeze its process (no pose, no liveliness change yet).
+        leader = fleet.children["r0"]
+        leader.popen.send_signal(signal.SIGSTOP)
+        t_freeze = time.monotonic()
+        stopped = fleet.wait_for(
+            lambda: all(abs(fleet.view.speed(r) or 0.0) < 0.01 for r in ids[1:]),
+            timeout_s=10.0)
+        t_stop = time.monotonic() - t_freeze
+        states_after = fleet.view.states()
+        leader.popen.send_signal(signal.SIGCONT)
+        yield {
+            "plan": plan, "fleet": fleet, "tracks": tracks_before, "moving": moving,
+            "stopped": stopped, "t_stop": t_stop, "states_after": states_after,
+            "tracks_after": fleet.view.snapshot(), "collisions": len(fleet.view.collisions),
+        }
+    finally:
+        fleet.close()
+
+
+def test_followers_track_the_leaders_path(convoy_run) -> None:
+    plan = convoy_run["plan"]
+    report = build_report(convoy_run["tracks"], plan.robot_ids, radius_m=ROBOT_RADIUS_M,
+                          collisions=convoy_run["collisions"])
+    followers = [r for r in report["robots"] if r["index"] > 0]
+    assert len(followers) == 2
+    for r in followers:
+        assert r["distance_m"] > 1.0, f"{r['id']} barely moved: {r}"
+        assert r["cross_track_max_m"] < 0.10, f"{r['id']} left the leader's path: {r}"
+    assert report["collisions"] == 0
+
+
+def test_followers_keep_the_safety_distance(convoy_run) -> None:
+    plan = convoy_run["plan"]
+    report = build_report(convoy_run["tracks_after"], plan.robot_ids, radius_m=ROBOT_RADIUS_M)
+    for r in report["robots"][1:]:
+        assert r["min_gap_m"] is not None and r["min_gap_m"] >= 0.15, r
+
+
+def test_followers_stop_when_the_leader_stream_stops(convoy_run) -> None:
+    assert convoy_run["stopped"], f"followers still moving: {convoy_run['tracks_after']}"
+    # Predecessor data older than 1.5 s → controlled stop; allow the ramp-down on top.
+    assert convoy_run["t_stop"] < 4.0
+    # r1 lost its predecessor: latched HOLD. r2 still hears r1 (standing): it stays
+    # RUNNING and stands behind it, which the speed check above covers.
+    assert convoy_run["states_after"].get("r1") == "HOLD", convoy_run["states_after"]
+
+
+def test_the_leader_moved_along_the_course(convoy_run) -> None:
+    lead = convoy_run["tracks"]["r0"]
+    dist = sum(math.hypot(lead.x_m[i + 1] - lead.x_m[i], lead.y_m[i + 1] - lead.y_m[i])
+               for i in range(len(lead.t_s) - 1))
+    assert dist > 2.0
+    # The course turns left 90°: the leader's heading ends well away from its start.
+    assert abs(lead.yaw_rad[-1] - lead.yaw_rad[0]) > 1.0
+
+
+def test_no_process_left_behind(tmp_path: Path) -> None:
+    plan = plan_fleet(FleetOptions(followers=1), tmp_path)
+    fleet = Fleet(plan)
+    fleet.start()
+    pids = [c.popen.pid for c in fleet.group.children]
+    fleet.close()
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            import os
+
+            os.kill(pid, 0)
