@@ -47,12 +47,13 @@ class DemoOptions:
     k1: float = 1.0
     k2: float = 1.0
     seed: int = 0
+    secure: bool = False
 
     def fleet_options(self) -> FleetOptions:
         """The fleet this demo starts."""
         return FleetOptions(followers=self.followers, controller=self.controller,
                             delay_s=self.delay_s, course=self.course, fleet=self.fleet,
-                            k1=self.k1, k2=self.k2, seed=self.seed)
+                            k1=self.k1, k2=self.k2, seed=self.seed, secure=self.secure)
 
 
 def plan_demo(opts: DemoOptions) -> FleetPlan:
@@ -99,7 +100,8 @@ def run_demo(opts: DemoOptions, *, stop: threading.Event) -> dict[str, Any]:
     ids = plan.robot_ids
     console.print(f"[bold]convoy demo[/]: leader + {opts.followers} followers, controller "
                   f"'{opts.controller}', T = {opts.delay_s} s, course '{opts.course}' "
-                  f"({plan.course_duration_s:.0f} s); output in {plan.out_dir}")
+                  f"({plan.course_duration_s:.0f} s)"
+                  f"{', secure mode (mTLS + ACL)' if opts.secure else ''}; output in {plan.out_dir}")
     fleet = Fleet(plan)
     live = fleet.view
     started = time.monotonic()

@@ -57,6 +57,9 @@ class FleetOptions:
     start_y_m: float = 1.0
     start_delay_s: float = 2.0
     leader_source: str = "course"
+    secure: bool = False
+    """Mutual TLS with per-node certificates and the default-deny router ACL
+    (:mod:`convoy_runtime.security`); certificates are made in ``<out>/certs``."""
     agent_overrides: dict[str, Any] = field(default_factory=dict)
     """Extra agent config, section → {key: value}, merged into every agent's file."""
     world_overrides: dict[str, Any] = field(default_factory=dict)
@@ -73,6 +76,8 @@ class FleetPlan:
     config_files: dict[str, Path]
     arduino_ports: dict[str, int]
     course_duration_s: float
+    certs_dir: Path | None = None
+    """Secure mode: the fleet's certificates (None: plain TCP)."""
 
     @property
     def router_port(self) -> int:
@@ -133,7 +138,32 @@ def plan_fleet(opts: FleetOptions, out_dir: Path) -> FleetPlan:
              "zenoh": {"connect": [endpoint]}, "geometry": geometry, "robots": robots}
     files["world"] = cfg_dir / "world.toml"
     files["world"].write_text(to_toml(_merge(world, opts.world_overrides)))
-    return FleetPlan(opts, out_dir, ids, endpoint, files, ports, course.duration_s)
+    plan = FleetPlan(opts, out_dir, ids, endpoint, files, ports, course.duration_s)
+    if opts.secure:
+        _secure(plan)
+    return plan
+
+
+def _secure(plan: FleetPlan) -> None:
+    """Certificates for every node, a router config with mTLS + ACL, tls/ endpoints."""
+    from convoy_runtime.security import (
+        issue_fleet,
+        secure_config_file,
+        secure_router_settings,
+        write_router_config,
+    )
+
+    certs = plan.out_dir / "certs"
+    fleet = plan.options.fleet
+    issue_fleet(certs, fleet=fleet, robots=plan.robot_ids, world=["world"])
+    router = secure_router_settings(certs, fleet, plan.robot_ids, [plan.router_endpoint],
+                                    world=["world"])
+    plan.config_files["router"] = write_router_config(
+        router, plan.out_dir / "config" / "router.toml")
+    for name, path in plan.config_files.items():
+        if name != "router":
+            secure_config_file(path, certs, name)
+    plan.certs_dir = certs
 
 
 @dataclass
@@ -194,10 +224,12 @@ class Fleet:
         agents: which robots to start (default: all); others can be started later with
             :meth:`start_agent`.
         agent_env: extra environment for agent processes, robot id → {name: value}.
+        agent_args: extra command-line arguments for agent processes, robot id → [args].
     """
 
     def __init__(self, plan: FleetPlan, *, agents: list[str] | None = None,
-                 agent_env: dict[str, dict[str, str]] | None = None) -> None:
+                 agent_env: dict[str, dict[str, str]] | None = None,
+                 agent_args: dict[str, list[str]] | None = None) -> None:
         self.plan = plan
         self.group = ProcessGroup(log_dir=plan.out_dir / "logs")
         self.view = FleetView()
@@ -205,6 +237,7 @@ class Fleet:
         self.topology_version = 0
         self._agents = list(plan.robot_ids if agents is None else agents)
         self._agent_env = agent_env or {}
+        self._agent_args = agent_args or {}
         self.children: dict[str, Child] = {}
 
     def start(self, *, timeout_s: float = 30.0, stop: threading.Event | None = None) -> None:
@@ -217,13 +250,22 @@ class Fleet:
         from convoy_runtime.config import ZenohSettings
 
         plan = self.plan
+        if plan.certs_dir is not None:
+            router_args = ["router", "--config", str(plan.config_files["router"])]
+        else:
+            router_args = ["router", "--listen", plan.router_endpoint]
         self.children["router"] = self.group.start(
-            "router", python_command("convoy_runtime.cli", "router", "--listen",
-                                     plan.router_endpoint))
+            "router", python_command("convoy_runtime.cli", *router_args))
         if not wait_for_port("127.0.0.1", plan.router_port, timeout_s=timeout_s):
             raise RuntimeError(f"the router did not come up; see {self.group.log_dir}/router.log")
         fleet = plan.options.fleet
-        self.bus = ZenohBus(ZenohSettings(connect=[plan.router_endpoint]), node_id="launcher")
+        client = ZenohSettings(connect=[plan.router_endpoint])
+        if plan.certs_dir is not None:
+            from convoy_runtime.security import secure_settings
+
+            # The launcher publishes the topology: it needs the operator's identity.
+            client = secure_settings(plan.certs_dir, "operator", client)
+        self.bus = ZenohBus(client, node_id="launcher")
         self.bus.subscribe(f"convoy/@v1/{fleet}/sim/truth/*", GroundTruth, self.view.on_truth)
         self.bus.subscribe(robot_wildcard(fleet, "status"), RobotStatus, self.view.on_status)
         self.bus.subscribe(sim_events_key(fleet), SimEvent, self.view.on_event)
@@ -244,7 +286,8 @@ class Fleet:
         """Start (or restart) one robot's agent process."""
         child = self.group.start(
             robot_id, python_command("robots.agent", "--config",
-                                     str(self.plan.config_files[robot_id])),
+                                     str(self.plan.config_files[robot_id]),
+                                     *self._agent_args.get(robot_id, [])),
             env=self._agent_env.get(robot_id))
         self.children[robot_id] = child
         return child

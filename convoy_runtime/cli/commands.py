@@ -78,6 +78,9 @@ def demo(
     check: Annotated[
         bool, typer.Option(help="Exit 1 unless every follower met the targets.")
     ] = False,
+    secure: Annotated[
+        bool, typer.Option(help="Mutual TLS + default-deny ACL (certificates in OUT/certs).")
+    ] = False,
 ) -> None:
     """Run a whole convoy on this machine: router, world, leader and followers as processes.
 
@@ -88,6 +91,8 @@ def demo(
       convoy demo --headless --duration 30 --out /tmp/run1
 
       convoy demo --controller paper --check
+
+      convoy demo --secure
     """
     from convoy_runtime.demo import DemoOptions, demo_ok, run_demo
     from convoy_runtime.proc import install_stop_signals
@@ -96,7 +101,8 @@ def demo(
     stop = threading.Event()
     install_stop_signals(stop)
     opts = DemoOptions(followers=followers, duration_s=duration, headless=headless, out_dir=out,
-                       controller=controller, delay_s=delay, k1=k1, k2=k2, seed=seed)
+                       controller=controller, delay_s=delay, k1=k1, k2=k2, seed=seed,
+                       secure=secure)
     try:
         report = run_demo(opts, stop=stop)
     except (ConvoyError, RuntimeError) as exc:
@@ -170,3 +176,30 @@ def bench_localization(
     from convoy_runtime.bench.localization import main as loc_main
 
     loc_main(followers, error_bound, seed, as_json=as_json)
+
+
+@bench_app.command("agent")
+def bench_agent(
+    duration: Annotated[float, typer.Option(help="Measurement window (s).")] = 30.0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """A follower agent's CPU, memory and pose → SET_WHEELS latency (leader + 1 follower).
+
+    Example: convoy bench agent --json
+    """
+    from rich.progress import Progress
+
+    from convoy_runtime.bench.agent import print_agent_bench, run_agent_bench
+
+    try:
+        with Progress(transient=True, disable=as_json) as progress:
+            task = progress.add_task("measuring the follower", total=duration)
+            result = run_agent_bench(
+                duration_s=duration,
+                progress=lambda done, total: progress.update(task, completed=done))
+    except RuntimeError as exc:
+        fail(str(exc), code=3)
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+    else:
+        print_agent_bench(result)

@@ -235,7 +235,10 @@ def main() -> None:
     app()
 
 
-_COMMAND_MODULES: tuple[str, ...] = ("convoy_runtime.cli.commands", "convoy_runtime.cli.security", "convoy_runtime.cli.deploy")
+_COMMAND_MODULES: tuple[str, ...] = (
+    "convoy_runtime.cli.commands",
+    "convoy_runtime.cli.security",
+)
 """Modules whose import registers more commands on :data:`app` (one per topic)."""
 
 
