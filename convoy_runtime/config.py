@@ -23,7 +23,12 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
-from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    SettingsError,
+)
 
 from convoy_runtime.errors import ConfigError
 from protocols.errors import KeySpaceError
@@ -163,7 +168,11 @@ class ControlSettings(Section):
 class SafetySettings(Section):
     """Bounds of the safety chain (README, "Safety and security")."""
 
-    cmd_ttl_ms: int = Field(300, ge=20, le=300, description="TTL of each SET_WHEELS frame.")
+    cmd_ttl_ms: int = Field(
+        250, ge=20, le=300,
+        description="TTL of each SET_WHEELS frame: the board stops this long after the last "
+        "(≤ 300 ms with the board's 10 ms step).",
+    )
     loop_stall_s: float = Field(0.2, gt=0, description="A control loop late by this stops.")
     predecessor_degraded_s: float = Field(
         0.5, gt=0, description="Predecessor data this old: widen the gap and slow down."
@@ -353,6 +362,13 @@ def load_settings(cls: type[S], path: Path | str | None = None) -> S:
         return cls(**data)
     except ValidationError as exc:
         raise ConfigError(_describe(exc, file_path, os.environ)) from None
+    except SettingsError as exc:
+        names = sorted(n for n in os.environ if n.upper().startswith(ENV_PREFIX))
+        raise ConfigError(
+            f"invalid configuration in the environment ({', '.join(names) or 'none set'}): "
+            f"{exc.__cause__ or exc}; lists and tables must be JSON, e.g. "
+            "CONVOY_ZENOH__CONNECT='[\"tcp/192.168.1.10:7447\"]'"
+        ) from None
 
 
 def dump_default_toml(
@@ -367,10 +383,27 @@ def dump_default_toml(
     if header:
         out.extend(f"# {line}".rstrip() for line in header.splitlines())
         out.append("")
-    # model_validate does not run BaseSettings.__init__, so no environment leaks in.
-    instance = cls.model_validate(dict(overrides or {}))
+    instance = _without_environment(cls).model_validate(dict(overrides or {}))
     _dump_section(instance, [], out)
     return "\n".join(out).rstrip() + "\n"
+
+
+def _without_environment(cls: type[BaseModel]) -> type[BaseModel]:
+    """``cls`` reading only the values it is given: a dump shows what a file would hold."""
+    if not issubclass(cls, BaseSettings):
+        return cls
+
+    class FileOnly(cls):  # type: ignore[valid-type,misc]
+        @classmethod
+        def settings_customise_sources(cls, settings_cls: type[BaseSettings],
+                                       init_settings: PydanticBaseSettingsSource,
+                                       *_others: PydanticBaseSettingsSource,
+                                       **_named: PydanticBaseSettingsSource,
+                                       ) -> tuple[PydanticBaseSettingsSource, ...]:
+            return (init_settings,)
+
+    FileOnly.__doc__ = cls.__doc__
+    return FileOnly
 
 
 def _dump_section(model: BaseModel, path: list[str], out: list[str], *,

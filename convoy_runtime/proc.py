@@ -38,7 +38,8 @@ def install_stop_signals(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+def die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    """``preexec_fn`` for children that must not outlive this process (Linux)."""
     # If the launcher is killed (even by SIGKILL) the kernel sends SIGTERM to the child, so a
     # crashed demo or test never leaves orphan robots driving.
     with contextlib.suppress(OSError, AttributeError):
@@ -103,17 +104,22 @@ class ProcessGroup:
             stdin=subprocess.DEVNULL,
             env=full_env,
             cwd=cwd,
-            preexec_fn=_die_with_parent,
+            preexec_fn=die_with_parent,
         )
         child = Child(name, popen, log_path, log_file)
         self.children.append(child)
         return child
 
-    def stop(self, child: Child, *, grace_s: float = 5.0) -> int | None:
-        """Stop one child: SIGTERM, wait ``grace_s``, then SIGKILL. Returns its exit code."""
+    def stop(self, child: Child, *, grace_s: float = 5.0, signalled: bool = False) -> int | None:
+        """Stop one child: SIGTERM, wait ``grace_s``, then SIGKILL. Returns its exit code.
+
+        ``signalled``: SIGTERM was already sent (a second one could land while the child's
+        interpreter is shutting down and turn a clean exit into -15).
+        """
         if child.alive:
-            with contextlib.suppress(ProcessLookupError):
-                child.popen.send_signal(signal.SIGTERM)
+            if not signalled:
+                with contextlib.suppress(ProcessLookupError):
+                    child.popen.send_signal(signal.SIGTERM)
             try:
                 child.popen.wait(timeout=grace_s)
             except subprocess.TimeoutExpired:
@@ -134,7 +140,7 @@ class ProcessGroup:
                     child.popen.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + grace_s
         for child in reversed(self.children):
-            self.stop(child, grace_s=max(0.1, deadline - time.monotonic()))
+            self.stop(child, grace_s=max(0.1, deadline - time.monotonic()), signalled=True)
 
     def __enter__(self) -> ProcessGroup:
         return self

@@ -38,7 +38,7 @@ from typing import TypeVar
 
 from pydantic import ValidationError
 
-from protocols.errors import DecodeError
+from protocols.errors import DecodeError, ProtocolError
 from protocols.messages import SCHEMA_VERSION, LaserScan, Message, OccupancyGrid, Pose2D
 
 M = TypeVar("M", bound=Message)
@@ -58,11 +58,19 @@ _MM = 1000.0
 
 
 def encode(msg: Message) -> bytes:
-    """Encode a message in its wire form (JSON or binary, by its type)."""
-    if isinstance(msg, LaserScan):
-        return _encode_scan(msg)
-    if isinstance(msg, OccupancyGrid):
-        return _encode_grid(msg)
+    """Encode a message in its wire form (JSON or binary, by its type).
+
+    Raises:
+        ProtocolError: a value does not fit its binary field (e.g. an odometry pose beyond
+            the 32-bit float range in a scan).
+    """
+    try:
+        if isinstance(msg, LaserScan):
+            return _encode_scan(msg)
+        if isinstance(msg, OccupancyGrid):
+            return _encode_grid(msg)
+    except (struct.error, OverflowError) as exc:
+        raise ProtocolError(f"{msg.KIND}: a value does not fit its wire field: {exc}") from None
     return msg.model_dump_json().encode()
 
 

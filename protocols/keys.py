@@ -123,6 +123,9 @@ FLEET_SUBJECTS: dict[str, KeySpec] = {
     for spec in (
         KeySpec("topology", "fleet", "topology", "on change and 1 Hz", QOS_CONTROL,
                 "topology authority (offboard, demo, operator)", "every agent, status"),
+        KeySpec("topology/request", "fleet", "topology_request", "on demand", QOS_CONTROL,
+                "operator (convoy join / leave / split / merge), agents (settled)",
+                "topology authority"),
         KeySpec("operator", "fleet", "operator", "on demand", QOS_CONTROL,
                 "operator (convoy estop / resume)", "every agent"),
         KeySpec("goals", "fleet", "goals", "on change", QOS_CONTROL, "operator (convoy goal)",

@@ -28,7 +28,10 @@ SCHEMA_VERSION = 1
 _U32 = 2**32
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-NodeId = Annotated[str, Field(max_length=64)]
+F32 = Annotated[float, Field(allow_inf_nan=False, ge=-3.4e38, le=3.4e38)]
+"""A float carried as a 32-bit float on a binary wire form (scans, grids)."""
+NodeId = Annotated[str, Field(max_length=64, pattern=r"^[\x20-\x7e]*$")]
+"""Printable ASCII, at most 64 characters (ids are validated further by the key space)."""
 
 
 def now_ns() -> int:
@@ -133,11 +136,11 @@ class LaserScan(Message):
     KIND: ClassVar[str] = "scan"
     ENCODING: ClassVar[Literal["json", "binary"]] = "binary"
 
-    angle_min_rad: FiniteFloat
-    angle_increment_rad: FiniteFloat
-    range_min_m: FiniteFloat = 0.02
-    range_max_m: FiniteFloat = 5.6
-    scan_time_s: FiniteFloat = 0.1
+    angle_min_rad: F32
+    angle_increment_rad: F32
+    range_min_m: F32 = 0.02
+    range_max_m: F32 = 5.6
+    scan_time_s: F32 = 0.1
     ranges_m: tuple[FiniteFloat, ...] = Field(max_length=4096)
     odom_pose: Pose2D = Pose2D()
 
@@ -273,17 +276,41 @@ class Column(BaseModel):
         return robots
 
 
+class TopologyMode(StrEnum):
+    """A robot's state in the topology manager's state machine (``docs/topology.md``).
+
+    A robot with no explicit mode in a topology is LEADING at index 0 and FOLLOWING elsewhere.
+    """
+
+    JOINING = "JOINING"
+    """In its column, driving onto its predecessor's path; robots behind skip it."""
+    FOLLOWING = "FOLLOWING"
+    LEAVING = "LEAVING"
+    """Still listed, pulling out (or stopping); robots behind skip it."""
+    LEADING = "LEADING"
+    HOLD = "HOLD"
+    """Liveliness lost: the robots behind it hold until the operator confirms the re-targeting."""
+
+
+SKIPPED_MODES = frozenset({TopologyMode.JOINING, TopologyMode.LEAVING})
+"""Robots in these modes are skipped when the robot behind looks for its predecessor."""
+
+
 class ConvoyTopology(Message):
     """Who follows whom: one or more columns, with a monotonically increasing ``version``.
 
     Robots act only on a version newer than the one they hold, so a late or repeated message
-    never reorders the column.
+    never reorders the column. ``modes`` holds each robot's manager state when it is not the
+    default one (LEADING at index 0, FOLLOWING elsewhere); ``pull_out_m`` the lateral offset
+    (m, + = left of the path) a LEAVING robot pulls out to (0: it stops in its lane).
     """
 
     KIND: ClassVar[str] = "topology"
 
     version: int = Field(ge=0)
     columns: tuple[Column, ...] = Field(default=(), max_length=64)
+    modes: dict[NodeId, TopologyMode] = Field(default_factory=dict, max_length=256)
+    pull_out_m: dict[NodeId, FiniteFloat] = Field(default_factory=dict, max_length=256)
 
     @field_validator("columns")
     @classmethod
@@ -303,13 +330,40 @@ class ConvoyTopology(Message):
                 return column, column.robots.index(robot_id)
         return None
 
+    def mode_of(self, robot_id: str) -> TopologyMode | None:
+        """The robot's manager state (None when it is in no column)."""
+        found = self.locate(robot_id)
+        if found is None:
+            return None
+        explicit = self.modes.get(robot_id)
+        if explicit is not None:
+            return explicit
+        return TopologyMode.LEADING if self.predecessor_of(robot_id) is None else (
+            TopologyMode.FOLLOWING)
+
+    def target_of(self, robot_id: str) -> tuple[str | None, int]:
+        """The robot ``robot_id`` tracks and how many JOINING robots it skips to reach it.
+
+        Robots ahead that are JOINING or LEAVING are skipped: a robot pulling out or still
+        driving onto the path is never anyone's predecessor. A robot skipping ``k`` joining
+        robots keeps ``k + 1`` time gaps to its target, which opens the joiners' places.
+        """
+        found = self.locate(robot_id)
+        if found is None:
+            return None, 0
+        column, index = found
+        skipped_joining = 0
+        for ahead in reversed(column.robots[:index]):
+            mode = self.modes.get(ahead)
+            if mode in SKIPPED_MODES:
+                skipped_joining += mode is TopologyMode.JOINING
+                continue
+            return ahead, skipped_joining
+        return None, 0
+
     def predecessor_of(self, robot_id: str) -> str | None:
         """The robot ``robot_id`` follows, or ``None`` if it leads or is not in the topology."""
-        found = self.locate(robot_id)
-        if found is None or found[1] == 0:
-            return None
-        column, index = found
-        return column.robots[index - 1]
+        return self.target_of(robot_id)[0]
 
 
 class OccupancyGrid(Message):
@@ -323,7 +377,7 @@ class OccupancyGrid(Message):
     KIND: ClassVar[str] = "map"
     ENCODING: ClassVar[Literal["json", "binary"]] = "binary"
 
-    resolution_m: FiniteFloat = Field(gt=0)
+    resolution_m: Annotated[float, Field(allow_inf_nan=False, ge=1e-6, le=1e6)]
     width: int = Field(ge=0, le=8192)
     height: int = Field(ge=0, le=8192)
     origin_x_m: FiniteFloat = 0.0
@@ -361,6 +415,40 @@ class OperatorCommand(Message):
     def applies_to(self, robot_id: str) -> bool:
         """Whether this command addresses ``robot_id``."""
         return not self.targets or robot_id in self.targets
+
+
+class TopologyOp(StrEnum):
+    """An operation on the convoy topology (``convoy join / leave / split / merge``)."""
+
+    JOIN = "join"
+    LEAVE = "leave"
+    SPLIT = "split"
+    MERGE = "merge"
+    CONFIRM = "confirm"
+    """The operator confirms the proposed re-targeting around a lost robot."""
+    SETTLED = "settled"
+    """A robot reports that its JOINING or LEAVING manoeuvre is done."""
+
+
+class TopologyRequest(Message):
+    """A request to the fleet's topology authority (from the CLI, a robot or any bus node).
+
+    ``robot`` is the robot operated on (join, leave, split, confirm, settled); ``after`` the
+    robot a joiner goes behind (None: the tail of ``convoy`` or of the first column);
+    ``clear`` makes a leaver pull out of the lane instead of stopping in it; ``convoy`` and
+    ``behind`` are the convoy ids of a merge (``convoy`` goes behind ``behind``);
+    ``version`` is the topology version a SETTLED report refers to.
+    """
+
+    KIND: ClassVar[str] = "topology_request"
+
+    op: TopologyOp
+    robot: NodeId = ""
+    after: NodeId | None = None
+    clear: bool = False
+    convoy: str = Field(default="", max_length=64)
+    behind: str = Field(default="", max_length=64)
+    version: int = Field(default=0, ge=0)
 
 
 class GroundTruth(Message):
@@ -427,6 +515,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     MapCorrection,
     RobotStatus,
     ConvoyTopology,
+    TopologyRequest,
     OccupancyGrid,
     OperatorCommand,
     GroundTruth,

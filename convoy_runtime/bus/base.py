@@ -283,6 +283,14 @@ class Bus(ABC):
     def _subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Subscription:
         """Deliver (key, payload bytes) of every sample matching ``key_expr``."""
 
+    def subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Subscription:
+        """Deliver (key, payload bytes) of every sample matching ``key_expr``, undecoded.
+
+        For tools that handle every payload kind (recording, bridging); nodes use
+        :meth:`subscribe`. The callback runs on the transport thread and must not raise.
+        """
+        return self._subscribe_raw(key_expr, callback)
+
     @abstractmethod
     def declare_token(self, key: str) -> Subscription:
         """Declare a liveliness token (presence) on ``key``; close it to leave."""

@@ -190,11 +190,21 @@ class ZenohBus(Bus):
     def watch_presence(
         self, key_expr: str, callback: PresenceCallback, *, history: bool = True
     ) -> Subscription:
+        alive: set[str] = set()
+        lock = threading.Lock()
+
         def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            up = sample.kind == zenoh.SampleKind.PUT
+            with lock:
+                # The history query and the live declaration can both report one join.
+                if up == (key in alive):
+                    return
+                (alive.add if up else alive.discard)(key)
             try:
-                callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+                callback(key, up)
             except Exception:
-                log.exception("presence callback failed for %s", sample.key_expr)
+                log.exception("presence callback failed for %s", key)
 
         sub = self.session.liveliness().declare_subscriber(key_expr, on_sample, history=history)
         return self._track(_Closer(sub.undeclare))

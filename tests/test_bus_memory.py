@@ -1,0 +1,356 @@
+"""MemoryBus: the Bus interface without a network (and the channel classes it feeds)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from convoy_runtime.bus import LatestChannel, MemoryBus, MemoryNetwork, Received, RingChannel
+from convoy_runtime.bus.base import parse_parameters
+from protocols import keys
+from protocols.codec import encode
+from protocols.errors import DecodeError
+from protocols.messages import LaserScan, Pose2D, PoseEstimate, VelocityCommand
+
+pytestmark = pytest.mark.timeout(30)
+
+FLEET = "unit"
+
+
+def pose_key(robot: str) -> str:
+    return keys.robot_key(FLEET, robot, "pose")
+
+
+def pose(x_m: float, *, seq: int = 0, sender: str = "r1") -> PoseEstimate:
+    return PoseEstimate(pose=Pose2D(x_m=x_m), seq=seq, sender=sender)
+
+
+def received(key: str, msg: PoseEstimate, *, mono_ns: int) -> Received[PoseEstimate]:
+    return Received(key=key, msg=msg, recv_ns=mono_ns, recv_mono_ns=mono_ns, size=1)
+
+
+# ------------------------------------------------------------------------------ pub/sub
+
+
+def test_typed_pub_sub_between_nodes(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    b = MemoryBus("b", memory_network)
+    got: list[Received[PoseEstimate]] = []
+    b.subscribe(pose_key("r1"), PoseEstimate, got.append)
+    sent = pose(1.0, seq=4)
+    a.publish(pose_key("r1"), sent)
+    assert len(got) == 1
+    assert got[0].msg == sent and got[0].key == pose_key("r1")
+    assert got[0].size == len(encode(sent))
+    assert got[0].recv_mono_ns <= time.monotonic_ns()
+    assert (a.stats.published, b.stats.received) == (1, 1)
+
+
+def test_binary_messages_go_through_the_codec(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    got: list[Received[LaserScan]] = []
+    a.subscribe(keys.robot_key(FLEET, "r0", "scan"), LaserScan, got.append)
+    a.publish(keys.robot_key(FLEET, "r0", "scan"),
+              LaserScan(angle_min_rad=0.0, angle_increment_rad=0.01, ranges_m=(1.23449,)))
+    assert got[0].msg.ranges_m == (1.234,)  # millimetres on the wire
+
+
+def test_wildcards_match_like_zenoh(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    every_pose: list[str] = []
+    whole_fleet: list[str] = []
+    a.subscribe(keys.robot_wildcard(FLEET, "pose"), PoseEstimate,
+                lambda r: every_pose.append(r.key))
+    a.subscribe_raw(keys.fleet_wildcard(FLEET), lambda k, _p: whole_fleet.append(k))
+    a.publish(pose_key("r1"), pose(0.0))
+    a.publish(pose_key("r2"), pose(0.0))
+    a.publish(keys.robot_key(FLEET, "r1", "cmd"), VelocityCommand(v_mps=0.1, omega_radps=0.0))
+    a.publish(keys.robot_key("elsewhere", "r1", "pose"), pose(0.0))
+    assert every_pose == [pose_key("r1"), pose_key("r2")]
+    assert whole_fleet == [pose_key("r1"), pose_key("r2"), keys.robot_key(FLEET, "r1", "cmd")]
+
+
+def test_closed_subscriptions_receive_nothing(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    got: list[Received[PoseEstimate]] = []
+    sub = a.subscribe(pose_key("r1"), PoseEstimate, got.append)
+    sub.close()
+    sub.close()  # idempotent
+    a.publish(pose_key("r1"), pose(1.0))
+    assert got == []
+
+
+def test_closing_the_bus_undeclares_everything(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    b = MemoryBus("b", memory_network)
+    got: list[Received[PoseEstimate]] = []
+    a.subscribe(pose_key("r1"), PoseEstimate, got.append)
+    a.declare_token(keys.robot_key(FLEET, "r1", "alive"))
+    a.close()
+    b.publish(pose_key("r1"), pose(1.0))
+    assert got == []
+    assert b.present(f"{keys.ROOT}/{FLEET}/**") == []
+
+
+def test_rejected_payloads_are_counted_by_subject_and_reason(
+    memory_network: MemoryNetwork,
+) -> None:
+    a = MemoryBus("a", memory_network)
+    got: list[Received[PoseEstimate]] = []
+    rejects: list[tuple[str, str]] = []
+    a.subscribe(keys.robot_wildcard(FLEET, "pose"), PoseEstimate, got.append,
+                on_reject=lambda key, exc: rejects.append((key, exc.reason)))
+    a.put_raw(pose_key("r1"), b"\x00garbage")
+    a.put_raw(pose_key("r1"), b'{"pose": {"x_m": "far"}}')
+    a.put_raw(pose_key("r2"), b"{")
+    doc = encode(pose(1.0)).replace(b'"schema_version":1', b'"schema_version":7')
+    a.put_raw(pose_key("r2"), doc)
+    assert got == []
+    assert a.stats.snapshot() == {"pose:malformed": 2, "pose:invalid": 1, "pose:version": 1}
+    assert a.stats.rejected_total == 4
+    assert a.stats.received == 0
+    assert rejects[0] == (pose_key("r1"), "malformed")
+    # The subscription still works.
+    a.publish(pose_key("r1"), pose(2.0))
+    assert len(got) == 1
+
+
+def test_a_raising_on_reject_callback_is_contained(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+
+    def bad_hook(_key: str, _exc: DecodeError) -> None:
+        raise RuntimeError("hook bug")
+
+    a.subscribe(pose_key("r1"), PoseEstimate, lambda _r: None, on_reject=bad_hook)
+    a.put_raw(pose_key("r1"), b"junk")
+    assert a.stats.snapshot() == {"pose:malformed": 1}
+
+
+def test_a_raising_callback_is_counted_and_not_propagated(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    b = MemoryBus("b", memory_network)
+    healthy: list[Received[PoseEstimate]] = []
+
+    def broken(_item: Received[PoseEstimate]) -> None:
+        raise ValueError("consumer bug")
+
+    b.subscribe(pose_key("r1"), PoseEstimate, broken)
+    b.subscribe(pose_key("r1"), PoseEstimate, healthy.append)
+    a.publish(pose_key("r1"), pose(1.0))  # must not raise in the publisher's thread
+    a.publish(pose_key("r1"), pose(2.0))
+    assert b.stats.snapshot() == {"pose:callback": 2}
+    assert len(healthy) == 2
+
+
+def test_foreign_keys_are_counted_as_foreign(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    a.subscribe_raw("elsewhere/**", lambda _k, _p: None)
+    a.subscribe("elsewhere/**", PoseEstimate, lambda _r: None)
+    a.put_raw("elsewhere/thing", b"junk")
+    assert a.stats.snapshot() == {"foreign:malformed": 1}
+
+
+def test_publisher_qos_and_sequence(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    pub = a.publisher(keys.robot_key(FLEET, "r1", "cmd"))
+    assert pub is a.publisher(keys.robot_key(FLEET, "r1", "cmd"))
+    assert pub.qos == keys.QOS_CONTROL
+    assert a.publisher(keys.robot_key(FLEET, "r0", "scan")).qos == keys.QOS_BULK
+    assert [pub.next_seq() for _ in range(3)] == [0, 1, 2]
+    pub._seq = 2**32 - 1
+    assert [pub.next_seq(), pub.next_seq()] == [2**32 - 1, 0]
+
+
+def test_a_blackholed_network_loses_puts(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    got: list[Received[PoseEstimate]] = []
+    a.subscribe(pose_key("r1"), PoseEstimate, got.append)
+    memory_network.blackholed = True
+    a.publish(pose_key("r1"), pose(1.0))
+    memory_network.blackholed = False
+    a.publish(pose_key("r1"), pose(2.0))
+    assert [r.msg.pose.x_m for r in got] == [2.0]
+
+
+# ------------------------------------------------------------------------------ channels
+
+
+def test_latest_channel_keeps_the_newest_per_key(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    channel = a.subscribe_latest(keys.robot_wildcard(FLEET, "pose"), PoseEstimate)
+    assert channel.get() is None and channel.get(pose_key("r1")) is None
+    a.publish(pose_key("r1"), pose(1.0))
+    a.publish(pose_key("r1"), pose(2.0))
+    a.publish(pose_key("r2"), pose(3.0))
+    latest_r1 = channel.get(pose_key("r1"))
+    assert latest_r1 is not None and latest_r1.msg.pose.x_m == 2.0
+    newest = channel.get()
+    assert newest is not None and newest.key == pose_key("r2")
+    assert set(channel.items()) == {pose_key("r1"), pose_key("r2")}
+    channel.close()
+    a.publish(pose_key("r1"), pose(9.0))
+    after = channel.get(pose_key("r1"))
+    assert after is not None and after.msg.pose.x_m == 2.0
+
+
+def test_latest_channel_get_without_key_is_by_arrival_time() -> None:
+    channel: LatestChannel[PoseEstimate] = LatestChannel()
+    channel.push(received("k/b", pose(1.0), mono_ns=200))
+    channel.push(received("k/a", pose(2.0), mono_ns=100))
+    newest = channel.get()
+    assert newest is not None and newest.key == "k/b"
+
+
+def test_latest_channel_wait_wakes_on_push_and_times_out() -> None:
+    channel: LatestChannel[PoseEstimate] = LatestChannel()
+    started = time.monotonic()
+    version = channel.wait(0.05)
+    assert version == 0 and time.monotonic() - started >= 0.04
+
+    def later() -> None:
+        time.sleep(0.05)
+        channel.push(received("k/a", pose(1.0), mono_ns=1))
+
+    worker = threading.Thread(target=later)
+    worker.start()
+    try:
+        woke = channel.wait(5.0, since=version)
+    finally:
+        worker.join(timeout=5.0)
+    assert woke == 1
+    # Already newer than `since`: returns at once.
+    started = time.monotonic()
+    assert channel.wait(5.0, since=0) == 1
+    assert time.monotonic() - started < 1.0
+
+
+def test_ring_channel_drops_the_oldest_and_counts(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    ring = a.subscribe_ring(pose_key("r1"), PoseEstimate, capacity=3)
+    for i in range(5):
+        a.publish(pose_key("r1"), pose(float(i), seq=i))
+    assert len(ring) == 3
+    assert ring.dropped == 2
+    first = ring.recv(timeout_s=0.1)
+    assert first is not None and first.msg.seq == 2
+    assert [r.msg.seq for r in ring.drain()] == [3, 4]
+    assert len(ring) == 0
+    ring.close()
+
+
+def test_ring_channel_recv_times_out_and_wakes() -> None:
+    ring: RingChannel[PoseEstimate] = RingChannel(2)
+    started = time.monotonic()
+    assert ring.recv(timeout_s=0.05) is None
+    assert time.monotonic() - started >= 0.04
+
+    def later() -> None:
+        time.sleep(0.05)
+        ring.push(received("k/a", pose(1.0), mono_ns=1))
+
+    worker = threading.Thread(target=later)
+    worker.start()
+    try:
+        item = ring.recv(timeout_s=5.0)
+    finally:
+        worker.join(timeout=5.0)
+    assert item is not None and item.key == "k/a"
+
+
+def test_ring_channel_capacity_must_be_positive() -> None:
+    with pytest.raises(ValueError):
+        RingChannel(0)
+
+
+# ------------------------------------------------------------------------------ presence
+
+
+def test_presence_join_and_leave_with_history(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    b = MemoryBus("b", memory_network)
+    alive_expr = f"{keys.ROOT}/{FLEET}/*/alive"
+    early = a.declare_token(keys.robot_key(FLEET, "r1", "alive"))
+    events: list[tuple[str, bool]] = []
+    b.watch_presence(alive_expr, lambda k, alive: events.append((k, alive)))
+    assert events == [(keys.robot_key(FLEET, "r1", "alive"), True)]  # history
+    late = a.declare_token(keys.robot_key(FLEET, "r2", "alive"))
+    assert events[-1] == (keys.robot_key(FLEET, "r2", "alive"), True)
+    assert b.present(alive_expr) == [keys.robot_key(FLEET, "r1", "alive"),
+                                     keys.robot_key(FLEET, "r2", "alive")]
+    early.close()
+    early.close()  # a second close reports no second leave
+    assert events[-1] == (keys.robot_key(FLEET, "r1", "alive"), False)
+    assert len(events) == 3
+    late.close()
+    assert events[-1] == (keys.robot_key(FLEET, "r2", "alive"), False)
+    assert b.present(alive_expr) == []
+
+
+def test_presence_without_history(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    a.declare_token(keys.robot_key(FLEET, "r1", "alive"))
+    events: list[tuple[str, bool]] = []
+    a.watch_presence(f"{keys.ROOT}/{FLEET}/*/alive", lambda k, v: events.append((k, v)),
+                     history=False)
+    assert events == []
+
+
+def test_presence_watchers_only_see_matching_tokens(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    events: list[tuple[str, bool]] = []
+    a.watch_presence(keys.robot_key(FLEET, "r1", "alive"), lambda k, v: events.append((k, v)))
+    a.declare_token(keys.robot_key(FLEET, "r2", "alive"))
+    a.declare_token(keys.fleet_key(FLEET, "offboard/alive"))
+    assert events == []
+
+
+# ------------------------------------------------------------------------------ queries
+
+
+def test_query_and_serve_with_parameters(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    b = MemoryBus("b", memory_network)
+    key = keys.robot_key(FLEET, "r1", "history")
+    history = [pose(float(i), seq=i) for i in range(10)]
+    calls: list[tuple[str, dict[str, str]]] = []
+
+    def answer(query_key: str, params: dict[str, str]) -> list[tuple[str, PoseEstimate]]:
+        calls.append((query_key, params))
+        last = int(params.get("last", "10"))
+        return [(key, msg) for msg in history[-last:]]
+
+    server = a.serve(key, answer)
+    assert [m.seq for m in b.query(f"{key}?last=3;since=5", PoseEstimate)] == [7, 8, 9]
+    assert calls == [(key, {"last": "3", "since": "5"})]
+    assert len(b.query(keys.robot_wildcard(FLEET, "history"), PoseEstimate)) == 10
+    assert b.query(keys.robot_key(FLEET, "r2", "history"), PoseEstimate) == []
+    server.close()
+    assert b.query(key, PoseEstimate) == []
+
+
+def test_a_failing_handler_gives_no_replies(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    key = keys.robot_key(FLEET, "r1", "history")
+
+    def broken(_key: str, _params: dict[str, str]) -> list[tuple[str, PoseEstimate]]:
+        raise RuntimeError("handler bug")
+
+    a.serve(key, broken)
+    assert a.query(key, PoseEstimate) == []
+
+
+def test_replies_of_the_wrong_type_are_counted(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    key = keys.robot_key(FLEET, "r1", "history")
+    a.serve(key, lambda _k, _p: [(key, VelocityCommand(v_mps=0.1, omega_radps=0.0))])
+    assert a.query(key, PoseEstimate) == []
+    assert a.stats.snapshot() == {"history:invalid": 1}
+
+
+def test_parse_parameters() -> None:
+    assert parse_parameters("") == {}
+    assert parse_parameters("a=1;b=two;;c") == {"a": "1", "b": "two", "c": ""}
+    assert parse_parameters("a=1;a=2") == {"a": "2"}
+    assert parse_parameters("expr=x=y") == {"expr": "x=y"}
