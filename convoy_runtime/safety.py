@@ -5,29 +5,44 @@ States (``protocols.messages.RobotState``)::
     BOOT      no Arduino HELLO yet, or the bus is not up          motors stopped
     READY     armed and healthy, waiting (no reference / start)   motors stopped
     RUNNING   tracking / driving                                  full speed
-    DEGRADED  predecessor data older than 0.5 s                   speed scaled, gap widened
+    DEGRADED  predecessor data older than 0.5 s                   speed ramped down to 0 at
+                                                                  1.3 s, gap widened
     HOLD      latched stop: predecessor data older than 1.5 s,    controlled stop, stays
               leader's planner/operator silent > 2 s, latest      stopped until an operator
-              scan older than 2 s, operator "hold", or the        resume
-              Arduino came back after a loss
+              scan older than 2 s, operator "hold", or back       resume
+              from a FAULT
     ESTOP     latched: operator emergency stop                    ESTOP to the board at once
-    FAULT     the Arduino link is down or the control loop        motors stopped (the board's
-              stalled > 200 ms                                    own watchdog also stops them)
+    FAULT     the Arduino link is down, the board reset, or the   motors stopped (the board's
+              control loop stalled > 200 ms                       own watchdog also stops them)
 
-Transitions (event → guard → next state); the README's "Safety and security" table is this:
+Transitions, in the order :meth:`SafetySupervisor.step` checks them (the first that matches
+wins; ``docs/safety.md`` has the same table with the actions)::
 
-    BOOT     --arduino up-->                         READY
-    READY    --reference fresh (and start allowed)--> RUNNING
-    RUNNING  --predecessor age > degraded_s-->        DEGRADED
-    DEGRADED --predecessor age <= degraded_s-->       RUNNING
-    RUNNING/DEGRADED/READY --age > hold_s, planner silent, scan stale, operator hold--> HOLD
-    any      --operator estop-->                      ESTOP
-    HOLD/ESTOP --operator resume-->                   READY
-    any but ESTOP --arduino down or loop stall-->     FAULT
-    FAULT    --arduino up again, loop on time-->      HOLD (latched: an operator resumes)
+    #  from                      event / guard                                   to
+    1  ESTOP                     any tick                                        ESTOP
+    2  any but ESTOP             arduino down, board reset, or loop late > 0.2 s FAULT
+    3  FAULT                     arduino up and loop on time                     HOLD (latched)
+    4  BOOT                      arduino up                                      READY
+    5  HOLD                      any tick                                        HOLD
+    6  RUNNING, DEGRADED         predecessor age > 1.5 s, planner silent > 2 s,  HOLD (latched)
+                                 or latest scan older than 2 s
+    7  READY                     the same stale input                            READY (waits)
+    8  READY                     predecessor fresh (<= 0.5 s) and start allowed  RUNNING
+    9  RUNNING, DEGRADED         predecessor age > 0.5 s                         DEGRADED
+    10 RUNNING, DEGRADED         otherwise                                       RUNNING
+    operator events (any time, between ticks):
+    E  any                       operator estop                                  ESTOP
+    H  any but ESTOP             operator hold                                   HOLD
+    R  HOLD, ESTOP               operator resume                                 READY
 
 A follower starts from READY only when it has fresh predecessor data, so a robot whose
-predecessor is gone never drives off on its own.
+predecessor is gone never drives off on its own, and nothing but an operator's resume ever
+leaves HOLD or ESTOP.
+
+Speed in DEGRADED: ``degraded_speed_scale`` at ``predecessor_degraded_s``, falling linearly to
+0 at ``predecessor_hold_s - degraded_stop_margin_s`` (1.3 s), so the robot is already commanded
+to zero when HOLD latches — the stop after a predecessor loss is complete within 1.5 s of the
+loss, not 1.5 s plus a braking ramp.
 """
 
 from __future__ import annotations
@@ -36,10 +51,17 @@ from dataclasses import dataclass, field
 
 from protocols.messages import RobotState
 
+__all__ = ["MOVING_STATES", "SafetyInputs", "SafetyLimits", "SafetyOutput", "SafetySupervisor"]
+
+MOVING_STATES = frozenset({RobotState.RUNNING, RobotState.DEGRADED})
+"""States in which the robot may be commanded a non-zero speed."""
+
+_FAULT_CAUSES = ("arduino:down", "arduino:reset", "control:loop_stall")
+
 
 @dataclass(frozen=True, slots=True)
 class SafetyLimits:
-    """The numbers of the safety chain (seconds)."""
+    """The numbers of the safety chain (seconds, except the scale and the extra gap)."""
 
     predecessor_degraded_s: float = 0.5
     predecessor_hold_s: float = 1.5
@@ -47,7 +69,22 @@ class SafetyLimits:
     scan_stale_s: float = 2.0
     loop_stall_s: float = 0.2
     degraded_speed_scale: float = 0.5
+    """Speed scale on entering DEGRADED (it ramps to 0 at ``predecessor_hold_s``)."""
     degraded_extra_gap_m: float = 0.10
+    """Added to the safety distance in DEGRADED (m)."""
+    degraded_stop_margin_s: float = 0.2
+    """The DEGRADED ramp reaches 0 this long before ``predecessor_hold_s``: four 20 Hz
+    control periods, so that the board is commanded to zero by the hold bound even when the
+    loop only ticks on its fallback period."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.predecessor_degraded_s < self.predecessor_hold_s:
+            raise ValueError("need 0 < predecessor_degraded_s < predecessor_hold_s")
+        if not 0.0 <= self.degraded_stop_margin_s < (
+                self.predecessor_hold_s - self.predecessor_degraded_s):
+            raise ValueError("degraded_stop_margin_s must be shorter than the DEGRADED window")
+        if not 0.0 <= self.degraded_speed_scale <= 1.0:
+            raise ValueError("degraded_speed_scale must be in [0, 1]")
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,7 +92,11 @@ class SafetyInputs:
     """What the supervisor looks at each tick. ``None`` ages mean "not applicable"."""
 
     arduino_ok: bool
+    """The Arduino link is connected (HELLO seen, parameters sent, armed)."""
     loop_late_s: float = 0.0
+    """How much later than its period this control tick came (s)."""
+    arduino_reset: bool = False
+    """The board reset since the previous tick (a new HELLO or its clock went back)."""
     predecessor_age_s: float | None = None
     """Followers: age of the newest predecessor pose (receiver's clock); inf if none yet."""
     planner_age_s: float | None = None
@@ -63,6 +104,7 @@ class SafetyInputs:
     scan_age_s: float | None = None
     """Leaders with a scanner: age of the newest scan."""
     start_allowed: bool = True
+    """A course leader waits for its whole column to be present before it starts."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,7 +123,10 @@ class SafetyOutput:
 
 @dataclass
 class SafetySupervisor:
-    """The state machine of one robot. Call :meth:`step` every control tick."""
+    """The state machine of one robot. Call :meth:`step` every control tick.
+
+    Not thread-safe: the agent calls it under its own lock.
+    """
 
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     state: RobotState = RobotState.BOOT
@@ -92,32 +137,53 @@ class SafetySupervisor:
         if state is not self.state:
             self.state = state
             self.transitions += 1
-        if state in (RobotState.HOLD, RobotState.ESTOP):
-            self.latched_reason = reason or self.latched_reason
+        if state in (RobotState.HOLD, RobotState.ESTOP) and reason:
+            self.latched_reason = reason
 
     def estop(self, reason: str = "operator estop") -> None:
-        """Operator emergency stop: latched until :meth:`resume`."""
+        """Operator emergency stop (event E): latched until :meth:`resume`."""
         self._go(RobotState.ESTOP, reason)
 
     def hold(self, reason: str = "operator hold") -> None:
-        """Operator hold (or an unplanned-leave hold): latched until :meth:`resume`."""
+        """Operator hold (event H): latched until :meth:`resume`; ignored in ESTOP."""
         if self.state is not RobotState.ESTOP:
             self._go(RobotState.HOLD, reason)
 
     def resume(self) -> bool:
-        """Clear a latched HOLD or ESTOP (back to READY). Returns whether anything changed."""
+        """Clear a latched HOLD or ESTOP (event R, back to READY). Returns whether it did."""
         if self.state in (RobotState.HOLD, RobotState.ESTOP):
             self.latched_reason = ""
             self._go(RobotState.READY)
             return True
         return False
 
+    def _stale_reason(self, inputs: SafetyInputs) -> str:
+        lim = self.limits
+        pred = inputs.predecessor_age_s
+        if pred is not None and pred > lim.predecessor_hold_s:
+            return f"predecessor data older than {lim.predecessor_hold_s} s"
+        if inputs.planner_age_s is not None and inputs.planner_age_s > lim.planner_silent_s:
+            return f"planner silent for more than {lim.planner_silent_s} s"
+        if inputs.scan_age_s is not None and inputs.scan_age_s > lim.scan_stale_s:
+            return f"latest scan older than {lim.scan_stale_s} s"
+        return ""
+
+    def _degraded_scale(self, pred_age_s: float | None) -> float:
+        lim = self.limits
+        if pred_age_s is None or pred_age_s <= lim.predecessor_degraded_s:
+            return lim.degraded_speed_scale
+        zero_at_s = lim.predecessor_hold_s - lim.degraded_stop_margin_s
+        left = (zero_at_s - pred_age_s) / (zero_at_s - lim.predecessor_degraded_s)
+        return lim.degraded_speed_scale * min(1.0, max(0.0, left))
+
     def step(self, inputs: SafetyInputs) -> SafetyOutput:
-        """Advance the state machine with this tick's inputs."""
+        """Advance the state machine with this tick's inputs (rules 1-10 of the module doc)."""
         lim = self.limits
         faults: list[str] = []
         if not inputs.arduino_ok:
             faults.append("arduino:down")
+        if inputs.arduino_reset:
+            faults.append("arduino:reset")
         if inputs.loop_late_s > lim.loop_stall_s:
             faults.append("control:loop_stall")
         pred = inputs.predecessor_age_s
@@ -127,44 +193,41 @@ class SafetySupervisor:
             faults.append("planner:silent")
         if inputs.scan_age_s is not None and inputs.scan_age_s > lim.scan_stale_s:
             faults.append("scan:stale")
+        hard_fault = any(f in _FAULT_CAUSES for f in faults)
 
         state = self.state
-        if state is RobotState.ESTOP:
+        if state is RobotState.ESTOP:  # 1
             pass
-        elif faults and faults[0] in ("arduino:down", "control:loop_stall"):
+        elif hard_fault:  # 2
             self._go(RobotState.FAULT)
-        elif state is RobotState.FAULT:
-            # Back from a fault, stay stopped until an operator looks at it.
-            self._go(RobotState.HOLD, "recovered from fault")
-        elif state is RobotState.BOOT:
+        elif state is RobotState.FAULT:  # 3: back, but stay stopped until an operator looks
+            self._go(RobotState.HOLD, "recovered from a fault")
+        elif state is RobotState.BOOT:  # 4
             self._go(RobotState.READY)
-        elif state is RobotState.HOLD:
+        elif state is RobotState.HOLD:  # 5
             pass
         else:
-            hold_reason = ""
-            if pred is not None and pred > lim.predecessor_hold_s:
-                hold_reason = f"predecessor data older than {lim.predecessor_hold_s} s"
-            elif "planner:silent" in faults:
-                hold_reason = f"planner silent for more than {lim.planner_silent_s} s"
-            elif "scan:stale" in faults:
-                hold_reason = f"latest scan older than {lim.scan_stale_s} s"
-            if hold_reason and state is not RobotState.READY:
-                self._go(RobotState.HOLD, hold_reason)
-            elif hold_reason:
-                pass  # READY never moved: nothing to stop, wait for fresh data
-            elif state is RobotState.READY:
+            stale = self._stale_reason(inputs)
+            if stale and state in MOVING_STATES:  # 6
+                self._go(RobotState.HOLD, stale)
+            elif stale:  # 7: READY never moved: nothing to stop, wait for fresh data
+                pass
+            elif state is RobotState.READY:  # 8
                 fresh = pred is None or pred <= lim.predecessor_degraded_s
                 if fresh and inputs.start_allowed:
                     self._go(RobotState.RUNNING)
-            elif pred is not None and pred > lim.predecessor_degraded_s:
+            elif pred is not None and pred > lim.predecessor_degraded_s:  # 9
                 self._go(RobotState.DEGRADED)
-            else:
+            else:  # 10
                 self._go(RobotState.RUNNING)
 
         state = self.state
-        scale = {RobotState.RUNNING: 1.0, RobotState.DEGRADED: lim.degraded_speed_scale}.get(
-            state, 0.0
-        )
+        if state is RobotState.RUNNING:
+            scale = 1.0
+        elif state is RobotState.DEGRADED:
+            scale = self._degraded_scale(pred)
+        else:
+            scale = 0.0
         extra = lim.degraded_extra_gap_m if state is RobotState.DEGRADED else 0.0
         if self.latched_reason and state in (RobotState.HOLD, RobotState.ESTOP):
             faults.append(f"latched:{self.latched_reason}")

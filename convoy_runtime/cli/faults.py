@@ -1,0 +1,52 @@
+"""``convoy bench faults``: the safety chain under injected faults (see ``docs/safety.md``)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from convoy_runtime.cli.main import bench_app, fail, setup_logging
+
+
+@bench_app.command("faults")
+def bench_faults(
+    fault: Annotated[
+        list[str] | None,
+        typer.Option(help="Run only this fault (repeatable); default: every fault."),
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Keep configs and process logs in this directory.")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    check: Annotated[
+        bool, typer.Option("--check", help="Exit 1 when a fault misses a target.")
+    ] = False,
+) -> None:
+    """Inject each fault into a small convoy (router, world, leader + 2 followers on
+    loopback) and print time to safe stop, min gap, recovery and rejected messages.
+
+    Examples:
+
+      convoy bench faults --json
+
+      convoy bench faults --fault router_restart --fault link_blackhole --out /tmp/faults
+    """
+    from convoy_runtime.bench.faults import FAULTS_BY_NAME, print_faults_bench, run_faults_bench
+
+    unknown = [name for name in fault or () if name not in FAULTS_BY_NAME]
+    if unknown:
+        fail(f"unknown fault(s) {', '.join(unknown)}; known: {', '.join(FAULTS_BY_NAME)}")
+    setup_logging("WARNING")
+    try:
+        result = run_faults_bench(only=fault or None, out_dir=out)
+    except RuntimeError as exc:
+        fail(str(exc), code=3)
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+    else:
+        print_faults_bench(result)
+    if check and not result["ok"]:
+        raise typer.Exit(1)

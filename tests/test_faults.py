@@ -1,0 +1,237 @@
+"""Faults survived: each fault injected into one shared convoy (processes on loopback).
+
+One :class:`FaultConvoy` per module (router process, world, leader + 2 follower processes);
+each test runs one episode of ``convoy bench faults`` and checks the bounds of
+``docs/safety.md``. The episodes run in the benchmark's order, so a robot's position depends
+on the ones before, as it would in a long field session.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from convoy_runtime.bench.faults import (
+    FAULTS_BY_NAME,
+    TARGET_MIN_GAP_M,
+    FaultConvoy,
+    run_fault,
+)
+from convoy_runtime.sim.fault_proxy import FaultProxy, ProxyMode
+
+pytestmark = pytest.mark.integration
+
+SIM_JITTER_S = 0.06
+"""Tolerance on the command-loss stop here: the virtual board's watchdog trips when the world
+thread steps it, and on a loaded 2-core machine a step can come one overrun late. The bench
+reports the raw figure against the strict 0.3 s target."""
+
+
+@pytest.fixture(scope="module")
+def convoy(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultConvoy]:
+    with FaultConvoy(out_dir=tmp_path_factory.mktemp("faults")) as running:
+        yield running
+
+
+def _episode(convoy: FaultConvoy, name: str) -> dict[str, Any]:
+    result = run_fault(convoy, FAULTS_BY_NAME[name])
+    assert result["precondition_running"], result
+    assert result["recovered"], f"{name} not recovered: {result}"
+    assert result["min_gap_m"] is not None and result["min_gap_m"] >= TARGET_MIN_GAP_M, result
+    for stop in result["stops"]:
+        assert stop["commanded_zero_s"] is not None, f"{stop['robot']} never stopped: {result}"
+        slack = SIM_JITTER_S if stop["cause"] != "predecessor_loss" else 0.0
+        assert stop["commanded_zero_s"] <= stop["target_s"] + slack, result
+    return result
+
+
+@pytest.mark.timeout(40)
+def test_estop_stops_every_robot_at_once(convoy: FaultConvoy) -> None:
+    result = _episode(convoy, "estop")
+    assert {s["robot"] for s in result["stops"]} == set(convoy.robot_ids)
+    assert all("ESTOP" in states for states in result["states_seen"].values())
+
+
+@pytest.mark.timeout(40)
+def test_frozen_agent_is_stopped_by_its_board(convoy: FaultConvoy) -> None:
+    result = _episode(convoy, "agent_frozen")
+    # The stalled loop noticed itself: FAULT, then HOLD latched "recovered from a fault".
+    # FAULT lasts one tick right after SIGCONT, so its status may be gone by the next look.
+    assert ("FAULT" in result["states_seen"]["r2"]
+            or "latched:recovered from a fault" in result["faults_seen"]["r2"]), result
+
+
+@pytest.mark.timeout(40)
+def test_frozen_predecessor(convoy: FaultConvoy) -> None:
+    result = _episode(convoy, "predecessor_frozen")
+    assert "HOLD" in result["states_seen"]["r2"]
+
+
+@pytest.mark.timeout(50)
+def test_killed_predecessor_restarts_and_rejoins(convoy: FaultConvoy) -> None:
+    result = _episode(convoy, "predecessor_killed")
+    assert "HOLD" in result["states_seen"]["r2"]
+
+
+@pytest.mark.timeout(50)
+def test_router_killed_and_restarted(convoy: FaultConvoy) -> None:
+    result = _episode(convoy, "router_restart")
+    assert "HOLD" in result["states_seen"]["r1"] and "HOLD" in result["states_seen"]["r2"]
+
+
+@pytest.mark.timeout(40)
+def test_delayed_link_keeps_running(convoy: FaultConvoy) -> None:
+    result = _episode(convoy, "link_delay")
+    assert "HOLD" not in result["states_seen"]["r2"]
+
+
+@pytest.mark.timeout(40)
+def test_blackholed_link_holds_then_recovers(convoy: FaultConvoy) -> None:
+    result = _episode(convoy, "link_blackhole")
+    assert "HOLD" in result["states_seen"]["r2"]
+
+
+@pytest.mark.timeout(40)
+def test_reset_link_reconnects(convoy: FaultConvoy) -> None:
+    _episode(convoy, "link_reset")
+    assert convoy.proxy is not None and convoy.proxy.stats.resets >= 1
+
+
+@pytest.mark.timeout(40)
+def test_serial_unplug_and_replug(convoy: FaultConvoy) -> None:
+    result = _episode(convoy, "serial_unplug")
+    assert "FAULT" in result["states_seen"]["r1"]
+
+
+@pytest.mark.timeout(40)
+def test_board_reset_mid_run(convoy: FaultConvoy) -> None:
+    assert convoy.runner is not None
+    boots = convoy.runner.arduino("r1").stats.boots
+    _episode(convoy, "board_reset")
+    assert convoy.runner.arduino("r1").stats.boots == boots + 1
+    assert convoy.runner.arduino("r1").armed  # re-armed by the driver and the resume
+
+
+@pytest.mark.timeout(50)
+def test_process_restart_rejoins(convoy: FaultConvoy) -> None:
+    _episode(convoy, "process_restart")
+    assert convoy.agents["r2"].alive
+
+
+@pytest.mark.timeout(40)
+def test_clock_offset_changes_nothing(convoy: FaultConvoy) -> None:
+    result = _episode(convoy, "clock_offset")
+    # r1 stamps 0.2 s ahead for the whole run; its follower never notices.
+    assert result["states_seen"]["r2"] == ["RUNNING"]
+
+
+# -- the proxy on its own -------------------------------------------------------------------
+
+
+class _Echo:
+    """A loopback echo server (the proxy's upstream in the unit tests)."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(4)
+        self.sock.settimeout(0.2)
+        self.port = self.sock.getsockname()[1]
+        self._stop = threading.Event()
+        self._conns: list[socket.socket] = []
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                continue
+            self._conns.append(conn)
+            threading.Thread(target=self._echo, args=(conn,), daemon=True).start()
+
+    def _echo(self, conn: socket.socket) -> None:
+        conn.settimeout(0.2)
+        while not self._stop.is_set():
+            try:
+                data = conn.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            if not data:
+                return
+            conn.sendall(data)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        for conn in self._conns:
+            conn.close()
+        self.sock.close()
+
+
+def _roundtrip(client: socket.socket, payload: bytes, timeout_s: float = 2.0) -> float:
+    start = time.monotonic()
+    client.sendall(payload)
+    got = b""
+    client.settimeout(timeout_s)
+    while len(got) < len(payload):
+        got += client.recv(4096)
+    assert got == payload
+    return time.monotonic() - start
+
+
+@pytest.mark.timeout(20)
+def test_proxy_modes(tmp_path: Path) -> None:
+    echo = _Echo()
+    try:
+        with FaultProxy(upstream_host="127.0.0.1", upstream_port=echo.port) as proxy:
+            client = socket.create_connection(("127.0.0.1", proxy.port), timeout=2.0)
+            assert _roundtrip(client, b"hello") < 0.1
+            proxy.set_delay(0.15)
+            assert proxy.mode is ProxyMode.DELAY
+            # Both directions are delayed.
+            assert _roundtrip(client, b"slow") >= 0.29
+            proxy.set_blackhole()
+            client.sendall(b"lost")
+            client.settimeout(0.3)
+            with pytest.raises(TimeoutError):
+                client.recv(16)
+            proxy.set_normal()  # the lossy connection is closed
+            client.settimeout(2.0)
+            assert client.recv(16) == b""
+            client.close()
+            client = socket.create_connection(("127.0.0.1", proxy.port), timeout=2.0)
+            assert _roundtrip(client, b"again") < 0.1
+            proxy.reset()
+            client.settimeout(2.0)
+            assert client.recv(16) == b""
+            client.close()
+            assert proxy.stats.resets == 1 and proxy.stats.accepted == 2
+    finally:
+        echo.close()
+
+
+@pytest.mark.timeout(20)
+def test_proxy_bounds_its_buffers() -> None:
+    echo = _Echo()
+    try:
+        with FaultProxy(upstream_host="127.0.0.1", upstream_port=echo.port,
+                        max_buffer_bytes=1000) as proxy:
+            proxy.set_delay(5.0)
+            client = socket.create_connection(("127.0.0.1", proxy.port), timeout=2.0)
+            client.sendall(b"x" * 5000)
+            client.settimeout(2.0)
+            assert client.recv(16) == b""  # closed, not buffered without bound
+            assert proxy.stats.overflows == 1
+            client.close()
+    finally:
+        echo.close()

@@ -1,0 +1,173 @@
+"""The safety state machine, transition by transition (the table of convoy_runtime/safety.py)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from convoy_runtime.safety import SafetyInputs, SafetyLimits, SafetySupervisor
+from protocols.messages import RobotState as S
+
+OK = SafetyInputs(arduino_ok=True, predecessor_age_s=0.05)
+
+
+def in_state(state: S) -> SafetySupervisor:
+    sup = SafetySupervisor()
+    sup.state = state
+    return sup
+
+
+def test_rule4_boot_to_ready_when_arduino_up() -> None:
+    sup = SafetySupervisor()
+    assert sup.step(OK).state is S.READY
+
+
+def test_boot_stays_in_fault_without_arduino() -> None:
+    sup = SafetySupervisor()
+    out = sup.step(SafetyInputs(arduino_ok=False))
+    assert out.state is S.FAULT and out.speed_scale == 0.0 and "arduino:down" in out.faults
+
+
+def test_rule8_ready_to_running_with_fresh_predecessor() -> None:
+    sup = in_state(S.READY)
+    out = sup.step(OK)
+    assert out.state is S.RUNNING and out.speed_scale == 1.0 and out.extra_gap_m == 0.0
+
+
+@pytest.mark.parametrize("age_s", [0.6, 1.0, 1.6, math.inf])
+def test_rule7_ready_waits_without_fresh_predecessor(age_s: float) -> None:
+    sup = in_state(S.READY)
+    out = sup.step(SafetyInputs(arduino_ok=True, predecessor_age_s=age_s))
+    assert out.state is S.READY and out.speed_scale == 0.0
+
+
+def test_rule8_ready_waits_until_start_allowed() -> None:
+    sup = in_state(S.READY)
+    assert sup.step(SafetyInputs(arduino_ok=True, start_allowed=False)).state is S.READY
+    assert sup.step(SafetyInputs(arduino_ok=True, start_allowed=True)).state is S.RUNNING
+
+
+def test_rule9_running_to_degraded_after_half_a_second() -> None:
+    sup = in_state(S.RUNNING)
+    out = sup.step(SafetyInputs(arduino_ok=True, predecessor_age_s=0.51))
+    assert out.state is S.DEGRADED
+    assert out.extra_gap_m == pytest.approx(0.10)
+    assert 0.0 < out.speed_scale <= 0.5
+    assert "predecessor:stale" in out.faults
+
+
+def test_degraded_speed_ramps_to_zero_at_hold() -> None:
+    lim = SafetyLimits()
+    scales = []
+    for age_s in (0.5001, 0.75, 1.0, 1.25, 1.3, 1.5):
+        sup = in_state(S.DEGRADED)
+        scales.append(sup.step(SafetyInputs(arduino_ok=True, predecessor_age_s=age_s))
+                      .speed_scale)
+    assert scales[0] == pytest.approx(lim.degraded_speed_scale, abs=1e-3)
+    assert scales == sorted(scales, reverse=True)
+    assert scales[-2] == pytest.approx(0.0)  # zero a margin before HOLD latches
+    assert scales[-1] == 0.0
+
+
+def test_rule10_degraded_back_to_running() -> None:
+    sup = in_state(S.DEGRADED)
+    assert sup.step(OK).state is S.RUNNING
+
+
+@pytest.mark.parametrize("state", [S.RUNNING, S.DEGRADED])
+@pytest.mark.parametrize("inputs, reason", [
+    (SafetyInputs(arduino_ok=True, predecessor_age_s=1.51), "predecessor"),
+    (SafetyInputs(arduino_ok=True, planner_age_s=2.01), "planner"),
+    (SafetyInputs(arduino_ok=True, scan_age_s=2.01), "scan"),
+])
+def test_rule6_moving_to_hold_on_stale_input(state: S, inputs: SafetyInputs,
+                                             reason: str) -> None:
+    sup = in_state(state)
+    out = sup.step(inputs)
+    assert out.state is S.HOLD and out.speed_scale == 0.0
+    assert reason in sup.latched_reason
+    assert any(f.startswith("latched:") for f in out.faults)
+
+
+def test_rule5_hold_is_latched_until_resume() -> None:
+    sup = in_state(S.RUNNING)
+    sup.step(SafetyInputs(arduino_ok=True, predecessor_age_s=2.0))
+    for _ in range(50):  # fresh data again: still held
+        assert sup.step(OK).state is S.HOLD
+    assert sup.resume() is True
+    assert sup.state is S.READY
+    assert sup.step(OK).state is S.RUNNING
+
+
+def test_event_e_estop_from_every_state_is_latched() -> None:
+    for state in S:
+        sup = in_state(state)
+        sup.estop()
+        for inputs in (OK, SafetyInputs(arduino_ok=False), SafetyInputs(arduino_ok=True,
+                                                                        loop_late_s=1.0)):
+            out = sup.step(inputs)  # rule 1: nothing leaves ESTOP but a resume
+            assert out.state is S.ESTOP and out.estop and out.speed_scale == 0.0
+        sup.hold()
+        assert sup.state is S.ESTOP  # hold does not downgrade an estop
+        assert sup.resume() and sup.state is S.READY
+
+
+def test_event_h_operator_hold() -> None:
+    sup = in_state(S.RUNNING)
+    sup.hold("checking r3")
+    out = sup.step(OK)
+    assert out.state is S.HOLD and "latched:checking r3" in out.faults
+
+
+def test_event_r_resume_outside_latched_states_does_nothing() -> None:
+    for state in (S.BOOT, S.READY, S.RUNNING, S.DEGRADED, S.FAULT):
+        sup = in_state(state)
+        assert sup.resume() is False
+        assert sup.state is state
+
+
+@pytest.mark.parametrize("state", [S.BOOT, S.READY, S.RUNNING, S.DEGRADED, S.HOLD])
+@pytest.mark.parametrize("inputs, fault", [
+    (SafetyInputs(arduino_ok=False), "arduino:down"),
+    (SafetyInputs(arduino_ok=True, arduino_reset=True), "arduino:reset"),
+    (SafetyInputs(arduino_ok=True, loop_late_s=0.21), "control:loop_stall"),
+])
+def test_rule2_hard_faults(state: S, inputs: SafetyInputs, fault: str) -> None:
+    sup = in_state(state)
+    out = sup.step(inputs)
+    assert out.state is S.FAULT and out.speed_scale == 0.0 and fault in out.faults
+
+
+def test_loop_late_within_bound_is_no_fault() -> None:
+    sup = in_state(S.RUNNING)
+    assert sup.step(SafetyInputs(arduino_ok=True, loop_late_s=0.19)).state is S.RUNNING
+
+
+def test_rule3_fault_recovers_into_latched_hold() -> None:
+    sup = in_state(S.RUNNING)
+    sup.step(SafetyInputs(arduino_ok=False))
+    assert sup.state is S.FAULT
+    assert sup.step(SafetyInputs(arduino_ok=False)).state is S.FAULT  # still down
+    out = sup.step(OK)
+    assert out.state is S.HOLD and "fault" in sup.latched_reason
+    assert sup.step(OK).state is S.HOLD
+    assert sup.resume() and sup.step(OK).state is S.RUNNING
+
+
+def test_transitions_are_counted() -> None:
+    sup = SafetySupervisor()
+    sup.step(OK)  # BOOT → READY
+    sup.step(OK)  # READY → RUNNING
+    sup.step(OK)  # stays
+    assert sup.transitions == 2
+
+
+def test_limits_are_checked() -> None:
+    with pytest.raises(ValueError):
+        SafetyLimits(predecessor_degraded_s=2.0, predecessor_hold_s=1.5)
+    with pytest.raises(ValueError):
+        SafetyLimits(degraded_speed_scale=1.5)
+    with pytest.raises(ValueError):
+        SafetyLimits(degraded_stop_margin_s=1.0)
+
