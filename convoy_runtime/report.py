@@ -139,8 +139,12 @@ def write_report(report: Mapping[str, Any], out_dir: Path) -> Path:
 
 def plot_trajectories(tracks: Mapping[str, Track], order: Sequence[str], path: Path, *,
                       title: str = "Convoy paths (ground truth)",
-                      walls: Sequence[tuple[float, float, float, float]] = ()) -> Path:
-    """All robots' paths over the leader's, like the paper's Fig. 9; returns ``path``."""
+                      walls: Sequence[tuple[float, float, float, float]] = (),
+                      events: Sequence[tuple[float, float, str]] = ()) -> Path:
+    """All robots' paths over the leader's, like the paper's Fig. 9; returns ``path``.
+
+    ``events``: (x_m, y_m, label) markers drawn on the paths (topology changes).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -157,6 +161,10 @@ def plot_trajectories(tracks: Mapping[str, Track], order: Sequence[str], path: P
         label = f"{robot_id} ({'leader' if index == 0 else f'follower {index}'})"
         ax.plot(track.x_m, track.y_m, label=label, **style)
         ax.plot(track.x_m[0], track.y_m[0], "o", ms=4, color=ax.lines[-1].get_color())
+    for number, (x, y, text) in enumerate(events, start=1):
+        ax.plot(x, y, marker="D", ms=7, color="tab:red", zorder=5)
+        ax.annotate(f"{number}: {text}", (x, y), xytext=(6, 4), textcoords="offset points",
+                    fontsize=7, color="tab:red", zorder=6)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -188,3 +196,288 @@ def plot_speed(track: Track, path: Path, *, title: str = "") -> Path:
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+# -- reports of recordings (``convoy report run.mcap``) ------------------------------------------
+
+
+@dataclass
+class RecordingData:
+    """What a recording holds for a report: tracks on one time base (s from the first stamp).
+
+    ``truth`` are the world's ground truth (simulation only), ``estimates`` the robots' own
+    ``pose`` streams; both use the senders' ``stamp_ns`` (one machine's clock in simulation).
+    """
+
+    truth: dict[str, Track] = field(default_factory=dict)
+    estimates: dict[str, Track] = field(default_factory=dict)
+    order: list[str] = field(default_factory=list)
+    roles: dict[str, str] = field(default_factory=dict)
+    grid: Any = None
+    """The last ``OccupancyGrid``, or ``None``."""
+    goals: list[Any] = field(default_factory=list)
+    goal_states: dict[str, str] = field(default_factory=dict)
+    collisions: int = 0
+    duration_s: float = 0.0
+    rejected: int = 0
+    """Payloads that did not decode (skipped)."""
+
+
+def read_recording_data(path: Path) -> RecordingData:
+    """Decode the parts of a ``convoy record`` file a report needs.
+
+    Raises:
+        RecordingError: the file is missing, not MCAP, or holds no pose and no ground truth.
+    """
+    from convoy_runtime.operator import RecordingError
+    from convoy_runtime.operator.record import read_recording
+    from protocols.codec import decode
+    from protocols.errors import DecodeError
+    from protocols.messages import MESSAGE_BY_KIND, SimEventKind
+
+    data = RecordingData()
+    t0_ns: int | None = None
+    first_log: int | None = None
+    last_log = 0
+    topology: Any = None
+    indices: dict[str, int] = {}
+    wanted = {"truth", "pose", "status", "topology", "map", "goals", "goal_status", "sim_event"}
+    for rec in read_recording(path):
+        first_log = rec.log_time_ns if first_log is None else first_log
+        last_log = rec.log_time_ns
+        if rec.kind not in wanted:
+            continue
+        try:
+            msg: Any = decode(rec.payload, MESSAGE_BY_KIND[rec.kind])
+        except DecodeError:
+            data.rejected += 1
+            continue
+        if rec.kind in ("truth", "pose"):
+            t0_ns = msg.stamp_ns if t0_ns is None else t0_ns
+            t_s = (msg.stamp_ns - t0_ns) * 1e-9
+            robot = msg.robot_id if rec.kind == "truth" else rec.key.split("/")[3]
+            table = data.truth if rec.kind == "truth" else data.estimates
+            track = table.setdefault(robot, Track(robot))
+            if track.t_s and t_s <= track.t_s[-1]:
+                continue
+            track.add(t_s, msg.pose.x_m, msg.pose.y_m, msg.pose.yaw_rad, msg.twist.v_mps)
+        elif rec.kind == "status":
+            data.roles[msg.robot_id] = msg.role.value
+            if msg.index >= 0:
+                indices[msg.robot_id] = msg.index
+        elif rec.kind == "topology":
+            if topology is None or msg.version >= topology.version:
+                topology = msg
+        elif rec.kind == "map":
+            data.grid = msg
+        elif rec.kind == "goals":
+            data.goals = list(msg.goals)
+            data.goal_states = {}
+        elif rec.kind == "goal_status":
+            data.goal_states[msg.goal_name] = msg.state.value
+        elif rec.kind == "sim_event" and msg.kind in (SimEventKind.COLLISION_ROBOT,
+                                                      SimEventKind.COLLISION_WALL):
+            data.collisions += 1
+    if not data.truth and not data.estimates:
+        raise RecordingError(f"{path} holds neither poses nor ground truth: nothing to report")
+    robots = set(data.truth) | set(data.estimates)
+    if topology is not None and topology.columns:
+        data.order = [r for r in topology.columns[0].robots if r in robots]
+    if not data.order:
+        data.order = sorted(robots, key=lambda r: (indices.get(r, 1 << 30), r))
+    data.order += sorted(robots - set(data.order))
+    data.duration_s = (last_log - (first_log or last_log)) * 1e-9
+    return data
+
+
+def localization_errors(truth: Mapping[str, Track],
+                        estimates: Mapping[str, Track]) -> dict[str, tuple[list[float], list[float]]]:
+    """Position error (m) of each robot's estimate against ground truth, at the estimate's
+    times within the truth's span: robot id → (t_s, error_m)."""
+    import numpy as np
+
+    out: dict[str, tuple[list[float], list[float]]] = {}
+    for rid, est in estimates.items():
+        gt = truth.get(rid)
+        if gt is None or len(gt.t_s) < 2 or not est.t_s:
+            continue
+        t = np.asarray(est.t_s)
+        inside = (t >= gt.t_s[0]) & (t <= gt.t_s[-1])
+        if not inside.any():
+            continue
+        t = t[inside]
+        xt, yt = _resample(gt, t)
+        err = np.hypot(np.asarray(est.x_m)[inside] - xt, np.asarray(est.y_m)[inside] - yt)
+        out[rid] = (t.tolist(), err.tolist())
+    return out
+
+
+def plot_localization_error(errors: Mapping[str, tuple[list[float], list[float]]],
+                            order: Sequence[str], path: Path) -> Path:
+    """Position error over time per robot (left) and its RMS / max per convoy index (right),
+    like the paper's Fig. 4; returns ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, (ax_t, ax_i) = plt.subplots(1, 2, figsize=(10, 3.6), dpi=110,
+                                     gridspec_kw={"width_ratios": [2, 1]})
+    indices, rms, peak = [], [], []
+    for index, rid in enumerate(order):
+        if rid not in errors:
+            continue
+        t_s, err = errors[rid]
+        ax_t.plot(t_s, err, lw=1.0, label=f"{rid} (index {index})")
+        indices.append(index)
+        rms.append(float(np.sqrt(np.mean(np.square(err)))))
+        peak.append(float(np.max(err)))
+    ax_t.set_xlabel("time (s)")
+    ax_t.set_ylabel("position error (m)")
+    ax_t.set_title("Localisation error (estimate vs ground truth)")
+    ax_t.grid(True, alpha=0.3)
+    if indices:
+        ax_t.legend(loc="best", fontsize=8)
+    ax_i.bar([i - 0.2 for i in indices], rms, width=0.4, label="RMS")
+    ax_i.bar([i + 0.2 for i in indices], peak, width=0.4, label="max")
+    ax_i.set_xlabel("robot index in the convoy")
+    ax_i.set_ylabel("error (m)")
+    ax_i.set_title("Error per robot index")
+    ax_i.set_xticks(indices)
+    ax_i.grid(True, axis="y", alpha=0.3)
+    ax_i.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_map(grid: Any, tracks: Mapping[str, Track], order: Sequence[str], path: Path, *,
+             goals: Sequence[Any] = (), goal_states: Mapping[str, str] | None = None) -> Path:
+    """The occupancy grid with every robot's path and the goals (the paper's Fig. 8).
+
+    ``grid`` is an ``OccupancyGrid``; unknown cells are drawn light grey, occupancy from white
+    (free) to black (occupied). Goals are marked by state: reached green, unreachable red,
+    others orange. Returns ``path``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    cells = np.frombuffer(grid.cells, dtype=np.int8).reshape(grid.height, grid.width)
+    shade = np.where(cells < 0, 0.8, 1.0 - np.clip(cells, 0, 100) / 100.0)
+    extent = (grid.origin_x_m, grid.origin_x_m + grid.width * grid.resolution_m,
+              grid.origin_y_m, grid.origin_y_m + grid.height * grid.resolution_m)
+    fig, ax = plt.subplots(figsize=(7, 6), dpi=110)
+    ax.imshow(shade, cmap="gray", vmin=0.0, vmax=1.0, origin="lower", extent=extent,
+              interpolation="nearest")
+    for index, rid in enumerate(order):
+        track = tracks.get(rid)
+        if track is None or not track.t_s:
+            continue
+        style = {"lw": 2.0, "color": "tab:red", "zorder": 3} if index == 0 else {"lw": 1.0}
+        ax.plot(track.x_m, track.y_m, label=rid, **style)
+    colours = {"reached": "tab:green", "unreachable": "tab:red"}
+    for g in goals:
+        state = (goal_states or {}).get(g.name, "")
+        ax.plot(g.x_m, g.y_m, marker="*", ms=14, color=colours.get(state, "tab:orange"),
+                markeredgecolor="black", zorder=4)
+        ax.annotate(g.name, (g.x_m, g.y_m), textcoords="offset points", xytext=(6, 6))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"Map ({grid.width}×{grid.height} cells of {grid.resolution_m:.2f} m), "
+                 "paths and goals")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_summary_md(report: Mapping[str, Any], path: Path, *,
+                     errors: Mapping[str, tuple[list[float], list[float]]] | None = None,
+                     figures: Sequence[Path] = (), source: str = "") -> Path:
+    """A short markdown summary: one row of metrics per robot, then the figures."""
+    import numpy as np
+
+    def fmt(value: Any) -> str:
+        return "–" if value is None else (f"{value:.3f}" if isinstance(value, float)
+                                          else str(value))
+
+    lines = [f"# Convoy run report{f' — {source}' if source else ''}", "",
+             f"Duration {report.get('duration_s', 0.0):.1f} s, collisions "
+             f"{report.get('collisions', 0)}.", "",
+             "| robot | role | index | cross-track RMS (m) | cross-track max (m) | "
+             "min gap (m) | distance (m) | loc. error RMS (m) | loc. error max (m) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in report["robots"]:
+        err = (errors or {}).get(r["id"])
+        rms = peak = None
+        if err is not None and err[1]:
+            rms = float(np.sqrt(np.mean(np.square(err[1]))))
+            peak = float(np.max(err[1]))
+        lines.append(f"| {r['id']} | {r['role']} | {r['index']} | "
+                     f"{fmt(r['cross_track_rms_m'])} | {fmt(r['cross_track_max_m'])} | "
+                     f"{fmt(r['min_gap_m'])} | {fmt(r['distance_m'])} | {fmt(rms)} | "
+                     f"{fmt(peak)} |")
+    if figures:
+        lines += ["", "## Figures", ""]
+        lines += [f"![{fig.stem}]({fig.name})" for fig in figures]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@dataclass
+class RecordingReport:
+    """What :func:`report_recording` wrote."""
+
+    order: list[str]
+    figures: list[Path]
+    summary_path: Path
+    report: dict[str, Any]
+
+
+def report_recording(path: Path, out_dir: Path, *, radius_m: float = 0.08) -> RecordingReport:
+    """The report of a recording: ``report.json``, ``summary.md`` and the figures in ``out_dir``.
+
+    Figures: ``paths.png`` (every robot's path, ground truth if recorded, else the estimates;
+    Fig. 9 / 4a), ``last_robot_speed.png`` (Fig. 4b), ``localization_error.png`` when both
+    ground truth and estimates are present (Fig. 4), ``map.png`` when a map was recorded
+    (Fig. 8). ``radius_m`` is the robots' body radius for the body-to-body gap.
+
+    Raises:
+        RecordingError: the file is missing, unreadable or holds nothing to report.
+    """
+    data = read_recording_data(path)
+    tracks = data.truth or data.estimates
+    source = "ground truth" if data.truth else "pose estimates"
+    rep = build_report(tracks, data.order, roles=data.roles, radius_m=radius_m,
+                       collisions=data.collisions, duration_s=data.duration_s,
+                       extra={"recording": str(path), "tracks": source})
+    errors = localization_errors(data.truth, data.estimates) if data.truth else {}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures = [plot_trajectories(tracks, data.order, out_dir / "paths.png",
+                                 title=f"Convoy paths ({source})")]
+    last = tracks.get(data.order[-1]) if data.order else None
+    if last is not None and last.t_s:
+        figures.append(plot_speed(last, out_dir / "last_robot_speed.png",
+                                  title=f"Speed of the last robot, {last.robot_id} ({source})"))
+    if errors:
+        figures.append(plot_localization_error(errors, data.order,
+                                               out_dir / "localization_error.png"))
+        rep["localization_rms_m"] = {
+            rid: round(math.sqrt(sum(e * e for e in err) / len(err)), 4)
+            for rid, (_, err) in errors.items() if err}
+    if data.grid is not None:
+        figures.append(plot_map(data.grid, tracks, data.order, out_dir / "map.png",
+                                goals=data.goals, goal_states=data.goal_states))
+    write_report(rep, out_dir)
+    summary = write_summary_md(rep, out_dir / "summary.md", errors=errors, figures=figures,
+                               source=path.name)
+    return RecordingReport(data.order, figures, summary, rep)
