@@ -1,4 +1,4 @@
-"""The leader's side of the agent: where its motion comes from.
+"""The leader's side of the agent: where its motion comes from, its scanner, its map pose.
 
 :class:`LeaderRole` is owned by :class:`robots.agent.Agent`. Sources (``[leader] source``):
 
@@ -8,47 +8,403 @@
 ``bus``
     :class:`VelocityCommand` on the robot's ``cmd`` key, each valid for its ttl (≤ 300 ms)
     from arrival; silence longer than ``planner_silent_s`` makes the supervisor HOLD.
+``planner``
+    The offboard planner's :class:`Path` on the fleet's ``plan`` key, tracked here by pure
+    pursuit (:class:`PathTracker`), so the leader keeps moving along the last path when the
+    laptop's messages stall for a moment. A plan older than ``plan_slow_s`` slows the leader,
+    older than ``plan_stop_s`` (or the offboard service's liveliness token gone) stops it, and
+    the supervisor HOLDs after ``planner_silent_s``. Goal progress is the planner's business:
+    the leader only follows paths.
+
+With ``[lidar] port`` set the leader runs the URG-04LX driver and streams every scan as a
+:class:`LaserScan` on its ``scan`` key, with the odometry pose at the scan's time. Its latest
+scan also stops it at an obstacle inside its stopping distance (:func:`obstacle_ahead`).
+
+The mapper's :class:`MapCorrection` (map→odom) reaches the pose through
+:class:`CorrectionBlender`: each new correction is blended in over ``correction_blend_s``, so
+a late, dropped or jumping correction never makes the pose jump.
 
 Robot side: no numpy.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import threading
+import time
+from collections.abc import Sequence
+from typing import Any
 
 from convoy_runtime.bus import Bus, Received
 from convoy_runtime.config import AgentSettings
-from protocols.keys import robot_key
-from protocols.messages import Pose2D, VelocityCommand
+from convoy_runtime.errors import ConvoyError
+from protocols.keys import fleet_key, robot_key
+from protocols.messages import LaserScan, MapCorrection, Path, Pose2D, VelocityCommand, wrap_angle
 
 log = logging.getLogger("convoy.leader")
 
+_TURN_IN_PLACE_RAD = 1.0
+"""Pure pursuit turns on the spot when the lookahead point is this far off the heading."""
+_TURN_GAIN = 2.0
+"""Yaw rate per radian of heading error when turning on the spot (1/s)."""
+_MIN_APPROACH_MPS = 0.03
+"""Slowest speed while approaching the path's end, so the leader always gets there."""
+_ARRIVED_M = 0.05
+"""The end of a path is reached within this distance (then the leader waits)."""
+
+
+def _compose(base: tuple[float, float, float],
+             rel: tuple[float, float, float]) -> tuple[float, float, float]:
+    c, s = math.cos(base[2]), math.sin(base[2])
+    return (base[0] + c * rel[0] - s * rel[1], base[1] + s * rel[0] + c * rel[1],
+            wrap_angle(base[2] + rel[2]))
+
+
+class CorrectionBlender:
+    """The map→odom correction the pose uses, moving smoothly towards the newest one.
+
+    Each :meth:`update` starts a linear blend, from the value in use at that moment to the new
+    correction, lasting ``blend_s``; so the pose never jumps, and a correction that does not
+    arrive simply leaves the last one in force. Thread-safe.
+
+    Args:
+        blend_s: how long a blend lasts (s); 0 applies each correction at once.
+    """
+
+    def __init__(self, *, blend_s: float) -> None:
+        if blend_s < 0:
+            raise ValueError("blend_s must be >= 0")
+        self._blend_s = blend_s
+        self._lock = threading.Lock()
+        self._from = (0.0, 0.0, 0.0)
+        self._to = (0.0, 0.0, 0.0)
+        self._t0_s = -math.inf
+        self.updates = 0
+
+    def _value(self, now_s: float) -> tuple[float, float, float]:
+        if self._blend_s <= 0.0:
+            return self._to
+        f = min(1.0, max(0.0, (now_s - self._t0_s) / self._blend_s))
+        a, b = self._from, self._to
+        return (a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]),
+                wrap_angle(a[2] + f * wrap_angle(b[2] - a[2])))
+
+    def update(self, correction: Pose2D, now_s: float) -> None:
+        """Start blending towards ``correction`` at ``now_s`` (monotonic seconds)."""
+        with self._lock:
+            self._from = self._value(now_s)
+            self._to = (correction.x_m, correction.y_m, correction.yaw_rad)
+            self._t0_s = now_s
+            self.updates += 1
+
+    def value(self, now_s: float) -> Pose2D:
+        """The correction to apply at ``now_s`` (monotonic seconds)."""
+        with self._lock:
+            x, y, yaw = self._value(now_s)
+        return Pose2D(x_m=x, y_m=y, yaw_rad=yaw)
+
+    @property
+    def target(self) -> Pose2D:
+        """The newest correction received (where the blend is heading)."""
+        with self._lock:
+            x, y, yaw = self._to
+        return Pose2D(x_m=x, y_m=y, yaw_rad=yaw)
+
+
+class PathTracker:
+    """Pure pursuit along a polyline path (map frame). Pure: no clock, no I/O.
+
+    Args:
+        lookahead_m: distance along the path from the robot's projection to the point steered
+            at.
+        cruise_mps: forward speed on straight stretches.
+        max_omega_radps: yaw-rate limit; tight curves slow the robot so ``|ω| ≤`` this.
+        decel_mps2: deceleration towards the path's end (``v ≤ √(2·a·d)``).
+    """
+
+    def __init__(self, *, lookahead_m: float, cruise_mps: float, max_omega_radps: float,
+                 decel_mps2: float) -> None:
+        self.lookahead_m = lookahead_m
+        self.cruise_mps = cruise_mps
+        self.max_omega_radps = max_omega_radps
+        self.decel_mps2 = decel_mps2
+        self._pts: list[tuple[float, float]] = []
+        self._s: list[float] = []
+        self._seg = 0
+
+    @property
+    def has_path(self) -> bool:
+        """A path with at least one point is set."""
+        return bool(self._pts)
+
+    def set_path(self, points: Sequence[tuple[float, float]]) -> None:
+        """Track ``points`` (x_m, y_m) from now on; an empty sequence means "stand still"."""
+        pts: list[tuple[float, float]] = []
+        for p in points:
+            if not pts or math.hypot(p[0] - pts[-1][0], p[1] - pts[-1][1]) > 1e-6:
+                pts.append((float(p[0]), float(p[1])))
+        s = [0.0]
+        for a, b in itertools.pairwise(pts):
+            s.append(s[-1] + math.hypot(b[0] - a[0], b[1] - a[1]))
+        self._pts, self._s, self._seg = pts, s, 0
+
+    def _project(self, x: float, y: float) -> float:
+        """Arc length of the point of the path nearest (x, y), searching forward only."""
+        pts = self._pts
+        if len(pts) == 1:
+            return 0.0
+        best_d2, best_s, best_seg = math.inf, 0.0, self._seg
+        for i in range(self._seg, len(pts) - 1):
+            (ax, ay), (bx, by) = pts[i], pts[i + 1]
+            dx, dy = bx - ax, by - ay
+            seg_len2 = dx * dx + dy * dy
+            t = 0.0 if seg_len2 == 0 else max(0.0, min(1.0, ((x - ax) * dx + (y - ay) * dy)
+                                                       / seg_len2))
+            px, py = ax + t * dx, ay + t * dy
+            d2 = (px - x) ** 2 + (py - y) ** 2
+            if d2 < best_d2:
+                best_d2, best_s, best_seg = d2, self._s[i] + t * math.sqrt(seg_len2), i
+        self._seg = best_seg
+        return best_s
+
+    def _point_at(self, s: float) -> tuple[float, float]:
+        pts, arc = self._pts, self._s
+        if s >= arc[-1]:
+            return pts[-1]
+        i = max(self._seg, 0)
+        while i < len(arc) - 2 and arc[i + 1] < s:
+            i += 1
+        span = arc[i + 1] - arc[i]
+        t = 0.0 if span <= 0 else (s - arc[i]) / span
+        (ax, ay), (bx, by) = pts[i], pts[i + 1]
+        return ax + t * (bx - ax), ay + t * (by - ay)
+
+    def remaining_m(self, x: float, y: float) -> float:
+        """Path length left from the robot's projection to the end (m); 0 without a path."""
+        if not self._pts:
+            return 0.0
+        return self._s[-1] - self._project(x, y)
+
+    def command(self, x_m: float, y_m: float, yaw_rad: float) -> tuple[float, float]:
+        """(v_mps, omega_radps) steering the robot at (x, y, yaw) along the path."""
+        if not self._pts:
+            return 0.0, 0.0
+        end = self._pts[-1]
+        if math.hypot(end[0] - x_m, end[1] - y_m) < _ARRIVED_M:
+            return 0.0, 0.0
+        s = self._project(x_m, y_m)
+        remaining = self._s[-1] - s
+        gx, gy = self._point_at(s + self.lookahead_m)
+        c, sn = math.cos(yaw_rad), math.sin(yaw_rad)
+        lx = c * (gx - x_m) + sn * (gy - y_m)
+        ly = -sn * (gx - x_m) + c * (gy - y_m)
+        alpha = math.atan2(ly, lx)
+        if abs(alpha) > _TURN_IN_PLACE_RAD:
+            w = max(-self.max_omega_radps, min(self.max_omega_radps, _TURN_GAIN * alpha))
+            return 0.0, w
+        dist2 = lx * lx + ly * ly
+        kappa = 0.0 if dist2 <= 1e-12 else 2.0 * ly / dist2
+        to_end = math.hypot(end[0] - x_m, end[1] - y_m)
+        v = min(self.cruise_mps,
+                max(_MIN_APPROACH_MPS, math.sqrt(2.0 * self.decel_mps2 * max(remaining, to_end))))
+        if abs(kappa) > 1e-9:
+            v = min(v, 0.8 * self.max_omega_radps / abs(kappa))
+        v *= max(0.0, math.cos(alpha))
+        return v, v * kappa
+
+
+class BeamTable:
+    """Cosines and sines of a scan's beam angles, computed once per scan geometry."""
+
+    def __init__(self) -> None:
+        self._key: tuple[float, float, int] | None = None
+        self._cs: list[tuple[float, float]] = []
+
+    def get(self, angle_min_rad: float, angle_increment_rad: float,
+            count: int) -> list[tuple[float, float]]:
+        """(cos, sin) of each beam."""
+        key = (angle_min_rad, angle_increment_rad, count)
+        if key != self._key:
+            self._cs = [(math.cos(angle_min_rad + i * angle_increment_rad),
+                         math.sin(angle_min_rad + i * angle_increment_rad)) for i in range(count)]
+            self._key = key
+        return self._cs
+
+
+def obstacle_ahead(ranges_m: Sequence[float], beams: Sequence[tuple[float, float]], *,
+                   mount_x_m: float, half_width_m: float, reach_m: float,
+                   range_min_m: float = 0.02) -> float | None:
+    """Distance ahead of the axle (m) of the nearest return inside the heading corridor.
+
+    The corridor is the strip ``0 < x ≤ reach_m`` (robot frame, from the axle) and
+    ``|y| < half_width_m``. Non-finite ranges, zeros (no return) and ranges under
+    ``range_min_m`` are ignored. ``None`` when the corridor is clear.
+    """
+    nearest: float | None = None
+    for r, (c, s) in zip(ranges_m, beams, strict=False):
+        if not (range_min_m <= r < math.inf):
+            continue
+        px = mount_x_m + r * c
+        if px <= 0.0 or px > reach_m or abs(r * s) >= half_width_m:
+            continue
+        if nearest is None or px < nearest:
+            nearest = px
+    return nearest
+
 
 class LeaderRole:
-    """Produces the leader's (v, ω) each tick."""
+    """Produces the leader's (v, ω) each tick; runs its scanner; smooths its map correction.
 
-    def __init__(self, settings: AgentSettings, bus: Bus) -> None:
+    Args:
+        settings: the robot's configuration.
+        bus: the agent's bus.
+        link: the Arduino driver (its ``odometry`` dates each scan); ``None`` in tests that
+            only exercise the motion sources.
+    """
+
+    def __init__(self, settings: AgentSettings, bus: Bus, *, link: Any | None = None) -> None:
         self.s = settings
         self._bus = bus
+        self._link = link
+        ls = settings.leader
         self._lock = threading.Lock()
         self._cmd: tuple[VelocityCommand, int] | None = None  # (command, expiry mono ns)
         self._cmd_last_mono_ns: int | None = None
+        self._plan_last_mono_ns: int | None = None
+        self._offboard_seen = False
+        self._offboard_alive = False
         self.course = None
         self.course_start_mono_s: float | None = None
-        if settings.leader.source == "course":
+        self.correction = CorrectionBlender(blend_s=ls.correction_blend_s)
+        self.tracker = PathTracker(
+            lookahead_m=ls.lookahead_m, cruise_mps=min(ls.cruise_mps, settings.geometry.max_v_mps),
+            max_omega_radps=settings.geometry.max_omega_radps, decel_mps2=settings.safety.decel_mps2,
+        )
+        self._beams = BeamTable()
+        self._urg: Any | None = None
+        self._latest_scan: Any | None = None
+        self._scan_mono_ns: int | None = None
+        self._scan_key = robot_key(settings.fleet, settings.robot_id, "scan")
+        self.scans_published = 0
+        self.scan_errors = 0
+        self.obstacle_stops = 0
+        self._last_v = 0.0
+        self._last_cmd_mono_ns: int | None = None
+        if ls.source == "course" and settings.role == "leader":
+            # The course belongs to the configured leader. A follower that ends up at the
+            # head of a column (a split) holds where it stands, or takes velocity commands.
             from convoy_runtime.course import load_course
 
-            self.course = load_course(settings.leader.course)
+            self.course = load_course(ls.course)
         bus.subscribe(robot_key(settings.fleet, settings.robot_id, "cmd"), VelocityCommand,
                       self._on_cmd)
+        if ls.source == "planner":
+            bus.subscribe(fleet_key(settings.fleet, "plan"), Path, self._on_plan)
+            bus.watch_presence(fleet_key(settings.fleet, "offboard/alive"), self._on_offboard)
+
+    # -- scanner --------------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Start the scanner when ``[lidar] port`` is set (no-op otherwise).
+
+        Raises:
+            DeviceError: the scanner cannot be opened or refuses to scan.
+        """
+        lidar = self.s.lidar
+        if not lidar.port or self._urg is not None:
+            return
+        from robots.urg import UrgDriver
+
+        urg = UrgDriver(lidar.port, baudrate=lidar.baudrate, on_scan=self._on_scan,
+                        clock_ns=time.monotonic_ns)
+        urg.start()
+        self._urg = urg
+        log.info("scanner up on %s (%s)", lidar.port, urg.version.get("PROD", "?"))
+
+    @property
+    def has_scanner(self) -> bool:
+        """A scanner is configured for this robot."""
+        return bool(self.s.lidar.port)
+
+    def scan_age_s(self, now_mono_ns: int) -> float | None:
+        """Age of the newest scan (s): None without a scanner, inf before the first one."""
+        if not self.has_scanner:
+            return None
+        with self._lock:
+            last = self._scan_mono_ns
+        return math.inf if last is None else (now_mono_ns - last) * 1e-9
+
+    def _odom_at(self, t_mono_ns: int) -> tuple[float, float, float]:
+        """The odometry pose (initial pose ∘ wheel odometry) at ``t_mono_ns``, extrapolated
+        back from the latest telemetry with its velocity (the gap is about one scan)."""
+        ip = self.s.initial_pose
+        start = (ip.x_m, ip.y_m, ip.yaw_rad)
+        if self._link is None:
+            return start
+        odo = self._link.odometry
+        dt_s = 0.0 if odo.stamp_ns == 0 else max(-0.5, min(0.5, (odo.stamp_ns - t_mono_ns) * 1e-9))
+        d_yaw = odo.omega_radps * dt_s
+        mid = odo.yaw_rad - 0.5 * d_yaw
+        back = (odo.x_m - odo.v_mps * dt_s * math.cos(mid),
+                odo.y_m - odo.v_mps * dt_s * math.sin(mid), wrap_angle(odo.yaw_rad - d_yaw))
+        return _compose(start, back)
+
+    def _on_scan(self, scan: Any) -> None:
+        """URG reader thread: stream the scan; keep it for the obstacle check."""
+        measured_ns = scan.stamp_ns - int(self.s.lidar.scan_latency_s * 1e9)
+        with self._lock:
+            self._latest_scan = scan
+            self._scan_mono_ns = scan.stamp_ns
+        try:
+            x, y, yaw = self._odom_at(measured_ns)
+            wall_ns = time.time_ns() - (time.monotonic_ns() - measured_ns)
+            msg = LaserScan(
+                angle_min_rad=scan.angle_min_rad, angle_increment_rad=scan.angle_increment_rad,
+                range_min_m=scan.range_min_m, range_max_m=scan.range_max_m,
+                scan_time_s=scan.scan_period_s,
+                ranges_m=tuple(r if math.isfinite(r) else 0.0 for r in scan.ranges_m),
+                odom_pose=Pose2D(x_m=x, y_m=y, yaw_rad=yaw),
+                stamp_ns=max(0, wall_ns), seq=scan.seq % 2**32, sender=self.s.robot_id,
+            )
+            self._bus.publish(self._scan_key, msg)
+            self.scans_published += 1
+        except (ConvoyError, ValueError) as exc:
+            # Streaming is best effort: a scan that cannot go out costs that scan only.
+            self.scan_errors += 1
+            log.debug("scan %d not published: %s", scan.seq, exc)
+
+    # -- bus callbacks ----------------------------------------------------------------------
 
     def _on_cmd(self, rec: Received[VelocityCommand]) -> None:
         ttl_ns = min(rec.msg.ttl_ms, self.s.safety.cmd_ttl_ms) * 1_000_000
         with self._lock:
             self._cmd = (rec.msg, rec.recv_mono_ns + ttl_ns)
             self._cmd_last_mono_ns = rec.recv_mono_ns
+
+    def _on_plan(self, rec: Received[Path]) -> None:
+        points = [(p.x_m, p.y_m) for p in rec.msg.poses]
+        with self._lock:
+            self.tracker.set_path(points)
+            self._plan_last_mono_ns = rec.recv_mono_ns
+
+    def _on_offboard(self, key: str, alive: bool) -> None:
+        with self._lock:
+            self._offboard_alive = alive
+            self._offboard_seen = self._offboard_seen or alive
+        if not alive:
+            log.warning("offboard service gone: stopping")
+
+    def on_correction(self, msg: MapCorrection, recv_mono_ns: int) -> None:
+        """A new map→odom correction from the mapper (blended in over ``correction_blend_s``)."""
+        self.correction.update(msg.map_from_odom, recv_mono_ns * 1e-9)
+
+    def map_from_odom(self, now_mono_ns: int) -> Pose2D:
+        """The correction the pose uses now: ``map_pose = this ∘ odom_pose``."""
+        return self.correction.value(now_mono_ns * 1e-9)
+
+    # -- motion -----------------------------------------------------------------------------
 
     @property
     def waiting_to_start(self) -> bool:
@@ -62,25 +418,86 @@ class LeaderRole:
             log.info("course %s starts in %.1f s", self.course.name, self.s.leader.start_delay_s)
 
     def command_age_s(self, now_mono_ns: int) -> float | None:
-        """Age of the newest bus command (None when the source is not the bus)."""
-        if self.s.leader.source == "course":
+        """Age of the newest bus command or plan (None when the source is the course)."""
+        source = self.s.leader.source
+        if source == "course":
             return None
         with self._lock:
-            last = self._cmd_last_mono_ns
+            last = self._cmd_last_mono_ns if source == "bus" else self._plan_last_mono_ns
         return math.inf if last is None else (now_mono_ns - last) * 1e-9
+
+    def _plan_scale(self, now_mono_ns: int) -> float:
+        """1 while the plan is fresh, down to 0 between ``plan_slow_s`` and ``plan_stop_s``;
+        0 once the offboard service's token is gone."""
+        ls = self.s.leader
+        with self._lock:
+            gone = self._offboard_seen and not self._offboard_alive
+        age = self.command_age_s(now_mono_ns)
+        if gone or age is None or not math.isfinite(age):
+            return 0.0
+        if age <= ls.plan_slow_s:
+            return 1.0
+        span = max(1e-3, ls.plan_stop_s - ls.plan_slow_s)
+        return max(0.0, 1.0 - (age - ls.plan_slow_s) / span)
+
+    def _obstacle_limit(self, v_mps: float) -> bool:
+        """Whether the latest scan shows a return inside the stopping distance at ``v_mps``."""
+        with self._lock:
+            scan = self._latest_scan
+        if scan is None or v_mps <= 0.0:
+            return False
+        s = self.s
+        radius = s.geometry.radius_m
+        stop_m = v_mps * v_mps / (2.0 * s.safety.decel_mps2) + s.leader.obstacle_margin_m
+        beams = self._beams.get(scan.angle_min_rad, scan.angle_increment_rad, len(scan.ranges_m))
+        hit = obstacle_ahead(scan.ranges_m, beams, mount_x_m=s.lidar.mount_x_m,
+                             half_width_m=radius + s.leader.corridor_margin_m,
+                             reach_m=radius + stop_m, range_min_m=scan.range_min_m)
+        return hit is not None
 
     def command(self, pose: Pose2D, *, now_mono_ns: int) -> tuple[float, float]:
         """The (v, ω) the leader wants this tick (before the safety supervisor's scaling)."""
         now_s = now_mono_ns * 1e-9
         if self.course is not None:
             if self.course_start_mono_s is None:
-                return 0.0, 0.0
-            return self.course.command_at(now_s - self.course_start_mono_s)
+                v, w = 0.0, 0.0
+            else:
+                v, w = self.course.command_at(now_s - self.course_start_mono_s)
+        elif self.s.leader.source == "planner":
+            v, w = self._track(pose, now_mono_ns)
+        else:
+            with self._lock:
+                cmd = self._cmd
+            v, w = (0.0, 0.0) if cmd is None or now_mono_ns > cmd[1] else (
+                cmd[0].v_mps, cmd[0].omega_radps)
+        if self._obstacle_limit(v):
+            if self._last_v > 0.0:
+                self.obstacle_stops += 1
+                log.warning("obstacle inside the stopping distance: stop")
+            v = 0.0
+        self._last_v = v
+        return v, w
+
+    def _track(self, pose: Pose2D, now_mono_ns: int) -> tuple[float, float]:
+        scale = self._plan_scale(now_mono_ns)
         with self._lock:
-            cmd = self._cmd
-        if cmd is None or now_mono_ns > cmd[1]:
-            return 0.0, 0.0
-        return cmd[0].v_mps, cmd[0].omega_radps
+            v, w = self.tracker.command(pose.x_m, pose.y_m, pose.yaw_rad)
+        last_ns = self._last_cmd_mono_ns
+        self._last_cmd_mono_ns = now_mono_ns
+        if last_ns is not None:
+            # Ramp up at the acceleration limit; slowing down is never limited here.
+            dt_s = max(0.0, min(0.2, (now_mono_ns - last_ns) * 1e-9))
+            v_max = self._last_v + self.s.geometry.max_accel_mps2 * dt_s
+            if v > v_max:
+                w *= v_max / v
+                v = v_max
+        return v * scale, w * scale
 
     def close(self) -> None:
-        """Nothing to release (subscriptions close with the bus)."""
+        """Stop and close the scanner (subscriptions close with the bus)."""
+        urg, self._urg = self._urg, None
+        if urg is not None:
+            try:
+                urg.close()
+            except ConvoyError as exc:
+                log.warning("scanner close: %s", exc)

@@ -1,0 +1,512 @@
+"""The offboard service (``convoy offboard``): maps the leader's scans and plans its path.
+
+The shell around the pure cores :class:`offboard.mapper.Mapper`,
+:class:`offboard.grid.OccupancyGrid` and :class:`offboard.planner.Planner`:
+
+- **Mapper thread.** The leader's :class:`LaserScan` stream arrives through a
+  :class:`~convoy_runtime.bus.RingChannel` (bounded: the oldest scans are dropped when the
+  mapper falls behind) and is read on this thread, never in the transport's callback; when
+  scans are queued it skips to the newest. Each scan is registered seeded with the scan's
+  ``odom_pose``, ray-traced into the grid, and answered with a :class:`MapCorrection` on the
+  leader's ``correction`` key (scan rate). The grid goes out on ``map`` at ``map_rate_hz``;
+  a queryable on the same key hands the latest grid to late joiners.
+- **Planner thread.** Goals arrive as a :class:`GoalList` on ``goals`` (a new list replaces
+  the old; unfinished goals are reported cancelled). Every ``1 / replan_rate_hz`` it plans
+  from the leader's pose (its ``pose`` key) to the active goal on the inflated grid, unknown
+  cells free, and publishes the :class:`Path` on ``plan``; when a fresh grid shows the path
+  ahead blocked it replans at once. It reports each goal on ``goal_status``: ``active``,
+  ``reached`` (leader within the goal's tolerance), or ``unreachable`` with the planner's
+  reason once no path was found for ``unreachable_after_s``. With no goal left it publishes
+  an empty path, so the leader stands still but stays supervised.
+
+A liveliness token on ``offboard/alive`` tells the leader the service is up. Everything is
+stopped and joined by :meth:`OffboardService.close`; :func:`run_offboard` is the process.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from convoy_runtime.bus import Bus, LatestChannel, Received, RingChannel, Subscription
+from offboard.grid import GridError, GridExport
+from offboard.grid import OccupancyGrid as LogOddsGrid
+from offboard.mapper import Mapper, MapperConfig, MapperError, MapperResult
+from offboard.planner import Planner, PlannerConfig, is_path_blocked
+from offboard.settings import OffboardSettings
+from protocols.keys import fleet_key, robot_key
+from protocols.messages import (
+    Goal,
+    GoalList,
+    GoalState,
+    GoalStatus,
+    LaserScan,
+    MapCorrection,
+    OccupancyGrid,
+    Path,
+    Pose2D,
+    PoseEstimate,
+    wrap_angle,
+)
+
+__all__ = ["MappingCore", "OffboardService", "OffboardStats", "grid_message", "run_offboard"]
+
+log = logging.getLogger("convoy.offboard")
+
+_MAX_GRID_CELLS_SIDE = 8192
+_TRAJECTORY_CAPACITY = 200_000
+
+
+@dataclass
+class OffboardStats:
+    """Counters of one service run (a snapshot is returned by :attr:`OffboardService.stats`)."""
+
+    scans_processed: int = 0
+    scans_skipped: int = 0
+    """Scans the mapper never saw: dropped by the ring when full, or skipped when behind."""
+    scans_rejected: int = 0
+    """Scans the mapper or the grid refused (bad shapes, non-finite poses)."""
+    corrections_published: int = 0
+    grids_published: int = 0
+    plans_published: int = 0
+    replans_blocked: int = 0
+    """Replans triggered at once by an obstacle on the path ahead."""
+    plan_failures: int = 0
+    mapper_time_s: float = 0.0
+    plan_time_max_s: float = 0.0
+    goal_events: list[tuple[str, str, str]] = field(default_factory=list)
+    """(goal name, state, reason) in the order they were reported."""
+
+
+def grid_message(export: GridExport, *, sender: str = "offboard", seq: int = 0) -> OccupancyGrid:
+    """The wire :class:`OccupancyGrid` of a grid export (row 0 at the lowest y)."""
+    rows, cols = export.shape
+    return OccupancyGrid(
+        resolution_m=export.resolution_m, width=cols, height=rows,
+        origin_x_m=export.origin_xy_m[0], origin_y_m=export.origin_xy_m[1],
+        cells=np.ascontiguousarray(export.data, dtype=np.int8).tobytes(), sender=sender,
+        seq=seq,
+    )
+
+
+def _compose(a: tuple[float, float, float], b: tuple[float, float, float]
+             ) -> tuple[float, float, float]:
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap_angle(a[2] + b[2]))
+
+
+class MappingCore:
+    """Registration plus occupancy grid for one scanner: the mapping half of the service,
+    pure (no threads, no bus), shared by the service and ``convoy bench mapper --sim``.
+
+    Args:
+        resolution_m: grid cell edge.
+        voxel_size_m: kiss-icp fine map voxel edge.
+        sensor_mount_x_m: the scanner ahead of the wheel axle; the mapper registers the
+            axle's pose (the frame of the scans' ``odom_pose``), the grid traces from the
+            scanner.
+    """
+
+    def __init__(self, *, resolution_m: float = 0.05, voxel_size_m: float = 0.05,
+                 sensor_mount_x_m: float = 0.05) -> None:
+        self.mount_x_m = sensor_mount_x_m
+        self.mapper = Mapper(MapperConfig(voxel_size_m=voxel_size_m))
+        self.grid = LogOddsGrid(resolution_m=resolution_m, initial_size_m=10.0,
+                                max_free_range_m=self.mapper.config.max_range_m)
+
+    def process(self, scan: LaserScan) -> MapperResult:
+        """Register ``scan`` seeded with its ``odom_pose`` and trace it into the grid.
+
+        Raises:
+            MapperError, GridError: the scan or its pose cannot be used.
+        """
+        mount = self.mount_x_m
+        ranges = np.asarray(scan.ranges_m, dtype=np.float64)
+        angles = scan.angle_min_rad + scan.angle_increment_rad * np.arange(len(ranges))
+        hit = (ranges >= max(scan.range_min_m, 1e-3)) & (ranges < scan.range_max_m)
+        pts = np.column_stack([ranges[hit] * np.cos(angles[hit]) + mount,
+                               ranges[hit] * np.sin(angles[hit])])
+        odom = (scan.odom_pose.x_m, scan.odom_pose.y_m, scan.odom_pose.yaw_rad)
+        result = self.mapper.process(pts, odom, scan.stamp_ns * 1e-9)
+        sensor = _compose(result.pose_xyyaw, (mount, 0.0, 0.0))
+        self.grid.integrate_ranges(sensor, ranges, angles, max_range_m=scan.range_max_m,
+                                   min_range_m=scan.range_min_m, no_return=ranges <= 0.0)
+        return result
+
+
+class OffboardService:
+    """Mapper and planner for one leader, on ``bus``. :meth:`start`, then :meth:`close`.
+
+    Args:
+        settings: the service's configuration.
+        bus: an open bus (not closed here).
+        clock_s: monotonic clock (s) for rates and ages.
+    """
+
+    def __init__(self, settings: OffboardSettings, *, bus: Bus,
+                 clock_s: Any = time.monotonic) -> None:
+        self.s = settings
+        self._bus = bus
+        self._clock_s = clock_s
+        fleet, leader = settings.fleet, settings.leader
+        self._scan_key = robot_key(fleet, leader, "scan")
+        self._pose_key = robot_key(fleet, leader, "pose")
+        self._correction_key = robot_key(fleet, leader, "correction")
+        self._map_key = fleet_key(fleet, "map")
+        self._plan_key = fleet_key(fleet, "plan")
+        self._goals_key = fleet_key(fleet, "goals")
+        self._status_key = fleet_key(fleet, "goal_status")
+        ms, ps = settings.mapper, settings.planner
+        self.core = MappingCore(resolution_m=ms.resolution_m, voxel_size_m=ms.voxel_size_m,
+                                sensor_mount_x_m=ms.sensor_mount_x_m)
+        self._planner = Planner(PlannerConfig(robot_radius_m=ps.robot_radius_m,
+                                              inflation_margin_m=ps.inflation_margin_m))
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._subs: list[Subscription] = []
+        self._ring: RingChannel[LaserScan] | None = None
+        self._poses: LatestChannel[PoseEstimate] | None = None
+        self._stats = OffboardStats()
+        self._snapshot: GridExport | None = None
+        self._snapshot_version = 0
+        self._grid_msg: OccupancyGrid | None = None
+        self._goals: list[Goal] = []
+        self._goal_index = 0
+        self._goals_version = 0
+        self._path_xy: np.ndarray = np.zeros((0, 2))
+        self.trajectory: collections.deque[tuple[int, float, float, float]] = collections.deque(
+            maxlen=_TRAJECTORY_CAPACITY)
+        """(scan stamp ns, x_m, y_m, yaw_rad) of every registered scan, map frame."""
+
+    # -- lifecycle --------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Subscribe, serve the map, declare presence and start both threads."""
+        bus = self._bus
+        self._ring = bus.subscribe_ring(self._scan_key, LaserScan, self.s.mapper.ring_capacity)
+        self._poses = bus.subscribe_latest(self._pose_key, PoseEstimate)
+        self._subs.append(bus.subscribe(self._goals_key, GoalList, self._on_goals))
+        self._subs.append(bus.serve(self._map_key, self._on_map_query))
+        self._stop.clear()
+        for name, target in (("offboard-mapper", self._mapper_loop),
+                             ("offboard-planner", self._planner_loop)):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        # Presence last: whoever sees it finds the service answering.
+        self._subs.append(bus.declare_token(fleet_key(self.s.fleet, "offboard/alive")))
+        log.info("offboard up: mapping %s, planning on %s", self._scan_key, self._plan_key)
+
+    def close(self) -> None:
+        """Stop and join the threads, undeclare everything (idempotent; the bus stays open)."""
+        self._stop.set()
+        with self._wake:
+            self._wake.notify_all()
+        for thread in self._threads:
+            thread.join(timeout=5.0)
+            if thread.is_alive():
+                log.error("offboard thread %s did not stop within 5 s", thread.name)
+        self._threads.clear()
+        for sub in reversed(self._subs):
+            sub.close()
+        self._subs.clear()
+        for channel in (self._ring, self._poses):
+            if channel is not None:
+                channel.close()
+        self._ring = self._poses = None
+
+    def __enter__(self) -> OffboardService:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- accessors --------------------------------------------------------------------------
+
+    @property
+    def stats(self) -> OffboardStats:
+        """A snapshot of the counters."""
+        with self._lock:
+            snap = OffboardStats(**{k: v for k, v in self._stats.__dict__.items()
+                                    if k != "goal_events"})
+            snap.goal_events = list(self._stats.goal_events)
+            if self._ring is not None:
+                snap.scans_skipped += self._ring.dropped
+            return snap
+
+    def latest_grid(self) -> OccupancyGrid | None:
+        """The last grid published (None before the first)."""
+        with self._lock:
+            return self._grid_msg
+
+    def grid_export(self) -> GridExport | None:
+        """The latest grid snapshot (what the planner uses), None before the first scan."""
+        with self._lock:
+            return self._snapshot
+
+    def measure_distance_m(self, start_xy_m: tuple[float, float],
+                           end_xy_m: tuple[float, float]) -> float | None:
+        """A wall-to-wall distance on the current grid (see :meth:`LogOddsGrid.measure_distance_m`).
+
+        Call it after :meth:`close` (the grid belongs to the mapper thread while it runs).
+        """
+        return self.core.grid.measure_distance_m(start_xy_m, end_xy_m)
+
+    # -- callbacks (transport threads) ------------------------------------------------------
+
+    def _on_goals(self, rec: Received[GoalList]) -> None:
+        with self._wake:
+            cancelled = self._goals[self._goal_index:]
+            self._goals = list(rec.msg.goals)
+            self._goal_index = 0
+            self._goals_version += 1
+            self._path_xy = np.zeros((0, 2))
+            self._wake.notify_all()
+        for goal in cancelled:
+            self._report(goal.name, GoalState.CANCELLED, "replaced by a new goal list")
+        log.info("goals: %s", " ".join(g.name for g in rec.msg.goals) or "(none)")
+
+    def _on_map_query(self, key: str, params: dict[str, str]) -> list[tuple[str, OccupancyGrid]]:
+        grid = self.latest_grid()
+        return [] if grid is None else [(self._map_key, grid)]
+
+    # -- mapper thread ----------------------------------------------------------------------
+
+    def _mapper_loop(self) -> None:
+        ring = self._ring
+        assert ring is not None
+        ms = self.s.mapper
+        next_snapshot_s = 0.0
+        next_map_s = 0.0
+        while not self._stop.is_set():
+            rec = ring.recv(timeout_s=0.1)
+            if rec is None:
+                continue
+            behind = ring.drain()
+            if behind:
+                # Behind: the newest scan is worth more than the queue (odometry bridges).
+                with self._lock:
+                    self._stats.scans_skipped += len(behind)
+                rec = behind[-1]
+            self._process(rec.msg)
+            now_s = self._clock_s()
+            if now_s >= next_snapshot_s:
+                next_snapshot_s = now_s + ms.snapshot_period_s
+                export = self.core.grid.export()
+                with self._wake:
+                    self._snapshot = export
+                    self._snapshot_version += 1
+                    self._wake.notify_all()
+                if now_s >= next_map_s:
+                    next_map_s = now_s + 1.0 / ms.map_rate_hz
+                    self._publish_grid(export)
+
+    def _process(self, scan: LaserScan) -> None:
+        t0 = time.perf_counter()
+        try:
+            result = self.core.process(scan)
+        except (MapperError, GridError) as exc:
+            with self._lock:
+                self._stats.scans_rejected += 1
+            log.warning("scan %d rejected by the mapper: %s", scan.seq, exc)
+            return
+        cx, cy, cyaw = result.map_to_odom_xyyaw
+        self._bus.publish(self._correction_key, MapCorrection(
+            map_from_odom=Pose2D(x_m=cx, y_m=cy, yaw_rad=cyaw), odom_stamp_ns=scan.stamp_ns,
+            seq=scan.seq, sender=self._bus.node_id,
+        ))
+        x, y, yaw = result.pose_xyyaw
+        self.trajectory.append((scan.stamp_ns, x, y, yaw))
+        with self._lock:
+            self._stats.scans_processed += 1
+            self._stats.corrections_published += 1
+            self._stats.mapper_time_s += time.perf_counter() - t0
+
+    def _publish_grid(self, export: GridExport) -> None:
+        rows, cols = export.shape
+        if max(rows, cols) > _MAX_GRID_CELLS_SIDE:
+            log.warning("grid %dx%d is too large to publish", rows, cols)
+            return
+        with self._lock:
+            seq = self._stats.grids_published
+        msg = grid_message(export, sender=self._bus.node_id, seq=seq % 2**32)
+        with self._lock:
+            self._grid_msg = msg
+            self._stats.grids_published += 1
+        self._bus.publish(self._map_key, msg)
+
+    # -- planner thread ---------------------------------------------------------------------
+
+    def _leader_xy(self) -> tuple[float, float] | None:
+        poses = self._poses
+        rec = poses.get(self._pose_key) if poses is not None else None
+        if rec is None:
+            return None
+        if (time.monotonic_ns() - rec.recv_mono_ns) * 1e-9 > self.s.planner.pose_stale_s:
+            return None
+        return rec.msg.pose.x_m, rec.msg.pose.y_m
+
+    def _planner_loop(self) -> None:
+        ps = self.s.planner
+        period_s = 1.0 / ps.replan_rate_hz
+        next_plan_s = 0.0
+        seen_goals = -1
+        seen_snapshot = 0
+        failing_since_s: float | None = None
+        while not self._stop.is_set():
+            with self._wake:
+                timeout_s = max(0.0, next_plan_s - self._clock_s())
+                if (self._goals_version == seen_goals
+                        and self._snapshot_version == seen_snapshot and timeout_s > 0):
+                    self._wake.wait(timeout_s)
+                if self._stop.is_set():
+                    return
+                goals_changed = self._goals_version != seen_goals
+                new_map = self._snapshot_version != seen_snapshot
+                seen_goals, seen_snapshot = self._goals_version, self._snapshot_version
+                snapshot = self._snapshot
+            now_s = self._clock_s()
+            if goals_changed:
+                failing_since_s = None
+                self._announce_active()
+            xy = self._leader_xy()
+            goal = self._active_goal()
+            if goal is not None and xy is not None and math.hypot(
+                    goal.x_m - xy[0], goal.y_m - xy[1]) <= goal.tolerance_m:
+                self._advance(goal, GoalState.REACHED, "")
+                failing_since_s = None
+                goal = self._active_goal()
+                next_plan_s = 0.0
+            blocked = (new_map and not goals_changed and snapshot is not None
+                       and self._path_blocked(snapshot, xy))
+            if blocked:
+                with self._lock:
+                    self._stats.replans_blocked += 1
+            if not (goals_changed or blocked or now_s >= next_plan_s or next_plan_s == 0.0):
+                continue
+            next_plan_s = now_s + period_s
+            if goal is None:
+                self._publish_path(np.zeros((0, 2)), "")
+                continue
+            if xy is None:
+                continue  # no fresh leader pose: let the plan age, the leader slows and stops
+            grid = snapshot if snapshot is not None else GridExport(
+                data=np.full((1, 1), -1, dtype=np.int8), origin_xy_m=(xy[0], xy[1]),
+                resolution_m=self.s.mapper.resolution_m)
+            result = self._planner.plan(grid, xy, (goal.x_m, goal.y_m))
+            with self._lock:
+                self._stats.plan_time_max_s = max(self._stats.plan_time_max_s,
+                                                  result.plan_time_s)
+            if result.ok:
+                failing_since_s = None
+                self._publish_path(result.path_xy_m, goal.name)
+                continue
+            with self._lock:
+                self._stats.plan_failures += 1
+            self._publish_path(np.zeros((0, 2)), goal.name)
+            failing_since_s = now_s if failing_since_s is None else failing_since_s
+            if now_s - failing_since_s >= ps.unreachable_after_s:
+                self._advance(goal, GoalState.UNREACHABLE, result.reason)
+                failing_since_s = None
+                next_plan_s = 0.0
+
+    def _path_blocked(self, snapshot: GridExport, xy: tuple[float, float] | None) -> bool:
+        with self._lock:
+            path = self._path_xy
+        if len(path) < 2:
+            return False
+        start = 0
+        if xy is not None:
+            start = int(np.argmin(np.hypot(path[:, 0] - xy[0], path[:, 1] - xy[1])))
+        ps = self.s.planner
+        return is_path_blocked(path, snapshot, clearance_m=ps.robot_radius_m,
+                               from_index=start, lookahead_m=ps.blocked_lookahead_m)
+
+    def _active_goal(self) -> Goal | None:
+        with self._lock:
+            if self._goal_index < len(self._goals):
+                return self._goals[self._goal_index]
+            return None
+
+    def _announce_active(self) -> None:
+        goal = self._active_goal()
+        if goal is not None:
+            self._report(goal.name, GoalState.ACTIVE, "")
+
+    def _advance(self, goal: Goal, state: GoalState, reason: str) -> None:
+        with self._lock:
+            if self._goal_index < len(self._goals) and self._goals[self._goal_index] is goal:
+                self._goal_index += 1
+            self._path_xy = np.zeros((0, 2))
+        self._report(goal.name, state, reason)
+        if state is GoalState.UNREACHABLE:
+            log.warning("goal %s unreachable: %s", goal.name, reason)
+        else:
+            log.info("goal %s %s", goal.name, state.value)
+        self._announce_active()
+
+    def _report(self, name: str, state: GoalState, reason: str) -> None:
+        with self._lock:
+            self._stats.goal_events.append((name, state.value, reason))
+        self._bus.publish(self._status_key, GoalStatus(
+            goal_name=name[:64], state=state, reason=reason[:256], sender=self._bus.node_id))
+
+    def _publish_path(self, path_xy: np.ndarray, goal_name: str) -> None:
+        poses = []
+        n = len(path_xy)
+        for i in range(n):
+            j = min(i + 1, n - 1)
+            k = i if j != i else max(i - 1, 0)
+            dx, dy = path_xy[j] - path_xy[k]
+            yaw = math.atan2(dy, dx) if (dx or dy) else 0.0
+            poses.append(Pose2D(x_m=float(path_xy[i, 0]), y_m=float(path_xy[i, 1]), yaw_rad=yaw))
+        with self._lock:
+            self._path_xy = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
+            self._stats.plans_published += 1
+            seq = self._stats.plans_published
+        self._bus.publish(self._plan_key, Path(poses=tuple(poses), goal_name=goal_name[:64],
+                                               seq=seq % 2**32, sender=self._bus.node_id))
+
+
+def run_offboard(settings: OffboardSettings, *, stop: threading.Event,
+                 bus: Bus | None = None) -> OffboardStats:
+    """The ``convoy offboard`` process: run the service until ``stop`` is set.
+
+    Opens a Zenoh session from ``settings.zenoh`` unless ``bus`` is given (then it is used and
+    left open). Returns the final counters.
+
+    Raises:
+        BusError: the Zenoh session cannot be opened.
+        MapperError: kiss-icp is not installed.
+    """
+    own_bus = bus is None
+    if bus is None:
+        from convoy_runtime.bus.zenoh_bus import ZenohBus
+
+        bus = ZenohBus(settings.zenoh, node_id="offboard")
+    try:
+        service = OffboardService(settings, bus=bus)
+        service.start()
+        try:
+            while not stop.wait(0.2):
+                pass
+        finally:
+            service.close()
+        stats = service.stats
+        log.info("offboard stopped: %d scans mapped (%d skipped), %d plans, %d grids",
+                 stats.scans_processed, stats.scans_skipped, stats.plans_published,
+                 stats.grids_published)
+        return stats
+    finally:
+        if own_bus:
+            bus.close()

@@ -1,0 +1,215 @@
+"""The leader's scanner streaming (virtual URG over socket://), correction smoothing, obstacle
+stop and path tracking."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import pytest
+
+from convoy_runtime.bus import MemoryBus, MemoryNetwork, Received
+from convoy_runtime.config import AgentSettings
+from convoy_runtime.sim.virtual_urg import VirtualUrg, VirtualUrgServer, square_room_ranges
+from protocols.keys import robot_key
+from protocols.messages import LaserScan, Pose2D, VelocityCommand
+from robots.leader import CorrectionBlender, LeaderRole, PathTracker, obstacle_ahead
+from tests.conftest import wait_until
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@dataclass(frozen=True)
+class _Odometry:
+    stamp_ns: int
+    x_m: float = 0.5
+    y_m: float = -0.25
+    yaw_rad: float = 0.3
+    v_mps: float = 0.0
+    omega_radps: float = 0.0
+
+
+class _Link:
+    """Just what the leader reads of the Arduino driver: a fresh odometry snapshot."""
+
+    @property
+    def odometry(self) -> _Odometry:
+        return _Odometry(stamp_ns=time.monotonic_ns())
+
+
+def _settings(**leader: object) -> AgentSettings:
+    data: dict[str, object] = {"fleet": "t", "robot_id": "r0", "role": "leader",
+                               "leader": {"source": "bus", **leader}}
+    return AgentSettings.model_validate(data)
+
+
+@pytest.fixture
+def urg_server() -> Iterator[VirtualUrgServer]:
+    with VirtualUrgServer(VirtualUrg(range_fn=square_room_ranges(half_size_m=2.0),
+                                     noise_sigma_m=0.0)) as srv:
+        yield srv
+
+
+@pytest.mark.integration
+def test_scans_stream_to_the_bus_with_the_odometry_pose(urg_server: VirtualUrgServer) -> None:
+    net = MemoryNetwork()
+    s = _settings().model_copy(update={"lidar": AgentSettings().lidar.model_copy(
+        update={"port": urg_server.url})})
+    s = s.model_copy(update={"initial_pose": s.initial_pose.model_copy(update={"x_m": 1.0})})
+    got: list[LaserScan] = []
+    listener = MemoryBus("listener", net)
+    listener.subscribe(robot_key("t", "r0", "scan"), LaserScan,
+                       lambda rec: got.append(rec.msg))
+    leader = LeaderRole(s, MemoryBus("r0", net), link=_Link())
+    assert leader.scan_age_s(time.monotonic_ns()) == math.inf
+    leader.open()
+    try:
+        assert wait_until(lambda: len(got) >= 3, timeout_s=5.0)
+        scan = got[-1]
+        assert len(scan.ranges_m) == 682
+        front = scan.ranges_m[384 - 44]
+        assert front == pytest.approx(2.0, abs=0.002)
+        # initial pose (1, 0, 0) ∘ odometry (0.5, -0.25, 0.3); standing still, no extrapolation
+        assert scan.odom_pose.x_m == pytest.approx(1.5, abs=1e-4)
+        assert scan.odom_pose.y_m == pytest.approx(-0.25, abs=1e-4)
+        assert scan.odom_pose.yaw_rad == pytest.approx(0.3, abs=1e-4)
+        assert [m.seq for m in got] == sorted(m.seq for m in got)
+        age = leader.scan_age_s(time.monotonic_ns())
+        assert age is not None and age < 0.5
+    finally:
+        leader.close()
+    count = len(got)
+    time.sleep(0.3)
+    assert len(got) == count  # closed: no more scans
+    assert leader.scan_age_s(time.monotonic_ns()) > 0.25  # type: ignore[operator]
+
+
+def test_no_scanner_means_no_scan_age() -> None:
+    leader = LeaderRole(_settings(), MemoryBus("r0"))
+    leader.open()
+    assert leader.scan_age_s(time.monotonic_ns()) is None
+    leader.close()
+
+
+def test_correction_is_blended_in_without_a_jump() -> None:
+    blender = CorrectionBlender(blend_s=1.0)
+    assert blender.value(0.0) == Pose2D()
+    blender.update(Pose2D(x_m=1.0, yaw_rad=0.4), 10.0)
+    assert blender.value(10.0).x_m == pytest.approx(0.0)
+    assert blender.value(10.5).x_m == pytest.approx(0.5)
+    assert blender.value(10.5).yaw_rad == pytest.approx(0.2)
+    assert blender.value(11.0).x_m == pytest.approx(1.0)
+    # A stream of corrections alternating by 1 m (a mapper glitch) at 10 Hz, sampled at 20 Hz:
+    # the applied value never moves more than blend rate × tick.
+    last = blender.value(11.0).x_m
+    t = 11.0
+    for k in range(40):
+        if k % 2 == 0:
+            blender.update(Pose2D(x_m=0.0 if (k // 2) % 2 else 2.0), t)
+        t += 0.05
+        now = blender.value(t).x_m
+        assert abs(now - last) <= 2.0 * 0.05 + 1e-9
+        last = now
+    # Corrections stop arriving (dropped): the last one stays in force, no jump, no reset.
+    held = blender.value(t + 1.0)
+    assert blender.value(t + 30.0) == held
+
+
+def test_blend_takes_the_short_way_round() -> None:
+    blender = CorrectionBlender(blend_s=1.0)
+    blender.update(Pose2D(yaw_rad=3.1), 0.0)
+    blender.update(Pose2D(yaw_rad=-3.1), 1.0)
+    mid = blender.value(1.5).yaw_rad
+    assert abs(abs(mid) - math.pi) < 0.01
+
+
+def _ranges_with_wall_ahead(distance_m: float, n: int = 682) -> tuple[list[float], float, float]:
+    a_min, inc = -2.0944, 4.1888 / (n - 1)
+    ranges = []
+    for i in range(n):
+        c = math.cos(a_min + i * inc)
+        ranges.append(distance_m / c if c > 0.05 and distance_m / c < 5.6 else 0.0)
+    return ranges, a_min, inc
+
+
+def test_obstacle_ahead_sees_only_the_corridor() -> None:
+    ranges, a_min, inc = _ranges_with_wall_ahead(0.30)
+    beams = [(math.cos(a_min + i * inc), math.sin(a_min + i * inc)) for i in range(len(ranges))]
+    hit = obstacle_ahead(ranges, beams, mount_x_m=0.05, half_width_m=0.13, reach_m=0.5)
+    assert hit == pytest.approx(0.35, abs=1e-6)
+    assert obstacle_ahead(ranges, beams, mount_x_m=0.05, half_width_m=0.13, reach_m=0.3) is None
+    side = [0.0] * len(ranges)
+    side[len(ranges) // 2 + 150] = 0.3  # a return well to the left: outside the corridor
+    assert obstacle_ahead(side, beams, mount_x_m=0.05, half_width_m=0.13, reach_m=0.5) is None
+
+
+@dataclass(frozen=True)
+class _Scan:
+    ranges_m: tuple[float, ...]
+    angle_min_rad: float
+    angle_increment_rad: float
+    range_min_m: float = 0.02
+
+
+def test_leader_stops_at_an_obstacle_inside_its_stopping_distance() -> None:
+    net = MemoryNetwork()
+    s = _settings()
+    leader = LeaderRole(s, MemoryBus("r0", net))
+    op = MemoryBus("op", net)
+    now = time.monotonic_ns()
+    op.publish(robot_key("t", "r0", "cmd"), VelocityCommand(v_mps=0.2, omega_radps=0.0))
+    # v = 0.2: stopping distance 0.2² / (2 · 0.5) + 0.1 = 0.14 m beyond the body (0.1 m).
+    far, a_min, inc = _ranges_with_wall_ahead(1.0)
+    leader._latest_scan = _Scan(tuple(far), a_min, inc)
+    assert leader.command(Pose2D(), now_mono_ns=now)[0] == pytest.approx(0.2)
+    near, a_min, inc = _ranges_with_wall_ahead(0.15)  # 0.20 m ahead of the axle
+    leader._latest_scan = _Scan(tuple(near), a_min, inc)
+    assert leader.command(Pose2D(), now_mono_ns=now)[0] == 0.0
+    assert leader.obstacle_stops == 1
+
+
+def test_path_tracker_drives_a_unicycle_to_the_end_of_the_path() -> None:
+    tracker = PathTracker(lookahead_m=0.35, cruise_mps=0.2, max_omega_radps=2.0, decel_mps2=0.5)
+    tracker.set_path([(0.0, 0.0), (2.0, 0.0), (2.0, 1.5)])
+    x, y, yaw = 0.0, 0.3, math.pi / 2  # off the path, facing away from it
+    max_err = 0.0
+    for _ in range(2000):
+        v, w = tracker.command(x, y, yaw)
+        assert v <= 0.2 + 1e-9 and abs(w) <= 2.0 + 1e-9
+        x += v * math.cos(yaw) * 0.05
+        y += v * math.sin(yaw) * 0.05
+        yaw += w * 0.05
+        if 1.0 < x < 1.6 and y < 1.0:
+            max_err = max(max_err, abs(y))
+    assert math.hypot(x - 2.0, y - 1.5) < 0.06
+    assert max_err < 0.05
+    assert tracker.command(x, y, yaw) == (0.0, 0.0)
+    tracker.set_path([])
+    assert tracker.command(0.0, 0.0, 0.0) == (0.0, 0.0)
+
+
+def test_plan_source_slows_then_stops_when_the_plan_ages() -> None:
+    net = MemoryNetwork()
+    s = _settings(source="planner")
+    leader = LeaderRole(s, MemoryBus("r0", net))
+    from protocols.keys import fleet_key
+    from protocols.messages import Path
+
+    received: list[Received[Path]] = []
+    planner = MemoryBus("offboard", net)
+    planner.subscribe(fleet_key("t", "plan"), Path, received.append)
+    t0 = time.monotonic_ns()
+    planner.publish(fleet_key("t", "plan"), Path(poses=tuple(
+        Pose2D(x_m=0.1 * k) for k in range(30))))
+    assert leader.command_age_s(t0) is not None
+    v_fresh = 0.0
+    for k in range(10):  # ramp up at the acceleration limit
+        v_fresh, _ = leader.command(Pose2D(), now_mono_ns=t0 + k * 50_000_000)
+    assert v_fresh == pytest.approx(0.2, abs=1e-6)
+    late = t0 + int(1.2e9)
+    v_late, _ = leader.command(Pose2D(), now_mono_ns=late)
+    assert 0.0 < v_late < v_fresh
+    v_gone, w_gone = leader.command(Pose2D(), now_mono_ns=t0 + int(1.6e9))
+    assert (v_gone, w_gone) == (0.0, 0.0)
