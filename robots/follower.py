@@ -4,7 +4,14 @@
 robot the topology names as its predecessor, keeps that robot's history (backfilled from its
 ``history`` queryable when it (re)targets), maps its own clock onto the predecessor's time line
 (:class:`convoy_runtime.clock.ClockMap`) and, each tick, asks the configured control law for a
-guarded command. Robot side: no numpy.
+guarded command.
+
+Topology changes (``docs/topology.md``) reach it through :meth:`FollowerRole.apply_topology`:
+a robot JOINING drives onto its predecessor's path from where it stands (its lateral offset
+and time gap move at bounded rates, :class:`convoy_runtime.topology.Manoeuvre`), a robot whose
+predecessor changes closes (or opens) the time gap the same way, a robot LEAVING pulls out to
+the offset the topology gives and stops; the JOINING or LEAVING robot reports SETTLED to the
+authority when its manoeuvre is done. Robot side: no numpy.
 """
 
 from __future__ import annotations
@@ -19,8 +26,20 @@ from convoy_runtime.bus import Bus, Received, Subscription
 from convoy_runtime.clock import ClockMap
 from convoy_runtime.config import AgentSettings
 from convoy_runtime.errors import ConvoyError
-from protocols.keys import robot_key
-from protocols.messages import Pose2D, PoseEstimate, Twist2D
+from convoy_runtime.topology import Manoeuvre, measure_on_path, pull_out_wait_s, shifted_pose
+from protocols.keys import fleet_key, robot_key
+from protocols.messages import (
+    ConvoyTopology,
+    Pose2D,
+    PoseEstimate,
+    TopologyMode,
+    TopologyOp,
+    TopologyRequest,
+    Twist2D,
+)
+
+SETTLED_REPEAT_S = 2.0
+"""A SETTLED report is repeated this often until the topology's mode changes (s)."""
 
 log = logging.getLogger("convoy.follower")
 
@@ -49,6 +68,16 @@ class FollowerRole:
         self._controller = self._make_controller()
         self.gap_m: float | None = None
         """Body-to-body distance to the predecessor at the last tick (None: unknown)."""
+        self.manoeuvre = Manoeuvre(delay_s=settings.control.delay_s)
+        self.mode: TopologyMode | None = None
+        """This robot's state in the topology (None: no topology, or in no column)."""
+        self._had_target = False
+        self._measure = False
+        self._topology_version = 0
+        self._settled_sent_mono_ns: int | None = None
+        self._last_cmd_mono_ns: int | None = None
+        self._stop_v_mps: float | None = None
+        self._wait_s = 0.0
 
     def _make_controller(self) -> Any:
         from convoy_runtime.control import make_controller
@@ -71,6 +100,29 @@ class FollowerRole:
 
     # -- predecessor ------------------------------------------------------------------------
 
+    def apply_topology(self, topo: ConvoyTopology, *, follows: bool = True) -> None:
+        """Take this robot's target, mode and manoeuvre from a (newer) topology.
+
+        ``follows`` False: the robot leads (or is in no column) and tracks nobody.
+        """
+        target, skipped = topo.target_of(self.s.robot_id)
+        mode = topo.mode_of(self.s.robot_id)
+        with self._lock:
+            joining_now = mode is TopologyMode.JOINING and self.mode is not TopologyMode.JOINING
+            self.mode = mode
+            self._topology_version = topo.version
+            self._settled_sent_mono_ns = None
+            leaving = mode is TopologyMode.LEAVING
+            self.manoeuvre.aim(gaps=skipped + 1,
+                               offset_m=topo.pull_out_m.get(self.s.robot_id, 0.0) if leaving
+                               else 0.0, stop=leaving)
+            if not leaving:
+                self._stop_v_mps = None
+            if joining_now:
+                self._measure = True
+            self._wait_s = pull_out_wait_s(topo, self.s.robot_id, self.manoeuvre.limits)
+        self.retarget(target if follows else None)
+
     def retarget(self, predecessor: str | None) -> None:
         """Follow ``predecessor`` from now on (None: nobody; the robot stays stopped)."""
         if predecessor == self.predecessor:
@@ -80,6 +132,11 @@ class FollowerRole:
             self._sub.close()
             self._sub = None
         with self._lock:
+            # The first predecessor is taken at the configured gap (the column is formed at
+            # start); a later one at the gap the robot really has to it, closed smoothly.
+            if predecessor is not None:
+                self._measure = self._measure or self._had_target
+                self._had_target = True
             self.predecessor = predecessor
             self._clock.reset()
             self._last_mono_ns = None
@@ -148,9 +205,23 @@ class FollowerRole:
             t_pred = self._clock.to_remote_s(now_mono_ns)
             latest = self._latest
             ctrl = self._controller
+            man = self.manoeuvre
+            dt_s = 0.0 if self._last_cmd_mono_ns is None else min(
+                0.5, (now_mono_ns - self._last_cmd_mono_ns) * 1e-9)
+            self._last_cmd_mono_ns = now_mono_ns
         if t_pred is None or latest is None:
             self.gap_m = None
             return 0.0, 0.0
+        with self._lock:
+            if self._measure and len(ctrl.history) >= 2:
+                found = measure_on_path(ctrl.history, pose.x_m, pose.y_m, t_pred)
+                if found is not None:
+                    man.start(delay_s=found[0], offset_m=found[1], hold_s=self._wait_s)
+                    log.info("gap to %s: %.2f s, lateral offset %.2f m", self.predecessor,
+                             found[0], found[1])
+                self._measure = False
+            man.step(dt_s)
+            ctrl.law.delay_s = max(man.delay_s, 1e-3)
         dx = latest.pose.x_m - pose.x_m
         dy = latest.pose.y_m - pose.y_m
         centre_m = math.hypot(dx, dy)
@@ -158,10 +229,38 @@ class FollowerRole:
         ahead = dx * math.cos(pose.yaw_rad) + dy * math.sin(pose.yaw_rad) > 0.0
         # DEGRADED widens the gap: the guard sees the robot ahead as that much closer.
         gap_in = centre_m - extra_gap_m if ahead else None
+        # The law tracks the path shifted by the manoeuvre's lateral offset.
+        x, y, yaw = shifted_pose(pose.x_m, pose.y_m, pose.yaw_rad, man.offset_m)
         with self._lock:
-            cmd = ctrl.step(FollowerInputs(pose.x_m, pose.y_m, pose.yaw_rad, twist.v_mps,
-                                           twist.omega_radps, gap_in), t_pred)
-        return cmd.v_mps, cmd.omega_radps
+            cmd = ctrl.step(FollowerInputs(x, y, yaw, twist.v_mps, twist.omega_radps, gap_in),
+                            t_pred)
+        v, w = cmd.v_mps, cmd.omega_radps
+        if man.stop and man.in_place:
+            # Pulled out: brake to a stop at the manoeuvre's deceleration.
+            prev = twist.v_mps if self._stop_v_mps is None else self._stop_v_mps
+            self._stop_v_mps = max(0.0, prev - man.limits.decel_mps2 * dt_s)
+            v = min(v, self._stop_v_mps)
+            w *= v / cmd.v_mps if cmd.v_mps > 1e-6 else 0.0
+        self._report_settled(twist.v_mps, now_mono_ns)
+        return v, w
+
+    def _report_settled(self, v_mps: float, now_mono_ns: int) -> None:
+        """Tell the authority a JOINING or LEAVING manoeuvre is done (repeated until heard)."""
+        man = self.manoeuvre
+        if self.mode is TopologyMode.JOINING:
+            done = man.in_place
+        elif self.mode is TopologyMode.LEAVING:
+            done = man.in_place and abs(v_mps) < man.limits.stopped_mps
+        else:
+            return
+        sent = self._settled_sent_mono_ns
+        if not done or (sent is not None and now_mono_ns - sent < SETTLED_REPEAT_S * 1e9):
+            return
+        self._settled_sent_mono_ns = now_mono_ns
+        self._bus.publish(fleet_key(self.s.fleet, "topology/request"), TopologyRequest(
+            op=TopologyOp.SETTLED, robot=self.s.robot_id, version=self._topology_version,
+            sender=self.s.robot_id))
+        log.info("%s settled (topology v%d)", self.mode.value, self._topology_version)
 
     def close(self) -> None:
         """Undeclare the predecessor subscription."""

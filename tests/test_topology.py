@@ -1,0 +1,402 @@
+"""The topology manager: state table, operations, versions, stale messages, unplanned leave."""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from convoy_runtime.bus import Received
+from convoy_runtime.bus.memory import MemoryBus, MemoryNetwork
+from convoy_runtime.config import AgentSettings
+from convoy_runtime.control.history import PoseHistory
+from convoy_runtime.sim.topology_lockstep import (
+    TOPOLOGY_SCENARIOS,
+    evaluate_topology,
+    run_topology_lockstep,
+)
+from convoy_runtime.topology import (
+    OUT,
+    TRANSITIONS,
+    Manoeuvre,
+    ManoeuvreLimits,
+    TopologyCore,
+    TopologyError,
+    TopologyManager,
+    measure_on_path,
+)
+from protocols.keys import fleet_key, robot_key
+from protocols.messages import (
+    Column,
+    ConvoyTopology,
+    OperatorAction,
+    OperatorCommand,
+    RobotState,
+    RobotStatus,
+    Role,
+    TopologyMode,
+    TopologyOp,
+    TopologyRequest,
+)
+from robots.agent import Agent
+from robots.follower import FollowerRole
+
+pytestmark = pytest.mark.timeout(60)
+
+REPO = Path(__file__).resolve().parents[1]
+IDS = ["r0", "r1", "r2", "r3", "r4"]
+
+
+def columns(core: TopologyCore) -> dict[str, list[str]]:
+    return {c.convoy_id: list(c.robots) for c in core.snapshot().columns}
+
+
+# -- the state table ---------------------------------------------------------------------------
+
+
+def test_docs_state_table_is_the_code_row_for_row() -> None:
+    text = (REPO / "docs" / "topology.md").read_text()
+    rows = re.findall(r"^\| `(\w+)` \| `(\w+)` \| `(\w+)` \| `(\w+)` \| `(\w+)` \|", text, re.M)
+    documented = {(s, e): (n, g, a) for s, e, g, n, a in rows}
+    code = {k: (t.next_state, t.guard, t.action) for k, t in TRANSITIONS.items()}
+    assert documented == code
+
+
+def test_every_guard_and_action_of_the_table_exists() -> None:
+    for row in TRANSITIONS.values():
+        assert callable(getattr(TopologyCore, f"_guard_{row.guard}"))
+        assert callable(getattr(TopologyCore, f"_act_{row.action}"))
+
+
+def test_an_event_without_a_row_is_refused_and_changes_nothing() -> None:
+    core = TopologyCore({"main": IDS[:3]})
+    with pytest.raises(TopologyError, match="does not apply"):
+        core.join("r1")  # r1 is FOLLOWING: no (FOLLOWING, join) row
+    with pytest.raises(TopologyError, match="does not apply"):
+        core.confirm("r2")
+    assert core.version == 0 and columns(core) == {"main": IDS[:3]}
+
+
+# -- operations ---------------------------------------------------------------------------------
+
+
+def test_each_operation_gives_its_columns_and_bumps_the_version_by_one() -> None:
+    core = TopologyCore({"main": IDS})
+    versions = [core.version]
+
+    core.leave("r2", "clear")
+    assert columns(core) == {"main": IDS}  # listed until it has pulled out
+    assert core.state_of("r2") == "LEAVING" and core.offsets_m["r2"] == pytest.approx(0.45)
+    topo = core.snapshot()
+    assert topo.predecessor_of("r3") == "r1"  # the robot behind re-targets at once
+    versions.append(core.version)
+    core.settled("r2", core.version)
+    assert columns(core) == {"main": ["r0", "r1", "r3", "r4"]}
+    assert core.state_of("r2") == OUT
+    versions.append(core.version)
+
+    core.join("r2")
+    assert columns(core) == {"main": ["r0", "r1", "r3", "r4", "r2"]}
+    assert core.state_of("r2") == "JOINING"
+    versions.append(core.version)
+    core.settled("r2", core.version)
+    assert core.state_of("r2") == "FOLLOWING"
+    versions.append(core.version)
+
+    new = core.split("r3")
+    assert new == "main-2"
+    assert columns(core) == {"main": ["r0", "r1"], "main-2": ["r3", "r4", "r2"]}
+    assert core.state_of("r3") == "LEADING"
+    versions.append(core.version)
+
+    core.merge("main-2", behind="main")
+    assert columns(core) == {"main": ["r0", "r1", "r3", "r4", "r2"]}
+    assert core.state_of("r3") == "JOINING"
+    topo = core.snapshot()
+    assert topo.target_of("r4") == ("r1", 1)  # skips the joiner, keeps two gaps
+    versions.append(core.version)
+    assert versions == list(range(len(versions)))
+    assert [e.version for e in core.events] == list(range(1, core.version + 1))
+
+
+def test_join_after_a_robot_inserts_and_the_robot_behind_keeps_two_gaps() -> None:
+    core = TopologyCore({"main": ["r0", "r1", "r2"]})
+    core.join("r9", after="r0")
+    topo = core.snapshot()
+    assert topo.columns[0].robots == ("r0", "r9", "r1", "r2")
+    assert topo.target_of("r1") == ("r0", 1)
+    assert topo.target_of("r9") == ("r0", 0)
+    core.settled("r9", core.version)
+    assert core.snapshot().predecessor_of("r1") == "r9"
+
+
+@pytest.mark.parametrize(("op", "reason"), [
+    (lambda c: c.leave("r1"), "must be the tail"),
+    (lambda c: c.leave("r0", "clear"), "leader with followers"),
+    (lambda c: c.leave("r1", "drive"), "'stop' or 'clear'"),
+    (lambda c: c.join("r9", after="nobody"), "in no column"),
+    (lambda c: c.merge("main", behind="main"), "no other convoy"),
+    (lambda c: c.merge("nope", behind="main"), "no convoy"),
+    (lambda c: c.split("r0"), "does not apply"),
+])
+def test_operations_that_do_not_apply_are_refused_with_the_reason(op, reason) -> None:  # type: ignore[no-untyped-def]
+    core = TopologyCore({"main": ["r0", "r1", "r2"]})
+    with pytest.raises(TopologyError, match=reason):
+        op(core)
+    assert core.version == 0
+
+
+def test_the_tail_may_stop_in_its_lane_and_a_lone_leader_may_leave() -> None:
+    core = TopologyCore({"main": ["r0", "r1"]})
+    core.leave("r1")
+    assert core.offsets_m["r1"] == 0.0
+    core.settled("r1", core.version)
+    core.leave("r0")
+    core.settled("r0", core.version)
+    assert columns(core) == {}
+
+
+def test_a_settled_report_for_an_older_version_is_ignored() -> None:
+    core = TopologyCore({"main": ["r0", "r1", "r2"]})
+    core.leave("r2")
+    started = core.version
+    with pytest.raises(TopologyError, match="older than the manoeuvre"):
+        core.settled("r2", started - 1)
+    assert core.state_of("r2") == "LEAVING"
+    core.settled("r2", started)
+    with pytest.raises(TopologyError):
+        core.settled("r2", started)  # duplicated: r2 is OUT now
+
+
+def test_unplanned_leave_proposes_and_confirm_applies_it() -> None:
+    core = TopologyCore({"main": IDS})
+    core.lost("r2")
+    assert core.state_of("r2") == "HOLD"
+    assert core.proposals["r2"] == ("r3", "r4")
+    topo = core.snapshot()
+    assert topo.predecessor_of("r3") == "r2"  # still held behind the lost robot
+    assert core.lost("r2") is None  # a repeated loss changes nothing
+    core.confirm("r2")
+    assert columns(core) == {"main": ["r0", "r1", "r3", "r4"]}
+    assert core.to_resume == ["r3", "r4"]
+
+
+def test_a_lost_leader_is_replaced_by_the_next_robot() -> None:
+    core = TopologyCore({"main": IDS[:3]})
+    core.lost("r0")
+    core.confirm("r0")
+    assert core.state_of("r1") == "LEADING"
+    assert core.snapshot().mode_of("r1") is TopologyMode.LEADING
+
+
+def test_requests_map_to_operations() -> None:
+    core = TopologyCore({"main": IDS[:4]})
+    core.apply(TopologyRequest(op=TopologyOp.SPLIT, robot="r2"))
+    core.apply(TopologyRequest(op=TopologyOp.MERGE, convoy="main-2", behind="main"))
+    core.apply(TopologyRequest(op=TopologyOp.SETTLED, robot="r2", version=core.version))
+    core.apply(TopologyRequest(op=TopologyOp.LEAVE, robot="r3"))
+    assert core.state_of("r3") == "LEAVING"
+
+
+def test_core_round_trips_through_a_published_topology() -> None:
+    core = TopologyCore({"main": IDS}, version=7)
+    core.leave("r2", "clear")
+    again = TopologyCore.from_topology(core.snapshot())
+    assert again.version == 8 and again.state_of("r2") == "LEAVING"
+    assert again.offsets_m == core.offsets_m
+
+
+# -- the follower's manoeuvre -------------------------------------------------------------------
+
+
+def test_manoeuvre_moves_gap_and_offset_at_bounded_rates() -> None:
+    lim = ManoeuvreLimits(gap_rate=0.5, lateral_mps=0.1)
+    man = Manoeuvre(delay_s=2.0, limits=lim)
+    man.start(delay_s=5.0, offset_m=0.3, hold_s=1.0)
+    man.aim()
+    man.step(1.0)
+    assert man.delay_s == pytest.approx(5.0)  # held while a robot in between pulls out
+    assert man.offset_m == pytest.approx(0.2)
+    man.step(1.0)
+    assert man.delay_s == pytest.approx(4.5) and man.offset_m == pytest.approx(0.1)
+    for _ in range(10):
+        man.step(1.0)
+    assert man.in_place and man.delay_s == pytest.approx(2.0) and man.offset_m == 0.0
+
+
+def test_measure_on_path_finds_gap_and_side() -> None:
+    hist = PoseHistory()
+    for k in range(101):
+        t = k * 0.1
+        hist.add(t, 0.2 * t, 0.0, 0.0, 0.2, 0.0)
+    found = measure_on_path(hist, 1.0, -0.4, 10.0)
+    assert found is not None
+    delay_s, offset_m = found
+    assert delay_s == pytest.approx(5.0, abs=0.06)
+    assert offset_m == pytest.approx(-0.4, abs=1e-6)
+
+
+# -- stale and duplicated topology messages -----------------------------------------------------
+
+
+def _agent(network: MemoryNetwork, robot: str = "r2") -> Agent:
+    settings = AgentSettings(robot_id=robot, fleet="lab", role="follower")
+    bus = MemoryBus(robot, network)
+    agent = Agent(settings, bus=bus)
+    agent.follower = FollowerRole(settings, bus, lambda stamp, arrival: None)
+    return agent
+
+
+def _rec(topo: ConvoyTopology) -> Received[ConvoyTopology]:
+    return Received(key=fleet_key("lab", "topology"), msg=topo, recv_ns=time.time_ns(),
+                    recv_mono_ns=time.monotonic_ns(), size=0)
+
+
+def test_agent_ignores_stale_and_duplicated_topologies() -> None:
+    agent = _agent(MemoryNetwork())
+    v5 = ConvoyTopology(version=5, columns=(Column(robots=("r0", "r1", "r2")),))
+    agent._on_topology(_rec(v5))
+    assert agent.role is Role.FOLLOWER and agent.follower is not None
+    assert agent.follower.predecessor == "r1"
+    # An older version and a duplicate of v5 carrying other columns: both ignored.
+    stale = ConvoyTopology(version=4, columns=(Column(robots=("r2", "r0", "r1")),))
+    dup = ConvoyTopology(version=5, columns=(Column(robots=("r0", "r2", "r1")),))
+    for msg in (stale, dup, stale):
+        agent._on_topology(_rec(msg))
+    assert agent._topology is v5
+    assert agent.role is Role.FOLLOWER and agent.follower.predecessor == "r1"
+    newer = ConvoyTopology(version=6, columns=(Column(robots=("r2", "r0", "r1")),))
+    agent._on_topology(_rec(newer))
+    assert agent.role is Role.LEADER and agent.follower.predecessor is None
+    agent.follower.close()
+
+
+def test_agent_skips_a_leaving_robot_and_takes_its_mode() -> None:
+    agent = _agent(MemoryNetwork(), robot="r3")
+    topo = ConvoyTopology(version=2, columns=(Column(robots=("r0", "r1", "r2", "r3")),),
+                          modes={"r2": TopologyMode.LEAVING}, pull_out_m={"r2": 0.45})
+    agent._on_topology(_rec(topo))
+    assert agent.follower is not None and agent.follower.predecessor == "r1"
+    assert agent.follower.mode is TopologyMode.FOLLOWING
+    agent.follower.close()
+
+
+def _wait(pred, timeout_s: float = 3.0) -> bool:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_manager_ignores_stale_and_duplicated_topologies_and_adopts_newer() -> None:
+    net = MemoryNetwork()
+    other = MemoryBus("other", net)
+    seen: list[ConvoyTopology] = []
+    other.subscribe(fleet_key("lab", "topology"), ConvoyTopology,
+                    lambda rec: seen.append(rec.msg) if rec.msg.sender == "topology" else None)
+    mgr = TopologyManager(MemoryBus("mgr", net), "lab", columns={"main": IDS[:3]}, adopt_s=0.0)
+    mgr.start()
+    try:
+        mgr.core.present.update(IDS)
+        mgr.leave("r2")
+        v = mgr.topology().version
+        for version in (v - 1, v):
+            other.publish(fleet_key("lab", "topology"), ConvoyTopology(
+                version=version, columns=(Column(robots=("r2", "r1", "r0")),), sender="other"))
+        assert mgr.topology().version == v
+        assert mgr.topology().columns[0].robots == ("r0", "r1", "r2")
+        assert _wait(lambda: any(t.version == v for t in seen))
+        other.publish(fleet_key("lab", "topology"), ConvoyTopology(
+            version=v + 10, columns=(Column(robots=("r1", "r0")),), sender="other"))
+        assert mgr.topology().version == v + 10
+        assert mgr.topology().columns[0].robots == ("r1", "r0")
+        versions = [t.version for t in seen]
+        assert versions == sorted(versions)
+    finally:
+        mgr.close()
+
+
+def test_manager_applies_bus_requests_and_counts_refusals() -> None:
+    net = MemoryNetwork()
+    cli = MemoryBus("cli", net)
+    mgr = TopologyManager(MemoryBus("mgr", net), "lab", columns={"main": IDS[:3]}, adopt_s=0.0)
+    mgr.start()
+    try:
+        key = fleet_key("lab", "topology/request")
+        cli.publish(key, TopologyRequest(op=TopologyOp.SPLIT, robot="r1"))
+        assert mgr.state_of("r1") == "LEADING"
+        cli.publish(key, TopologyRequest(op=TopologyOp.JOIN, robot="r7"))  # not on the bus
+        assert mgr.rejected == 1 and mgr.state_of("r7") == OUT
+        cli.declare_token(robot_key("lab", "r7", "alive"))
+        cli.publish(key, TopologyRequest(op=TopologyOp.JOIN, robot="r7"))
+        assert mgr.state_of("r7") == "JOINING"
+    finally:
+        mgr.close()
+
+
+def test_lost_robot_holds_until_confirm_then_resumes_only_held_robots() -> None:
+    net = MemoryNetwork()
+    robots = {r: MemoryBus(r, net) for r in IDS[:4]}
+    tokens = {r: b.declare_token(robot_key("lab", r, "alive")) for r, b in robots.items()}
+    ops: list[OperatorCommand] = []
+    robots["r0"].subscribe(fleet_key("lab", "operator"), OperatorCommand,
+                           lambda rec: ops.append(rec.msg))
+    mgr = TopologyManager(MemoryBus("mgr", net), "lab", columns={"main": IDS[:4]}, adopt_s=0.0,
+                          resume_after_s=0.05)
+    mgr.start()
+    try:
+        for r, st in (("r2", RobotState.HOLD), ("r3", RobotState.ESTOP)):
+            robots[r].publish(robot_key("lab", r, "status"), RobotStatus(
+                robot_id=r, role=Role.FOLLOWER, state=st))
+        tokens["r1"].close()
+        assert mgr.state_of("r1") == "HOLD"
+        assert mgr.core.proposals["r1"] == ("r2", "r3")
+        time.sleep(0.2)
+        assert mgr.topology().columns[0].robots == ("r0", "r1", "r2", "r3")
+        assert ops == []  # nothing applied without the operator
+        mgr.confirm("r1")
+        assert mgr.topology().columns[0].robots == ("r0", "r2", "r3")
+        assert _wait(lambda: bool(ops))
+        # r3 is in ESTOP: an emergency stop is never cleared by the manager.
+        assert ops[0].action is OperatorAction.RESUME and ops[0].targets == ("r2",)
+    finally:
+        mgr.close()
+
+
+def test_auto_confirm_applies_the_proposal_after_the_hold() -> None:
+    net = MemoryNetwork()
+    bus = MemoryBus("r1", net)
+    token = bus.declare_token(robot_key("lab", "r1", "alive"))
+    mgr = TopologyManager(MemoryBus("mgr", net), "lab", columns={"main": ["r0", "r1", "r2"]},
+                          adopt_s=0.0, auto_confirm=True, auto_confirm_s=0.1)
+    mgr.start()
+    try:
+        token.close()
+        assert mgr.state_of("r1") == "HOLD"
+        assert mgr.wait_state("r1", {OUT}, timeout_s=3.0)
+        assert mgr.topology().columns[0].robots == ("r0", "r2")
+    finally:
+        mgr.close()
+
+
+def test_manager_close_joins_its_thread() -> None:
+    mgr = TopologyManager(MemoryBus("mgr"), "lab", columns={"main": ["r0"]}, adopt_s=0.0)
+    mgr.start()
+    mgr.close()
+    assert all(t.name != "topology" for t in threading.enumerate())
+
+
+# -- the benchmark ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", sorted(TOPOLOGY_SCENARIOS))
+def test_topology_scenarios_meet_the_targets(name: str) -> None:
+    out = evaluate_topology(run_topology_lockstep(name))
+    failed = [c for c in out["checks"] if not c["pass"]]
+    assert not failed, failed
+    assert out["events"]
