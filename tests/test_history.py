@@ -94,3 +94,69 @@ def test_any_insertion_order_keeps_time_sorted(stamps: list[float]) -> None:
     probe = 0.5 * (lo + hi)
     assert h.at(probe).x_m == pytest.approx(probe, abs=1e-6)
     assert h.at(probe).y_m == pytest.approx(2.0 * probe, abs=1e-6)
+
+
+def _arc(h: PoseHistory, n: int, *, noise_m: float = 0.0, seed: int = 0) -> None:
+    """A straight run into a 50 m circle at 5 m/s, 50 Hz, optional position noise."""
+    import random
+
+    rnd = random.Random(seed)
+    for k in range(n):
+        t = k * 0.02
+        if t < 10.0:
+            x, y, yaw, w = 5.0 * t, 0.0, 0.0, 0.0
+        else:
+            a = 0.1 * (t - 10.0)
+            x, y, yaw, w = 50.0 + 50.0 * math.sin(a), 50.0 * (1.0 - math.cos(a)), a, 0.1
+        h.add(t, x + rnd.gauss(0.0, noise_m), y + rnd.gauss(0.0, noise_m), yaw, 5.0, w)
+
+
+def test_smoothed_path_keeps_arcs_and_curvature() -> None:
+    h = PoseHistory(smooth_half_window_s=0.4, max_duration_s=100.0, max_samples=10_000)
+    _arc(h, 1500)
+    for t in (5.0, 9.9, 10.0, 10.3, 20.0):
+        p = h.smoothed_at(t)
+        r = h.at(t)
+        assert math.hypot(p.x_m - r.x_m, p.y_m - r.y_m) < 2e-3
+        assert abs(wrap_angle(p.yaw_rad - r.yaw_rad)) < 0.01
+    assert h.smoothed_at(5.0).curvature_per_m == pytest.approx(0.0, abs=1e-9)
+    assert h.smoothed_at(20.0).curvature_per_m == pytest.approx(0.02, rel=0.01)
+    # The newest 0.4 s are not smoothed yet: a lookup there reads the newest smoothed sample.
+    assert h.smoothed_at(29.98).coverage is Coverage.AFTER
+
+
+def test_smoothing_attenuates_broadcast_noise() -> None:
+    smooth = PoseHistory(smooth_half_window_s=0.4, max_duration_s=100.0, max_samples=10_000)
+    raw = PoseHistory(max_duration_s=100.0, max_samples=10_000)
+    _arc(smooth, 1500, noise_m=0.01, seed=3)
+    _arc(raw, 1500, noise_m=0.01, seed=3)
+    truth = PoseHistory(max_duration_s=100.0, max_samples=10_000)
+    _arc(truth, 1500)
+
+    def rms(h: PoseHistory) -> float:
+        errs = []
+        for k in range(100, 1400):
+            p, q = h.smoothed_at(k * 0.02), truth.at(k * 0.02)
+            errs.append((p.x_m - q.x_m) ** 2 + (p.y_m - q.y_m) ** 2)
+        return math.sqrt(sum(errs) / len(errs))
+
+    assert rms(raw) == pytest.approx(0.01 * math.sqrt(2.0), rel=0.1)
+    assert rms(smooth) < rms(raw) / 2.5
+
+
+def test_sliding_sums_match_a_fresh_fit_after_an_out_of_order_sample() -> None:
+    a = PoseHistory(smooth_half_window_s=0.2, max_duration_s=100.0, max_samples=10_000)
+    b = PoseHistory(smooth_half_window_s=0.2, max_duration_s=100.0, max_samples=10_000)
+    samples = [(k * 0.02, 0.1 * k + 0.01 * math.sin(k), 0.002 * k * k, 0.0, 5.0, 0.0)
+               for k in range(1200)]
+    for s in samples:
+        a.add(*s)
+    late = samples.pop(1190)
+    for s in samples:
+        b.add(*s)
+    assert b.add(*late)
+    for t in (2.0, 23.5, 23.7):
+        pa, pb = a.smoothed_at(t), b.smoothed_at(t)
+        assert pa.x_m == pytest.approx(pb.x_m, abs=1e-9)
+        assert pa.y_m == pytest.approx(pb.y_m, abs=1e-9)
+        assert pa.yaw_rad == pytest.approx(pb.yaw_rad, abs=1e-9)

@@ -73,3 +73,20 @@ def test_guard_keeps_distance_when_leader_stops() -> None:
         gaps = np.hypot(res.x_m[1:] - res.x_m[:-1], res.y_m[1:] - res.y_m[:-1])
         assert gaps.min() >= sc.safety_distance_m, name
         assert res.v_mps.min() >= -1e-9, name
+
+
+def test_localisation_biases_accumulate(tmp_path: Path) -> None:
+    from convoy_runtime.bench.localization import run_localization_bench
+
+    base = (Path(load_scenario.__code__.co_filename).with_name("scenarios") / "s-bend.toml")
+    text = base.read_text()
+    finals = {}
+    for bias in (0.0, 0.03):
+        path = tmp_path / f"bias{bias}.toml"
+        path.write_text(text + f"\n[noise]\nrelative_range_m = 0.001\nleader_pose_m = 0.0\n"
+                        f"odometry_v_frac = 0.02\nodometry_omega_radps = 0.01\n"
+                        f"relative_bearing_bias_rad = {bias}\nrelative_yaw_bias_rad = {bias}\n")
+        out = run_localization_bench(3, 0.1, 1, scenario=str(path), duration_s=25.0)
+        finals[bias] = [r["rms_m"] for r in out["robots"]]
+    assert max(finals[0.0]) < 0.01
+    assert finals[0.03][-1] > 3.0 * finals[0.0][-1]

@@ -16,7 +16,7 @@ from bisect import bisect_left, bisect_right
 from enum import IntEnum
 from typing import NamedTuple
 
-__all__ = ["Coverage", "HistoryLookup", "PoseHistory", "wrap_angle"]
+__all__ = ["Coverage", "HistoryLookup", "PathLookup", "PoseHistory", "wrap_angle"]
 
 _TWO_PI = 2.0 * math.pi
 
@@ -56,6 +56,23 @@ class HistoryLookup(NamedTuple):
 _EMPTY = HistoryLookup(Coverage.EMPTY, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
+class PathLookup(NamedTuple):
+    """A point of the smoothed path (units in the field names)."""
+
+    coverage: Coverage
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    """Direction of travel of the smoothed path."""
+    curvature_per_m: float
+    """Signed curvature of the smoothed path (1/m, + = turning left)."""
+
+
+_EMPTY_PATH = PathLookup(Coverage.EMPTY, 0.0, 0.0, 0.0, 0.0)
+# Re-sum the sliding smoother's window from scratch this often, so rounding cannot drift.
+_RESUM_EVERY = 1000
+
+
 class PoseHistory:
     """Time-ordered predecessor samples with interpolation and distance/moving-time indices.
 
@@ -72,6 +89,15 @@ class PoseHistory:
     - heading integral ``∫ω dt``, so a windowed mean yaw rate costs two lookups;
     - moving time ``∫ min(1, |v| / moving_speed_mps) dt``: time that only advances while the
       predecessor moves, used to keep a time gap that does not collapse when it stops.
+
+    With ``smooth_half_window_s`` > 0 the history also keeps a *smoothed path*: every sample
+    that has ``smooth_half_window_s`` of samples on both sides gets the centre value of a local
+    quadratic least-squares fit (Savitzky–Golay) of x and y over that window, with the fit's
+    direction of travel and curvature (:meth:`smoothed_at`). A quadratic fit reproduces a
+    constant-curvature arc to fourth order and is unbiased at a curvature step, while the
+    broadcast noise of ``n`` samples shrinks by about ``sqrt(9 / (4 n))``. The window's sums slide
+    in O(1) per appended sample (re-summed every ``_RESUM_EVERY`` samples against rounding), so
+    the cost does not depend on the window.
     """
 
     __slots__ = (
@@ -83,6 +109,17 @@ class PoseHistory:
         "_max_samples",
         "_moving_speed_mps",
         "_s",
+        "_sk",
+        "_sm_centre",
+        "_sm_end",
+        "_sm_half",
+        "_sm_half_s",
+        "_sm_origin",
+        "_sm_slides",
+        "_sm_sums",
+        "_sx",
+        "_sy",
+        "_syaw",
         "_t",
         "_v",
         "_w",
@@ -100,6 +137,7 @@ class PoseHistory:
         max_extrapolation_s: float = 0.2,
         moving_speed_mps: float = 0.02,
         duplicate_tol_s: float = 1e-6,
+        smooth_half_window_s: float = 0.0,
     ) -> None:
         """Create an empty history.
 
@@ -110,6 +148,9 @@ class PoseHistory:
                 and yaw rate at most this far (s).
             moving_speed_mps: speed at and above which moving time advances at full rate (m/s).
             duplicate_tol_s: two stamps closer than this are the same sample (s).
+            smooth_half_window_s: half width of the smoothed path's fit window (s); 0 keeps
+                no smoothed path (:meth:`smoothed_at` then reads the raw samples). The window
+                in samples is fixed from the sample rate seen over the first samples.
         """
         if max_duration_s <= 0.0 or max_samples < 2:
             raise ValueError("max_duration_s must be > 0 and max_samples >= 2")
@@ -120,6 +161,9 @@ class PoseHistory:
         self._max_extrapolation_s = max(0.0, float(max_extrapolation_s))
         self._moving_speed_mps = float(moving_speed_mps)
         self._duplicate_tol_s = float(duplicate_tol_s)
+        if not (smooth_half_window_s >= 0.0 and math.isfinite(smooth_half_window_s)):
+            raise ValueError("smooth_half_window_s must be a finite number >= 0")
+        self._sm_half_s = float(smooth_half_window_s)
         self.clear()
 
     # ------------------------------------------------------------------ storage
@@ -136,6 +180,19 @@ class PoseHistory:
         self._s: list[float] = []
         self._wi: list[float] = []
         self._m: list[float] = []
+        self._sx: list[float] = []
+        self._sy: list[float] = []
+        self._syaw: list[float] = []
+        self._sk: list[float] = []
+        # Sliding smoother: half window in samples (0 until the rate is known), index one past
+        # the newest smoothed sample, centre and origin of the window sums, slides since the
+        # last re-sum, and the sums themselves (see _smooth_newest).
+        self._sm_half = 0
+        self._sm_end = 0
+        self._sm_centre = -1
+        self._sm_origin = (0.0, 0.0, 0.0)
+        self._sm_slides = 0
+        self._sm_sums: list[float] = []
 
     def __len__(self) -> int:
         return len(self._t) - self._head
@@ -215,6 +272,14 @@ class PoseHistory:
         self._s.append(s)
         self._wi.append(wi)
         self._m.append(m)
+        self._sx.append(x)
+        self._sy.append(y)
+        self._syaw.append(yaw)
+        self._sk.append(w / v if abs(v) > self._moving_speed_mps else 0.0)
+        if self._sm_half_s > 0.0:
+            self._smooth_newest()
+        else:
+            self._sm_end = len(t)
 
     def _insert(
         self, i: int, t_s: float, x: float, y: float, yaw: float, v: float, w: float
@@ -229,8 +294,13 @@ class PoseHistory:
             (self._s, 0.0),
             (self._wi, 0.0),
             (self._m, 0.0),
+            (self._sx, x),
+            (self._sy, y),
+            (self._syaw, yaw),
+            (self._sk, w / v if abs(v) > self._moving_speed_mps else 0.0),
         ):
             seq.insert(i, value)
+        self._resmooth_around(i)
         # The cumulative channels after the new sample change; rebuild them from its predecessor.
         t, vv, ww, s, wi, m = self._t, self._v, self._w, self._s, self._wi, self._m
         v_move = self._moving_speed_mps
@@ -270,9 +340,187 @@ class PoseHistory:
                 self._s,
                 self._wi,
                 self._m,
+                self._sx,
+                self._sy,
+                self._syaw,
+                self._sk,
             ):
                 del seq[:head]
             self._head = 0
+            self._sm_end = max(self._sm_end - head, 0)
+            self._sm_centre -= head
+
+    # ------------------------------------------------------------------ smoothed path
+
+    def _smooth_half_samples(self) -> int:
+        """The fit window's half width in samples, fixed once ten sample intervals are seen."""
+        if self._sm_half == 0 and len(self._t) - self._head >= 11:
+            dt = (self._t[-1] - self._t[-11]) / 10.0
+            if dt > 0.0:
+                self._sm_half = max(2, round(self._sm_half_s / dt))
+        return self._sm_half
+
+    def _window_sums(self, c: int) -> list[float]:
+        """Sums ``Σz, Σkz, Σk²z`` for z = t, x, y over the window centred on sample ``c``
+        (k = offset in samples), against sample ``c`` as the origin, which is also set."""
+        half = self._sm_half
+        t, x, y = self._t, self._x, self._y
+        t0, x0, y0 = t[c], x[c], y[c]
+        at = bt = ct = ax = bx = cx = ay = by = cy = 0.0
+        for k in range(-half, half + 1):
+            j = c + k
+            kk = k * k
+            zt = t[j] - t0
+            zx = x[j] - x0
+            zy = y[j] - y0
+            at += zt
+            bt += k * zt
+            ct += kk * zt
+            ax += zx
+            bx += k * zx
+            cx += kk * zx
+            ay += zy
+            by += k * zy
+            cy += kk * zy
+        self._sm_origin = (t0, x0, y0)
+        return [at, bt, ct, ax, bx, cx, ay, by, cy]
+
+    def _write_centre(self, c: int, sums: list[float]) -> None:
+        """Store the quadratic fit's centre point, direction and curvature for sample ``c``."""
+        half = self._sm_half
+        n_w = 2 * half + 1
+        s2 = half * (half + 1) * n_w / 3.0
+        s4 = s2 * (3 * half * half + 3 * half - 1) / 5.0
+        det = n_w * s4 - s2 * s2
+        _, bt, _, ax, bx, cx, ay, by, cy = sums
+        _, x0, y0 = self._sm_origin
+        self._sx[c] = x0 + (s4 * ax - s2 * cx) / det
+        self._sy[c] = y0 + (s4 * ay - s2 * cy) / det
+        # Derivatives per sample: the curvature does not depend on the parametrisation.
+        dx = bx / s2
+        dy = by / s2
+        step = math.hypot(dx, dy)
+        if step > self._moving_speed_mps * bt / s2 > 0.0:
+            ddx = 2.0 * (n_w * cx - s2 * ax) / det
+            ddy = 2.0 * (n_w * cy - s2 * ay) / det
+            self._sk[c] = (dx * ddy - dy * ddx) / (step * step * step)
+        else:
+            # Standing (or turning on the spot): the fit has no curvature.
+            self._sk[c] = 0.0
+
+    def _smooth_newest(self) -> None:
+        """After an append: smooth the sample whose window the new sample completes."""
+        half = self._smooth_half_samples()
+        if half == 0:
+            return
+        n = len(self._t)
+        c = n - 1 - half
+        if c - half < self._head:
+            return
+        if self._sm_centre == c - 1 and self._sm_slides < _RESUM_EVERY:
+            # Slide the window one sample: drop sample c-1-half, add sample n-1, and shift the
+            # offsets k by one (Σ(k-1)z = Σkz - Σz, Σ(k-1)²z = Σk²z - 2Σkz + Σz).
+            sums = self._sm_sums
+            t0, x0, y0 = self._sm_origin
+            old = c - 1 - half
+            hh = half * half
+            for off, zo, zn in (
+                (0, self._t[old] - t0, self._t[-1] - t0),
+                (3, self._x[old] - x0, self._x[-1] - x0),
+                (6, self._y[old] - y0, self._y[-1] - y0),
+            ):
+                a, b, cc = sums[off], sums[off + 1], sums[off + 2]
+                a_rest = a - zo
+                b_rest = b + half * zo
+                sums[off] = a_rest + zn
+                sums[off + 1] = b_rest - a_rest + half * zn
+                sums[off + 2] = cc - hh * zo - 2.0 * b_rest + a_rest + hh * zn
+            self._sm_slides += 1
+        else:
+            self._sm_sums = self._window_sums(c)
+            self._sm_slides = 0
+        self._sm_centre = c
+        self._write_centre(c, self._sm_sums)
+        j = c - max(1, half // 4)
+        if j - (c - j) >= self._head:
+            self._write_heading(j, c - j)
+            self._sm_end = j + 1
+
+    def _write_heading(self, j: int, d: int) -> None:
+        """Direction of travel of smoothed sample ``j``: the chord from sample ``j-d`` to ``j+d``
+        of the smoothed points. A chord of a parabola is parallel to its tangent at the middle,
+        and this direction agrees with the smoothed points themselves even at a curvature step,
+        where the fit's own derivative leads or lags (a follower steering on that derivative
+        would settle beside the path)."""
+        dx = self._sx[j + d] - self._sx[j - d]
+        dy = self._sy[j + d] - self._sy[j - d]
+        span_s = self._t[j + d] - self._t[j - d]
+        if math.hypot(dx, dy) > self._moving_speed_mps * span_s > 0.0:
+            self._syaw[j] = math.atan2(dy, dx)
+        else:
+            self._syaw[j] = self._yaw[j]
+
+    def _resmooth_around(self, i: int) -> None:
+        """After an out-of-order insert at index ``i``: recompute every smoothed sample whose
+        window changed, from scratch (rare, O(window²))."""
+        n = len(self._t)
+        if self._sm_half_s <= 0.0:
+            self._sm_end = n
+            return
+        self._sm_centre = -1
+        half = self._sm_half
+        if half == 0:
+            return
+        end = self._sm_end + 1 if i < self._sm_end else self._sm_end
+        lo = max(self._head + half, min(i, end) - half)
+        hi = n - 1 - half
+        for c in range(lo, hi + 1):
+            self._write_centre(c, self._window_sums(c))
+        d = max(1, half // 4)
+        for j in range(max(lo - d, self._head + d), hi - d + 1):
+            self._write_heading(j, d)
+        if hi >= lo:
+            end = hi - d + 1
+        self._sm_end = end
+
+    def smoothed_at(self, t_s: float) -> PathLookup:
+        """Point of the smoothed path at time ``t_s`` (s, predecessor time line).
+
+        Linear interpolation between smoothed samples (direction along the shortest arc).
+        After the newest smoothed sample (the newest ``smooth_half_window_s`` of samples are not
+        smoothed yet): that sample, coverage AFTER; before the oldest: the oldest, coverage
+        BEFORE. With smoothing off, or before the first smoothed sample, the raw samples are
+        read (curvature = yaw rate / speed, 0 below the moving speed).
+        """
+        t = self._t
+        head = self._head
+        if len(t) == head:
+            return _EMPTY_PATH
+        end = self._sm_end
+        if end <= head:
+            raw = self.at(t_s)
+            v = raw.v_mps
+            kappa = raw.omega_radps / v if abs(v) > self._moving_speed_mps else 0.0
+            return PathLookup(raw.coverage, raw.x_m, raw.y_m, raw.yaw_rad, kappa)
+        sx, sy, syaw, sk = self._sx, self._sy, self._syaw, self._sk
+        last = end - 1
+        if t_s >= t[last]:
+            cov = Coverage.AFTER if t_s > t[last] else Coverage.INSIDE
+            return PathLookup(cov, sx[last], sy[last], syaw[last], sk[last])
+        if t_s <= t[head]:
+            cov = Coverage.BEFORE if t_s < t[head] else Coverage.INSIDE
+            return PathLookup(cov, sx[head], sy[head], syaw[head], sk[head])
+        j = bisect_right(t, t_s, head, end)
+        i = j - 1
+        a = (t_s - t[i]) / (t[j] - t[i])
+        dyaw = (syaw[j] - syaw[i] + math.pi) % _TWO_PI - math.pi
+        return PathLookup(
+            Coverage.INSIDE,
+            sx[i] + a * (sx[j] - sx[i]),
+            sy[i] + a * (sy[j] - sy[i]),
+            wrap_angle(syaw[i] + a * dyaw),
+            sk[i] + a * (sk[j] - sk[i]),
+        )
 
     # ------------------------------------------------------------------ lookups
 

@@ -13,15 +13,18 @@ guard and saturation. Laws by name (:func:`make_controller`):
     The paper's method 1: chase the predecessor's *current* position keeping a distance gap
     (``max(gap_min_m, v_pred T)``), with the predecessor's speed fed forward.
 ``default``
-    Trajectory tracking (Kanayama-style) of the predecessor's path. The reference is the
+    Trajectory tracking (Kanayama-style) of the predecessor's *smoothed* path (a local quadratic
+    fit over ±0.4 s of broadcast samples, see :meth:`PoseHistory.smoothed_at`, so that the
+    broadcast noise is not passed down the column; the yaw rate fed forward is the smoothed
+    path's curvature times the reference speed). The reference is the
     predecessor's pose ``T`` seconds of *moving time* ago (moving time stops while the
     predecessor stands, so the time gap does not collapse into the predecessor when the leader
     stops longer than T, and the follower restarts as soon as its predecessor does). Feed-forward
     of the reference speed and yaw rate, averaged over a window (low-pass without lag, because
     the history already holds the samples after the reference point) and taken
     ``preview_s`` ahead to cancel the actuation lag; feedback on the longitudinal, lateral and
-    heading errors with speed-scheduled gains so the lateral error decays like a second-order
-    system of natural frequency ``omega_n_radps`` at any speed.
+    heading errors with speed-scheduled gains so the lateral error decays like a critically
+    damped second-order system of natural frequency ``omega_n_radps`` at any speed.
 
 Pure Python, no numpy, no I/O.
 """
@@ -158,8 +161,8 @@ class TrackingLaw(FollowerLaw):
         self,
         *,
         delay_s: float,
-        omega_n_radps: float = 1.5,
-        zeta: float = 0.9,
+        omega_n_radps: float = 2.5,
+        zeta: float = 1.0,
         kx_per_s: float = 1.0,
         preview_s: float = 0.1,
         ff_window_s: float = 0.4,
@@ -170,7 +173,8 @@ class TrackingLaw(FollowerLaw):
         Args:
             delay_s: time gap T, counted in the predecessor's moving time (s).
             omega_n_radps: natural frequency of the lateral error dynamics (rad/s).
-            zeta: damping ratio of the lateral error dynamics.
+            zeta: damping ratio of the lateral error dynamics; 1 (critical damping) keeps the
+                response to a step of the path free of overshoot.
             kx_per_s: gain on the longitudinal error (1/s).
             preview_s: how far ahead of the reference the feed-forward is read; set it to the
                 robot's actuation lag plus one control period (s).
@@ -192,10 +196,13 @@ class TrackingLaw(FollowerLaw):
         self, history: PoseHistory, own: FollowerInputs, t_s: float
     ) -> tuple[float, float, Coverage]:
         m_ref = history.moving_time_at(t_s) - self.delay_s
-        ref = history.at(history.time_at_moving_time(m_ref))
+        ref = history.smoothed_at(history.time_at_moving_time(m_ref))
         t_ff = history.time_at_moving_time(m_ref + self.preview_s)
         half = 0.5 * self.ff_window_s
-        v_r, w_r = history.mean_rates(t_ff - half, t_ff + half)
+        v_r, _ = history.mean_rates(t_ff - half, t_ff + half)
+        # Yaw rate fed forward from the smoothed path's curvature, consistent with the path the
+        # follower tracks (the broadcast yaw rate carries the predecessor's own corrections).
+        w_r = history.smoothed_at(t_ff).curvature_per_m * v_r
         # The reference point runs through the predecessor's past at (moving rate now) /
         # (moving rate back then) of real time: it halts when the predecessor halts, even
         # though the predecessor was at full speed where the reference stands.
@@ -278,7 +285,17 @@ class FollowerController:
         )
 
 
-_HISTORY_KEYS = ("max_duration_s", "max_samples", "max_extrapolation_s", "moving_speed_mps")
+# The default law tracks the predecessor's path smoothed over ±0.4 s (20 samples at 50 Hz: the
+# broadcast noise shrinks about 3x). The window must end well before the reference, T behind
+# the newest sample, hence at most 0.4 T; much wider windows cut curvature steps measurably.
+_SMOOTH_HALF_WINDOW_S = 0.4
+_HISTORY_KEYS = (
+    "max_duration_s",
+    "max_samples",
+    "max_extrapolation_s",
+    "moving_speed_mps",
+    "smooth_half_window_s",
+)
 _GUARD_KEYS = tuple(f.name for f in fields(GuardLimits))
 
 
@@ -330,6 +347,8 @@ def make_controller(name: str, **params: Any) -> FollowerController:
         delay_s = float(law_p["delay_s"])
         hist_p.setdefault("max_duration_s", 3.0 * delay_s + 30.0)
         hist_p.setdefault("max_samples", 8192)
+        if cls is TrackingLaw:
+            hist_p.setdefault("smooth_half_window_s", min(_SMOOTH_HALF_WINDOW_S, 0.4 * delay_s))
         history = PoseHistory(**hist_p)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"controller {name!r}: {exc}") from exc

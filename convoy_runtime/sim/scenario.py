@@ -65,7 +65,12 @@ class Noise(_Strict):
     relative_range_m: float = Field(default=0.0, ge=0.0)
     relative_bearing_rad: float = Field(default=0.0, ge=0.0)
     relative_yaw_rad: float = Field(default=0.0, ge=0.0)
-    """Noise of a follower's relative measurement of its predecessor."""
+    """White noise of a follower's relative measurement of its predecessor."""
+    relative_range_bias_m: float = Field(default=0.0, ge=0.0)
+    relative_bearing_bias_rad: float = Field(default=0.0, ge=0.0)
+    relative_yaw_bias_rad: float = Field(default=0.0, ge=0.0)
+    """1-σ of each follower's *constant* relative-sensor bias (drawn once per robot): the
+    offset of a laser's estimate of the robot ahead's centre, a mounting misalignment."""
     predecessor_xy_m: float = Field(default=0.0, ge=0.0)
     predecessor_yaw_rad: float = Field(default=0.0, ge=0.0)
     """Noise on each pose sample a robot broadcasts (per axis), as its follower receives it."""
