@@ -48,6 +48,8 @@ class DemoOptions:
     k2: float = 1.0
     seed: int = 0
     secure: bool = False
+    topology: bool = False
+    """Run the topology script: index 2 leaves and re-joins at the tail, split, merge."""
 
     def fleet_options(self) -> FleetOptions:
         """The fleet this demo starts."""
@@ -105,8 +107,11 @@ def run_demo(opts: DemoOptions, *, stop: threading.Event) -> dict[str, Any]:
     fleet = Fleet(plan)
     live = fleet.view
     started = time.monotonic()
+    script = None
     try:
         fleet.start(stop=stop)
+        if opts.topology:
+            script = _TopologyScript(fleet, stop)
         hard_cap_s = (opts.duration_s if opts.duration_s is not None
                       else plan.course_duration_s + 30.0 + 4.0 * opts.delay_s * len(ids))
         last_topology = 0.0
@@ -119,7 +124,7 @@ def run_demo(opts: DemoOptions, *, stop: threading.Event) -> dict[str, Any]:
             while not stop.is_set():
                 now = time.monotonic()
                 elapsed = now - started
-                if now - last_topology >= 1.0:
+                if script is None and now - last_topology >= 1.0:
                     fleet.publish_topology()
                     last_topology = now
                 dead = fleet.dead()
@@ -128,6 +133,9 @@ def run_demo(opts: DemoOptions, *, stop: threading.Event) -> dict[str, Any]:
                               fleet.group.log_dir)
                     break
                 phase, done = _phase(live, ids, plan.course_duration_s)
+                if script is not None:
+                    phase = f"{phase}; topology: {script.phase}"
+                    done = done or script.finished_for_s() > 15.0
                 if done and opts.duration_s is None:
                     still_since = still_since or now
                     if now - still_since > 3.0:
@@ -147,9 +155,58 @@ def run_demo(opts: DemoOptions, *, stop: threading.Event) -> dict[str, Any]:
                 display.update(_table(live, ids, time.monotonic() - started, "stopping"))
                 display.stop()
     finally:
+        events = script.close() if script is not None else []
         fleet.close()
     duration = time.monotonic() - started
-    return _finish(opts, plan, live, duration, console)
+    return _finish(opts, plan, live, duration, console, events=events)
+
+
+class _TopologyScript:
+    """``--topology``: the fleet's topology manager and the leave/join/split/merge script."""
+
+    def __init__(self, fleet: Fleet, stop: threading.Event) -> None:
+        from convoy_runtime.topology import TopologyManager, run_topology_script
+
+        ids = fleet.plan.robot_ids
+        self.manager = TopologyManager(fleet.bus, fleet.plan.options.fleet,
+                                       columns={"main": ids}, adopt_s=0.0)
+        self.manager.start()
+        self.events: list[Any] = []
+        self.phase = "waiting"
+        self._done_at: float | None = None
+        self._fleet = fleet
+
+        def script() -> None:
+            self.phase = "running"
+            try:
+                self.events = run_topology_script(self.manager, ids, stop)
+                self.phase = "done"
+            except Exception as exc:  # a refused operation ends the script, not the demo
+                log.error("topology script stopped: %s", exc)
+                self.events = self.manager.events()
+                self.phase = f"stopped: {exc}"
+            self._done_at = time.monotonic()
+
+        self._thread = threading.Thread(target=script, name="topology-script", daemon=True)
+        self._thread.start()
+
+    def finished_for_s(self) -> float:
+        """Seconds since the script ended (0 while it runs)."""
+        return 0.0 if self._done_at is None else time.monotonic() - self._done_at
+
+    def close(self) -> list[dict[str, Any]]:
+        """Stop the manager; the events with where they happened, for the report."""
+        self._thread.join(timeout=5.0)
+        self.manager.close()
+        out = []
+        for ev in self.events or self.manager.events():
+            where = self._fleet.view.position_at(ev.robot, ev.t_s) if ev.robot else None
+            out.append({"version": ev.version, "event": ev.event, "robot": ev.robot,
+                        "from_state": ev.from_state, "to_state": ev.to_state,
+                        "detail": ev.detail,
+                        "x_m": None if where is None else round(where[0], 3),
+                        "y_m": None if where is None else round(where[1], 3)})
+        return out
 
 
 def _phase(live: FleetView, ids: list[str], course_s: float) -> tuple[str, bool]:
@@ -179,7 +236,7 @@ def _progress_line(live: FleetView, ids: list[str], elapsed: float, phase: str) 
 
 
 def _finish(opts: DemoOptions, plan: FleetPlan, live: FleetView, duration_s: float,
-            console: Any) -> dict[str, Any]:
+            console: Any, *, events: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     from rich.table import Table
 
     tracks = live.snapshot()
@@ -189,13 +246,15 @@ def _finish(opts: DemoOptions, plan: FleetPlan, live: FleetView, duration_s: flo
         tracks, plan.robot_ids, radius_m=ROBOT_RADIUS_M, collisions=collisions,
         duration_s=duration_s,
         extra={"controller": opts.controller, "delay_s": opts.delay_s, "course": opts.course,
-               "fleet": opts.fleet},
+               "fleet": opts.fleet, **({"topology_events": events} if opts.topology else {})},
     )
     write_report(report, plan.out_dir)
     try:
+        markers = [(e["x_m"], e["y_m"], f"{e['event']} {e['robot']}") for e in events or []
+                   if e["x_m"] is not None]
         plot_trajectories(tracks, plan.robot_ids, plan.out_dir / "trajectories.png",
                           title=f"Convoy paths — controller '{opts.controller}', "
-                                f"T = {opts.delay_s} s")
+                                f"T = {opts.delay_s} s", events=markers)
         last = tracks.get(plan.robot_ids[-1])
         if last is not None and last.t_s:
             plot_speed(last, plan.out_dir / "last_robot_speed.png")

@@ -175,10 +175,15 @@ class FleetView:
     status: dict[str, RobotStatus] = field(default_factory=dict)
     status_mono_s: dict[str, float] = field(default_factory=dict)
     collisions: list[SimEvent] = field(default_factory=list)
+    sim_offset_s: float | None = None
+    """``time.monotonic()`` minus the world's simulated time, taken at the first ground truth
+    (maps a launcher-side event time onto the tracks' time line)."""
 
     def on_truth(self, rec: Any) -> None:
         msg: GroundTruth = rec.msg
         with self.lock:
+            if self.sim_offset_s is None:
+                self.sim_offset_s = time.monotonic() - msg.sim_time_s
             track = self.tracks.setdefault(msg.robot_id, Track(msg.robot_id))
             if track.t_s and msg.sim_time_s <= track.t_s[-1]:
                 return
@@ -199,6 +204,17 @@ class FleetView:
         """Each robot's latest reported state."""
         with self.lock:
             return {rid: st.state.value for rid, st in self.status.items()}
+
+    def position_at(self, robot_id: str, mono_s: float) -> tuple[float, float] | None:
+        """Where ``robot_id`` was (ground truth) at monotonic time ``mono_s``."""
+        import bisect
+
+        with self.lock:
+            track = self.tracks.get(robot_id)
+            if track is None or not track.t_s or self.sim_offset_s is None:
+                return None
+            i = min(bisect.bisect_left(track.t_s, mono_s - self.sim_offset_s), len(track.t_s) - 1)
+            return track.x_m[i], track.y_m[i]
 
     def speed(self, robot_id: str) -> float | None:
         """A robot's latest true speed (m/s), None before any ground truth."""

@@ -218,10 +218,12 @@ class Agent:
             self._topology = topo
             found = topo.locate(self.robot_id)
             if found is not None:
-                self.role = Role.LEADER if found[1] == 0 else Role.FOLLOWER
+                # The head of a column leads; JOINING / LEAVING robots ahead are skipped
+                # (docs/topology.md), so that is the first robot with no target.
+                leads = topo.predecessor_of(self.robot_id) is None
+                self.role = Role.LEADER if leads else Role.FOLLOWER
         if self.follower is not None:
-            pred = topo.predecessor_of(self.robot_id) if self.role is Role.FOLLOWER else None
-            self.follower.retarget(pred)
+            self.follower.apply_topology(topo, follows=self.role is Role.FOLLOWER)
 
     def _on_operator(self, rec: Received[OperatorCommand]) -> None:
         cmd = rec.msg
@@ -359,7 +361,15 @@ class Agent:
             else:
                 v, w = follower.command(pose, twist, extra_gap_m=out.extra_gap_m,
                                         now_mono_ns=now_mono_ns)
+            # Scale the turn rate with the speed: the path's curvature is kept, and a scale of 0
+            # leaves the wheels at exactly zero rather than turning on the spot.
             v *= out.speed_scale
+            w *= out.speed_scale
+        elif out.state is RobotState.FAULT:
+            # The board has already stopped the motors (link lost, board reset, or its watchdog
+            # after a stall): a braking ramp would only drive a re-armed board again.
+            v, w = 0.0, 0.0
+            follower.reset_guard()
         else:
             v, w = self._stopping(dt_s)
             follower.reset_guard(v, w)

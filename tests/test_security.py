@@ -27,7 +27,7 @@ from convoy_runtime.bus.zenoh_bus import ZenohBus
 from convoy_runtime.cli.main import app
 from convoy_runtime.config import AgentSettings, RouterSettings, ZenohSettings, load_settings
 from convoy_runtime.errors import BusError
-from convoy_runtime.proc import _die_with_parent
+from convoy_runtime.proc import die_with_parent
 from convoy_runtime.security import (
     CA_CERT_FILE,
     Role,
@@ -335,7 +335,7 @@ def _start_secure_router(tmp: Path, certs: Path) -> RouterProcess:
             popen = subprocess.Popen(
                 [sys.executable, "-m", "convoy_runtime.cli", "router", "--config", str(config)],
                 stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
-                env=subprocess_env(), cwd=REPO_ROOT, preexec_fn=_die_with_parent,
+                env=subprocess_env(), cwd=REPO_ROOT, preexec_fn=die_with_parent,
             )
         proc = RouterProcess(port=port, endpoint=f"tls/127.0.0.1:{port}", popen=popen,
                              log_path=log_path)

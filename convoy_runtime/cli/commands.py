@@ -81,6 +81,14 @@ def demo(
     secure: Annotated[
         bool, typer.Option(help="Mutual TLS + default-deny ACL (certificates in OUT/certs).")
     ] = False,
+    topology: Annotated[
+        bool, typer.Option(help="Leave, re-join at the tail, split and merge while driving "
+                           "(a two-lap course).")
+    ] = False,
+    explore: Annotated[
+        bool, typer.Option(help="The unknown room: the leader maps it and passes goals A-D "
+                           "through the offboard service.")
+    ] = False,
 ) -> None:
     """Run a whole convoy on this machine: router, world, leader and followers as processes.
 
@@ -93,6 +101,10 @@ def demo(
       convoy demo --controller paper --check
 
       convoy demo --secure
+
+      convoy demo --topology       # leave, join, split, merge while driving
+
+      convoy demo --explore        # map the unknown room, pass goals A-D
     """
     from convoy_runtime.demo import DemoOptions, demo_ok, run_demo
     from convoy_runtime.proc import install_stop_signals
@@ -100,11 +112,23 @@ def demo(
     setup_logging("WARNING")
     stop = threading.Event()
     install_stop_signals(stop)
+    if topology and explore:
+        fail("choose one of --topology and --explore")
+    if topology and followers < 3:
+        fail("--topology needs at least 3 followers")
     opts = DemoOptions(followers=followers, duration_s=duration, headless=headless, out_dir=out,
                        controller=controller, delay_s=delay, k1=k1, k2=k2, seed=seed,
-                       secure=secure)
+                       secure=secure, topology=topology,
+                       course="lab-loop" if topology else "lab")
     try:
-        report = run_demo(opts, stop=stop)
+        if explore:
+            from convoy_runtime.explore import ExploreOptions, run_explore
+
+            report = run_explore(ExploreOptions(
+                followers=followers, out_dir=out, seed=seed, controller=controller,
+                headless=headless), stop=stop)
+        else:
+            report = run_demo(opts, stop=stop)
     except (ConvoyError, RuntimeError) as exc:
         fail(str(exc), code=3)
     if check and not demo_ok(report):
@@ -168,14 +192,17 @@ def bench_localization(
     ] = 0.1,
     seed: Annotated[int, typer.Option(help="Noise seed.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    plot: Annotated[
+        Path | None, typer.Option(help="Draw the error over time per robot to this PNG.")
+    ] = None,
 ) -> None:
     """Follower EKFs down the column (the paper's Fig. 4): error per robot index.
 
-    Example: convoy bench localization --followers 10 --error-bound 0.05
+    Example: convoy bench localization --followers 10 --error-bound 0.1 --plot fig4.png
     """
     from convoy_runtime.bench.localization import main as loc_main
 
-    loc_main(followers, error_bound, seed, as_json=as_json)
+    loc_main(followers, error_bound, seed, as_json=as_json, plot=plot)
 
 
 @bench_app.command("agent")

@@ -238,6 +238,11 @@ def main() -> None:
 _COMMAND_MODULES: tuple[str, ...] = (
     "convoy_runtime.cli.commands",
     "convoy_runtime.cli.security",
+    "convoy_runtime.cli.deploy",
+    "convoy_runtime.cli.operate",
+    "convoy_runtime.cli.faults",
+    "convoy_runtime.cli.offboard",
+    "convoy_runtime.cli.topology",
 )
 """Modules whose import registers more commands on :data:`app` (one per topic)."""
 
