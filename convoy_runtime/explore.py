@@ -1,14 +1,14 @@
 """``convoy demo --explore``: the paper's experiment A with the convoy behind the leader.
 
-Router, world (the unknown ``room`` map; the leader carries a virtual URG-04LX), the offboard
-service (mapper + planner) and one agent per robot run as separate processes on loopback. The
-leader's source is ``planner``: it tracks the offboard path while the operator's goals A, B,
-C, D (the map's ``[[goal]]`` entries) are sent once the convoy is up; the followers keep the
-convoy behind it. The run ends when every goal is reported reached or unreachable (or at the
-time cap). It writes, in the output folder, ``report.json`` (the convoy report plus
-``goals_reached``, ``goal_events``, ``map_distance_errors``, ``mapper``) and ``map.png``: the
-last occupancy grid with every robot's ground-truth path and the goals, like the paper's
-Fig. 8.
+The fleet comes from the shared launcher (:mod:`convoy_runtime.launch`): router, world (the
+unknown ``room`` map; the leader carries a virtual URG-04LX), the offboard service (mapper +
+planner) and one agent per robot, as separate processes on loopback. The leader's source is
+``planner``: it tracks the offboard path while the operator's goals A, B, C, D (the map's
+``[[goal]]`` entries) are sent once the convoy is up; the followers keep the convoy behind it.
+The run ends when every goal is reported reached or unreachable (or at the time cap). It
+writes, in the output folder, ``report.json`` (the convoy report plus ``goals_reached``,
+``goal_events``, ``map_distance_errors``, ``mapper``) and ``map.png``: the last occupancy grid
+with every robot's ground-truth path and the goals, like the paper's Fig. 8.
 
 Entry point: :func:`run_explore` (``convoy demo --explore`` calls it).
 """
@@ -25,32 +25,26 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from convoy_runtime.config import AgentSettings, _toml_value, dump_default_toml
-from convoy_runtime.proc import ProcessGroup, free_tcp_port, python_command, wait_for_port
+from convoy_runtime.demo import _progress_line, _table
+from convoy_runtime.launch import ROBOT_RADIUS_M, Fleet, FleetOptions, FleetView, plan_fleet
 from convoy_runtime.report import Track, build_report, write_report
 from convoy_runtime.sim.world_map import WorldMap, load_map, shipped_maps
-from protocols.keys import fleet_key, robot_key, robot_wildcard, sim_events_key
+from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
-    Column,
-    ConvoyTopology,
     GoalList,
     GoalState,
     GoalStatus,
-    GroundTruth,
     OccupancyGrid,
     PoseEstimate,
     RobotState,
-    RobotStatus,
-    SimEvent,
-    SimEventKind,
 )
 
 __all__ = ["ExploreOptions", "map_distance_errors", "plot_map", "run_explore"]
 
 log = logging.getLogger(__name__)
 
-ROBOT_RADIUS_M = 0.08
-"""As the plain demo: small two-wheel robots, 16 cm across."""
+_SETTLED_S = 4.0
+"""After the last goal is settled the convoy keeps running this long (the followers close up)."""
 
 
 @dataclass
@@ -70,108 +64,57 @@ class ExploreOptions:
     seed: int = 0
     max_duration_s: float = 170.0
     headless: bool = True
+    """No live table; a progress line every 5 s."""
+
+    def fleet_options(self) -> FleetOptions:
+        """The fleet this demo starts: the leader with a scanner tracking the planner, the
+        offboard service, the followers behind on a straight line."""
+        return FleetOptions(
+            followers=self.followers, controller=self.controller, delay_s=self.delay_s,
+            fleet=self.fleet, seed=self.seed, map_file=self.map_name,
+            start_x_m=self.start_xy_m[0], start_y_m=self.start_xy_m[1],
+            spacing_m=self.spacing_m, lidar=True, offboard=True,
+            robot_overrides={"r0": {"leader": {"source": "planner",
+                                               "cruise_mps": self.cruise_mps}}})
 
 
 @dataclass
-class _Seen:
+class _GoalView:
+    """What explore watches beyond the fleet view: goal status, the map, the leader's
+    estimate against its ground truth (updated from transport threads)."""
+
+    fleet: FleetView
+    leader: str
     lock: threading.Lock = field(default_factory=threading.Lock)
-    tracks: dict[str, Track] = field(default_factory=dict)
-    status: dict[str, RobotStatus] = field(default_factory=dict)
-    collisions: list[SimEvent] = field(default_factory=list)
-    goal_events: list[tuple[float, str, str, str]] = field(default_factory=list)
+    goal_events: list[tuple[str, str, str]] = field(default_factory=list)
+    """(goal name, state, reason) in arrival order."""
     grid: OccupancyGrid | None = None
-    leader_est: list[tuple[float, float, float]] = field(default_factory=list)
-    truth_now: dict[str, tuple[float, float]] = field(default_factory=dict)
     pose_errors_m: list[float] = field(default_factory=list)
-
-    def on_truth(self, rec: Any) -> None:
-        m: GroundTruth = rec.msg
-        with self.lock:
-            track = self.tracks.setdefault(m.robot_id, Track(m.robot_id))
-            if not track.t_s or m.sim_time_s > track.t_s[-1]:
-                track.add(m.sim_time_s, m.pose.x_m, m.pose.y_m, m.pose.yaw_rad, m.twist.v_mps)
-            self.truth_now[m.robot_id] = (m.pose.x_m, m.pose.y_m)
-
-    def on_status(self, rec: Any) -> None:
-        with self.lock:
-            self.status[rec.msg.robot_id] = rec.msg
-
-    def on_event(self, rec: Any) -> None:
-        if rec.msg.kind in (SimEventKind.COLLISION_ROBOT, SimEventKind.COLLISION_WALL):
-            with self.lock:
-                self.collisions.append(rec.msg)
 
     def on_goal(self, rec: Any) -> None:
         m: GoalStatus = rec.msg
         with self.lock:
-            self.goal_events.append((time.monotonic(), m.goal_name, m.state.value, m.reason))
+            self.goal_events.append((m.goal_name, m.state.value, m.reason))
 
     def on_grid(self, rec: Any) -> None:
         with self.lock:
             self.grid = rec.msg
 
-    def leader_pose(self, leader: str) -> Any:
-        def on_pose(rec: Any) -> None:
-            m: PoseEstimate = rec.msg
-            with self.lock:
-                truth = self.truth_now.get(leader)
-                if truth is not None:
-                    self.pose_errors_m.append(math.hypot(m.pose.x_m - truth[0],
-                                                         m.pose.y_m - truth[1]))
-        return on_pose
+    def on_leader_pose(self, rec: Any) -> None:
+        m: PoseEstimate = rec.msg
+        with self.fleet.lock:
+            track = self.fleet.tracks.get(self.leader)
+            truth = (track.x_m[-1], track.y_m[-1]) if track and track.t_s else None
+        if truth is None:
+            return
+        with self.lock:
+            self.pose_errors_m.append(math.hypot(m.pose.x_m - truth[0], m.pose.y_m - truth[1]))
 
-
-def _world_toml(fields: dict[str, Any], robots: list[dict[str, Any]]) -> str:
-    lines = [f"{k} = {_toml_value(v)}" for k, v in fields.items() if not isinstance(v, dict)]
-    for section, values in fields.items():
-        if isinstance(values, dict):
-            lines.append(f"\n[{section}]")
-            lines.extend(f"{k} = {_toml_value(v)}" for k, v in values.items())
-    for robot in robots:
-        lines.append("\n[[robots]]")
-        lines.extend(f"{k} = {_toml_value(v)}" for k, v in robot.items())
-    return "\n".join(lines) + "\n"
-
-
-def _plan(opts: ExploreOptions, out_dir: Path) -> tuple[list[str], str, dict[str, Path]]:
-    cfg = out_dir / "config"
-    cfg.mkdir(parents=True, exist_ok=True)
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    ids = [f"r{i}" for i in range(opts.followers + 1)]
-    lidar_port = free_tcp_port()
-    x0, y0 = opts.start_xy_m
-    files: dict[str, Path] = {}
-    robots = []
-    for i, rid in enumerate(ids):
-        port = free_tcp_port()
-        x = round(x0 - i * opts.spacing_m, 4)
-        robot: dict[str, Any] = {"id": rid, "x_m": x, "y_m": y0, "yaw_rad": 0.0,
-                                 "arduino_port": port}
-        agent: dict[str, Any] = {
-            "fleet": opts.fleet, "robot_id": rid, "role": "leader" if i == 0 else "follower",
-            "zenoh": {"connect": [endpoint]}, "serial": {"port": f"socket://127.0.0.1:{port}"},
-            "geometry": {"radius_m": ROBOT_RADIUS_M},
-            "control": {"controller": opts.controller, "delay_s": opts.delay_s},
-            "initial_pose": {"x_m": x, "y_m": y0, "yaw_rad": 0.0},
-        }
-        if i == 0:
-            robot.update({"lidar": True, "lidar_port": lidar_port})
-            agent["lidar"] = {"port": f"socket://127.0.0.1:{lidar_port}"}
-            agent["leader"] = {"source": "planner", "cruise_mps": opts.cruise_mps}
-        robots.append(robot)
-        files[rid] = cfg / f"{rid}.toml"
-        files[rid].write_text(dump_default_toml(AgentSettings, overrides=agent))
-    from offboard.settings import OffboardSettings
-
-    files["offboard"] = cfg / "offboard.toml"
-    files["offboard"].write_text(dump_default_toml(OffboardSettings, overrides={
-        "fleet": opts.fleet, "leader": ids[0], "zenoh": {"connect": [endpoint]},
-        "planner": {"robot_radius_m": ROBOT_RADIUS_M + 0.02}}))
-    files["world"] = cfg / "world.toml"
-    files["world"].write_text(_world_toml(
-        {"fleet": opts.fleet, "map_file": opts.map_name, "seed": opts.seed,
-         "zenoh": {"connect": [endpoint]}, "geometry": {"radius_m": ROBOT_RADIUS_M}}, robots))
-    return ids, endpoint, files
+    def settled(self) -> set[str]:
+        """Goals reported reached or unreachable."""
+        final = (GoalState.REACHED.value, GoalState.UNREACHABLE.value)
+        with self.lock:
+            return {name for name, state, _ in self.goal_events if state in final}
 
 
 def _grid_arrays(grid: OccupancyGrid) -> Any:
@@ -262,106 +205,93 @@ def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any
     Raises:
         RuntimeError: a process did not come up (its log is named).
     """
-    from convoy_runtime.bus.zenoh_bus import ZenohBus
-    from convoy_runtime.config import ZenohSettings
+    from rich.console import Console
+    from rich.live import Live
 
+    console = Console()
     out_dir = opts.out_dir or Path.cwd() / f"convoy-explore-{datetime.now():%Y%m%d-%H%M%S}"
-    out_dir.mkdir(parents=True, exist_ok=True)
     world_map = load_map(shipped_maps().get(opts.map_name, Path(opts.map_name)))
     goal_list = GoalList(goals=tuple(world_map.goal(n) for n in opts.goals), sender="operator")
-    ids, endpoint, files = _plan(opts, out_dir)
-    seen = _Seen()
-    group = ProcessGroup(log_dir=out_dir / "logs")
-    bus = None
+    plan = plan_fleet(opts.fleet_options(), out_dir)
+    ids = plan.robot_ids
+    console.print(f"[bold]convoy demo --explore[/]: leader + {opts.followers} followers in the "
+                  f"unknown '{world_map.name}', goals {' '.join(opts.goals)}; output in {out_dir}")
+    fleet = Fleet(plan)
+    seen = _GoalView(fleet.view, ids[0])
     started = time.monotonic()
-    goals_sent_s: float | None = None
-    stats_path = out_dir / "offboard-stats.json"
+    display = None
     try:
-        port = int(endpoint.rsplit(":", 1)[1])
-        group.start("router", python_command("convoy_runtime.cli", "router", "--listen",
-                                             endpoint))
-        if not wait_for_port("127.0.0.1", port, timeout_s=15.0):
-            raise RuntimeError(f"the router did not come up; see {group.log_dir}/router.log")
-        bus = ZenohBus(ZenohSettings(connect=[endpoint]), node_id="explore")
+        fleet.start(stop=stop)
         f = opts.fleet
-        bus.subscribe(f"convoy/@v1/{f}/sim/truth/*", GroundTruth, seen.on_truth)
-        bus.subscribe(robot_wildcard(f, "status"), RobotStatus, seen.on_status)
-        bus.subscribe(sim_events_key(f), SimEvent, seen.on_event)
-        bus.subscribe(fleet_key(f, "goal_status"), GoalStatus, seen.on_goal)
-        bus.subscribe(fleet_key(f, "map"), OccupancyGrid, seen.on_grid)
-        bus.subscribe(robot_key(f, ids[0], "pose"), PoseEstimate, seen.leader_pose(ids[0]))
-        group.start("world", python_command("convoy_runtime.cli", "world", "--config",
-                                            str(files["world"])))
-        _wait_present(bus, fleet_key(f, "world/alive"), group, stop, "world")
-        group.start("offboard", python_command("convoy_runtime.cli", "offboard", "--config",
-                                               str(files["offboard"]), "--stats-out",
-                                               str(stats_path)))
-        _wait_present(bus, fleet_key(f, "offboard/alive"), group, stop, "offboard")
-        for rid in reversed(ids):
-            group.start(rid, python_command("robots.agent", "--config", str(files[rid])))
-        topology = ConvoyTopology(version=1, columns=(Column(convoy_id="main",
-                                                             robots=tuple(ids)),),
-                                  sender="explore")
-        last_topology = 0.0
-        last_print = 0.0
-        settled_s: float | None = None
-        while not stop.is_set():
-            now = time.monotonic()
-            if now - last_topology >= 1.0:
-                bus.publish(fleet_key(f, "topology"), topology)
-                last_topology = now
-            if [c.name for c in group.children if not c.alive]:
-                log.error("a process exited; see %s", group.log_dir)
-                break
-            with seen.lock:
-                states = {r: seen.status[r].state for r in ids if r in seen.status}
-                done = {name for _, name, state, _ in seen.goal_events
-                        if state in (GoalState.REACHED.value, GoalState.UNREACHABLE.value)}
-            if goals_sent_s is None and len(states) == len(ids) and all(
-                    s in (RobotState.READY, RobotState.RUNNING) for s in states.values()):
-                bus.publish(fleet_key(f, "goals"), goal_list)
-                goals_sent_s = now
-                log.info("goals sent: %s", " ".join(opts.goals))
-            if goals_sent_s is not None and set(opts.goals) <= done:
-                settled_s = settled_s or now
-                if now - settled_s > 4.0:
-                    break
-            if now - started > opts.max_duration_s:
-                log.warning("time cap reached")
-                break
-            if now - last_print > 5.0:
-                last_print = now
-                print(f"[{now - started:5.1f} s] " + " ".join(
-                    f"{r}:{states[r].value if r in states else '-'}" for r in ids)
-                    + f"  goals done: {' '.join(sorted(done)) or '-'}", flush=True)
-            stop.wait(0.25)
+        fleet.bus.subscribe(fleet_key(f, "goal_status"), GoalStatus, seen.on_goal)
+        fleet.bus.subscribe(fleet_key(f, "map"), OccupancyGrid, seen.on_grid)
+        fleet.bus.subscribe(robot_key(f, ids[0], "pose"), PoseEstimate, seen.on_leader_pose)
+        display = None if opts.headless else Live(console=console, refresh_per_second=4)
+        if display is not None:
+            display.start()
+        _drive(opts, fleet, seen, goal_list, display, console, stop, started)
     finally:
-        group.stop_all(grace_s=5.0)
-        if bus is not None:
-            bus.close()
-    return _finish(opts, ids, seen, world_map, out_dir, stats_path, time.monotonic() - started)
+        if display is not None:
+            display.stop()
+        fleet.close()
+    return _finish(opts, ids, fleet.view, seen, world_map, out_dir, plan.offboard_stats_file,
+                   time.monotonic() - started)
 
 
-def _wait_present(bus: Any, key: str, group: ProcessGroup, stop: threading.Event,
-                  name: str) -> None:
-    deadline = time.monotonic() + 30.0
-    while not bus.present(key, timeout_s=0.5):
-        if time.monotonic() > deadline or not group.children[-1].alive or stop.is_set():
-            raise RuntimeError(f"the {name} did not come up; see {group.log_dir}/{name}.log")
-        time.sleep(0.2)
+def _drive(opts: ExploreOptions, fleet: Fleet, seen: _GoalView, goal_list: GoalList,
+           display: Any, console: Any, stop: threading.Event, started: float) -> None:
+    """Keep the topology published, send the goals once the convoy is up, watch for the end."""
+    ids = fleet.plan.robot_ids
+    ready = {RobotState.READY.value, RobotState.RUNNING.value}
+    goals_sent = False
+    settled_s: float | None = None
+    last_topology = last_print = 0.0
+    while not stop.is_set():
+        now = time.monotonic()
+        if now - last_topology >= 1.0:
+            fleet.publish_topology()
+            last_topology = now
+        dead = fleet.dead()
+        if dead:
+            log.error("process(es) %s exited; see %s", ", ".join(dead), fleet.group.log_dir)
+            return
+        states = fleet.view.states()
+        done = seen.settled()
+        if not goals_sent and len(states) == len(ids) and set(states.values()) <= ready:
+            fleet.bus.publish(fleet_key(opts.fleet, "goals"), goal_list)
+            goals_sent = True
+            log.info("goals sent: %s", " ".join(opts.goals))
+        if goals_sent and set(opts.goals) <= done:
+            settled_s = settled_s or now
+            if now - settled_s > _SETTLED_S:
+                return
+        if now - started > opts.max_duration_s:
+            log.warning("time cap reached")
+            return
+        phase = (f"exploring (settled: {' '.join(sorted(done)) or 'none'})" if goals_sent
+                 else "waiting for the convoy")
+        if display is not None:
+            display.update(_table(fleet.view, ids, now - started, phase))
+        elif now - last_print >= 5.0:
+            console.print(_progress_line(fleet.view, ids, now - started, phase),
+                          highlight=False, soft_wrap=True)
+            last_print = now
+        stop.wait(0.25)
 
 
-def _finish(opts: ExploreOptions, ids: list[str], seen: _Seen, world_map: WorldMap,
-            out_dir: Path, stats_path: Path, duration_s: float) -> dict[str, Any]:
+def _finish(opts: ExploreOptions, ids: list[str], view: FleetView, seen: _GoalView,
+            world_map: WorldMap, out_dir: Path, stats_path: Path | None,
+            duration_s: float) -> dict[str, Any]:
+    tracks = view.snapshot()
+    with view.lock:
+        collisions = len(view.collisions)
     with seen.lock:
-        tracks = dict(seen.tracks)
-        collisions = len(seen.collisions)
         events = list(seen.goal_events)
         grid = seen.grid
         errors_m = list(seen.pose_errors_m)
-    reached = [name for _, name, state, _ in events if state == GoalState.REACHED.value]
+    reached = [name for name, state, _ in events if state == GoalState.REACHED.value]
     mapper: dict[str, Any] = {}
-    if stats_path.exists():
+    if stats_path is not None and stats_path.exists():
         stats = json.loads(stats_path.read_text())
         mapper = {k: stats[k] for k in ("scans_processed", "scans_skipped", "scans_rejected",
                                         "corrections_published", "grids_published",
@@ -380,7 +310,7 @@ def _finish(opts: ExploreOptions, ids: list[str], seen: _Seen, world_map: WorldM
         extra={"demo": "explore", "map": world_map.name, "fleet": opts.fleet,
                "delay_s": opts.delay_s, "controller": opts.controller,
                "goals": list(opts.goals), "goals_reached": reached,
-               "goal_events": [{"goal": n, "state": s, "reason": r} for _, n, s, r in events],
+               "goal_events": [{"goal": n, "state": s, "reason": r} for n, s, r in events],
                "map_distance_errors": distance_errors, "mapper": mapper},
     )
     write_report(report, out_dir)

@@ -8,6 +8,9 @@ them starts the fleet the same way::
         fleet.publish_topology()
         ...
 
+With ``FleetOptions(offboard=True)`` the offboard service (mapper + planner) runs too, started
+after the world; ``lidar=True`` gives the leader a virtual URG-04LX (``convoy demo --explore``).
+
 Every child dies with its parent (``PR_SET_PDEATHSIG``) and :meth:`Fleet.close` stops them
 agents first, so nothing is left behind.
 """
@@ -55,6 +58,10 @@ class FleetOptions:
     map_file: str = "lab"
     start_x_m: float = 3.0
     start_y_m: float = 1.0
+    """The leader's start; the followers stand behind it along -x, all heading +x."""
+    spacing_m: float | None = None
+    """Centre distance between neighbours at start (None: ``v₀·T`` of the course, never
+    closer than the safety distance plus a margin)."""
     start_delay_s: float = 2.0
     leader_source: str = "course"
     secure: bool = False
@@ -63,6 +70,16 @@ class FleetOptions:
     agent_overrides: dict[str, Any] = field(default_factory=dict)
     """Extra agent config, section → {key: value}, merged into every agent's file."""
     world_overrides: dict[str, Any] = field(default_factory=dict)
+    robot_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Per-robot agent config, robot id → section → {key: value}, merged after
+    ``agent_overrides`` (e.g. only the leader tracks the planner)."""
+    lidar: bool = False
+    """The leader carries a virtual URG-04LX: the world serves it on a free port and the
+    leader's ``[lidar] port`` points there."""
+    offboard: bool = False
+    """Run the offboard service (``convoy offboard``) for the leader, after the world."""
+    offboard_overrides: dict[str, Any] = field(default_factory=dict)
+    """Extra offboard service config, section → {key: value}."""
 
 
 @dataclass
@@ -78,6 +95,10 @@ class FleetPlan:
     course_duration_s: float
     certs_dir: Path | None = None
     """Secure mode: the fleet's certificates (None: plain TCP)."""
+    lidar_port: int | None = None
+    """The leader's virtual URG-04LX port (None: no scanner)."""
+    offboard_stats_file: Path | None = None
+    """Where the offboard service writes its final counters (None: no offboard service)."""
 
     @property
     def router_port(self) -> int:
@@ -98,8 +119,8 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
 def plan_fleet(opts: FleetOptions, out_dir: Path) -> FleetPlan:
     """Choose ports and start positions and write every process's config file.
 
-    Followers start on the leader's straight pre-history, spaced ``v₀·T`` (never closer than
-    the safety distance plus a margin).
+    Followers start on the leader's straight pre-history, ``opts.spacing_m`` apart (default
+    ``v₀·T``, never closer than the safety distance plus a margin).
     """
     from convoy_runtime.course import load_course
 
@@ -107,19 +128,24 @@ def plan_fleet(opts: FleetOptions, out_dir: Path) -> FleetPlan:
     cfg_dir.mkdir(parents=True, exist_ok=True)
     course = load_course(opts.course)
     v0 = next((s.v_mps for s in course.segments if s.v_mps > 0), 0.15)
-    spacing_m = max(v0 * opts.delay_s, 0.15 + 2 * ROBOT_RADIUS_M + 0.1)
+    spacing_m = (opts.spacing_m if opts.spacing_m is not None
+                 else max(v0 * opts.delay_s, 0.15 + 2 * ROBOT_RADIUS_M + 0.1))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     ids = [f"r{i}" for i in range(opts.followers + 1)]
     geometry = {"radius_m": ROBOT_RADIUS_M}
     robots: list[dict[str, Any]] = []
     files: dict[str, Path] = {}
     ports: dict[str, int] = {}
+    lidar_port = free_tcp_port() if opts.lidar else None
     for i, rid in enumerate(ids):
         port = free_tcp_port()
         ports[rid] = port
         x = round(opts.start_x_m - i * spacing_m, 4)
-        robots.append({"id": rid, "x_m": x, "y_m": opts.start_y_m, "yaw_rad": 0.0,
-                       "arduino_port": port})
+        robot: dict[str, Any] = {"id": rid, "x_m": x, "y_m": opts.start_y_m, "yaw_rad": 0.0,
+                                 "arduino_port": port}
+        if i == 0 and lidar_port is not None:
+            robot.update(lidar=True, lidar_port=lidar_port)
+        robots.append(robot)
         agent = {
             "fleet": opts.fleet, "robot_id": rid, "role": "leader" if i == 0 else "follower",
             "log_level": "INFO",
@@ -132,13 +158,25 @@ def plan_fleet(opts: FleetOptions, out_dir: Path) -> FleetPlan:
                        "start_delay_s": opts.start_delay_s},
             "initial_pose": {"x_m": x, "y_m": opts.start_y_m, "yaw_rad": 0.0},
         }
+        if i == 0 and lidar_port is not None:
+            agent["lidar"] = {"port": f"socket://127.0.0.1:{lidar_port}"}
+        agent = _merge(_merge(agent, opts.agent_overrides), opts.robot_overrides.get(rid, {}))
         files[rid] = cfg_dir / f"{rid}.toml"
-        files[rid].write_text(to_toml(_merge(agent, opts.agent_overrides)))
+        files[rid].write_text(to_toml(agent))
     world = {"fleet": opts.fleet, "map_file": opts.map_file, "seed": opts.seed,
              "zenoh": {"connect": [endpoint]}, "geometry": geometry, "robots": robots}
     files["world"] = cfg_dir / "world.toml"
     files["world"].write_text(to_toml(_merge(world, opts.world_overrides)))
-    plan = FleetPlan(opts, out_dir, ids, endpoint, files, ports, course.duration_s)
+    stats_file = None
+    if opts.offboard:
+        # The planner keeps the leader's whole body (plus a little) off the inflated walls.
+        offboard = {"fleet": opts.fleet, "leader": ids[0], "zenoh": {"connect": [endpoint]},
+                    "planner": {"robot_radius_m": ROBOT_RADIUS_M + 0.02}}
+        files["offboard"] = cfg_dir / "offboard.toml"
+        files["offboard"].write_text(to_toml(_merge(offboard, opts.offboard_overrides)))
+        stats_file = out_dir / "offboard-stats.json"
+    plan = FleetPlan(opts, out_dir, ids, endpoint, files, ports, course.duration_s,
+                     lidar_port=lidar_port, offboard_stats_file=stats_file)
     if opts.secure:
         _secure(plan)
     return plan
@@ -257,7 +295,8 @@ class Fleet:
         self.children: dict[str, Child] = {}
 
     def start(self, *, timeout_s: float = 30.0, stop: threading.Event | None = None) -> None:
-        """Start router, world and agents; return once the world is up (agents may still boot).
+        """Start router, world, the offboard service (if planned) and agents; return once the
+        world and the offboard service are up (agents may still boot).
 
         Raises:
             RuntimeError: a process did not come up; the message names its log file.
@@ -288,15 +327,27 @@ class Fleet:
         self.children["world"] = self.group.start(
             "world", python_command("convoy_runtime.cli", "world", "--config",
                                     str(plan.config_files["world"])))
-        world_alive = fleet_key(fleet, "world/alive")
-        deadline = time.monotonic() + timeout_s
-        while not self.bus.present(world_alive, timeout_s=0.5):
-            if (time.monotonic() > deadline or not self.children["world"].alive
-                    or (stop is not None and stop.is_set())):
-                raise RuntimeError(f"the world did not come up; see {self.group.log_dir}/world.log")
-            time.sleep(0.2)
+        self._wait_alive("world", timeout_s=timeout_s, stop=stop)
+        if "offboard" in plan.config_files:
+            stats = ([] if plan.offboard_stats_file is None
+                     else ["--stats-out", str(plan.offboard_stats_file)])
+            self.children["offboard"] = self.group.start(
+                "offboard", python_command("convoy_runtime.cli", "offboard", "--config",
+                                           str(plan.config_files["offboard"]), *stats))
+            self._wait_alive("offboard", timeout_s=timeout_s, stop=stop)
         for rid in reversed(self._agents):
             self.start_agent(rid)
+
+    def _wait_alive(self, name: str, *, timeout_s: float, stop: threading.Event | None) -> None:
+        """Wait for the ``<name>/alive`` token of a process just started."""
+        alive = fleet_key(self.plan.options.fleet, f"{name}/alive")
+        deadline = time.monotonic() + timeout_s
+        while not self.bus.present(alive, timeout_s=0.5):
+            if (time.monotonic() > deadline or not self.children[name].alive
+                    or (stop is not None and stop.is_set())):
+                raise RuntimeError(f"the {name} did not come up; see "
+                                   f"{self.group.log_dir}/{name}.log")
+            time.sleep(0.2)
 
     def start_agent(self, robot_id: str) -> Child:
         """Start (or restart) one robot's agent process."""

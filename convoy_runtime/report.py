@@ -18,6 +18,13 @@ PRE_HISTORY_M = 5.0
 """Followers start on the leader's straight pre-history: the leader's path is extended this far
 backwards from its start, so a follower still behind the start is measured against it."""
 
+PRE_HISTORY_STEP_M = 0.01
+"""Vertex spacing of the pre-history line. :class:`~convoy_runtime.sim.metrics.PathReference`
+measures a point against the segments next to its nearest vertex, so one long segment would
+lose to any vertex of the leader's later path that passes closer than the pre-history's end
+(a follower on the line read ~1.2 m off when the explore leader came back near the start);
+vertices this close bound that error by half the step."""
+
 
 @dataclass
 class Track:
@@ -53,9 +60,9 @@ def _leader_reference(leader: Track) -> Any:
     x = np.asarray(leader.x_m)
     y = np.asarray(leader.y_m)
     yaw0 = leader.yaw_rad[0]
-    back_x = x[0] - PRE_HISTORY_M * math.cos(yaw0)
-    back_y = y[0] - PRE_HISTORY_M * math.sin(yaw0)
-    return PathReference(np.concatenate([[back_x], x]), np.concatenate([[back_y], y]))
+    back_m = np.arange(-PRE_HISTORY_M, 0.0, PRE_HISTORY_STEP_M)
+    return PathReference(np.concatenate([x[0] + back_m * math.cos(yaw0), x]),
+                         np.concatenate([y[0] + back_m * math.sin(yaw0), y]))
 
 
 def _resample(track: Track, times: Any) -> tuple[Any, Any]:

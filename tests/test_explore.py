@@ -1,0 +1,76 @@
+"""``convoy demo --explore`` on the shared launcher: the planned fleet (scanner, planner
+source, offboard service), the reference path of its report, and a short run (two goals,
+one follower)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+import threading
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from convoy_runtime.config import AgentSettings, load_settings
+from convoy_runtime.explore import ExploreOptions, run_explore
+from convoy_runtime.launch import plan_fleet
+from convoy_runtime.report import Track, build_report
+from convoy_runtime.sim.world_config import WorldSettings
+from offboard.settings import OffboardSettings
+
+
+def test_plan_has_the_scanner_the_planner_and_the_offboard_service(tmp_path: Path) -> None:
+    plan = plan_fleet(ExploreOptions(followers=2).fleet_options(), tmp_path)
+    leader = load_settings(AgentSettings, plan.config_files["r0"])
+    follower = load_settings(AgentSettings, plan.config_files["r2"])
+    world = load_settings(WorldSettings, plan.config_files["world"])
+    offboard = load_settings(OffboardSettings, plan.config_files["offboard"])
+    assert leader.leader.source == "planner" and follower.leader.source == "course"
+    assert plan.lidar_port is not None
+    assert leader.lidar.port == f"socket://127.0.0.1:{plan.lidar_port}"
+    assert follower.lidar.port == ""
+    raw = tomllib.loads(plan.config_files["world"].read_text())
+    assert raw["robots"][0]["lidar"] is True and raw["robots"][0]["lidar_port"] == plan.lidar_port
+    assert not any(r.get("lidar") for r in raw["robots"][1:])
+    assert world.map_file == "room"
+    assert [(r.x_m, r.y_m) for r in world.robots] == [(2.4, 0.6), (1.95, 0.6), (1.5, 0.6)]
+    assert offboard.leader == "r0" and offboard.zenoh.connect == [plan.router_endpoint]
+    assert plan.offboard_stats_file == tmp_path / "offboard-stats.json"
+
+
+def _line(points: list[tuple[float, float]], step_m: float = 0.005) -> list[tuple[float, float]]:
+    out = []
+    for (x1, y1), (x2, y2) in itertools.pairwise(points):
+        n = max(1, int(math.hypot(x2 - x1, y2 - y1) / step_m))
+        out += [(x1 + (x2 - x1) * k / n, y1 + (y2 - y1) * k / n) for k in range(n)]
+    return out
+
+
+def test_follower_on_the_pre_history_is_on_the_path_when_the_leader_comes_back() -> None:
+    # The explore leader's way from C to D passes ~1.2 m from where the last followers start.
+    leader, follower = Track("r0"), Track("r1")
+    for i, (x, y) in enumerate(_line([(2.4, 0.6), (5.0, 0.6), (5.0, 3.8), (1.2, 3.8),
+                                      (1.2, 1.8)])):
+        leader.add(0.02 * i, x, y, 0.0, 0.2)
+    for i in range(200):
+        follower.add(0.02 * i, 1.05 + 0.005 * i, 0.6, 0.0, 0.2)
+    report = build_report({"r0": leader, "r1": follower}, ["r0", "r1"])
+    assert report["robots"][1]["cross_track_max_m"] < 0.01
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(90)
+def test_two_goals_with_one_follower(tmp_path: Path) -> None:
+    stop = threading.Event()
+    report = run_explore(ExploreOptions(followers=1, goals=("A", "B"), out_dir=tmp_path,
+                                        max_duration_s=55.0), stop=stop)
+    assert report["goals_reached"] == ["A", "B"], report["goal_events"]
+    assert report["collisions"] == 0
+    follower = report["robots"][1]
+    assert follower["min_gap_m"] >= 0.15
+    assert follower["cross_track_max_m"] <= 0.2
+    assert follower["distance_m"] > 3.0
+    assert report["mapper"]["scans_processed"] > 0
+    assert report["map_distance_errors"]["L1"]["measured_m"] is not None
+    assert (tmp_path / "report.json").exists() and (tmp_path / "map.png").exists()
