@@ -57,12 +57,15 @@ __all__ = [
     "TRANSITIONS",
     "Manoeuvre",
     "ManoeuvreLimits",
+    "PathPoint",
     "TopologyCore",
     "TopologyError",
     "TopologyEvent",
     "TopologyManager",
     "Transition",
+    "join_ready",
     "measure_on_path",
+    "nearest_on_path",
     "pull_out_wait_s",
     "run_topology_script",
 ]
@@ -186,6 +189,11 @@ class TopologyCore:
         for column in self.columns.values():
             for i, robot in enumerate(column):
                 self.state.setdefault(robot, _LD if i == 0 else _F)
+
+    def targets(self) -> dict[str, str | None]:
+        """Every listed robot's target (``ConvoyTopology.target_of``; None: it leads)."""
+        topo = self.snapshot()
+        return {r: topo.target_of(r)[0] for c in topo.columns for r in c.robots}
 
     def column_of(self, robot: str) -> str | None:
         """The convoy id of the column holding ``robot`` (None: none)."""
@@ -424,6 +432,12 @@ class ManoeuvreLimits:
     """Deceleration of a leaver once it has pulled out (m/s²)."""
     stopped_mps: float = 0.01
     """Below this a leaver counts as stopped (m/s)."""
+    pulled_out_tol_m: float = 0.03
+    """A leaver brakes once it is this close to its pull-out offset (its own position, not
+    only the offset it tracks: it lags that, and stopping early leaves it too near the lane)."""
+    join_reach_m: float = 0.6
+    """A follower starts onto a new predecessor's path only when that path passes this close
+    (m); it stands and waits otherwise (:func:`join_ready`)."""
 
 
 class Manoeuvre:
@@ -501,21 +515,57 @@ def measure_on_path(history: PoseHistory, x_m: float, y_m: float, t_s: float, *,
     distance to the path there (m, + = left). When the nearest point is the predecessor's
     newest one (it has not passed the robot yet) the delay is 0. None when the history is empty.
     """
+    found = nearest_on_path(history, x_m, y_m, t_s, step_s=step_s)
+    return None if found is None else (found.delay_s, found.offset_m)
+
+
+@dataclass(frozen=True, slots=True)
+class PathPoint:
+    """Where a robot stands relative to its predecessor's stored path (:func:`nearest_on_path`)."""
+
+    delay_s: float
+    """The predecessor's moving time from the nearest path point to now (s)."""
+    offset_m: float
+    """Signed lateral distance to the path at that point (m, + = left)."""
+    distance_m: float
+    """Straight-line distance from the robot to that point (m)."""
+    newest: bool
+    """The nearest point is the predecessor's newest one: it has not passed the robot."""
+
+
+def nearest_on_path(history: PoseHistory, x_m: float, y_m: float, t_s: float, *,
+                    step_s: float = 0.05) -> PathPoint | None:
+    """The point of the predecessor's stored path nearest (x_m, y_m), searched every
+    ``step_s`` of its history, with the gap and offset of :func:`measure_on_path`."""
     oldest, newest = history.oldest_t_s, history.newest_t_s
     if oldest is None or newest is None:
         return None
-    best_t, best_d2 = newest, math.inf
+    best_t, best_d2, best_k = newest, math.inf, 0
     n = max(1, int((newest - oldest) / step_s))
     for k in range(n + 1):
         t = newest - k * step_s
         p = history.at(t)
         d2 = (p.x_m - x_m) ** 2 + (p.y_m - y_m) ** 2
         if d2 < best_d2:
-            best_t, best_d2 = t, d2
+            best_t, best_d2, best_k = t, d2, k
     p = history.at(best_t)
     offset = -math.sin(p.yaw_rad) * (x_m - p.x_m) + math.cos(p.yaw_rad) * (y_m - p.y_m)
     delay = max(0.0, history.moving_time_at(t_s) - history.moving_time_at(best_t))
-    return delay, offset
+    return PathPoint(delay, offset, math.sqrt(best_d2), best_k == 0)
+
+
+def join_ready(point: PathPoint | None, *, reach_m: float, min_delay_s: float) -> bool:
+    """Whether a follower may start onto its (new) predecessor's path from ``point``.
+
+    It may when the stored path passes within ``reach_m`` of it (so it drives along that path
+    from its nearest point, never straight at a point far away, e.g. across a loop) and the
+    predecessor drove at least ``min_delay_s`` of moving time since that point (it has passed
+    and is far enough ahead). Until then the follower stands and measures again: a robot far
+    behind its new predecessor waits until that robot's path comes by again.
+    """
+    if point is None or point.newest:
+        return False
+    return point.distance_m <= reach_m and point.delay_s >= min_delay_s
 
 
 def shifted_pose(x_m: float, y_m: float, yaw_rad: float, offset_m: float
@@ -535,6 +585,9 @@ def shifted_pose(x_m: float, y_m: float, yaw_rad: float, offset_m: float
 class _Pending:
     robots: list[str]
     due_mono_s: float
+    stale_only: bool = False
+    """Resume only a robot whose HOLD latched on stale predecessor data (a re-targeted one:
+    the change may have caused that; a fault latch is the operator's to clear)."""
 
 
 @dataclass
@@ -579,6 +632,7 @@ class TopologyManager:
         self._status: dict[str, RobotStatus] = {}
         self._lost_mono_s: dict[str, float] = {}
         self._pending: list[_Pending] = []
+        self._retargeted: list[str] = []
         self._published_version = -1
         self._subs: list[Any] = []
 
@@ -680,18 +734,31 @@ class TopologyManager:
     # -- operations -------------------------------------------------------------------------
 
     def _after_change(self) -> None:
+        due = time.monotonic() + self.resume_after_s
         if self.core.to_resume:
-            self._pending.append(_Pending(list(self.core.to_resume),
-                                          time.monotonic() + self.resume_after_s))
+            self._pending.append(_Pending(list(self.core.to_resume), due))
             self.core.to_resume.clear()
+        if self._retargeted:
+            self._pending.append(_Pending(list(self._retargeted), due, stale_only=True))
+            self._retargeted.clear()
         self._changed.notify_all()
 
     def _do(self, fn: Callable[[], Any]) -> Any:
         with self._lock:
             self.core.now_s = time.monotonic()
+            before = self.core.targets()
             out = fn()
+            self._resume_retargeted(before)
             self._after_change()
             return out
+
+    def _resume_retargeted(self, before: dict[str, str | None]) -> None:
+        # A robot whose target the change replaced (or removed: it now leads) may have latched
+        # HOLD while it switched streams; it is restarted like a joiner. A robot whose target
+        # stays (behind a lost robot, say) keeps its hold.
+        for robot, target in self.core.targets().items():
+            if robot in before and before[robot] != target and robot not in self.core.to_resume:
+                self._retargeted.append(robot)
 
     def request(self, req: TopologyRequest) -> TopologyEvent | str:
         """Apply a :class:`TopologyRequest` (raises :class:`TopologyError` if it does not)."""
@@ -759,7 +826,9 @@ class TopologyManager:
                 due = [p for p in self._pending if p.due_mono_s <= now]
                 self._pending = [p for p in self._pending if p.due_mono_s > now]
                 held = {r for p in due for r in p.robots
-                        if (st := self._status.get(r)) is None or st.state is RobotState.HOLD}
+                        if ((st := self._status.get(r)) is None and not p.stale_only)
+                        or (st is not None and st.state is RobotState.HOLD and (
+                            not p.stale_only or _held_on_stale_data(st)))}
             if topo is not None:
                 self.bus.publish(self._key("topology"), topo)
                 self._published_version = topo.version
@@ -780,8 +849,15 @@ class TopologyManager:
             if now - t_lost >= self.auto_confirm_s and self.core.state_of(robot) == _H:
                 del self._lost_mono_s[robot]
                 self.core.now_s = now
+                before = self.core.targets()
                 self.core.confirm(robot)
+                self._resume_retargeted(before)
                 self._after_change()
+
+
+def _held_on_stale_data(status: RobotStatus) -> bool:
+    """The robot's HOLD latched on stale predecessor data (not a fault or an operator)."""
+    return any(f.startswith("latched:predecessor") for f in status.faults)
 
 
 # ------------------------------------------------------------------------------------------
@@ -790,15 +866,19 @@ class TopologyManager:
 
 
 def run_topology_script(manager: TopologyManager, ids: list[str], stop: threading.Event, *,
-                        settle_s: float = 12.0, step_timeout_s: float = 60.0
-                        ) -> list[TopologyEvent]:
+                        settle_s: float = 12.0, merge_after_s: float = 6.0,
+                        step_timeout_s: float = 60.0) -> list[TopologyEvent]:
     """``convoy demo --topology``: leave, re-join, split and merge on a running convoy.
 
     With ``ids`` the column's robots (leader first, at least 4): the robot at index 2 leaves
     (pulling out of the lane), joins again at the tail, the column splits in front of the
     robot now in its middle, and the rear convoy merges behind the front one again. Each step
     waits for the previous manoeuvre to settle (at most ``step_timeout_s``) and then
-    ``settle_s`` more. Returns the manager's events (their ``t_s`` is ``time.monotonic()``).
+    ``settle_s`` more; the split-off convoy holds only ``merge_after_s`` before the merge.
+    That keeps the merge short: its leader catches up along the front tail's path from the
+    point nearest to it, which must still be in the tail's history (``history_s``), and on a
+    loop the held convoy must be moving again long before the front leader comes round to
+    where it stands. Returns the manager's events (their ``t_s`` is ``time.monotonic()``).
 
     Raises:
         TopologyError: fewer than 4 robots, or an operation the manager refused.
@@ -824,7 +904,7 @@ def run_topology_script(manager: TopologyManager, ids: list[str], stop: threadin
     rear = column[len(column) // 2]
     convoy_a = manager.topology().columns[0].convoy_id
     convoy_b = manager.split(rear)
-    if not pause():
+    if stop.wait(merge_after_s):
         return manager.events()
     manager.merge(convoy_b, behind=convoy_a)
     manager.wait_state(rear, {_F}, timeout_s=step_timeout_s, stop=stop)

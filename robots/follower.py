@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -26,7 +27,13 @@ from convoy_runtime.bus import Bus, Received, Subscription
 from convoy_runtime.clock import ClockMap
 from convoy_runtime.config import AgentSettings
 from convoy_runtime.errors import ConvoyError
-from convoy_runtime.topology import Manoeuvre, measure_on_path, pull_out_wait_s, shifted_pose
+from convoy_runtime.topology import (
+    Manoeuvre,
+    join_ready,
+    nearest_on_path,
+    pull_out_wait_s,
+    shifted_pose,
+)
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
     ConvoyTopology,
@@ -40,6 +47,10 @@ from protocols.messages import (
 
 SETTLED_REPEAT_S = 2.0
 """A SETTLED report is repeated this often until the topology's mode changes (s)."""
+REMEASURE_S = 0.5
+"""A follower waiting for its new predecessor's path to come by measures again this often (s)."""
+PULL_OUT_TIMEOUT_S = 5.0
+"""A leaver that has not reached its offset this long after tracking it brakes anyway (s)."""
 
 log = logging.getLogger("convoy.follower")
 
@@ -78,6 +89,12 @@ class FollowerRole:
         self._last_cmd_mono_ns: int | None = None
         self._stop_v_mps: float | None = None
         self._wait_s = 0.0
+        self._retarget_mono_ns: int | None = None
+        self._fresh_guard = False
+        self._backfilled = False
+        self._waiting = False
+        self._next_measure_mono_ns = 0
+        self._in_place_s = 0.0
 
     def _make_controller(self) -> Any:
         from convoy_runtime.control import make_controller
@@ -120,6 +137,7 @@ class FollowerRole:
                 self._stop_v_mps = None
             if joining_now:
                 self._measure = True
+                self._next_measure_mono_ns = 0
             self._wait_s = pull_out_wait_s(topo, self.s.robot_id, self.manoeuvre.limits)
         self.retarget(target if follows else None)
 
@@ -134,14 +152,25 @@ class FollowerRole:
         with self._lock:
             # The first predecessor is taken at the configured gap (the column is formed at
             # start); a later one at the gap the robot really has to it, closed smoothly.
+            # A switch from one stream to another is not a loss of data: the new
+            # predecessor's age counts from the switch until its first pose arrives. (To
+            # nobody, too: a robot promoted to leader must not latch HOLD in the instant
+            # before its role changes; one left out of every column holds 1.5 s later.)
+            switch = self._had_target
             if predecessor is not None:
                 self._measure = self._measure or self._had_target
                 self._had_target = True
             self.predecessor = predecessor
             self._clock.reset()
             self._last_mono_ns = None
+            self._retarget_mono_ns = time.monotonic_ns() if switch else None
             self._latest = None
             self._controller = self._make_controller()
+            # The new guard's rate limits start from the robot's speed at its first step.
+            self._fresh_guard = True
+            self._backfilled = False
+            self._waiting = False
+            self._next_measure_mono_ns = 0
         if predecessor is None:
             return
         self._sub = self._bus.subscribe(
@@ -152,18 +181,27 @@ class FollowerRole:
 
     def _backfill(self, predecessor: str) -> None:
         """Join late: fill the history from the predecessor's queryable."""
-        seconds = self.s.control.delay_s * 3 + 5
+        # All the history the law keeps: a robot far behind its new predecessor (a merge)
+        # finds the point of that robot's path nearest to it only if the path reaches back.
+        seconds = max(self.s.control.delay_s * 3 + 5, self.s.control.history_s)
         selector = robot_key(self.s.fleet, predecessor, "history") + f"?seconds={seconds:.1f}"
         try:
             samples = self._bus.query(selector, PoseEstimate, timeout_s=2.0)
         except ConvoyError as exc:
             log.warning("history query to %s failed: %s", predecessor, exc)
+            with self._lock:
+                # Measure on the live poses alone (a joiner then waits for the path to come by).
+                self._backfilled = self.predecessor == predecessor
             return
         with self._lock:
             if self.predecessor != predecessor:
                 return
-            for msg in samples:
+            # Newest first: each older sample then lands at the history's oldest end, where
+            # an insert is cheap (oldest first, each insert rebuilds every newer sample's
+            # cumulative values while the control loop waits on this lock).
+            for msg in sorted(samples, key=lambda m: m.stamp_ns, reverse=True):
                 self._add(msg)
+            self._backfilled = True
         log.info("history of %s: %d samples", predecessor, len(samples))
 
     def _add(self, msg: PoseEstimate) -> None:
@@ -183,22 +221,36 @@ class FollowerRole:
         self._on_pose(msg.stamp_ns, rec.recv_ns)
 
     def predecessor_age_s(self, now_mono_ns: int) -> float:
-        """Age of the newest predecessor pose on this robot's clock (inf: none, or no one)."""
+        """Age of the newest predecessor pose on this robot's clock (s). After a switch of
+        predecessor (or to none) and before its first pose, the time since the switch; inf
+        before the first predecessor ever sent a pose."""
         with self._lock:
-            if self.predecessor is None or self._last_mono_ns is None:
+            last = self._last_mono_ns if self._last_mono_ns is not None else (
+                self._retarget_mono_ns)
+            if last is None:
                 return math.inf
-            return (now_mono_ns - self._last_mono_ns) * 1e-9
+            return (now_mono_ns - last) * 1e-9
 
     def reset_guard(self, v_mps: float = 0.0, omega_radps: float = 0.0) -> None:
         """Restart the guard's rate limits from this command (after a stop or a resume)."""
         with self._lock:
             self._controller.guard.reset(v_mps=v_mps, omega_radps=omega_radps)
+            self._fresh_guard = False
+
+    def _brake(self, twist: Twist2D, dt_s: float) -> tuple[float, float]:
+        """The robot's speed ramped down at the guard's deceleration (nothing to track yet)."""
+        v0, w0 = twist.v_mps, twist.omega_radps
+        if v0 <= 0.0:
+            return 0.0, 0.0
+        v = max(0.0, v0 - self._controller.guard.limits.a_max_mps2 * dt_s)
+        return v, w0 * v / v0
 
     # -- control ----------------------------------------------------------------------------
 
     def command(self, pose: Pose2D, twist: Twist2D, *, extra_gap_m: float,
                 now_mono_ns: int) -> tuple[float, float]:
-        """The guarded (v, ω) for this tick; (0, 0) without predecessor data."""
+        """The guarded (v, ω) for this tick. Without predecessor data yet, or while waiting
+        for a new predecessor's path to come by, the last command ramped down to a stop."""
         from convoy_runtime.control import FollowerInputs
 
         with self._lock:
@@ -211,21 +263,29 @@ class FollowerRole:
             self._last_cmd_mono_ns = now_mono_ns
         if t_pred is None or latest is None:
             self.gap_m = None
-            return 0.0, 0.0
+            return self._brake(twist, dt_s)
         with self._lock:
-            if self._measure and len(ctrl.history) >= 2:
-                found = measure_on_path(ctrl.history, pose.x_m, pose.y_m, t_pred)
-                if found is not None:
-                    man.start(delay_s=found[0], offset_m=found[1], hold_s=self._wait_s)
-                    log.info("gap to %s: %.2f s, lateral offset %.2f m", self.predecessor,
-                             found[0], found[1])
-                self._measure = False
-            man.step(dt_s)
+            if self._fresh_guard:
+                ctrl.guard.reset(v_mps=twist.v_mps, omega_radps=twist.omega_radps)
+                self._fresh_guard = False
+            # The gap is measured on the backfilled history: on the first live poses alone
+            # the nearest point would be the predecessor's newest one.
+            if self._measure and self._backfilled and len(ctrl.history) >= 2 and (
+                    now_mono_ns >= self._next_measure_mono_ns):
+                self._take_measure(pose, t_pred, now_mono_ns)
+            waiting = self._measure
+            if not waiting:
+                man.step(dt_s)
             ctrl.law.delay_s = max(man.delay_s, 1e-3)
         dx = latest.pose.x_m - pose.x_m
         dy = latest.pose.y_m - pose.y_m
         centre_m = math.hypot(dx, dy)
         self.gap_m = centre_m - 2.0 * self.s.geometry.radius_m
+        if waiting:
+            # Not on the new predecessor's path yet: stand (and measure again) until it is.
+            with self._lock:
+                ctrl.guard.reset(v_mps=max(0.0, twist.v_mps), omega_radps=twist.omega_radps)
+            return self._brake(twist, dt_s)
         ahead = dx * math.cos(pose.yaw_rad) + dy * math.sin(pose.yaw_rad) > 0.0
         # DEGRADED widens the gap: the guard sees the robot ahead as that much closer.
         gap_in = centre_m - extra_gap_m if ahead else None
@@ -236,6 +296,12 @@ class FollowerRole:
                             t_pred)
         v, w = cmd.v_mps, cmd.omega_radps
         if man.stop and man.in_place:
+            self._in_place_s += dt_s
+        else:
+            self._in_place_s = 0.0
+        if man.stop and man.in_place and (self._pulled_out(pose, t_pred)
+                                          or self._in_place_s > PULL_OUT_TIMEOUT_S
+                                          or self._stop_v_mps is not None):
             # Pulled out: brake to a stop at the manoeuvre's deceleration.
             prev = twist.v_mps if self._stop_v_mps is None else self._stop_v_mps
             self._stop_v_mps = max(0.0, prev - man.limits.decel_mps2 * dt_s)
@@ -243,6 +309,45 @@ class FollowerRole:
             w *= v / cmd.v_mps if cmd.v_mps > 1e-6 else 0.0
         self._report_settled(twist.v_mps, now_mono_ns)
         return v, w
+
+    def _take_measure(self, pose: Pose2D, t_pred: float, now_mono_ns: int) -> None:
+        """Measure the gap and offset to the new predecessor's path (lock held); keep
+        ``_measure`` set while that path does not pass near enough (:func:`join_ready`)."""
+        man = self.manoeuvre
+        point = nearest_on_path(self._controller.history, pose.x_m, pose.y_m, t_pred)
+        # A joiner drives onto the path only near it and one time gap behind its predecessor;
+        # a robot re-targeting inside the column opens or closes its gap from wherever it is
+        # (its new predecessor is ahead on the same path), once that robot has passed it.
+        joining = self.mode is TopologyMode.JOINING
+        if not join_ready(point, reach_m=man.limits.join_reach_m if joining else math.inf,
+                          min_delay_s=man.base_delay_s if joining else 0.0):
+            self._next_measure_mono_ns = now_mono_ns + int(REMEASURE_S * 1e9)
+            if not self._waiting:
+                self._waiting = True
+                log.info("waiting for the path of %s to come by (nearest %s)",
+                         self.predecessor, "none" if point is None else
+                         f"{point.distance_m:.2f} m, {point.delay_s:.2f} s")
+            return
+        assert point is not None
+        self._waiting = False
+        man.start(delay_s=point.delay_s, offset_m=point.offset_m, hold_s=self._wait_s)
+        log.info("gap to %s: %.2f s, lateral offset %.2f m", self.predecessor,
+                 point.delay_s, point.offset_m)
+        self._measure = False
+
+    def _pulled_out(self, pose: Pose2D, t_pred: float) -> bool:
+        """Whether the robot itself (not only its reference) stands at its pull-out offset."""
+        man = self.manoeuvre
+        hist = self._controller.history
+        with self._lock:
+            if len(hist) < 2:
+                return True
+            m_ref = hist.moving_time_at(t_pred) - man.delay_s
+            ref = hist.smoothed_at(hist.time_at_moving_time(m_ref))
+        offset = (-math.sin(ref.yaw_rad) * (pose.x_m - ref.x_m)
+                  + math.cos(ref.yaw_rad) * (pose.y_m - ref.y_m))
+        target = man.target_offset_m
+        return abs(offset) >= abs(target) - man.limits.pulled_out_tol_m
 
     def _report_settled(self, v_mps: float, now_mono_ns: int) -> None:
         """Tell the authority a JOINING or LEAVING manoeuvre is done (repeated until heard)."""

@@ -26,7 +26,9 @@ from convoy_runtime.topology import (
     TopologyCore,
     TopologyError,
     TopologyManager,
+    join_ready,
     measure_on_path,
+    nearest_on_path,
 )
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
@@ -237,6 +239,53 @@ def test_measure_on_path_finds_gap_and_side() -> None:
     delay_s, offset_m = found
     assert delay_s == pytest.approx(5.0, abs=0.06)
     assert offset_m == pytest.approx(-0.4, abs=1e-6)
+
+
+def test_join_ready_needs_the_path_near_and_the_predecessor_ahead() -> None:
+    hist = PoseHistory()
+    for k in range(101):
+        t = k * 0.1
+        hist.add(t, 0.2 * t, 0.0, 0.0, 0.2, 0.0)
+    beside = nearest_on_path(hist, 1.0, 0.45, 10.0)
+    assert beside is not None and not beside.newest
+    assert beside.distance_m == pytest.approx(0.45, abs=1e-6)
+    assert join_ready(beside, reach_m=0.6, min_delay_s=3.0)
+    # Across the loop: the path never comes near, so the robot waits instead of cutting over.
+    assert not join_ready(nearest_on_path(hist, 1.0, 1.5, 10.0), reach_m=0.6, min_delay_s=3.0)
+    # The predecessor passed only 1 s ago, or not at all (nearest point is its newest one).
+    assert not join_ready(nearest_on_path(hist, 1.8, 0.1, 10.0), reach_m=0.6, min_delay_s=3.0)
+    ahead = nearest_on_path(hist, 2.5, 0.0, 10.0)
+    assert ahead is not None and ahead.newest
+    assert not join_ready(ahead, reach_m=float("inf"), min_delay_s=0.0)
+
+
+def test_manager_resumes_held_robots_whose_target_a_change_replaces() -> None:
+    net = MemoryNetwork()
+    robots = {r: MemoryBus(r, net) for r in IDS}
+    for r, b in robots.items():
+        b.declare_token(robot_key("lab", r, "alive"))
+    ops: list[OperatorCommand] = []
+    robots["r0"].subscribe(fleet_key("lab", "operator"), OperatorCommand,
+                           lambda rec: ops.append(rec.msg))
+    mgr = TopologyManager(MemoryBus("mgr", net), "lab", columns={"main": IDS}, adopt_s=0.0,
+                          resume_after_s=0.05)
+    mgr.start()
+    try:
+        stale = ("latched:predecessor data older than 1.5 s",)
+        for r, faults in (("r3", stale), ("r4", stale), ("r1", ("latched:operator hold",))):
+            robots[r].publish(robot_key("lab", r, "status"), RobotStatus(
+                robot_id=r, role=Role.FOLLOWER, state=RobotState.HOLD, faults=faults))
+        time.sleep(0.1)
+        mgr.leave("r2", "clear")  # r3 re-targets to r1; r4 keeps r3
+        assert _wait(lambda: bool(ops))
+        assert ops[0].action is OperatorAction.RESUME and ops[0].targets == ("r3",)
+        # Split in front of r1: it now leads, but its hold is an operator's, so it stays held.
+        ops.clear()
+        mgr.split("r1")
+        time.sleep(0.4)
+        assert ops == []
+    finally:
+        mgr.close()
 
 
 # -- stale and duplicated topology messages -----------------------------------------------------
