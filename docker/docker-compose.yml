@@ -1,5 +1,6 @@
 # A simulated convoy in containers: Zenoh router, world simulator (robots with virtual
-# Arduinos), the topology authority, a leader (r0) and four followers (r1..r4).
+# Arduinos, a virtual URG-04LX on the leader), the topology authority, the offboard service
+# (mapper + planner), a leader (r0) and four followers (r1..r4).
 #
 #   docker compose -f docker/docker-compose.yml up --build
 #
@@ -7,7 +8,8 @@
 # from docker/config/ and reaches the router at tcp/router:7447 (explicit endpoints: Docker
 # networks carry no multicast scouting) and its Arduino at socket://world:<port>.
 # Fleet size: docker/README.md, "Fleet size" (a service block + a config file + a [[robots]]
-# table). The offboard service joins as one more service block using x-laptop (see README).
+# table). The leader drives the scripted lab course and streams its scans; the offboard
+# service maps them and publishes the map (goals: docker/README.md, "The offboard service").
 
 name: convoy
 
@@ -97,6 +99,21 @@ services:
     depends_on:
       router:
         condition: service_healthy
+
+  offboard:
+    <<: *laptop
+    command: ["offboard", "--config", "/etc/convoy/offboard.toml"]
+    environment:
+      <<: *env
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "convoy", "health", "--alive", "offboard"]
+      interval: 10s
+      timeout: 8s
+      retries: 3
+      start_period: 20s
 
   r0:
     <<: *agent

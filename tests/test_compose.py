@@ -5,7 +5,8 @@ loopback, with its command, its environment, its mounted config files and its he
 the file gives them. Docker's service-name resolution and port mapping are replaced by
 rewrites: ``tcp/router:7447`` → ``tcp/127.0.0.1:<free port>``, ``socket://world:7101`` →
 ``socket://127.0.0.1:<free port>``, in the command, the environment and (copied) mounted files.
-The fleet must form: every robot's liveliness token appears and every follower moves.
+The fleet must form: every robot's liveliness token appears and every follower moves; the
+offboard service's token appears and it publishes a map built from the leader's scans.
 """
 
 from __future__ import annotations
@@ -199,6 +200,27 @@ def _agents(compose: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _offboard_services(compose: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Offboard services → their settings (parsed from the file in the config mount)."""
+    out = {}
+    for name, svc in compose["services"].items():
+        command = _as_list(svc["command"])
+        if command[0] != "offboard":
+            continue
+        path = command[command.index("--config") + 1]
+        for spec in svc["volumes"]:
+            source, target = str(spec).split(":")[:2]
+            if path.startswith(target.rstrip("/") + "/"):
+                local = COMPOSE.parent / source / path[len(target.rstrip("/")) + 1:]
+                out[name] = tomllib.loads(local.read_text())
+    return out
+
+
+def _occupied(grid: Any) -> int:
+    """Cells of an OccupancyGrid more likely occupied than not (int8: -1 unknown, 0..100)."""
+    return sum(1 for b in grid.cells if 50 < b <= 100)
+
+
 def _wait_healthy(fleet: LocalFleet, name: str, group: ProcessGroup, timeout_s: float) -> None:
     argv = fleet.healthcheck(name)
     assert argv is not None, f"{name} is a dependency with condition service_healthy: no check"
@@ -258,6 +280,16 @@ def test_compose_file_is_consistent() -> None:
         assert cfg["serial"]["port"] == f"socket://world:{port}"
         assert port == world_robots[name]["arduino_port"] and port in world_ports
         assert (cfg["role"] == "leader") == (name == column[0])
+    # The offboard service maps the leader's scans: the leader streams them from the world's
+    # virtual URG, and the service is told which robot that is.
+    offboard = _offboard_services(compose)
+    assert list(offboard) == ["offboard"], "exactly one offboard service, with its config"
+    assert offboard["offboard"]["leader"] == column[0]
+    assert "tcp/router:7447" in _env(services["offboard"])["CONVOY_ZENOH__CONNECT"]
+    lidar = int(agents[column[0]]["lidar"]["port"].rsplit(":", 1)[1])
+    assert agents[column[0]]["lidar"]["port"] == f"socket://world:{lidar}"
+    assert world_robots[column[0]]["lidar"] is True
+    assert lidar == world_robots[column[0]]["lidar_port"] and lidar in world_ports
     assert start_order(services)[0] == "router"
 
 
@@ -266,17 +298,23 @@ def test_compose_file_is_consistent() -> None:
 def test_compose_fleet_forms_and_moves(tmp_path: Path) -> None:
     from convoy_runtime.bus.zenoh_bus import ZenohBus
     from convoy_runtime.config import ZenohSettings
-    from protocols.messages import GroundTruth
+    from protocols.keys import fleet_key
+    from protocols.messages import GroundTruth, OccupancyGrid
 
     compose = load_compose()
     services = compose["services"]
     fleet = LocalFleet(compose, tmp_path)
     agents = _agents(compose)
     fleet_id = _env(services["router"])["CONVOY_FLEET"]
+    offboard = _offboard_services(compose)
     truth: dict[str, list[tuple[float, float]]] = {}
+    grids: list[OccupancyGrid] = []
 
     def on_truth(rec: Any) -> None:
         truth.setdefault(rec.msg.robot_id, []).append((rec.msg.pose.x_m, rec.msg.pose.y_m))
+
+    def on_map(rec: Any) -> None:
+        grids.append(rec.msg)
 
     group = ProcessGroup(log_dir=tmp_path / "logs")
     bus = None
@@ -288,8 +326,10 @@ def test_compose_fleet_forms_and_moves(tmp_path: Path) -> None:
             group.start(name, fleet.command(name), env=fleet.env(name))
         bus = ZenohBus(ZenohSettings(connect=[fleet.router_endpoint]), node_id="compose-test")
         bus.subscribe(f"convoy/@v1/{fleet_id}/sim/truth/*", GroundTruth, on_truth)
+        bus.subscribe(fleet_key(fleet_id, "map"), OccupancyGrid, on_map)
 
         expected = {f"convoy/@v1/{fleet_id}/{rid}/alive" for rid in agents}
+        expected |= {fleet_key(fleet_id, "offboard/alive")} if offboard else set()
         deadline = time.monotonic() + 60.0
         present: set[str] = set()
         while time.monotonic() < deadline and not expected <= present:
@@ -313,8 +353,15 @@ def test_compose_fleet_forms_and_moves(tmp_path: Path) -> None:
             time.sleep(0.5)
         assert moved == set(followers), f"followers that did not move: {set(followers) - moved}"
 
-        for rid in agents:  # the agents' own healthchecks pass on the running fleet
-            _wait_healthy(fleet, rid, group, timeout_s=20.0)
+        # The offboard service maps the leader's scans: a grid with walls in it.
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and not any(_occupied(g) >= 20 for g in list(grids)):
+            time.sleep(0.5)
+        assert grids, f"no map published; logs in {group.log_dir}"
+        assert max(_occupied(g) for g in list(grids)) >= 20, "the maps have no walls in them"
+
+        for name in [*agents, *offboard]:  # their own healthchecks pass on the running fleet
+            _wait_healthy(fleet, name, group, timeout_s=20.0)
     finally:
         if bus is not None:
             bus.close()

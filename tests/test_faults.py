@@ -3,7 +3,9 @@
 One :class:`FaultConvoy` per module (router process, world, leader + 2 follower processes);
 each test runs one episode of ``convoy bench faults`` and checks the bounds of
 ``docs/safety.md``. The episodes run in the benchmark's order, so a robot's position depends
-on the ones before, as it would in a long field session.
+on the ones before, as it would in a long field session. ``offboard_killed`` runs first, on
+its own :class:`OffboardFaultConvoy` (planner-driven leader, offboard service), before the
+shared convoy exists, so that the two never load the machine at once.
 """
 
 from __future__ import annotations
@@ -20,7 +22,9 @@ import pytest
 from convoy_runtime.bench.faults import (
     FAULTS_BY_NAME,
     TARGET_MIN_GAP_M,
+    TARGET_PLANNER_LOSS_S,
     FaultConvoy,
+    OffboardFaultConvoy,
     run_fault,
 )
 from convoy_runtime.sim.fault_proxy import FaultProxy, ProxyMode
@@ -49,6 +53,19 @@ def _episode(convoy: FaultConvoy, name: str) -> dict[str, Any]:
         slack = SIM_JITTER_S if stop["cause"] != "predecessor_loss" else 0.0
         assert stop["commanded_zero_s"] <= stop["target_s"] + slack, result
     return result
+
+
+@pytest.mark.timeout(90)
+def test_offboard_killed_stops_the_planner_leader(tmp_path: Path) -> None:
+    with OffboardFaultConvoy(out_dir=tmp_path) as planner_convoy:
+        result = _episode(planner_convoy, "offboard_killed")
+        # The leader stopped within 2 s of the SIGKILL, then latched HOLD (planner silent);
+        # the restarted service took the goals and the resumed leader drives again.
+        assert result["stops"][0]["commanded_zero_s"] <= TARGET_PLANNER_LOSS_S
+        assert "HOLD" in result["states_seen"]["r0"], result
+        assert "latched:planner silent for more than 2.0 s" in result["faults_seen"]["r0"]
+        assert planner_convoy.offboard is not None and planner_convoy.offboard.alive
+        assert planner_convoy.offboard.name == "offboard-2"
 
 
 @pytest.mark.timeout(40)

@@ -28,9 +28,14 @@ RUNNING and moving again. Figures:
 ``messages_rejected``
     growth of the rejection counters of every robot's status (``RobotStatus.rejected``).
 
-Targets (issue "Reliability and security"): safe stop ≤ 1.5 s after predecessor loss and
-≤ 0.3 s after command loss at the Arduino; min gap ≥ 0.15 m throughout; every fault
-recovered. The offboard service does not exist yet, so its fault is not run.
+The fault ``offboard_killed`` needs a leader the planner drives, so it runs on a second, smaller
+set-up (:class:`OffboardFaultConvoy`: the ``room`` map, the offboard service as a process,
+leader ``r0`` on ``source = "planner"`` with a virtual URG-04LX, follower ``r1``); the other
+faults keep the course convoy, so their figures do not depend on it.
+
+Targets (issue "Reliability and security"): safe stop ≤ 1.5 s after predecessor loss,
+≤ 0.3 s after command loss at the Arduino and ≤ 2 s after the planner's loss (the leader);
+min gap ≥ 0.15 m throughout; every fault recovered.
 """
 
 from __future__ import annotations
@@ -68,8 +73,8 @@ if TYPE_CHECKING:
     from convoy_runtime.sim.fault_proxy import FaultProxy
     from convoy_runtime.sim.world import WorldRunner
 
-__all__ = ["FAULTS", "Fault", "FaultConvoy", "print_faults_bench", "run_fault",
-           "run_faults_bench"]
+__all__ = ["FAULTS", "Fault", "FaultConvoy", "OffboardFaultConvoy", "print_faults_bench",
+           "run_fault", "run_faults_bench"]
 
 log = logging.getLogger(__name__)
 
@@ -83,10 +88,26 @@ MOVING_MPS = 0.02
 TARGET_PREDECESSOR_LOSS_S = 1.5
 TARGET_COMMAND_LOSS_S = 0.3
 TARGET_MIN_GAP_M = 0.15
+TARGET_PLANNER_LOSS_S = 2.0
+"""The leader stops within 2 s when the planner goes silent (issue "Reliability and
+security", item 1)."""
 CMD_TTL_MS = 250
 """The agents' SET_WHEELS ttl here: the board's watchdog then trips 250 ms after the last
 command; with the default 300 ms the stop lands at 0.30-0.31 s (the simulator's 10 ms physics
 step and the 5 ms sampling come on top), on the bound rather than inside it."""
+OFFBOARD_START_XY_M = (2.4, 0.6)
+"""The planner convoy's leader in the ``room`` map, heading +x along the bottom wall."""
+OFFBOARD_SPACING_M = 0.45
+OFFBOARD_DELAY_S = 2.0
+OFFBOARD_CRUISE_MPS = 0.2
+OFFBOARD_LOOP_XY_M = ((5.0, 1.0), (5.0, 3.8), (1.0, 4.0), (1.0, 1.0))
+"""Goals around the room's free middle (clear of the shelf, table, pillar and cabinet even
+on an empty map, where the planner takes unknown cells as free); a lap is about 14 m."""
+CRUISING_FRACTION = 0.75
+"""The planner convoy is warmed up once its leader drove 0.5 m and goes this fraction of its
+cruise speed."""
+OFFBOARD_LAPS = 8
+"""Laps of goals sent: far more than any run drives (a lap takes over a minute)."""
 RUNNING_TIMEOUT_S = 20.0
 RECOVER_TIMEOUT_S = 20.0
 COURSE_TOML = """name = "circle"
@@ -118,10 +139,13 @@ class FaultConvoy:
         delay_s: the followers' time gap T.
     """
 
+    MIN_FOLLOWERS = 2
+    """The faults need a predecessor that has a follower."""
+
     def __init__(self, *, out_dir: Path | None = None, followers: int = 2,
                  delay_s: float = 3.0) -> None:
-        if followers < 2:
-            raise ValueError("the faults benchmark needs at least 2 followers")
+        if followers < self.MIN_FOLLOWERS:
+            raise ValueError(f"this convoy needs at least {self.MIN_FOLLOWERS} followers")
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
         if out_dir is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="convoy-faults-")
@@ -157,31 +181,21 @@ class FaultConvoy:
         """
         from convoy_runtime.bus.zenoh_bus import ZenohBus
         from convoy_runtime.config import ZenohSettings, load_settings
-        from convoy_runtime.demo import ROBOT_RADIUS_M, DemoOptions, plan_demo
         from convoy_runtime.proc import ProcessGroup
-        from convoy_runtime.sim.fault_proxy import FaultProxy
         from convoy_runtime.sim.world import WorldRunner
         from convoy_runtime.sim.world_config import WorldSettings
 
-        course = self.out_dir / "circle.toml"
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        course.write_text(COURSE_TOML)
-        plan = plan_demo(DemoOptions(followers=self.followers, out_dir=self.out_dir,
-                                     fleet=FLEET, delay_s=self.delay_s, course=str(course)))
-        self.robot_ids = plan.robot_ids
-        self.radius_m = ROBOT_RADIUS_M
-        self._config_files = plan.config_files
-        self._router_endpoint = plan.router_endpoint
-        self._router_port = int(plan.router_endpoint.rsplit(":", 1)[1])
+        self.robot_ids, self._router_endpoint, self._config_files = self._write_configs()
+        self._router_port = int(self._router_endpoint.rsplit(":", 1)[1])
         self.group = ProcessGroup(log_dir=self.out_dir / "logs")
         self.start_router()
         self.bus = ZenohBus(ZenohSettings(connect=[self._router_endpoint]), node_id="bench")
         self.bus.subscribe(robot_wildcard(FLEET, "status"), RobotStatus, self._on_status)
-        world_settings = load_settings(WorldSettings, plan.config_files["world"])
+        world_settings = load_settings(WorldSettings, self._config_files["world"])
         self.runner = WorldRunner(world_settings, bus=self.bus)
         self.runner.start()
-        self.proxy = FaultProxy(upstream_host="127.0.0.1", upstream_port=self._router_port)
-        self.proxy.start()
+        self._start_services()
         for rid in reversed(self.robot_ids):
             self.start_agent(rid)
         for target, name in ((self._sample_loop, "faults-sampler"),
@@ -191,6 +205,24 @@ class FaultConvoy:
             self._threads.append(thread)
         if not self.wait_tracking(since_s=time.monotonic(), timeout_s=RUNNING_TIMEOUT_S + 15):
             raise RuntimeError(f"the convoy never ran; see the logs in {self.group.log_dir}")
+
+    def _write_configs(self) -> tuple[list[str], str, dict[str, Path]]:
+        """Write every process's config; (robot ids leader first, router endpoint, files)."""
+        from convoy_runtime.demo import ROBOT_RADIUS_M, DemoOptions, plan_demo
+
+        course = self.out_dir / "circle.toml"
+        course.write_text(COURSE_TOML)
+        plan = plan_demo(DemoOptions(followers=self.followers, out_dir=self.out_dir,
+                                     fleet=FLEET, delay_s=self.delay_s, course=str(course)))
+        self.radius_m = ROBOT_RADIUS_M
+        return plan.robot_ids, plan.router_endpoint, plan.config_files
+
+    def _start_services(self) -> None:
+        """What runs before the agents: here the fault proxy in front of r2's link."""
+        from convoy_runtime.sim.fault_proxy import FaultProxy
+
+        self.proxy = FaultProxy(upstream_host="127.0.0.1", upstream_port=self._router_port)
+        self.proxy.start()
 
     def close(self) -> None:
         """Stop every thread and process and close the sockets (idempotent)."""
@@ -258,9 +290,9 @@ class FaultConvoy:
         """Start the agent of ``rid`` (again), with the proxy and clock-offset settings."""
         from convoy_runtime.proc import python_command
 
-        assert self.group is not None and self.proxy is not None
+        assert self.group is not None
         full_env = dict(env or {})
-        if rid == PROXIED_ROBOT:
+        if rid == PROXIED_ROBOT and self.proxy is not None:
             full_env["CONVOY_ZENOH__CONNECT"] = json.dumps([self.proxy.endpoint])
         if rid == OFFSET_ROBOT:
             full_env["CONVOY_TEST_CLOCK_OFFSET_S"] = str(CLOCK_OFFSET_S)
@@ -448,6 +480,151 @@ class FaultConvoy:
         return False
 
 
+class OffboardFaultConvoy(FaultConvoy):
+    """A leader driven by the offboard planner, and one follower, in the ``room`` map.
+
+    Router process, world in this process (the unknown ``room`` map; the leader carries a
+    virtual URG-04LX and streams its scans), the offboard service (mapper + planner) as a
+    process, leader ``r0`` on ``[leader] source = "planner"`` and follower ``r1`` as processes.
+    The benchmark, as the operator, sends a loop of goals around the room once the service is
+    up, and sends the rest of the loop again after the service was restarted (a new service
+    starts with no goals and an empty map, as after a laptop crash). As in the course convoy,
+    ``r1`` stamps with the +0.2 s clock offset and every agent runs with ``cmd_ttl_ms`` 250.
+
+    Args:
+        out_dir: where configs and process logs go (a temporary directory if None).
+    """
+
+    MIN_FOLLOWERS = 1
+
+    def __init__(self, *, out_dir: Path | None = None) -> None:
+        super().__init__(out_dir=out_dir, followers=1, delay_s=OFFBOARD_DELAY_S)
+        self.offboard: Child | None = None
+        self._offboard_starts = 0
+        self._goal_names = [f"L{lap}{corner}" for lap in range(OFFBOARD_LAPS)
+                            for corner in "abcd"]
+        self._active_goal: str | None = None
+
+    def start(self) -> None:
+        """Start everything; returns once the leader drives at cruise speed on the planner's
+        path (the service has then mapped for a few seconds), not at its first metre.
+
+        Raises:
+            RuntimeError: a process did not come up, or the leader never reached cruise speed.
+        """
+        super().start()
+        leader = self.robot_ids[0]
+        since_s = time.monotonic()
+        deadline = since_s + RUNNING_TIMEOUT_S
+        while time.monotonic() < deadline:
+            window = self.samples(since_s, time.monotonic())
+            if window and math.hypot(window[-1].x_m[leader] - window[0].x_m[leader],
+                                     window[-1].y_m[leader] - window[0].y_m[leader]) >= 0.5 \
+                    and window[-1].v_mps[leader] >= CRUISING_FRACTION * OFFBOARD_CRUISE_MPS:
+                return
+            time.sleep(0.1)
+        raise RuntimeError(f"the planner's leader never cruised; see the logs in "
+                           f"{self.out_dir / 'logs'}")
+
+    def _write_configs(self) -> tuple[list[str], str, dict[str, Path]]:
+        from convoy_runtime.config import to_toml
+        from convoy_runtime.demo import ROBOT_RADIUS_M
+        from convoy_runtime.proc import free_tcp_port
+
+        self.radius_m = ROBOT_RADIUS_M
+        cfg = self.out_dir / "config"
+        cfg.mkdir(parents=True, exist_ok=True)
+        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        zenoh = {"connect": [endpoint]}
+        geometry = {"radius_m": ROBOT_RADIUS_M}
+        ids = [f"r{i}" for i in range(self.followers + 1)]
+        lidar_port = free_tcp_port()
+        x0, y0 = OFFBOARD_START_XY_M
+        robots: list[dict[str, Any]] = []
+        files: dict[str, Path] = {}
+        for i, rid in enumerate(ids):
+            port = free_tcp_port()
+            x = round(x0 - i * OFFBOARD_SPACING_M, 4)
+            robot: dict[str, Any] = {"id": rid, "x_m": x, "y_m": y0, "yaw_rad": 0.0,
+                                     "arduino_port": port}
+            agent: dict[str, Any] = {
+                "fleet": FLEET, "robot_id": rid, "role": "leader" if i == 0 else "follower",
+                "log_level": "INFO", "zenoh": zenoh,
+                "serial": {"port": f"socket://127.0.0.1:{port}"}, "geometry": geometry,
+                "control": {"controller": "default", "delay_s": self.delay_s},
+                "initial_pose": {"x_m": x, "y_m": y0, "yaw_rad": 0.0},
+            }
+            if i == 0:
+                robot.update({"lidar": True, "lidar_port": lidar_port})
+                agent["lidar"] = {"port": f"socket://127.0.0.1:{lidar_port}"}
+                agent["leader"] = {"source": "planner", "cruise_mps": OFFBOARD_CRUISE_MPS}
+            robots.append(robot)
+            files[rid] = cfg / f"{rid}.toml"
+            files[rid].write_text(to_toml(agent))
+        files["offboard"] = cfg / "offboard.toml"
+        files["offboard"].write_text(to_toml({
+            "fleet": FLEET, "leader": ids[0], "log_level": "INFO", "zenoh": zenoh,
+            "planner": {"robot_radius_m": ROBOT_RADIUS_M + 0.02}}))
+        files["world"] = cfg / "world.toml"
+        files["world"].write_text(to_toml({
+            "fleet": FLEET, "map_file": "room", "seed": 0, "zenoh": zenoh,
+            "geometry": geometry, "robots": robots}))
+        return ids, endpoint, files
+
+    def _start_services(self) -> None:
+        """The offboard service (its token on the bus) and the loop of goals sent to it."""
+        from protocols.messages import GoalStatus
+
+        assert self.bus is not None
+        self.bus.subscribe(fleet_key(FLEET, "goal_status"), GoalStatus, self._on_goal_status)
+        self.start_offboard()
+
+    def _on_goal_status(self, rec: Any) -> None:
+        from protocols.messages import GoalState
+
+        if rec.msg.state is GoalState.ACTIVE:
+            with self._lock:
+                self._active_goal = rec.msg.goal_name
+
+    def start_offboard(self) -> None:
+        """Start (or restart) the offboard service, wait for its token, send the goals left.
+
+        Raises:
+            RuntimeError: its token did not appear within 30 s, or it refused the goals.
+        """
+        from convoy_runtime.operator.commands import send_goals
+        from convoy_runtime.proc import python_command
+        from protocols.messages import Goal, GoalList
+
+        assert self.group is not None and self.bus is not None
+        self._offboard_starts += 1
+        name = "offboard" if self._offboard_starts == 1 else f"offboard-{self._offboard_starts}"
+        self.offboard = self.group.start(name, python_command(
+            "convoy_runtime.cli", "offboard", "--config", str(self._config_files["offboard"])))
+        key = fleet_key(FLEET, "offboard/alive")
+        deadline = time.monotonic() + 30.0
+        while not self.bus.present(key, timeout_s=0.5):
+            if time.monotonic() > deadline or not self.offboard.alive:
+                raise RuntimeError(f"the offboard service did not come up; see "
+                                   f"{self.group.log_dir}/{name}.log")
+            time.sleep(0.1)
+        with self._lock:
+            active = self._active_goal
+        first = self._goal_names.index(active) if active in self._goal_names else 0
+        goals = GoalList(goals=tuple(
+            Goal(name=n, x_m=OFFBOARD_LOOP_XY_M[i % 4][0], y_m=OFFBOARD_LOOP_XY_M[i % 4][1])
+            for i, n in enumerate(self._goal_names) if i >= first), sender="bench")
+        result = send_goals(self.bus, FLEET, goals, timeout_s=5.0)
+        if not result.accepted:
+            raise RuntimeError(f"the offboard service did not take the goals: {result}")
+
+    def kill_offboard(self) -> None:
+        """SIGKILL the offboard service."""
+        if self.offboard is not None and self.offboard.alive:
+            self.offboard.popen.kill()
+            self.offboard.popen.wait(timeout=5.0)
+
+
 @dataclass(frozen=True)
 class Fault:
     """One fault scenario.
@@ -469,10 +646,14 @@ class Fault:
     description: str = ""
     settle: Callable[[FaultConvoy], bool] = field(
         default=lambda c: c.wait_settled(timeout_s=15.0))
+    convoy: str = "course"
+    """``"course"``: the 3-robot :class:`FaultConvoy`; ``"planner"``: the
+    :class:`OffboardFaultConvoy` (a planner-driven leader and the offboard service)."""
 
 
 _TARGETS = {"predecessor_loss": TARGET_PREDECESSOR_LOSS_S,
             "command_loss": TARGET_COMMAND_LOSS_S,
+            "planner_loss": TARGET_PLANNER_LOSS_S,
             "estop": TARGET_COMMAND_LOSS_S}
 
 
@@ -483,6 +664,11 @@ def _nothing(_: FaultConvoy) -> None:
 def _proxy(c: FaultConvoy) -> FaultProxy:
     assert c.proxy is not None
     return c.proxy
+
+
+def _offboard(c: FaultConvoy) -> OffboardFaultConvoy:
+    assert isinstance(c, OffboardFaultConvoy), "this fault runs on the planner convoy"
+    return c
 
 
 FAULTS: tuple[Fault, ...] = (
@@ -520,6 +706,10 @@ FAULTS: tuple[Fault, ...] = (
           "r2's agent stopped (SIGTERM) and started again while the others run"),
     Fault("clock_offset", _nothing, _nothing, 4.0, (),
           f"r1 stamps with a +{CLOCK_OFFSET_S} s clock offset (all run); 4 s watched"),
+    Fault("offboard_killed", lambda c: _offboard(c).kill_offboard(),
+          lambda c: _offboard(c).start_offboard(), 3.0, (("r0", "planner_loss"),),
+          "SIGKILL of the offboard service under a planner-driven leader; restarted after "
+          "3 s, the goals left sent again", convoy="planner"),
 )
 """Every fault scenario, in the order the benchmark runs them."""
 
@@ -557,7 +747,7 @@ def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
     min_gap = convoy.min_gap_m(t0, time.monotonic())
     if not recovered:
         convoy.restart_tracking()
-    stops = []
+    stops: list[dict[str, Any]] = []
     for rid, cause in fault.must_stop:
         commanded, halted = convoy.stop_times(rid, t0, t_clear)
         stops.append({"robot": rid, "cause": cause, "commanded_zero_s": _r(commanded),
@@ -596,7 +786,7 @@ def run_faults_bench(*, only: Iterable[str] | None = None,
     """Run the fault scenarios (all, or those named in ``only``) on one convoy.
 
     Returns:
-        ``{"faults": [per-fault dict], "targets": {...}, "skipped": [...], "ok": bool}``.
+        ``{"faults": [per-fault dict], "targets": {...}, "setup": {...}, "ok": bool}``.
 
     Raises:
         KeyError: an unknown fault name in ``only``.
@@ -605,20 +795,35 @@ def run_faults_bench(*, only: Iterable[str] | None = None,
     chosen = list(FAULTS) if only is None else [FAULTS_BY_NAME[n] for n in only]
     started = time.monotonic()
     results = []
-    with FaultConvoy(out_dir=out_dir) as convoy:
-        for fault in chosen:
-            log.info("fault %s", fault.name)
-            results.append(run_fault(convoy, fault))
+    convoys: tuple[tuple[str, Callable[[Path | None], FaultConvoy]], ...] = (
+        ("course", lambda d: FaultConvoy(out_dir=d)),
+        ("planner", lambda d: OffboardFaultConvoy(out_dir=d)),
+    )
+    for kind, make in convoys:
+        faults = [f for f in chosen if f.convoy == kind]
+        if not faults:
+            continue
+        sub_dir = None if out_dir is None else (out_dir if kind == "course" else out_dir / kind)
+        with make(sub_dir) as convoy:
+            for fault in faults:
+                log.info("fault %s", fault.name)
+                results.append(run_fault(convoy, fault))
+    order = {f.name: i for i, f in enumerate(chosen)}
+    results.sort(key=lambda r: order[r["fault"]])
     return {
         "faults": results,
         "targets": {"predecessor_loss_stop_s": TARGET_PREDECESSOR_LOSS_S,
                     "command_loss_stop_s": TARGET_COMMAND_LOSS_S,
+                    "planner_loss_stop_s": TARGET_PLANNER_LOSS_S,
                     "min_gap_m": TARGET_MIN_GAP_M},
-        "skipped": [{"fault": "offboard_killed",
-                     "reason": "the offboard service does not exist yet"}],
         "setup": {"robots": 3, "delay_s": 3.0, "course": "circle r = 1.5 m at 0.15 m/s",
                   "proxied_robot": PROXIED_ROBOT, "clock_offset_robot": OFFSET_ROBOT,
-                  "clock_offset_s": CLOCK_OFFSET_S, "cpus": os.cpu_count()},
+                  "clock_offset_s": CLOCK_OFFSET_S, "cpus": os.cpu_count(),
+                  "planner_convoy": {
+                      "faults": [f.name for f in FAULTS if f.convoy == "planner"],
+                      "robots": 2, "map": "room", "delay_s": OFFBOARD_DELAY_S,
+                      "leader": f"source planner, cruise {OFFBOARD_CRUISE_MPS} m/s, URG",
+                      "goals": [list(xy) for xy in OFFBOARD_LOOP_XY_M]}},
         "duration_s": round(time.monotonic() - started, 1),
         "ok": all(r["ok"] for r in results),
     }
@@ -646,7 +851,6 @@ def print_faults_bench(result: dict[str, Any]) -> None:
     console.print(table)
     t = result["targets"]
     console.print(f"targets: stop ≤ {t['predecessor_loss_stop_s']} s after predecessor loss, "
-                  f"≤ {t['command_loss_stop_s']} s after command loss; min gap ≥ "
-                  f"{t['min_gap_m']} m; every fault recovered. "
-                  f"Skipped: {', '.join(s['fault'] for s in result['skipped'])} "
-                  f"({result['skipped'][0]['reason']}). {result['duration_s']} s.")
+                  f"≤ {t['command_loss_stop_s']} s after command loss, ≤ "
+                  f"{t['planner_loss_stop_s']} s after planner loss (leader); min gap ≥ "
+                  f"{t['min_gap_m']} m; every fault recovered. {result['duration_s']} s.")

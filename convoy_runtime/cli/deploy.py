@@ -64,8 +64,8 @@ def _listening_ports() -> set[int]:
 def health(
     alive: Annotated[
         list[str] | None,
-        typer.Option(help="A robot id (or 'world') whose liveliness token must be present "
-                     "(repeatable; asks the router of CONVOY_ZENOH__CONNECT / --config)."),
+        typer.Option(help="A robot id, or 'world' / 'offboard', whose liveliness token must be "
+                     "present (repeatable; asks the router of CONVOY_ZENOH__CONNECT / --config)."),
     ] = None,
     listening: Annotated[
         list[int] | None,
@@ -83,6 +83,8 @@ def health(
       convoy health --alive r1
 
       convoy health --alive world --listening 7101
+
+      convoy health --alive offboard
     """
     missing: list[str] = []
     if listening:
@@ -95,7 +97,9 @@ def health(
 
         try:
             settings = load_settings(ProcessSettings, config)
-            keys = [fleet_key(settings.fleet, "world/alive") if name == "world"
+            # The world and the offboard service are fleet-wide nodes: their tokens are fleet
+            # keys (their names are reserved, never robot ids).
+            keys = [fleet_key(settings.fleet, f"{name}/alive") if name in ("world", "offboard")
                     else robot_key(settings.fleet, name, "alive") for name in alive]
             zenoh_settings = settings.zenoh.model_copy(update={
                 "connect_timeout_ms": int(timeout_s * 1000), "exit_on_connect_failure": True})

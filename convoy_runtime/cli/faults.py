@@ -28,9 +28,14 @@ def bench_faults(
     """Inject each fault into a small convoy (router, world, leader + 2 followers on
     loopback) and print time to safe stop, min gap, recovery and rejected messages.
 
+    offboard_killed runs on its own set-up: the offboard service and a leader that the
+    planner drives (room map), with one follower.
+
     Examples:
 
       convoy bench faults --json
+
+      convoy bench faults --fault offboard_killed --json
 
       convoy bench faults --fault router_restart --fault link_blackhole --out /tmp/faults
     """
