@@ -116,6 +116,12 @@ class NackStatus(enum.IntEnum):
     ESTOP_LATCHED = 5
 
 
+_ARMED = TelemetryFlags.ARMED.value
+_WATCHDOG_TRIPPED = TelemetryFlags.WATCHDOG_TRIPPED.value
+_ESTOP_LATCHED = TelemetryFlags.ESTOP_LATCHED.value
+_SATURATED = TelemetryFlags.SATURATED.value
+
+
 def _check_range(name: str, value: int, low: int, high: int) -> None:
     if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
         raise FrameValueError(f"{name}={value!r} outside [{low}, {high}]")
@@ -142,13 +148,43 @@ class Frame:
     LAYOUT: ClassVar[str] = ""
 
     def __post_init__(self) -> None:
-        for code, field in zip(self.LAYOUT, fields(self), strict=True):
-            low, high = _RANGES[code]
-            _check_range(field.name, getattr(self, field.name), low, high)
+        for name, low, high in _layout(type(self)).checks:
+            value = getattr(self, name)
+            # Exact ints in range take the short way; anything else gets the full check (and
+            # its error message).
+            if type(value) is not int or not low <= value <= high:
+                _check_range(name, value, low, high)
 
     def payload(self) -> bytes:
         """The payload bytes (little-endian fields in declaration order)."""
-        return struct.pack("<" + self.LAYOUT, *(getattr(self, f.name) for f in fields(self)))
+        layout = _layout(type(self))
+        return layout.struct.pack(*(getattr(self, name) for name in layout.names))
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """What a frame class's ``LAYOUT`` implies, worked out once per class (frames are built
+    and parsed 70 times a second on the robot's reader and control threads)."""
+
+    struct: struct.Struct
+    names: tuple[str, ...]
+    checks: tuple[tuple[str, int, int], ...]
+
+
+_LAYOUTS: dict[type[Frame], _Layout] = {}
+
+
+def _layout(cls: type[Frame]) -> _Layout:
+    layout = _LAYOUTS.get(cls)
+    if layout is None:
+        names = tuple(f.name for f in fields(cls))
+        if len(names) != len(cls.LAYOUT):
+            raise ValueError(f"{cls.__name__}: LAYOUT {cls.LAYOUT!r} does not match its fields")
+        checks = tuple((name, *_RANGES[code]) for name, code in zip(names, cls.LAYOUT,
+                                                                   strict=True))
+        layout = _Layout(struct.Struct("<" + cls.LAYOUT), names, checks)
+        _LAYOUTS[cls] = layout
+    return layout
 
 
 @dataclass(frozen=True)
@@ -262,25 +298,28 @@ class Telemetry(Frame):
     right_pwm: int
     flags: int
 
+    # The flags are tested against plain ints: ``int & IntFlag`` builds an enum member, which
+    # costs more than the rest of a status snapshot (read on every control tick).
+
     @property
     def armed(self) -> bool:
         """The board accepts SET_WHEELS."""
-        return bool(self.flags & TelemetryFlags.ARMED)
+        return bool(self.flags & _ARMED)
 
     @property
     def watchdog_tripped(self) -> bool:
         """The motor watchdog stopped the motors; latched until ARM."""
-        return bool(self.flags & TelemetryFlags.WATCHDOG_TRIPPED)
+        return bool(self.flags & _WATCHDOG_TRIPPED)
 
     @property
     def estop_latched(self) -> bool:
         """An ESTOP stopped the motors; latched until ARM."""
-        return bool(self.flags & TelemetryFlags.ESTOP_LATCHED)
+        return bool(self.flags & _ESTOP_LATCHED)
 
     @property
     def saturated(self) -> bool:
         """At least one motor is at full PWM in the last control period."""
-        return bool(self.flags & TelemetryFlags.SATURATED)
+        return bool(self.flags & _SATURATED)
 
 
 @dataclass(frozen=True)
@@ -317,33 +356,40 @@ class ReceivedFrame:
     frame: Frame
 
 
+def _crc16_table() -> tuple[int, ...]:
+    """The CRC of every byte value as the top byte of a zero register: one step per byte."""
+    table = []
+    for top in range(256):
+        crc = top << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC16_TABLE = _crc16_table()
+
+
 def crc16_ccitt_false(data: bytes | bytearray | memoryview) -> int:
     """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor."""
     crc = 0xFFFF
+    table = _CRC16_TABLE
     for byte in bytes(data):
-        crc ^= byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+        crc = ((crc << 8) & 0xFF00) ^ table[(crc >> 8) ^ byte]
     return crc
 
 
 def cobs_encode(data: bytes | bytearray) -> bytes:
     """Consistent Overhead Byte Stuffing: the result holds no 0x00 (delimiter not added)."""
     out = bytearray()
-    block = bytearray()
-    for byte in bytes(data):
-        if byte == 0:
-            out.append(len(block) + 1)
-            out += block
-            block.clear()
-        else:
-            block.append(byte)
-            if len(block) == 254:
-                out.append(255)
-                out += block
-                block.clear()
-    out.append(len(block) + 1)
-    out += block
+    # Each run between zeros becomes one block (runs of 254+ bytes: 255-code blocks first).
+    for run in bytes(data).split(b"\x00"):
+        while len(run) >= 254:
+            out.append(255)
+            out += run[:254]
+            run = run[254:]
+        out.append(len(run) + 1)
+        out += run
     return bytes(out)
 
 
@@ -401,14 +447,13 @@ def decode_frame(data: bytes | bytearray) -> ReceivedFrame:
     if cls is None:
         raise DecodeError(f"unknown frame type 0x{raw[0]:02x}", reason="unknown_type")
     payload = raw[2:-2]
-    expected = struct.calcsize("<" + cls.LAYOUT)
-    if len(payload) != expected:
+    layout = _layout(cls)
+    if len(payload) != layout.struct.size:
         raise DecodeError(
-            f"{cls.TYPE.name} payload of {len(payload)} bytes, expected {expected}",
+            f"{cls.TYPE.name} payload of {len(payload)} bytes, expected {layout.struct.size}",
             reason="length",
         )
-    values = struct.unpack("<" + cls.LAYOUT, payload)
-    return ReceivedFrame(seq=raw[1], frame=cls(*values))
+    return ReceivedFrame(seq=raw[1], frame=cls(*layout.struct.unpack(payload)))
 
 
 def frame_to_fields(frame: Frame) -> dict[str, int]:
@@ -470,18 +515,21 @@ class FrameDecoder:
     def feed(self, data: Iterable[int] | bytes | bytearray) -> list[ReceivedFrame]:
         """Consume ``data``; return the frames completed by it, in order of arrival."""
         frames: list[ReceivedFrame] = []
-        for byte in bytes(data):
-            if byte != 0:
-                if self._overflowed:
-                    continue
-                self._buffer.append(byte)
-                if len(self._buffer) > MAX_ENCODED_FRAME_BYTES:
-                    self._overflowed = True
-                    self._buffer.clear()
-                    self._reject(
-                        DecodeError("frame longer than the maximum", reason="oversized")
-                    )
+        # Split at the delimiters rather than walking byte by byte: every piece but the last
+        # ends a frame, the last one is the start of the next (usually empty).
+        *complete, tail = bytes(data).split(b"\x00")
+        for piece in complete:
+            if not self._buffer and not self._overflowed and 0 < len(piece) <= (
+                    MAX_ENCODED_FRAME_BYTES):
+                # The usual case, a whole frame in one read: decoded without the copy.
+                try:
+                    frames.append(decode_frame(piece))
+                    self.frames_ok += 1
+                except DecodeError as error:
+                    self._reject(error)
                 continue
+            if piece:
+                self._collect(piece)
             if self._overflowed:
                 self._overflowed = False
                 continue
@@ -493,4 +541,17 @@ class FrameDecoder:
             except DecodeError as error:
                 self._reject(error)
             self._buffer.clear()
+        if tail:
+            self._collect(tail)
         return frames
+
+    def _collect(self, piece: bytes) -> None:
+        """Append zero-free bytes to the current frame, discarding a frame grown too long."""
+        if self._overflowed:
+            return
+        if len(self._buffer) + len(piece) > MAX_ENCODED_FRAME_BYTES:
+            self._overflowed = True
+            self._buffer.clear()
+            self._reject(DecodeError("frame longer than the maximum", reason="oversized"))
+            return
+        self._buffer += piece

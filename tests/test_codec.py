@@ -222,3 +222,32 @@ def test_corrupted_json_raises_only_decode_error(data: st.DataObject) -> None:
     except DecodeError:
         return
     assert isinstance(decoded, m.PoseEstimate)
+
+
+@pytest.mark.parametrize("msg_type", m.MESSAGE_TYPES, ids=lambda t: t.KIND)
+@given(raw=st.binary(max_size=300))
+def test_decoder_for_agrees_with_decode(msg_type: type[m.Message], raw: bytes) -> None:
+    """The subscriber's specialised decoder accepts and refuses exactly what decode does."""
+    fast = codec.decoder_for(msg_type)
+    candidates = [raw, bytearray(raw), memoryview(raw)]
+    for data in candidates:
+        try:
+            expected = codec.decode(data, msg_type)
+        except codec.DecodeError as exc:
+            with pytest.raises(codec.DecodeError) as got:
+                fast(data)
+            assert got.value.reason == exc.reason
+        else:
+            assert fast(data) == expected
+
+
+def test_decoder_for_decodes_valid_payloads() -> None:
+    pose = m.PoseEstimate(pose=m.Pose2D(x_m=1.5, y_m=-2.0, yaw_rad=0.5), seq=7, sender="r1")
+    assert codec.decoder_for(m.PoseEstimate)(codec.encode(pose)) == pose
+    scan = m.LaserScan(angle_min_rad=-2.0, angle_increment_rad=0.01, ranges_m=(1.0, 0.0, 2.5),
+                       sender="r0")
+    assert codec.decoder_for(m.LaserScan)(codec.encode(scan)) == codec.decode(
+        codec.encode(scan), m.LaserScan)
+    with pytest.raises(codec.DecodeError) as exc:
+        codec.decoder_for(m.PoseEstimate)(b'{"schema_version": 2}')
+    assert exc.value.reason == "version"

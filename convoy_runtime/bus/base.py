@@ -25,7 +25,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Generic, TypeVar
 
-from protocols.codec import decode, encode
+from protocols.codec import decode, decoder_for, encode
 from protocols.errors import DecodeError, KeySpaceError
 from protocols.keys import QoS, qos_for
 from protocols.keys import parse_key as _parse_key
@@ -48,6 +48,30 @@ class Received(Generic[M]):
     """Receiver monotonic clock at arrival, ``time.monotonic_ns()``; use it for ages."""
     size: int
     """Payload size in bytes."""
+
+
+_new_object = object.__new__
+_set_key = Received.__dict__["key"].__set__
+_set_msg = Received.__dict__["msg"].__set__
+_set_recv_ns = Received.__dict__["recv_ns"].__set__
+_set_recv_mono_ns = Received.__dict__["recv_mono_ns"].__set__
+_set_size = Received.__dict__["size"].__set__
+
+
+def _received(key: str, msg: M, recv_ns: int, recv_mono_ns: int, size: int) -> Received[M]:
+    """``Received(key, msg, recv_ns, recv_mono_ns, size)``, built in half the time.
+
+    A frozen dataclass's ``__init__`` goes through ``object.__setattr__`` field by field; the
+    slot descriptors set the same fields directly. The result is an ordinary ``Received``
+    (equal, hashable, frozen against later assignment).
+    """
+    item: Received[M] = _new_object(Received)
+    _set_key(item, key)
+    _set_msg(item, msg)
+    _set_recv_ns(item, recv_ns)
+    _set_recv_mono_ns(item, recv_mono_ns)
+    _set_size(item, size)
+    return item
 
 
 class Subscription(ABC):
@@ -352,25 +376,37 @@ class Bus(ABC):
         ``on_reject``); they never raise into the transport.
         """
 
+        # Everything the happy path touches is bound once here: this closure runs for every
+        # sample on the transport's thread, where each lookup and call adds latency.
+        stats = self.stats
+        count_lock = stats._lock
+        decode_payload = decoder_for(msg_type)
+        time_ns = time.time_ns
+        monotonic_ns = time.monotonic_ns
+
+        def reject(key: str, size: int, exc: DecodeError) -> None:
+            stats.reject(key, exc.reason)
+            log.debug("rejected %d bytes on %s: %s", size, key, exc)
+            if on_reject is not None:
+                try:
+                    on_reject(key, exc)
+                except Exception:
+                    log.exception("on_reject callback failed for %s", key)
+
         def deliver(key: str, payload: bytes) -> None:
-            recv_ns = time.time_ns()
-            mono_ns = time.monotonic_ns()
+            recv_ns = time_ns()
+            mono_ns = monotonic_ns()
             try:
-                msg = decode(payload, msg_type)
+                msg = decode_payload(payload)
             except DecodeError as exc:
-                self.stats.reject(key, exc.reason)
-                log.debug("rejected %d bytes on %s: %s", len(payload), key, exc)
-                if on_reject is not None:
-                    try:
-                        on_reject(key, exc)
-                    except Exception:
-                        log.exception("on_reject callback failed for %s", key)
+                reject(key, len(payload), exc)
                 return
-            self.stats.count_received()
+            with count_lock:
+                stats.received += 1
             try:
-                callback(Received(key, msg, recv_ns, mono_ns, len(payload)))
+                callback(_received(key, msg, recv_ns, mono_ns, len(payload)))
             except Exception:
-                self.stats.reject(key, "callback")
+                stats.reject(key, "callback")
                 log.exception("subscriber callback failed for %s", key)
 
         return self._subscribe_raw(key_expr, deliver)

@@ -20,7 +20,9 @@ from convoy_runtime.bus.base import (
 )
 from convoy_runtime.config import ZenohSettings
 from convoy_runtime.errors import BusError
+from protocols.codec import encode
 from protocols.keys import Congestion, QoS, Reliability
+from protocols.messages import Message
 
 log = logging.getLogger(__name__)
 
@@ -112,8 +114,11 @@ class _ZenohPublisher(Publisher):
             reliability=_RELIABILITY[qos.reliability],
         )
 
-    def _send(self, payload: bytes) -> None:
-        self._zpub.put(payload)
+    def put(self, msg: Message) -> None:
+        # Straight from the codec to the declared publisher: this runs for every sample, and
+        # the counter is bumped after the bytes are on their way.
+        self._zpub.put(encode(msg))
+        self._bus.stats.count_published()
 
     def undeclare(self) -> None:
         try:
