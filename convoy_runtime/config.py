@@ -22,7 +22,14 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+)
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -36,6 +43,22 @@ from protocols.keys import validate_id
 
 ENV_PREFIX = "CONVOY_"
 ENV_DELIMITER = "__"
+
+
+def _id_validator(what: str) -> AfterValidator:
+    def check(value: str) -> str:
+        try:
+            return validate_id(value, what=what)
+        except KeySpaceError as exc:
+            raise ValueError(str(exc)) from None
+
+    return AfterValidator(check)
+
+
+FleetId = Annotated[str, _id_validator("fleet id")]
+"""A fleet id as the key space allows it (``protocols.keys.validate_id``)."""
+RobotId = Annotated[str, _id_validator("robot id")]
+"""A robot id as the key space allows it (not a reserved fleet-level name)."""
 
 
 class Section(BaseModel):
@@ -236,6 +259,41 @@ class PublishSettings(Section):
     status_rate_hz: float = Field(2.0, ge=0.1, le=20, description="RobotStatus.")
 
 
+CAMERA_SOURCE_PREFIXES = ("picamera2", "v4l2:", "tcp://")
+"""What a ``[camera] source`` may start with (``robots/camera.py`` opens it)."""
+
+
+class CameraSettings(Section):
+    """The on-board camera (the paper's ``raspicam_node`` on the last follower); extra
+    ``camera`` for picamera2 / OpenCV."""
+
+    source: str = Field(
+        "",
+        description="'' (no camera), 'picamera2' (Pi camera), 'v4l2:/dev/video0' (or a V4L2 "
+        "index or any URL OpenCV opens), 'tcp://HOST:PORT' (the world's simulated camera).",
+    )
+    rate_hz: float = Field(2.0, gt=0, le=30, description="Frames published per second.")
+    width: int = Field(320, ge=16, le=4096, description="Image width in pixels.")
+    height: int = Field(240, ge=16, le=4096, description="Image height in pixels.")
+    quality: int = Field(70, ge=1, le=95, description="JPEG quality (re-encoded sources).")
+    timeout_s: float = Field(
+        2.0, gt=0, le=30, description="A grab that takes longer than this is an error."
+    )
+    reconnect_s: float = Field(
+        2.0, gt=0, le=60, description="Wait this long before reopening a failed camera."
+    )
+
+    @field_validator("source")
+    @classmethod
+    def _source(cls, value: str) -> str:
+        if value and not value.startswith(CAMERA_SOURCE_PREFIXES):
+            raise ValueError(
+                f"{value!r} is not a camera source: use '', 'picamera2', 'v4l2:/dev/video0' "
+                "or 'tcp://HOST:PORT'"
+            )
+        return value
+
+
 class ProcessSettings(BaseSettings):
     """Settings every process shares: the fleet it belongs to, its Zenoh link, logging."""
 
@@ -247,19 +305,11 @@ class ProcessSettings(BaseSettings):
         case_sensitive=False,
     )
 
-    fleet: str = Field("demo", description="Fleet id: the <fleet> chunk of every key.")
+    fleet: FleetId = Field("demo", description="Fleet id: the <fleet> chunk of every key.")
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(
         "INFO", description="Logging threshold (logs go to stderr, one line per event)."
     )
-
-    @field_validator("fleet")
-    @classmethod
-    def _fleet_id(cls, value: str) -> str:
-        try:
-            return validate_id(value, what="fleet id")
-        except KeySpaceError as exc:
-            raise ValueError(str(exc)) from None
 
     @classmethod
     def settings_customise_sources(
@@ -278,7 +328,7 @@ class ProcessSettings(BaseSettings):
 class AgentSettings(ProcessSettings):
     """A robot agent (``convoy agent --config r1.toml``)."""
 
-    robot_id: str = Field("r0", description="This robot's id: the <robot> chunk of its keys.")
+    robot_id: RobotId = Field("r0", description="This robot's id: the <robot> chunk of its keys.")
     role: Literal["leader", "follower"] = Field(
         "follower", description="Leads the convoy, or follows the robot ahead."
     )
@@ -290,14 +340,7 @@ class AgentSettings(ProcessSettings):
     leader: LeaderSettings = Field(default_factory=LeaderSettings)
     publish: PublishSettings = Field(default_factory=PublishSettings)
     initial_pose: InitialPoseSettings = Field(default_factory=InitialPoseSettings)
-
-    @field_validator("robot_id")
-    @classmethod
-    def _robot_id(cls, value: str) -> str:
-        try:
-            return validate_id(value, what="robot id")
-        except KeySpaceError as exc:
-            raise ValueError(str(exc)) from None
+    camera: CameraSettings = Field(default_factory=CameraSettings)
 
 
 class RouterSettings(ProcessSettings):

@@ -64,6 +64,8 @@ class FleetOptions:
     closer than the safety distance plus a margin)."""
     start_delay_s: float = 2.0
     leader_source: str = "course"
+    camera: bool = True
+    """The last follower carries a (simulated) camera streaming JPEG frames, as in the paper."""
     secure: bool = False
     """Mutual TLS with per-node certificates and the default-deny router ACL
     (:mod:`convoy_runtime.security`); certificates are made in ``<out>/certs``."""
@@ -137,6 +139,7 @@ def plan_fleet(opts: FleetOptions, out_dir: Path) -> FleetPlan:
     files: dict[str, Path] = {}
     ports: dict[str, int] = {}
     lidar_port = free_tcp_port() if opts.lidar else None
+    camera_port = free_tcp_port() if opts.camera and len(ids) > 1 else None
     for i, rid in enumerate(ids):
         port = free_tcp_port()
         ports[rid] = port
@@ -145,6 +148,9 @@ def plan_fleet(opts: FleetOptions, out_dir: Path) -> FleetPlan:
                                  "arduino_port": port}
         if i == 0 and lidar_port is not None:
             robot.update(lidar=True, lidar_port=lidar_port)
+        last = i == len(ids) - 1 and camera_port is not None
+        if last:
+            robot.update(camera=True, camera_port=camera_port)
         robots.append(robot)
         agent = {
             "fleet": opts.fleet, "robot_id": rid, "role": "leader" if i == 0 else "follower",
@@ -160,6 +166,8 @@ def plan_fleet(opts: FleetOptions, out_dir: Path) -> FleetPlan:
         }
         if i == 0 and lidar_port is not None:
             agent["lidar"] = {"port": f"socket://127.0.0.1:{lidar_port}"}
+        if last:
+            agent["camera"] = {"source": f"tcp://127.0.0.1:{camera_port}"}
         agent = _merge(_merge(agent, opts.agent_overrides), opts.robot_overrides.get(rid, {}))
         files[rid] = cfg_dir / f"{rid}.toml"
         files[rid].write_text(to_toml(agent))

@@ -18,11 +18,9 @@ unknown keys are errors naming the key and the file)::
 
 from __future__ import annotations
 
-from pydantic import Field, field_validator
+from pydantic import Field
 
-from convoy_runtime.config import ProcessSettings, Section
-from protocols.errors import KeySpaceError
-from protocols.keys import validate_id
+from convoy_runtime.config import ProcessSettings, RobotId, Section
 
 __all__ = ["MapperSettings", "OffboardSettings", "PlannerSettings"]
 
@@ -69,14 +67,6 @@ class PlannerSettings(Section):
 class OffboardSettings(ProcessSettings):
     """The offboard mapper and planner for the fleet's leader (``convoy offboard``)."""
 
-    leader: str = Field("r0", description="Robot id of the leader whose scans are mapped.")
+    leader: RobotId = Field("r0", description="Robot id of the leader whose scans are mapped.")
     mapper: MapperSettings = Field(default_factory=MapperSettings)
     planner: PlannerSettings = Field(default_factory=PlannerSettings)
-
-    @field_validator("leader")
-    @classmethod
-    def _leader_id(cls, value: str) -> str:
-        try:
-            return validate_id(value, what="robot id")
-        except KeySpaceError as exc:
-            raise ValueError(str(exc)) from None

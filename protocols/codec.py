@@ -1,12 +1,12 @@
-"""Wire codecs: JSON for small messages, a compact binary form for scans and grids.
+"""Wire codecs: JSON for small messages, a compact binary form for scans, grids and images.
 
 JSON payloads are the model's JSON (UTF-8), readable by any Zenoh tool.
 
-Binary payloads (``LaserScan``, ``OccupancyGrid``) are little-endian::
+Binary payloads (``LaserScan``, ``OccupancyGrid``, ``CameraFrame``) are little-endian::
 
     offset size  field
     0      2     magic b"CV"
-    2      1     body kind: 1 = LaserScan, 2 = OccupancyGrid
+    2      1     body kind: 1 = LaserScan, 2 = OccupancyGrid, 3 = CameraFrame
     3      1     schema_version (1)
     4      8     stamp_ns   u64
     12     4     seq        u32
@@ -25,6 +25,12 @@ Binary payloads (``LaserScan``, ``OccupancyGrid``) are little-endian::
            8+8   origin_x_m, origin_y_m f64
            rest  zlib-compressed cells, width*height signed bytes (-1 unknown, 0..100)
 
+    CameraFrame body:
+           1     image format u8: 1 = jpeg
+           2+2   width, height u16 (pixels, 1..8192)
+           4     image length N u32 (≤ 512 KiB, MAX_IMAGE_BYTES)
+           N     the JPEG stream, unchanged (starts with the SOI marker ff d8)
+
 A 682-beam scan is 1,408 bytes plus the sender id. Every decoding failure — malformed,
 truncated, oversized, wrong magic or wrong schema version — raises
 :class:`protocols.errors.DecodeError` with a ``reason``; nothing else escapes.
@@ -34,12 +40,22 @@ from __future__ import annotations
 
 import struct
 import zlib
+from collections.abc import Callable
+from functools import partial
 from typing import TypeVar
 
 from pydantic import ValidationError
 
 from protocols.errors import DecodeError, ProtocolError
-from protocols.messages import SCHEMA_VERSION, LaserScan, Message, OccupancyGrid, Pose2D
+from protocols.messages import (
+    MAX_IMAGE_BYTES,
+    SCHEMA_VERSION,
+    CameraFrame,
+    LaserScan,
+    Message,
+    OccupancyGrid,
+    Pose2D,
+)
 
 M = TypeVar("M", bound=Message)
 
@@ -51,9 +67,13 @@ MAX_BINARY_BYTES = 16 << 20
 _MAGIC = b"CV"
 _KIND_SCAN = 1
 _KIND_GRID = 2
+_KIND_CAMERA = 3
 _HEAD = struct.Struct("<2sBBQIB")
 _SCAN = struct.Struct("<8fH")
 _GRID = struct.Struct("<fHHdd")
+_CAMERA = struct.Struct("<BHHI")
+_IMAGE_FORMATS = {"jpeg": 1}
+_IMAGE_FORMAT_NAMES = {code: name for name, code in _IMAGE_FORMATS.items()}
 _MM = 1000.0
 
 
@@ -69,9 +89,13 @@ def encode(msg: Message) -> bytes:
             return _encode_scan(msg)
         if isinstance(msg, OccupancyGrid):
             return _encode_grid(msg)
+        if isinstance(msg, CameraFrame):
+            return _encode_camera(msg)
     except (struct.error, OverflowError) as exc:
         raise ProtocolError(f"{msg.KIND}: a value does not fit its wire field: {exc}") from None
-    return msg.model_dump_json().encode()
+    # The model's own serializer, called directly: the same bytes as ``model_dump_json()``
+    # without its keyword plumbing or the str → bytes copy (this runs per published message).
+    return msg.__pydantic_serializer__.to_json(msg)
 
 
 def decode(data: bytes | bytearray | memoryview, msg_type: type[M]) -> M:
@@ -86,11 +110,15 @@ def decode(data: bytes | bytearray | memoryview, msg_type: type[M]) -> M:
                 return _decode_scan(raw)  # type: ignore[return-value]
             if msg_type is OccupancyGrid:
                 return _decode_grid(raw)  # type: ignore[return-value]
+            if msg_type is CameraFrame:
+                return _decode_camera(raw)  # type: ignore[return-value]
             raise DecodeError(f"no binary codec for {msg_type.__name__}", reason="malformed")
         if len(raw) > MAX_JSON_BYTES:
             raise DecodeError(f"{msg_type.KIND}: {len(raw)} bytes is oversized",
                               reason="oversized")
-        return msg_type.model_validate_json(raw)
+        # The model's validator, called directly: ``model_validate_json`` with every option at
+        # its default, minus a Python frame on the subscriber's hot path.
+        return msg_type.__pydantic_validator__.validate_json(raw)
     except DecodeError:
         raise
     except ValidationError as exc:
@@ -98,6 +126,36 @@ def decode(data: bytes | bytearray | memoryview, msg_type: type[M]) -> M:
     except (ValueError, TypeError, struct.error, zlib.error, UnicodeDecodeError,
             OverflowError) as exc:
         raise DecodeError(f"{msg_type.KIND}: {exc}", reason="malformed") from None
+
+
+def decoder_for(msg_type: type[M]) -> Callable[[bytes | bytearray | memoryview], M]:
+    """``lambda data: decode(data, msg_type)``, specialised once for a subscriber.
+
+    Same checks and the same :class:`DecodeError` reasons as :func:`decode`. For a JSON type
+    the returned function calls the model's validator with no per-call dispatch on the type:
+    it runs for every sample on the transport's thread, where each Python frame costs latency.
+    """
+    if msg_type.ENCODING == "binary":
+        return partial(_decode_as, msg_type=msg_type)
+    kind = msg_type.KIND
+    validate_json = msg_type.__pydantic_validator__.validate_json
+
+    def decode_json(data: bytes | bytearray | memoryview) -> M:
+        raw = data if type(data) is bytes else bytes(data)
+        if len(raw) > MAX_JSON_BYTES:
+            raise DecodeError(f"{kind}: {len(raw)} bytes is oversized", reason="oversized")
+        try:
+            return validate_json(raw)
+        except ValidationError as exc:
+            raise DecodeError(f"{kind}: {_summarise(exc)}", reason=_reason(exc)) from None
+        except (ValueError, TypeError, UnicodeDecodeError) as exc:
+            raise DecodeError(f"{kind}: {exc}", reason="malformed") from None
+
+    return decode_json
+
+
+def _decode_as(data: bytes | bytearray | memoryview, *, msg_type: type[M]) -> M:
+    return decode(data, msg_type)
 
 
 def _reason(exc: ValidationError) -> str:
@@ -189,3 +247,28 @@ def _decode_grid(raw: bytes) -> OccupancyGrid:
         )
     return OccupancyGrid(**head, resolution_m=res, width=width,  # type: ignore[arg-type]
                          height=height, origin_x_m=ox, origin_y_m=oy, cells=cells)
+
+
+def _encode_camera(msg: CameraFrame) -> bytes:
+    body = _CAMERA.pack(_IMAGE_FORMATS[msg.format], msg.width, msg.height, len(msg.data))
+    return _head(msg, _KIND_CAMERA) + body + msg.data
+
+
+def _decode_camera(raw: bytes) -> CameraFrame:
+    head, offset = _read_head(raw, _KIND_CAMERA)
+    if len(raw) < offset + _CAMERA.size:
+        raise DecodeError("truncated camera body", reason="truncated")
+    code, width, height, n = _CAMERA.unpack_from(raw, offset)
+    offset += _CAMERA.size
+    image_format = _IMAGE_FORMAT_NAMES.get(code)
+    if image_format is None:
+        raise DecodeError(f"unknown image format {code}", reason="malformed")
+    if n > MAX_IMAGE_BYTES:
+        raise DecodeError(f"{n} image bytes is oversized (max {MAX_IMAGE_BYTES})",
+                          reason="oversized")
+    if len(raw) != offset + n:
+        reason = "truncated" if len(raw) < offset + n else "malformed"
+        raise DecodeError(f"camera body holds {len(raw) - offset} bytes for a {n}-byte image",
+                          reason=reason)
+    return CameraFrame(**head, format=image_format, width=width, height=height,
+                       data=raw[offset:])

@@ -105,6 +105,8 @@ ROBOT_SUBJECTS: dict[str, KeySpec] = {
                 "offboard (leader), record"),
         KeySpec("scan", "robot", "scan", "10 Hz", QOS_BULK, "leader agent",
                 "offboard mapper, record, viz"),
+        KeySpec("camera", "robot", "camera", "2 Hz ([camera] rate_hz)", QOS_BULK,
+                "camera agent (the last follower)", "viz, record"),
         KeySpec("cmd", "robot", "cmd", "10-20 Hz while driven", QOS_CONTROL,
                 "offboard planner / operator", "that robot's agent"),
         KeySpec("status", "robot", "status", "2 Hz and on change", QOS_TELEMETRY, "every agent",

@@ -145,6 +145,37 @@ class LaserScan(Message):
     odom_pose: Pose2D = Pose2D()
 
 
+MAX_IMAGE_BYTES = 512 * 1024
+"""Largest compressed image a :class:`CameraFrame` carries (512 KiB)."""
+JPEG_SOI = b"\xff\xd8"
+"""Every JPEG stream starts with the start-of-image marker."""
+
+
+class CameraFrame(Message):
+    """One compressed camera image of a robot's on-board camera (the paper's ``raspicam_node``).
+
+    ``data`` is a complete JPEG stream (starts with the SOI marker, at most
+    :data:`MAX_IMAGE_BYTES`); ``width`` and ``height`` are the image's size in pixels as the
+    camera delivered it. On the wire it is the compact binary form of :mod:`protocols.codec`
+    (header, a 9-byte body, the JPEG bytes unchanged).
+    """
+
+    KIND: ClassVar[str] = "camera"
+    ENCODING: ClassVar[Literal["json", "binary"]] = "binary"
+
+    format: Literal["jpeg"] = "jpeg"
+    width: int = Field(ge=1, le=8192)
+    height: int = Field(ge=1, le=8192)
+    data: bytes = Field(min_length=len(JPEG_SOI), max_length=MAX_IMAGE_BYTES)
+
+    @field_validator("data")
+    @classmethod
+    def _jpeg(cls, data: bytes) -> bytes:
+        if not data.startswith(JPEG_SOI):
+            raise ValueError("data is not a JPEG stream (no start-of-image marker)")
+        return data
+
+
 class VelocityCommand(Message):
     """A velocity command to one robot, valid for ``ttl_ms`` after it is *received*.
 
@@ -508,6 +539,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     PoseEstimate,
     Odometry,
     LaserScan,
+    CameraFrame,
     VelocityCommand,
     Path,
     GoalList,

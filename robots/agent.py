@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from convoy_runtime.bus import Bus, Received
+from convoy_runtime.bus import Bus, Publisher, Received
 from convoy_runtime.config import AgentSettings, load_settings
 from convoy_runtime.errors import ConvoyError
 from convoy_runtime.safety import SafetyInputs, SafetyLimits, SafetySupervisor
@@ -49,6 +49,7 @@ from protocols.messages import (
     Twist2D,
     wrap_angle,
 )
+from robots.camera import CameraStreamer, start_camera
 from robots.follower import FollowerRole
 from robots.leader import LeaderRole
 
@@ -57,6 +58,10 @@ log = logging.getLogger("convoy.agent")
 EXIT_OK = 0
 EXIT_CONFIG = 2
 EXIT_RUNTIME = 3
+
+FALLBACK_SLACK_MAX_S = 0.025
+"""Longest wait past the period for a follower's next predecessor pose before the loop ticks
+on its own (s); at most half the period."""
 
 CLOCK_OFFSET_ENV = "CONVOY_TEST_CLOCK_OFFSET_S"
 """Test-only: seconds added to every stamp this agent puts on the bus (its "wall clock").
@@ -143,6 +148,7 @@ class Agent:
         self._board_resets_seen = 0
         self.leader: LeaderRole | None = None
         self.follower: FollowerRole | None = None
+        self.camera: CameraStreamer | None = None
         self._stop = threading.Event()
 
     # -- wiring ---------------------------------------------------------------------------
@@ -179,6 +185,11 @@ class Agent:
             # The board's watchdog tripped while the bus waited for its router; nothing has
             # moved yet, so arming again here is what the operator would do.
             self._link.arm()
+        if s.camera.source:
+            # Monitoring only: the streamer opens the camera on its own thread and retries, so
+            # a missing camera never delays or stops the robot.
+            self.camera = start_camera(s.camera, self._bus, fleet=self.fleet,
+                                       robot_id=self.robot_id, stamp_ns=self._stamp_ns)
 
     def _declare(self) -> None:
         bus = self._bus
@@ -193,7 +204,7 @@ class Agent:
     # -- callbacks (transport threads: keep short) -------------------------------------------
 
     def _on_frame_sent(self, frame_type: Any, seq: int, t_ns: int) -> None:
-        if getattr(frame_type, "name", str(frame_type)) == "SET_WHEELS":
+        if getattr(frame_type, "name", None) == "SET_WHEELS":
             self.latency.frame_sent(time.time_ns())
 
     def _on_pred_pose(self, stamp_ns: int, arrival_ns: int) -> None:
@@ -285,18 +296,21 @@ class Agent:
         return Pose2D(x_m=x, y_m=y, yaw_rad=yaw), Twist2D(v_mps=odo.v_mps,
                                                           omega_radps=odo.omega_radps), odo
 
-    def _publish_pose(self, pose: Pose2D, twist: Twist2D, odo: Any, seq: int) -> None:
+    def _publish_pose(self, pose: Pose2D, twist: Twist2D, odo: Any, seq: int, *,
+                      stamp_ns: int) -> None:
+        """Publish this robot's pose estimate and odometry, stamped ``stamp_ns`` (wall ns)."""
         assert self._bus is not None
         # Odometry error grows with distance: 1 % of it as σ, plus a floor.
         dist = abs(odo.left_m) + abs(odo.right_m)
         var_xy = (0.005 + 0.005 * dist) ** 2
         var_yaw = (0.01 + 0.01 * dist) ** 2
         msg = PoseEstimate(
-            pose=pose, twist=twist, seq=seq, sender=self.robot_id, stamp_ns=self._stamp_ns(),
+            pose=pose, twist=twist, seq=seq, sender=self.robot_id, stamp_ns=stamp_ns,
             covariance=(var_xy, 0.0, 0.0, 0.0, var_xy, 0.0, 0.0, 0.0, var_yaw),
         )
-        self._bus.publish(self._key("pose"), msg)
-        self._bus.publish(self._key("odom"), Odometry(
+        pose_pub, odom_pub = self._pose_pubs
+        pose_pub.put(msg)
+        odom_pub.put(Odometry(
             pose=Pose2D(x_m=odo.x_m, y_m=odo.y_m, yaw_rad=odo.yaw_rad), twist=twist,
             left_m=odo.left_m, right_m=odo.right_m, seq=seq, sender=self.robot_id,
             stamp_ns=msg.stamp_ns,
@@ -322,7 +336,11 @@ class Agent:
         v_new = max(0.0, v - self.s.safety.decel_mps2 * dt_s)
         return v_new, w * (v_new / v)
 
-    def _tick(self, now_mono_ns: int, dt_s: float, late_s: float, seq: int) -> None:
+    def _tick(self, now_mono_ns: int, dt_s: float, late_s: float,
+              seq: int) -> tuple[Pose2D, Twist2D]:
+        """One control step: supervisor, command, SET_WHEELS, and this robot's pose and
+        odometry on the bus (a leader's first, a follower's last). Returns the pose and twist
+        it used (the status reports them)."""
         link = self._link
         leader, follower = self.leader, self.follower
         assert leader is not None and follower is not None
@@ -333,9 +351,13 @@ class Agent:
         board_reset = resets != self._board_resets_seen
         self._board_resets_seen = resets
         pose, twist, odo = self._own_pose()
-        self._publish_pose(pose, twist, odo, seq)
+        stamp_ns = self._stamp_ns()
 
         leading = self.role is Role.LEADER
+        if leading:
+            # Nothing waits on a leader's tick but its followers, and this pose is their input:
+            # out at once. A follower publishes after its SET_WHEELS (below).
+            self._publish_pose(pose, twist, odo, seq, stamp_ns=stamp_ns)
         pred_age = None if leading else follower.predecessor_age_s(now_mono_ns)
         planner_age = leader.command_age_s(now_mono_ns) if leading else None
         start_allowed = not (leading and leader.waiting_to_start) or self._column_present()
@@ -379,8 +401,15 @@ class Agent:
                 link.set_velocity(v, w, ttl_ms=self.s.safety.cmd_ttl_ms)
             except ConvoyError as exc:
                 log.debug("SET_WHEELS not sent: %s", exc)
+        if not leading:
+            # After the wheels are commanded, so a predecessor pose's arrival → SET_WHEELS
+            # path does not wait for two encodes and two puts; the stamp is still the time the
+            # pose was read.
+            self._publish_pose(pose, twist, odo, seq, stamp_ns=stamp_ns)
+        return pose, twist
 
-    def _publish_status(self, now_mono_ns: int) -> None:
+    def _publish_status(self, now_mono_ns: int, pose: Pose2D, twist: Twist2D) -> None:
+        """Publish RobotStatus with the ``pose`` and ``twist`` of the tick just run."""
         assert self._bus is not None and self.follower is not None
         st = self._link.status
         ages: dict[str, float] = {}
@@ -392,9 +421,9 @@ class Agent:
             if math.isfinite(age):
                 ages["predecessor"] = round(age, 3)
         elif self.leader is not None:
-            age = self.leader.command_age_s(now_mono_ns)
-            if age is not None and math.isfinite(age):
-                ages["cmd"] = round(age, 3)
+            cmd_age = self.leader.command_age_s(now_mono_ns)
+            if cmd_age is not None and math.isfinite(cmd_age):
+                ages["cmd"] = round(cmd_age, 3)
         with self._lock:
             topo = self._topology
             state = self.supervisor.state
@@ -402,7 +431,6 @@ class Agent:
         for reason, count in self._link.stats.rejected.items():
             rejected[f"serial:{reason}"] = count
         found = topo.locate(self.robot_id) if topo is not None else None
-        pose, twist, _ = self._own_pose()
         gap = None if leading else self.follower.gap_m
         self._status_seq += 1
         self._bus.publish(self._key("status"), RobotStatus(
@@ -431,29 +459,46 @@ class Agent:
         status_period_s = 1.0 / self.s.publish.status_rate_hz
         log.info("%s %s up (fleet %s, serial %s)", self.role.value, self.robot_id, self.fleet,
                  self.s.serial.port)
+        # A follower's ticks are driven by its predecessor's poses, which arrive once a period
+        # with some jitter: a fallback due exactly one period after the last tick would often
+        # fire just before a slightly late pose and tick twice for it. The slack stays far
+        # below the SET_WHEELS ttl and the loop-stall bound, so the safety chain still runs.
+        follow_slack_s = min(0.5 * period_s, FALLBACK_SLACK_MAX_S)
+        follower = self.follower
+        assert follower is not None
+        wake = self._wake
+        monotonic = time.monotonic
+        assert self._bus is not None
+        # Declared once here: building and checking both keys on every tick costs more than
+        # publishing on them.
+        self._pose_pubs: tuple[Publisher, Publisher] = (
+            self._bus.publisher(self._key("pose")), self._bus.publisher(self._key("odom")))
         seq = 0
         last_ns = time.monotonic_ns()
         next_status_s = 0.0
         try:
             while not stop.is_set():
                 # Followers are driven by arrivals of the predecessor's pose (lowest latency);
-                # the period is the fallback tick that keeps the safety chain running.
-                deadline = last_ns * 1e-9 + period_s
-                with self._wake:
+                # the period (plus the slack) is the fallback tick that keeps the safety chain
+                # running.
+                driven = self.role is Role.FOLLOWER and follower.predecessor is not None
+                deadline = last_ns * 1e-9 + period_s + (follow_slack_s if driven else 0.0)
+                with wake:
                     while not self._new_pose and not stop.is_set():
-                        remaining = deadline - time.monotonic()
+                        remaining = deadline - monotonic()
                         if remaining <= 0:
                             break
-                        self._wake.wait(remaining)
+                        wake.wait(remaining)
                     self._new_pose = False
                 now_ns = time.monotonic_ns()
                 dt_s = (now_ns - last_ns) * 1e-9
+                # Against the period, not the deadline: the slack never hides a stall.
                 late_s = max(0.0, dt_s - period_s)
                 last_ns = now_ns
-                self._tick(now_ns, dt_s, late_s, seq)
+                pose, twist = self._tick(now_ns, dt_s, late_s, seq)
                 seq = (seq + 1) % 2**32
                 if now_ns * 1e-9 >= next_status_s:
-                    self._publish_status(now_ns)
+                    self._publish_status(now_ns, pose, twist)
                     next_status_s = now_ns * 1e-9 + status_period_s
         except ConvoyError as exc:
             log.error("fatal: %s", exc)
@@ -474,6 +519,8 @@ class Agent:
             self.leader.close()
         if self.follower is not None:
             self.follower.close()
+        if self.camera is not None:
+            self.camera.stop()
         if self._bus is not None:
             self._bus.close()
         log.info("%s stopped", self.robot_id)

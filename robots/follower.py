@@ -26,6 +26,7 @@ from typing import Any
 from convoy_runtime.bus import Bus, Received, Subscription
 from convoy_runtime.clock import ClockMap
 from convoy_runtime.config import AgentSettings
+from convoy_runtime.control import FollowerInputs
 from convoy_runtime.errors import ConvoyError
 from convoy_runtime.topology import (
     Manoeuvre,
@@ -251,8 +252,6 @@ class FollowerRole:
                 now_mono_ns: int) -> tuple[float, float]:
         """The guarded (v, ω) for this tick. Without predecessor data yet, or while waiting
         for a new predecessor's path to come by, the last command ramped down to a stop."""
-        from convoy_runtime.control import FollowerInputs
-
         with self._lock:
             t_pred = self._clock.to_remote_s(now_mono_ns)
             latest = self._latest

@@ -93,6 +93,11 @@ STRATEGIES: dict[type[m.Message], st.SearchStrategy[m.Message]] = {
         ranges_m=st.lists(st.floats(min_value=-1.0, max_value=80.0), max_size=800).map(tuple),
         odom_pose=pose2d_f32, **header(binary_node_id),
     ),
+    m.CameraFrame: st.builds(
+        m.CameraFrame, width=st.integers(1, 8192), height=st.integers(1, 8192),
+        data=st.binary(max_size=2048).map(lambda body: m.JPEG_SOI + body),
+        **header(binary_node_id),
+    ),
     m.VelocityCommand: st.builds(m.VelocityCommand, v_mps=finite, omega_radps=finite,
                                  ttl_ms=st.integers(1, 1000), **header()),
     m.Path: st.builds(m.Path, poses=st.lists(pose2d, max_size=20).map(tuple),
@@ -143,7 +148,7 @@ BINARY_TYPES = [t for t in m.MESSAGE_TYPES if t.ENCODING == "binary"]
 
 def test_every_message_type_has_a_strategy() -> None:
     assert set(STRATEGIES) == set(m.MESSAGE_TYPES)
-    assert set(BINARY_TYPES) == {m.LaserScan, m.OccupancyGrid}
+    assert set(BINARY_TYPES) == {m.LaserScan, m.OccupancyGrid, m.CameraFrame}
 
 
 def test_kinds_are_unique_and_indexed() -> None:
@@ -193,6 +198,15 @@ def test_scan_round_trip_up_to_quantisation(msg: m.LaserScan) -> None:
         assert abs(got - clipped) <= 0.0005 + 1e-9, (sent, got)
 
 
+@given(msg=STRATEGIES[m.CameraFrame])
+def test_camera_round_trip_is_exact(msg: m.CameraFrame) -> None:
+    # The image bytes travel unchanged; only the header and a 9-byte body surround them.
+    wire = encode(msg)
+    assert decode(wire, m.CameraFrame) == msg
+    assert wire.endswith(msg.data)
+    assert len(wire) == 17 + len(msg.sender.encode()) + 9 + len(msg.data)
+
+
 @given(msg=grids())
 def test_grid_round_trip_up_to_quantisation(msg: m.OccupancyGrid) -> None:
     once = decode(encode(msg), m.OccupancyGrid)
@@ -212,12 +226,16 @@ def test_scan_ranges_are_millimetres_clipped_to_the_u16_range() -> None:
 
 
 def _binary_message(msg_type: type[m.Message], **fields: object) -> m.Message | None:
-    """A small valid scan or grid with ``fields`` changed, or None if the model refuses them."""
+    """A small valid scan, grid or camera frame with ``fields`` changed, or None if the model
+    refuses them."""
     try:
         if msg_type is m.LaserScan:
             base: dict[str, object] = {"angle_min_rad": 0.0, "angle_increment_rad": 0.01,
                                        "ranges_m": (1.0,)}
             return m.LaserScan(**{**base, **fields})  # type: ignore[arg-type]
+        if msg_type is m.CameraFrame:
+            base = {"width": 2, "height": 2, "data": m.JPEG_SOI + b"\xff\xd9"}
+            return m.CameraFrame(**{**base, **fields})  # type: ignore[arg-type]
         base = {"resolution_m": 0.05, "width": 1, "height": 1, "cells": b"\x00"}
         return m.OccupancyGrid(**{**base, **fields})  # type: ignore[arg-type]
     except ValidationError:

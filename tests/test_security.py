@@ -120,8 +120,8 @@ def test_acl_is_default_deny_with_allow_rules_only(acl: dict) -> None:
 
 def test_a_robot_may_publish_exactly_its_own_keys(acl: dict) -> None:
     own = {s for s, spec in ROBOT_SUBJECTS.items() if Role.ROBOT in publishers_of(spec)}
-    assert own == {"pose", "odom", "scan", "status", "alive", "history"}
-    for subject in ("pose", "odom", "scan", "status"):
+    assert own == {"pose", "odom", "scan", "camera", "status", "alive", "history"}
+    for subject in ("pose", "odom", "scan", "camera", "status"):
         assert _allowed(acl, "r0", f"{B}/r0/{subject}")
         assert not _allowed(acl, "r0", f"{B}/r1/{subject}")
     assert _allowed(acl, "r0", f"{B}/r0/alive", message="liveliness_token")

@@ -64,7 +64,7 @@ def sample_messages() -> dict[str, m.Message]:
     """One realistic message of every type, keyed by ``KIND`` (the codec figures' inputs).
 
     The scan is a URG-04LX sweep (682 beams, 20 mm..5.6 m), the grid 200 × 200 cells of a
-    mostly unknown map, the path 200 poses.
+    mostly unknown map, the path 200 poses, the camera frame 4.5 kB (a 160 × 120 JPEG's size).
     """
     pose = m.Pose2D(x_m=3.1416, y_m=-1.4142, yaw_rad=0.7071)
     twist = m.Twist2D(v_mps=0.25, omega_radps=-0.12)
@@ -79,6 +79,10 @@ def sample_messages() -> dict[str, m.Message]:
         m.Odometry(pose=pose, twist=twist, left_m=12.345, right_m=12.456, **header),
         m.LaserScan(angle_min_rad=-2.0944, angle_increment_rad=0.0061359, ranges_m=ranges,
                     odom_pose=pose, **header),
+        # A 160 x 120 frame of the simulated camera is 3-6 kB of JPEG; the codec copies the
+        # stream without looking inside, so its bytes need not be a decodable picture.
+        m.CameraFrame(width=160, height=120,
+                      data=m.JPEG_SOI + bytes((i * 37) % 251 for i in range(4500)), **header),
         m.VelocityCommand(v_mps=0.2, omega_radps=0.1, ttl_ms=300, **header),
         m.Path(poses=tuple(m.Pose2D(x_m=i * 0.05, y_m=math.sin(i * 0.05), yaw_rad=0.1 * i)
                            for i in range(200)), goal_name="B", **header),

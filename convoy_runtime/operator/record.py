@@ -6,8 +6,9 @@ Layout of a recording (any MCAP tool opens it; ``convoy replay`` and ``convoy re
   metadata ``kind`` (the payload kind of ``protocols.keys``) and ``fleet``.
 - **Schemas per payload kind.** JSON payloads: schema name ``convoy.v1.<Model>``, encoding
   ``jsonschema``, data = the pydantic model's ``model_json_schema()``; message encoding
-  ``json``. Binary payloads (``scan``, ``map``): schema name ``convoy.v1.LaserScan`` /
-  ``convoy.v1.OccupancyGrid``, schema encoding :data:`BINARY_ENCODING`, data = the byte layout
+  ``json``. Binary payloads (``scan``, ``map``, ``camera``): schema name
+  ``convoy.v1.LaserScan`` / ``convoy.v1.OccupancyGrid`` / ``convoy.v1.CameraFrame``, schema
+  encoding :data:`BINARY_ENCODING`, data = the byte layout
   of ``protocols/codec.py`` as text; message encoding :data:`BINARY_ENCODING`.
 - **Presence** (liveliness tokens ``*/alive``) on channels of the token's key with message
   encoding :data:`PRESENCE_ENCODING` and no schema: data ``b"+"`` when a token appears,
@@ -59,6 +60,13 @@ _BINARY_LAYOUT = {
         "schema_version (u8), stamp_ns (u64), seq (u32), sender length n (u8) + n bytes UTF-8; "
         "resolution_m (f32); width, height (u16 each); origin_x_m, origin_y_m (f64); zlib "
         "stream of width*height int8 cells (-1 unknown, 0..100), row-major from the origin. "
+        "Spec: protocols/README.md, 'Encodings'."
+    ),
+    "camera": (
+        "convoy binary CameraFrame, little-endian: magic 'CV' (2), body kind 3 (u8), "
+        "schema_version (u8), stamp_ns (u64), seq (u32), sender length n (u8) + n bytes UTF-8; "
+        "image format (u8, 1 = jpeg); width, height in pixels (u16 each); image length N "
+        "(u32, <= 524288); N bytes: the JPEG stream, unchanged. "
         "Spec: protocols/README.md, 'Encodings'."
     ),
 }

@@ -16,6 +16,9 @@ topic                  schema                       content
 ``/convoy/scan``       ``foxglove.LaserScan``       the leader's latest scan at its map pose
 ``/convoy/map``        ``foxglove.Grid``            the occupancy grid, RGBA (unknown grey and
                                                     translucent, free white, occupied black)
+``/convoy/camera/R``   ``foxglove.CompressedImage`` robot R's camera frames (JPEG, unchanged),
+                                                    frame ``camera/R``; one channel per robot,
+                                                    advertised when its first frame arrives
 =====================  ===========================  ==============================================
 
 :class:`VizBridge` subscribes to the fleet on any bus and logs into a ``foxglove.Context``;
@@ -39,6 +42,7 @@ from convoy_runtime.bus import Bus, Received, Subscription
 from convoy_runtime.errors import ConvoyError
 from protocols.keys import fleet_key, parse_key, robot_wildcard
 from protocols.messages import (
+    CameraFrame,
     ConvoyTopology,
     GoalList,
     GoalState,
@@ -57,7 +61,15 @@ FRAME = "map"
 REPUBLISH_S = 1.0
 """Slow-changing channels (grid, plan, goals) are sent again this often for late viewers."""
 TOPICS = ("/convoy/robots", "/convoy/gaps", "/convoy/plan", "/convoy/scan", "/convoy/map")
-"""The channels :class:`VizBridge` advertises."""
+"""The channels :class:`VizBridge` advertises at start."""
+CAMERA_TOPIC_PREFIX = "/convoy/camera/"
+"""Each robot's camera channel is this prefix + its id, added when its first frame arrives."""
+
+
+def camera_topic(robot_id: str) -> str:
+    """The Foxglove topic of ``robot_id``'s camera, e.g. ``/convoy/camera/r3``."""
+    return CAMERA_TOPIC_PREFIX + robot_id
+
 
 _PALETTE = ((0.85, 0.1, 0.1), (0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17),
             (0.58, 0.4, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5),
@@ -94,6 +106,8 @@ class _State:
     goals: GoalList | None = None
     goal_states: dict[str, GoalState] = field(default_factory=dict)
     plan_new: bool = False
+    camera: dict[str, CameraFrame] = field(default_factory=dict)
+    """The newest frame of each robot not yet shown."""
 
 
 class VizBridge:
@@ -123,6 +137,8 @@ class VizBridge:
         self._plan = SceneUpdateChannel("/convoy/plan", context=context)
         self._scan = LaserScanChannel("/convoy/scan", context=context)
         self._map = GridChannel("/convoy/map", context=context)
+        self._context = context
+        self._cameras: dict[str, Any] = {}
         self.sent: dict[str, int] = dict.fromkeys(TOPICS, 0)
         self._subs: list[Subscription] = []
         self._stop = threading.Event()
@@ -137,6 +153,7 @@ class VizBridge:
             bus.subscribe(robot_wildcard(f, "pose"), PoseEstimate, self._on_pose),
             bus.subscribe(robot_wildcard(f, "status"), RobotStatus, self._on_status),
             bus.subscribe(robot_wildcard(f, "scan"), LaserScan, self._on_scan),
+            bus.subscribe(robot_wildcard(f, "camera"), CameraFrame, self._on_camera),
             bus.subscribe(fleet_key(f, "topology"), ConvoyTopology, self._on_topology),
             bus.subscribe(fleet_key(f, "map"), OccupancyGrid, self._on_map),
             bus.subscribe(fleet_key(f, "plan"), PlannedPath, self._on_plan),
@@ -156,8 +173,10 @@ class VizBridge:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
-        for channel in (self._robots, self._gaps, self._plan, self._scan, self._map):
+        for channel in (self._robots, self._gaps, self._plan, self._scan, self._map,
+                        *self._cameras.values()):
             channel.close()
+        self._cameras.clear()
 
     @property
     def robots_seen(self) -> int:
@@ -185,6 +204,13 @@ class VizBridge:
         with self._s.lock:
             self._s.scan = (robot, rec.msg)
             self._s.scan_new = True
+
+    def _on_camera(self, rec: Received[CameraFrame]) -> None:
+        robot = parse_key(rec.key).robot
+        if robot is None:
+            return
+        with self._s.lock:
+            self._s.camera[robot] = rec.msg
 
     def _on_topology(self, rec: Received[ConvoyTopology]) -> None:
         with self._s.lock:
@@ -238,6 +264,7 @@ class VizBridge:
             plan_due = self._s.plan_new or force_slow
             plan, goals, goal_states = self._s.plan, self._s.goals, dict(self._s.goal_states)
             self._s.scan_new = self._s.grid_new = self._s.plan_new = False
+            frames, self._s.camera = self._s.camera, {}
         order = self._order(poses, status, topo)
         if poses:
             self._robots.log(self._robot_scene(poses, trails, status, order))
@@ -253,6 +280,21 @@ class VizBridge:
         if plan_due and (plan is not None or goals is not None):
             self._plan.log(self._plan_scene(plan, goals, goal_states))
             self.sent["/convoy/plan"] += 1
+        for robot, frame in sorted(frames.items()):
+            self._log_camera(robot, frame)
+
+    def _log_camera(self, robot: str, frame: CameraFrame) -> None:
+        from foxglove.channels import CompressedImageChannel
+        from foxglove.messages import CompressedImage
+
+        topic = camera_topic(robot)
+        channel = self._cameras.get(robot)
+        if channel is None:
+            channel = CompressedImageChannel(topic, context=self._context)
+            self._cameras[robot] = channel
+        channel.log(CompressedImage(timestamp=_stamp(frame.stamp_ns), frame_id=f"camera/{robot}",
+                                    data=frame.data, format=frame.format))
+        self.sent[topic] = self.sent.get(topic, 0) + 1
 
     @staticmethod
     def _order(poses: dict[str, PoseEstimate], status: dict[str, RobotStatus],

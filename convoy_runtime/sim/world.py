@@ -9,7 +9,7 @@ Two layers, as everywhere in the engine:
   robot that would penetrate an obstacle is stopped against it, and each contact *episode* is
   reported once. ``World.step(dt_s)`` advances it.
 - :class:`WorldRunner` is the shell: it owns a :class:`World`, serves one virtual Arduino (and
-  optionally one virtual URG-04LX) per robot on TCP, runs the physics in real time on its own
+  optionally one virtual URG-04LX and one simulated camera) per robot on TCP, runs the physics in real time on its own
   thread, publishes ground truth and collision events on the bus and applies fault-injection
   orders. :func:`run_world` is the ``convoy world`` process.
 
@@ -37,6 +37,7 @@ from convoy_runtime.config import GeometrySettings
 from convoy_runtime.errors import ConfigError, DeviceError
 from convoy_runtime.sim.raycast import cast_rays
 from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
+from convoy_runtime.sim.virtual_camera import CameraRenderer, VirtualCameraServer
 from convoy_runtime.sim.virtual_urg import VirtualUrg, VirtualUrgServer
 from convoy_runtime.sim.world_config import DynamicsSettings, SimRobot, WorldSettings
 from convoy_runtime.sim.world_map import WorldMap, load_map, open_floor
@@ -564,6 +565,7 @@ class _Slot:
         self.urg: VirtualUrg | None = None
         self.urg_server: VirtualUrgServer | None = None
         self.lidar_port = robot.lidar_port
+        self.camera_server: VirtualCameraServer | None = None
         self.lock = threading.Lock()
         """Serialises the fault operations on this robot's devices."""
         self.history: collections.deque[tuple[float, float, float, float]] = collections.deque(
@@ -643,6 +645,10 @@ class WorldRunner:
             self._slots[robot.id] = slot
         self._segments = [w.as_tuple() for w in world_map.walls]
         self._obstacles = [c.as_tuple() for c in world_map.circles]
+        self._camera_renderer: CameraRenderer | None = None
+        for robot in settings.robots:
+            if robot.camera:
+                self._slots[robot.id].camera_server = self._camera_server(robot)
         sensor = scip.DEFAULT_PARAMETERS
         self._beam_angles_rad = [sensor.step_angle_rad(s)
                                  for s in range(sensor.first_step, sensor.last_step + 1)]
@@ -679,6 +685,8 @@ class WorldRunner:
                 if slot.urg is not None:
                     slot.urg_server = self._start_urg(slot.urg, slot.lidar_port)
                     slot.lidar_port = slot.urg_server.port
+                if slot.camera_server is not None:
+                    slot.camera_server.start()
             if self.settings.ports_file:
                 self._write_ports_file(Path(self.settings.ports_file))
             fleet = self.settings.fleet
@@ -720,6 +728,8 @@ class WorldRunner:
                 if slot.urg_server is not None:
                     slot.urg_server.close()
                     slot.urg_server = None
+                if slot.camera_server is not None:
+                    slot.camera_server.close()
         if self._started:
             stats = self.stats
             log.info("world stopped: %.1f s simulated in %d steps, %d overruns, %d collisions",
@@ -747,10 +757,14 @@ class WorldRunner:
 
     @property
     def ports(self) -> dict[str, dict[str, int | None]]:
-        """``{robot: {"arduino": port, "lidar": port or None}}`` (ports bound by ``start``)."""
+        """``{robot: {"arduino": port, "lidar": port or None, "camera": port or None}}``
+        (ports bound by ``start``)."""
         return {
             rid: {"arduino": slot.server.port,
-                  "lidar": slot.lidar_port if slot.urg is not None else None}
+                  "lidar": slot.lidar_port if slot.urg is not None else None,
+                  "camera": (slot.camera_server.port
+                             if slot.camera_server is not None and slot.camera_server.listening
+                             else None)}
             for rid, slot in self._slots.items()
         }
 
@@ -775,6 +789,10 @@ class WorldRunner:
     def urg(self, robot_id: str) -> VirtualUrg | None:
         """The virtual URG of ``robot_id``, or ``None`` if it has no scanner."""
         return self._slot(robot_id).urg
+
+    def camera_server(self, robot_id: str) -> VirtualCameraServer | None:
+        """The simulated camera server of ``robot_id``, or ``None`` if it has no camera."""
+        return self._slot(robot_id).camera_server
 
     def plugged(self, robot_id: str) -> bool:
         """Whether the virtual Arduino of ``robot_id`` is plugged in (its port accepts)."""
@@ -954,6 +972,36 @@ class WorldRunner:
             )
 
         return ranges
+
+    # -- camera -----------------------------------------------------------------------------------
+
+    def _camera_server(self, robot: SimRobot) -> VirtualCameraServer:
+        cam = self.settings.camera
+        if self._camera_renderer is None:
+            # One renderer serves every camera robot: it holds no per-robot state.
+            self._camera_renderer = CameraRenderer(
+                width=cam.width, height=cam.height, fov_deg=cam.fov_deg,
+                mount_z_m=cam.mount_z_m, wall_height_m=cam.wall_height_m,
+                robot_height_m=cam.robot_height_m, max_range_m=cam.max_range_m,
+                quality=cam.quality,
+            )
+        renderer = self._camera_renderer
+        robot_id = robot.id
+
+        def render() -> bytes:
+            # The newest poses, read under the lock; the casting and encoding run outside it,
+            # on the camera server's thread, so physics never waits for a picture.
+            with self._lock:
+                x, y, yaw = self._slots[robot_id].history[-1][1:]
+                others = [(*s.history[-1][1:3], self.world.params(rid).body_radius_m)
+                          for rid, s in self._slots.items() if rid != robot_id]
+            return renderer.render_jpeg(
+                x + cam.mount_x_m * math.cos(yaw), y + cam.mount_x_m * math.sin(yaw), yaw,
+                walls=self._segments, obstacles=self._obstacles, robots=others,
+            )
+
+        return VirtualCameraServer(render, host=self.settings.host, port=robot.camera_port,
+                                   rate_hz=cam.rate_hz)
 
     # -- physics thread ---------------------------------------------------------------------------
 

@@ -17,6 +17,8 @@ unknown keys are errors naming the key and the file)::
     y_m = 3.0
     lidar = true                # carries a virtual URG-04LX
     lidar_port = 0              # 0 = pick a free port (see ports_file)
+    camera = true               # carries a simulated camera (first-person view, JPEG on TCP)
+    camera_port = 0             # 0 = pick a free port (see ports_file)
 
     [[robots]]
     id = "r2"
@@ -31,14 +33,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, model_validator
 
-from convoy_runtime.config import GeometrySettings, ProcessSettings, Section
-from protocols.errors import KeySpaceError
-from protocols.keys import validate_id
+from convoy_runtime.config import GeometrySettings, ProcessSettings, RobotId, Section
 
 __all__ = [
     "ArduinoSimSettings",
+    "CameraSimSettings",
     "DynamicsSettings",
     "LidarSimSettings",
     "SimRobot",
@@ -96,10 +97,29 @@ class LidarSimSettings(Section):
     )
 
 
+class CameraSimSettings(Section):
+    """The simulated camera of the robots that have one: a rendered first-person view."""
+
+    width: int = Field(160, ge=16, le=1280, description="Image width in pixels.")
+    height: int = Field(120, ge=16, le=960, description="Image height in pixels.")
+    rate_hz: float = Field(2.0, gt=0, le=30, description="Frames rendered and sent per second.")
+    quality: int = Field(70, ge=1, le=95, description="JPEG quality.")
+    fov_deg: float = Field(
+        62.0, gt=1, lt=179, description="Horizontal field of view (Pi camera v2: 62°)."
+    )
+    mount_x_m: float = Field(0.05, description="Camera position ahead of the wheel axle.")
+    mount_z_m: float = Field(0.12, gt=0, description="Camera height above the floor.")
+    wall_height_m: float = Field(0.5, gt=0, description="Height the walls are drawn with.")
+    robot_height_m: float = Field(0.15, gt=0, description="Height other robots are drawn with.")
+    max_range_m: float = Field(
+        10.0, gt=0, description="Nothing farther is drawn (and shading fades out to it)."
+    )
+
+
 class SimRobot(Section):
     """One simulated robot: where it starts, its ports, and optional own geometry/dynamics."""
 
-    id: str = Field(description="Robot id, as the agent's robot_id.")
+    id: RobotId = Field(description="Robot id, as the agent's robot_id.")
     x_m: float = Field(0.0, description="Initial x of the wheel axle centre in the map frame.")
     y_m: float = Field(0.0, description="Initial y of the wheel axle centre in the map frame.")
     yaw_rad: float = Field(0.0, description="Initial heading, counter-clockwise from +x.")
@@ -110,20 +130,17 @@ class SimRobot(Section):
     lidar_port: int = Field(
         0, ge=0, le=65535, description="TCP port of its virtual URG if it has one (0: a free port)."
     )
+    camera: bool = Field(False, description="Carries a simulated camera.")
+    camera_port: int = Field(
+        0, ge=0, le=65535,
+        description="TCP port of its simulated camera if it has one (0: a free port).",
+    )
     geometry: GeometrySettings | None = Field(
         None, description="This robot's own geometry (default: the world's [geometry])."
     )
     dynamics: DynamicsSettings | None = Field(
         None, description="This robot's own dynamics (default: the world's [dynamics])."
     )
-
-    @field_validator("id")
-    @classmethod
-    def _robot_id(cls, value: str) -> str:
-        try:
-            return validate_id(value, what="robot id")
-        except KeySpaceError as exc:
-            raise ValueError(str(exc)) from None
 
 
 class WorldSettings(ProcessSettings):
@@ -150,8 +167,8 @@ class WorldSettings(ProcessSettings):
     )
     ports_file: str = Field(
         "",
-        description="After binding, write {robot: {arduino: port, lidar: port}} as JSON here "
-        "('' = do not write).",
+        description="After binding, write {robot: {arduino: port, lidar: port, camera: port}} "
+        "as JSON here ('' = do not write).",
     )
     host: str = Field("127.0.0.1", description="Address the virtual devices listen on.")
     seed: int = Field(0, description="Seed of every random draw (slip, range noise).")
@@ -169,6 +186,9 @@ class WorldSettings(ProcessSettings):
     lidar: LidarSimSettings = Field(
         default_factory=LidarSimSettings, description="The virtual scanner of lidar robots."
     )
+    camera: CameraSimSettings = Field(
+        default_factory=CameraSimSettings, description="The simulated camera of camera robots."
+    )
     robots: list[SimRobot] = Field(
         default_factory=list, description="The robots, as [[robots]] tables."
     )
@@ -181,6 +201,7 @@ class WorldSettings(ProcessSettings):
             raise ValueError(f"robot ids appear more than once: {duplicates}")
         ports = [r.arduino_port for r in self.robots if r.arduino_port]
         ports += [r.lidar_port for r in self.robots if r.lidar and r.lidar_port]
+        ports += [r.camera_port for r in self.robots if r.camera and r.camera_port]
         clashes = sorted({p for p in ports if ports.count(p) > 1})
         if clashes:
             raise ValueError(f"TCP ports used twice: {clashes}")

@@ -1,0 +1,516 @@
+"""Camera monitoring: the CameraFrame codec, the TCP framing, the simulated camera's picture,
+the streamer's rate and back-pressure, and the path world → agent → bus → Foxglove / MCAP."""
+
+from __future__ import annotations
+
+import io
+import itertools
+import json
+import socket
+import struct
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from PIL import Image as PilImage
+from pydantic import ValidationError
+
+from convoy_runtime.bus import MemoryBus, MemoryNetwork, Received
+from convoy_runtime.config import AgentSettings, CameraSettings
+from convoy_runtime.sim.virtual_camera import (
+    CEILING_RGB,
+    FLOOR_RGB,
+    CameraRenderer,
+    VirtualCameraServer,
+    encode_jpeg,
+)
+from convoy_runtime.sim.world import WorldRunner
+from convoy_runtime.sim.world_config import WorldSettings
+from protocols import camera_link
+from protocols.codec import decode, encode
+from protocols.errors import DecodeError
+from protocols.keys import QOS_BULK, ROBOT_SUBJECTS, robot_key
+from protocols.messages import JPEG_SOI, MAX_IMAGE_BYTES, CameraFrame
+from robots.camera import (
+    CameraError,
+    CameraSource,
+    CameraStreamer,
+    Image,
+    OpenCvSource,
+    PiCamera2Source,
+    TcpJpegSource,
+    make_source,
+    start_camera,
+)
+from tests.conftest import free_port, wait_until
+
+pytestmark = pytest.mark.timeout(60)
+
+FLEET = "lab"
+
+
+def _jpeg(width: int = 32, height: int = 24, rgb: tuple[int, int, int] = (200, 30, 30)) -> bytes:
+    return encode_jpeg(np.full((height, width, 3), rgb, dtype=np.uint8), quality=80)
+
+
+def _decode_jpeg(data: bytes) -> Any:
+    return np.asarray(PilImage.open(io.BytesIO(data)).convert("RGB"), dtype=np.int16)
+
+
+FRAME = CameraFrame(width=32, height=24, data=_jpeg(), seq=7, sender="r2", stamp_ns=123)
+
+
+# -- protocol ------------------------------------------------------------------------------------
+
+
+def test_the_camera_key_is_bulk_and_the_frame_binary() -> None:
+    spec = ROBOT_SUBJECTS["camera"]
+    assert spec.payload == CameraFrame.KIND == "camera"
+    assert spec.qos == QOS_BULK
+    assert CameraFrame.ENCODING == "binary"
+    assert robot_key(FLEET, "r2", "camera") == "convoy/@v1/lab/r2/camera"
+
+
+def test_codec_round_trip_keeps_the_jpeg_bytes() -> None:
+    wire = encode(FRAME)
+    assert wire[:3] == b"CV\x03"
+    assert decode(wire, CameraFrame) == FRAME
+    assert wire.endswith(FRAME.data)
+    assert len(wire) == len(FRAME.data) + 28  # header with a 2-character sender + 9-byte body
+
+
+def _reason(wire: bytes) -> str:
+    with pytest.raises(DecodeError) as info:
+        decode(wire, CameraFrame)
+    return info.value.reason
+
+
+def test_codec_refuses_truncated_trailing_oversized_and_foreign_frames() -> None:
+    wire = encode(FRAME)
+    for cut in range(len(wire)):
+        assert _reason(wire[:cut]) in {"truncated", "malformed"}, cut
+    assert _reason(wire + b"\x00") == "malformed"
+    body_at = len(wire) - len(FRAME.data) - 9
+    bad_format = bytearray(wire)
+    bad_format[body_at] = 9
+    assert _reason(bytes(bad_format)) == "malformed"
+    huge = bytearray(wire)
+    struct.pack_into("<I", huge, body_at + 5, MAX_IMAGE_BYTES + 1)
+    assert _reason(bytes(huge)) == "oversized"
+    not_jpeg = wire[:body_at + 9] + b"\x00\x00" + FRAME.data[2:]
+    assert _reason(not_jpeg) == "invalid"
+    zero_width = bytearray(wire)
+    struct.pack_into("<H", zero_width, body_at + 1, 0)
+    assert _reason(bytes(zero_width)) == "invalid"
+    wrong_version = bytearray(wire)
+    wrong_version[3] = 2
+    assert _reason(bytes(wrong_version)) == "version"
+
+
+def test_the_model_refuses_what_is_not_a_small_jpeg() -> None:
+    with pytest.raises(ValidationError, match="start-of-image"):
+        CameraFrame(width=1, height=1, data=b"\x89PNG....")
+    with pytest.raises(ValidationError):
+        CameraFrame(width=1, height=1, data=JPEG_SOI + bytes(MAX_IMAGE_BYTES))
+    with pytest.raises(ValidationError):
+        CameraFrame(width=1, height=1, data=FRAME.data, format="png")
+
+
+def test_the_tcp_framing_and_the_jpeg_size() -> None:
+    data = _jpeg(40, 30)
+    framed = camera_link.frame(data)
+    assert framed[:4] == struct.pack(">I", len(data)) and framed[4:] == data
+    assert camera_link.jpeg_size(data) == (40, 30)
+    with pytest.raises(DecodeError):
+        camera_link.frame(b"")
+    with pytest.raises(DecodeError):
+        camera_link.frame(b"GIF89a")
+    with pytest.raises(DecodeError) as info:
+        camera_link.check_length(MAX_IMAGE_BYTES + 1)
+    assert info.value.reason == "oversized"
+    with pytest.raises(DecodeError) as info:
+        camera_link.jpeg_size(data[:10])
+    assert info.value.reason == "truncated"
+
+
+@given(data=st.binary(max_size=300))
+def test_jpeg_size_raises_only_decode_error(data: bytes) -> None:
+    for candidate in (data, JPEG_SOI + data):
+        try:
+            width, height = camera_link.jpeg_size(candidate)
+        except DecodeError:
+            continue
+        assert width > 0 and height > 0
+
+
+# -- the simulated camera ------------------------------------------------------------------------
+
+
+def _wall_rows(jpeg: bytes, column: int) -> int:
+    """How many rows of ``column`` are neither ceiling nor floor (the drawn slice)."""
+    picture = _decode_jpeg(jpeg)[:, column]
+    background = np.array([CEILING_RGB, FLOOR_RGB], dtype=np.int16)
+    distance = np.abs(picture[:, None, :] - background[None, :, :]).max(axis=2).min(axis=1)
+    return int((distance > 40).sum())
+
+
+def test_a_nearer_wall_is_drawn_taller() -> None:
+    renderer = CameraRenderer(width=160, height=120)
+    heights = []
+    for distance_m in (1.2, 2.4, 4.0):  # all three slices fit in the picture
+        wall = [(distance_m, -5.0, distance_m, 5.0)]
+        jpeg = renderer.render_jpeg(0.0, 0.0, 0.0, walls=wall, obstacles=[], robots=[])
+        assert camera_link.jpeg_size(jpeg) == (160, 120)
+        heights.append(_wall_rows(jpeg, 80))
+    assert heights[0] > heights[1] > heights[2] > 0, heights
+    # Height ~ 1/distance: twice as far, about half as tall (JPEG edges blur a row or two).
+    assert heights[1] == pytest.approx(heights[0] / 2, abs=3)
+
+
+def test_a_robot_ahead_is_red_in_front_of_the_wall_and_nothing_is_behind_the_camera() -> None:
+    renderer = CameraRenderer(width=160, height=120)
+    wall = [(3.0, -5.0, 3.0, 5.0)]
+    jpeg = renderer.render_jpeg(0.0, 0.0, 0.0, walls=wall, obstacles=[],
+                                robots=[(0.8, 0.0, 0.1), (-1.0, 0.0, 0.1)])
+    centre = _decode_jpeg(jpeg)[60, 78:83].mean(axis=0)
+    assert centre[0] > 150 and centre[1] < 90 and centre[2] < 90, centre  # red robot body
+    edge = _decode_jpeg(jpeg)[60, 5]
+    assert abs(int(edge[0]) - int(edge[1])) < 25  # grey wall beside it
+    looking_back = renderer.render_jpeg(0.0, 0.0, 3.14159, walls=[], obstacles=[], robots=[])
+    assert _wall_rows(looking_back, 80) == 0  # open floor: only ceiling and floor
+
+
+def test_one_frame_costs_well_under_ten_percent_of_a_core_at_2_hz() -> None:
+    renderer = CameraRenderer(width=160, height=120)
+    walls = [(-3.0, -3.0, 3.0, -3.0), (3.0, -3.0, 3.0, 3.0), (3.0, 3.0, -3.0, 3.0),
+             (-3.0, 3.0, -3.0, -3.0)]
+    robots = [(1.0, 0.1, 0.1), (1.5, -0.2, 0.1), (2.0, 0.0, 0.1)]
+    started = time.thread_time()
+    frames = 40
+    for i in range(frames):
+        renderer.render_jpeg(0.0, 0.0, 0.05 * i, walls=walls, obstacles=[], robots=robots)
+    per_frame_s = (time.thread_time() - started) / frames
+    assert per_frame_s * 2.0 < 0.01, f"{per_frame_s * 1e3:.2f} ms per frame"  # < 1 % at 2 Hz
+
+
+# -- the streamer --------------------------------------------------------------------------------
+
+
+class FakeSource(CameraSource):
+    """Images on demand; ``fail_grabs`` grabs fail first, ``fail_opens`` opens fail first."""
+
+    def __init__(self, *, fail_opens: int = 0, fail_grabs: int = 0) -> None:
+        self.data = _jpeg(16, 16)
+        self.fail_opens = fail_opens
+        self.fail_grabs = fail_grabs
+        self.opens = 0
+        self.closes = 0
+        self.grabs = 0
+
+    @property
+    def name(self) -> str:
+        return "fake"
+
+    def open(self) -> None:
+        self.opens += 1
+        if self.fail_opens:
+            self.fail_opens -= 1
+            raise CameraError("no camera on this bench")
+
+    def grab(self, timeout_s: float) -> Image:
+        self.grabs += 1
+        if self.fail_grabs:
+            self.fail_grabs -= 1
+            raise CameraError("cable wobbles")
+        return Image(self.data, 16, 16)
+
+    def close(self) -> None:
+        self.closes += 1
+
+
+def _collect(bus: MemoryBus, robot: str = "r2") -> list[Received[CameraFrame]]:
+    got: list[Received[CameraFrame]] = []
+    bus.subscribe(robot_key(FLEET, robot, "camera"), CameraFrame, got.append)
+    return got
+
+
+def test_the_streamer_publishes_at_its_rate() -> None:
+    net = MemoryNetwork()
+    got = _collect(MemoryBus("viewer", net))
+    source = FakeSource()
+    streamer = CameraStreamer(source, MemoryBus("r2", net), robot_key(FLEET, "r2", "camera"),
+                              sender="r2", rate_hz=10.0)
+    started = time.monotonic()
+    streamer.start()
+    assert time.monotonic() - started < 0.1, "start() must not wait for the camera"
+    time.sleep(1.05)
+    streamer.stop()
+    assert 6 <= len(got) <= 13, len(got)
+    assert [r.msg.seq for r in got] == list(range(len(got)))
+    assert all(r.msg.sender == "r2" and r.msg.data == source.data for r in got)
+    stamps = [r.msg.stamp_ns for r in got]
+    gaps_s = [(b - a) * 1e-9 for a, b in itertools.pairwise(stamps)]
+    # Paced, not bursty: 0.1 s on average; a loaded machine may delay a single tick.
+    assert sum(gaps_s) / len(gaps_s) == pytest.approx(0.1, abs=0.03), gaps_s
+    assert min(gaps_s) > 0.04 and max(gaps_s) < 0.5, gaps_s
+    stats = streamer.stats
+    # A drop needs the send thread to be 100 ms late for a frame: at most once on a busy box.
+    assert stats.published == len(got) and stats.errors == 0 and stats.dropped <= 1
+    assert source.closes >= 1 and not any(
+        t.name.startswith("camera-") and t.is_alive() for t in threading.enumerate())
+
+
+def test_a_slow_bus_drops_frames_and_never_slows_the_grabbing() -> None:
+    net = MemoryNetwork()
+    viewer = MemoryBus("viewer", net)
+    delivered: list[int] = []
+
+    def slow(rec: Received[CameraFrame]) -> None:
+        time.sleep(0.3)  # MemoryBus delivers on the publisher's thread: a congested link
+        delivered.append(rec.msg.seq)
+
+    viewer.subscribe(robot_key(FLEET, "r2", "camera"), CameraFrame, slow)
+    streamer = CameraStreamer(FakeSource(), MemoryBus("r2", net),
+                              robot_key(FLEET, "r2", "camera"), sender="r2", rate_hz=20.0)
+    # A stand-in for the control loop: it must keep its 100 Hz while the camera is congested.
+    ticks: list[float] = []
+    stop = threading.Event()
+
+    def control_loop() -> None:
+        while not stop.wait(0.01):
+            ticks.append(time.monotonic())
+
+    loop = threading.Thread(target=control_loop)
+    loop.start()
+    streamer.start()
+    time.sleep(1.5)
+    streamer.stop()
+    stop.set()
+    loop.join(timeout=2)
+    stats = streamer.stats
+    assert stats.grabbed >= 22, stats  # ~30 grabs in 1.5 s, whatever the bus does
+    assert stats.published <= 7, stats
+    assert stats.dropped >= stats.grabbed - stats.published - 1 >= 15, stats
+    assert delivered == sorted(delivered)
+    # A loop that waited for the camera would miss 0.3 s per frame; scheduling on a loaded
+    # machine costs a tick now and then, not that.
+    assert len(ticks) >= 75, len(ticks)
+    worst_gap_s = max(b - a for a, b in itertools.pairwise(ticks))
+    assert worst_gap_s < 0.3, worst_gap_s
+
+
+def test_camera_failures_are_counted_and_the_camera_reopened() -> None:
+    net = MemoryNetwork()
+    got = _collect(MemoryBus("viewer", net))
+    source = FakeSource(fail_opens=2, fail_grabs=1)
+    streamer = CameraStreamer(source, MemoryBus("r2", net), robot_key(FLEET, "r2", "camera"),
+                              sender="r2", rate_hz=20.0, reconnect_s=0.05)
+    streamer.start()
+    try:
+        assert wait_until(lambda: len(got) >= 3, timeout_s=5.0)
+    finally:
+        streamer.stop()
+    stats = streamer.stats
+    assert stats.errors == 3 and stats.reconnects == 2, stats
+    assert "cable wobbles" in stats.last_error
+    assert source.opens == 4
+
+
+def test_sources_are_made_from_the_settings_and_name_what_to_install(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    assert isinstance(make_source(CameraSettings(source="picamera2")), PiCamera2Source)
+    cv = make_source(CameraSettings(source="v4l2:/dev/video7"))
+    assert isinstance(cv, OpenCvSource) and cv.target == "/dev/video7"
+    tcp = make_source(CameraSettings(source="tcp://127.0.0.1:7301"))
+    assert isinstance(tcp, TcpJpegSource) and (tcp.host, tcp.port) == ("127.0.0.1", 7301)
+    for bad in ("tcp://nowhere", "tcp://h:notaport", "v4l2:"):
+        with pytest.raises(CameraError):
+            make_source(CameraSettings(source=bad))
+    with pytest.raises(ValidationError, match="camera source"):
+        CameraSettings(source="/dev/video0")
+    assert AgentSettings().camera.source == ""
+    monkeypatch.setitem(sys.modules, "cv2", None)
+    monkeypatch.setitem(sys.modules, "picamera2", None)
+    with pytest.raises(CameraError, match=r"convoy-runtime\[camera\]"):
+        cv.open()
+    with pytest.raises(CameraError, match="picamera2"):
+        PiCamera2Source(width=320, height=240).open()
+
+
+def test_tcp_source_keeps_the_newest_frame_and_refuses_a_broken_stream() -> None:
+    listener = socket.create_server(("127.0.0.1", 0))
+    port = listener.getsockname()[1]
+    source = TcpJpegSource("127.0.0.1", port)
+    source.open()
+    server_side, _ = listener.accept()
+    try:
+        old, new = _jpeg(8, 8), _jpeg(24, 16)
+        server_side.sendall(camera_link.frame(old) + camera_link.frame(old)
+                            + camera_link.frame(new))
+        time.sleep(0.1)
+        image = source.grab(1.0)
+        assert (image.data, image.width, image.height) == (new, 24, 16)
+        with pytest.raises(CameraError, match="timeout"):
+            source.grab(0.2)
+        server_side.sendall(struct.pack(">I", MAX_IMAGE_BYTES + 1))
+        with pytest.raises(CameraError, match="oversized"):
+            source.grab(1.0)
+    finally:
+        source.close()
+        server_side.close()
+        listener.close()
+    with pytest.raises(CameraError, match="cannot be reached"):
+        TcpJpegSource("127.0.0.1", free_port(), connect_timeout_s=0.5).open()
+
+
+# -- integration ---------------------------------------------------------------------------------
+
+
+def _world(tmp_path: Path, bus: MemoryBus) -> WorldRunner:
+    settings = WorldSettings.model_validate({
+        "fleet": FLEET, "map_file": "lab", "ports_file": str(tmp_path / "ports.json"),
+        "camera": {"rate_hz": 5.0},
+        "robots": [{"id": "r1", "x_m": 4.0, "y_m": 3.0},
+                   {"id": "r2", "x_m": 3.5, "y_m": 3.0, "camera": True}],
+    })
+    return WorldRunner(settings, bus=bus)
+
+
+@pytest.mark.integration
+def test_world_camera_through_a_tcp_streamer_reaches_the_bus(tmp_path: Path) -> None:
+    net = MemoryNetwork()
+    got = _collect(MemoryBus("viewer", net))
+    with _world(tmp_path, MemoryBus("world", net)) as world:
+        ports = json.loads((tmp_path / "ports.json").read_text())
+        assert ports["r1"]["camera"] is None and ports["r2"]["camera"] > 0
+        settings = CameraSettings(source=f"tcp://127.0.0.1:{ports['r2']['camera']}",
+                                  rate_hz=5.0)
+        streamer = start_camera(settings, MemoryBus("r2", net), fleet=FLEET, robot_id="r2")
+        try:
+            assert wait_until(lambda: len(got) >= 3, timeout_s=10.0), streamer.stats
+        finally:
+            streamer.stop()
+        server = world.camera_server("r2")
+        assert server is not None and server.stats.frames >= 3
+        cpu_per_frame_s = server.stats.render_cpu_s / server.stats.frames
+    frame = got[-1].msg
+    assert (frame.width, frame.height) == (160, 120)
+    picture = _decode_jpeg(frame.data)
+    assert picture.shape == (120, 160, 3)
+    # r1 stands 0.5 m ahead of r2's camera: red in the middle of the picture.
+    red = picture[55:70, 70:90].mean(axis=(0, 1))
+    assert red[0] > 150 and red[1] < 100, red
+    assert cpu_per_frame_s < 0.02, cpu_per_frame_s
+
+
+@pytest.mark.integration
+def test_the_agent_streams_its_camera_and_stops_it(tmp_path: Path) -> None:
+    from robots.agent import Agent
+
+    net = MemoryNetwork()
+    got = _collect(MemoryBus("viewer", net))
+    with _world(tmp_path, MemoryBus("world", net)) as world:
+        ports = world.ports["r2"]
+        settings = AgentSettings.model_validate({
+            "fleet": FLEET, "robot_id": "r2", "role": "follower",
+            "serial": {"port": f"socket://127.0.0.1:{ports['arduino']}"},
+            "camera": {"source": f"tcp://127.0.0.1:{ports['camera']}", "rate_hz": 5.0},
+        })
+        agent = Agent(settings, bus=MemoryBus("r2", net))
+        stop = threading.Event()
+        runner = threading.Thread(target=agent.run, args=(stop,))
+        runner.start()
+        try:
+            assert wait_until(lambda: len(got) >= 2, timeout_s=15.0)
+        finally:
+            stop.set()
+            runner.join(timeout=10)
+        assert not runner.is_alive()
+        assert agent.camera is not None and agent.camera.stats.published >= 2
+        assert not any(t.name.startswith("camera-") and t.is_alive()
+                       for t in threading.enumerate())
+
+
+def test_the_server_disconnects_a_client_that_does_not_read() -> None:
+    big = _jpeg(8, 8) + bytes(200_000)  # a JPEG prefix padded: the server does not decode it
+    with VirtualCameraServer(lambda: big, rate_hz=50.0) as server:
+        client = socket.create_connection(("127.0.0.1", server.port))
+        client.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        try:
+            assert wait_until(lambda: server.stats.dropped_clients == 1, timeout_s=10.0)
+        finally:
+            client.close()
+        assert server.stats.frames >= 1
+
+
+# -- operator tools ------------------------------------------------------------------------------
+
+
+def test_viz_advertises_each_robots_camera_and_sends_its_frames() -> None:
+    from websockets.sync.client import connect
+    from websockets.typing import Subprotocol
+
+    from convoy_runtime.operator.viz import camera_topic, start_viz
+    from tests.test_viz import MESSAGE_DATA, SUBPROTOCOLS, _recv
+
+    net = MemoryNetwork()
+    robot = MemoryBus("r2", net)
+    served = start_viz(MemoryBus("viz", net), FLEET, port=free_port(), rate_hz=20.0)
+    try:
+        with connect(f"ws://127.0.0.1:{served.port}",
+                     subprotocols=[Subprotocol(p) for p in SUBPROTOCOLS],
+                     open_timeout=10) as ws:
+            robot.publish(robot_key(FLEET, "r2", "camera"), FRAME)
+            channel: dict[str, Any] | None = None
+            deadline = time.monotonic() + 10
+            while channel is None and time.monotonic() < deadline:
+                frame = _recv(ws, 1.0)
+                if isinstance(frame, str) and json.loads(frame)["op"] == "advertise":
+                    for c in json.loads(frame)["channels"]:
+                        if c["topic"] == camera_topic("r2"):
+                            channel = c
+            assert channel is not None, "no camera channel advertised"
+            assert channel["schemaName"] == "foxglove.CompressedImage"
+            ws.send(json.dumps({"op": "subscribe",
+                                "subscriptions": [{"id": 1, "channelId": channel["id"]}]}))
+            time.sleep(0.3)
+            robot.publish(robot_key(FLEET, "r2", "camera"),
+                          FRAME.model_copy(update={"seq": 8}))
+            size = 0
+            deadline = time.monotonic() + 10
+            while not size and time.monotonic() < deadline:
+                frame = _recv(ws, 1.0)
+                if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
+                    size = len(frame) - 13
+            # The CompressedImage carries the JPEG unchanged, so it is at least that large.
+            assert size >= len(FRAME.data)
+        assert served.bridge.sent[camera_topic("r2")] >= 2
+    finally:
+        served.close()
+
+
+def test_record_writes_camera_frames_with_their_binary_schema(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    from convoy_runtime.operator.record import BINARY_ENCODING, McapRecorder, read_recording
+
+    path = tmp_path / "cam.mcap"
+    recorder = McapRecorder(path, fleet=FLEET)
+    key = robot_key(FLEET, "r2", "camera")
+    recorder.add(key, encode(FRAME), time.time_ns())
+    recorder.close()
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    (schema,) = summary.schemas.values()
+    assert schema.name == "convoy.v1.CameraFrame" and schema.encoding == BINARY_ENCODING
+    assert b"JPEG" in schema.data
+    (message,) = list(read_recording(path))
+    assert message.kind == "camera" and message.publish_time_ns == FRAME.stamp_ns
+    assert decode(message.payload, CameraFrame) == FRAME
