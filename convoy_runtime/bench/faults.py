@@ -719,9 +719,13 @@ FAULTS_BY_NAME = {f.name: f for f in FAULTS}
 def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
     """Run one episode of ``fault`` on a running ``convoy`` and return its figures."""
     pre_ok = convoy.wait_tracking(since_s=time.monotonic() - 2.0, timeout_s=RUNNING_TIMEOUT_S)
+    restarted_before = False
     if not pre_ok:
+        # The previous episode left a robot stuck (reported as restarted_before): hold and
+        # resume the whole fleet; the episode runs only on a tracking convoy.
         log.warning("before %s: the convoy is not tracking; holding and resuming it", fault.name)
-        convoy.restart_tracking()
+        restarted_before = True
+        pre_ok = convoy.restart_tracking()
     rejected_before = convoy.rejected_counts()
     states_seen: dict[str, set[str]] = {rid: set() for rid in convoy.robot_ids}
     faults_seen: dict[str, set[str]] = {rid: set() for rid in convoy.robot_ids}
@@ -741,7 +745,15 @@ def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
         faults_seen.setdefault(rid, set()).update(st.faults)
     t_resume = time.monotonic()
     convoy.operator(OperatorAction.RESUME, f"after {fault.name}")
-    recovered = convoy.wait_tracking(since_s=t_resume, timeout_s=RECOVER_TIMEOUT_S)
+    resumes = 1
+    recovered = convoy.wait_tracking(since_s=t_resume, timeout_s=RECOVER_TIMEOUT_S / 2)
+    if not recovered:
+        # A robot that was still in FAULT ignored the resume and latched HOLD on recovery
+        # (docs/safety.md): the operator resumes once more, as the status table would show.
+        convoy.wait_settled(timeout_s=5.0)
+        convoy.operator(OperatorAction.RESUME, f"after {fault.name} (again)")
+        resumes = 2
+        recovered = convoy.wait_tracking(since_s=t_resume, timeout_s=RECOVER_TIMEOUT_S / 2)
     t_recovered = time.monotonic()
     time.sleep(2.0)
     min_gap = convoy.min_gap_m(t0, time.monotonic())
@@ -772,6 +784,8 @@ def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
         "states_seen": {rid: sorted(s) for rid, s in states_seen.items()},
         "faults_seen": {rid: sorted(s) for rid, s in faults_seen.items()},
         "precondition_running": pre_ok,
+        "restarted_before": restarted_before,
+        "resumes": resumes,
         "settled": settled,
         "ok": bool(pre_ok and recovered and stop_ok and gap_ok),
     }
