@@ -71,7 +71,7 @@ def test_course_errors_name_the_problem(tmp_path: Path) -> None:
         load_course("nowhere")
     bad = tmp_path / "bad.toml"
     bad.write_text("[[segment]]\nv_mps = 0.1\n")
-    with pytest.raises(ConfigError, match="segment.0.duration_s"):
+    with pytest.raises(ConfigError, match=r"segment\.0\.duration_s"):
         load_course(bad)
     broken = tmp_path / "broken.toml"
     broken.write_text("[[segment]\n")
