@@ -32,6 +32,7 @@ Pure Python, no numpy, no I/O.
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from dataclasses import fields
 from typing import Any, ClassVar, NamedTuple
 
@@ -83,7 +84,7 @@ class FollowerCommand(NamedTuple):
     """The law's output before the guard."""
 
 
-class FollowerLaw:
+class FollowerLaw(ABC):
     """Base of the follower laws: a pure function of history, own pose and time."""
 
     name: ClassVar[str] = ""
@@ -94,12 +95,12 @@ class FollowerLaw:
             raise ValueError("delay_s must be > 0")
         self.delay_s = float(delay_s)
 
+    @abstractmethod
     def command(
         self, history: PoseHistory, own: FollowerInputs, t_s: float
     ) -> tuple[float, float, Coverage]:
         """Raw ``(v_mps, omega_radps, coverage)`` for time ``t_s`` on the predecessor's time
         line. ``history`` is not empty."""
-        raise NotImplementedError
 
 
 class PaperLaw(FollowerLaw):
