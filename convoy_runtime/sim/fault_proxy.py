@@ -30,7 +30,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-from convoy_runtime.errors import DeviceError
+from convoy_runtime.sim.net import listen_tcp
 
 __all__ = ["FaultProxy", "ProxyMode", "ProxyStats"]
 
@@ -142,15 +142,7 @@ class FaultProxy:
         """
         if self._thread is not None:
             return
-        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            listener.bind(self._listen)
-        except OSError as exc:
-            listener.close()
-            raise DeviceError(f"fault proxy cannot bind {self._listen}: {exc}") from None
-        listener.listen(16)
-        listener.setblocking(False)
+        listener = listen_tcp(*self._listen, backlog=16, what="fault proxy")
         self._listen = (self._listen[0], listener.getsockname()[1])
         self._listener = listener
         self._wake_r, self._wake_w = socket.socketpair()

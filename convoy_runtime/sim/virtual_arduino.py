@@ -30,7 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import TracebackType
 
-from convoy_runtime.errors import DeviceError
+from convoy_runtime.sim.net import listen_tcp
 from protocols.arduino_link import (
     MAX_TTL_MS,
     PROTOCOL_VERSION,
@@ -440,17 +440,7 @@ class VirtualArduinoServer:
         """Bind, listen and start the server thread (idempotent while running)."""
         if self._thread is not None:
             return
-        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            listener.bind((self._host, self._port))
-        except OSError as error:
-            listener.close()
-            raise DeviceError(
-                f"virtual Arduino cannot bind {self._host}:{self._port}: {error}"
-            ) from error
-        listener.listen(2)
-        listener.setblocking(False)
+        listener = listen_tcp(self._host, self._port, backlog=2, what="virtual Arduino")
         self._port = listener.getsockname()[1]
         self._listener = listener
         self._wake_r, self._wake_w = socket.socketpair()

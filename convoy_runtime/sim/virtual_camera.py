@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from convoy_runtime.errors import DeviceError
+from convoy_runtime.sim.net import listen_tcp
 from convoy_runtime.sim.raycast import Circle, Segment, cast_rays
 from protocols import camera_link
 
@@ -243,16 +244,8 @@ class VirtualCameraServer:
         """
         if self._thread is not None:
             return
-        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            listener.bind((self._host, self._requested_port))
-            listener.listen(MAX_CLIENTS)
-        except OSError as exc:
-            listener.close()
-            raise DeviceError(f"virtual camera cannot listen on {self._host}:"
-                              f"{self._requested_port}: {exc}") from exc
-        listener.setblocking(False)
+        listener = listen_tcp(self._host, self._requested_port, backlog=MAX_CLIENTS,
+                              what="virtual camera")
         self._listener = listener
         self._stop.clear()
         self._thread = threading.Thread(target=self._serve, name="virtual-camera", daemon=True)

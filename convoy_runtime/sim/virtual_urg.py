@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from convoy_runtime.errors import DeviceError
+from convoy_runtime.sim.net import listen_tcp
 from protocols import scip
 
 __all__ = ["RangeFn", "VirtualUrg", "VirtualUrgServer", "VirtualUrgStats", "square_room_ranges"]
@@ -504,17 +505,7 @@ class VirtualUrgServer:
         """Bind, listen and start the serving thread."""
         if self._thread is not None:
             return
-        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            listener.bind((self._host, self._requested_port))
-            listener.listen(2)
-        except OSError as exc:
-            listener.close()
-            raise DeviceError(
-                f"virtual URG cannot listen on {self._host}:{self._requested_port}: {exc}"
-            ) from exc
-        listener.setblocking(False)
+        listener = listen_tcp(self._host, self._requested_port, backlog=2, what="virtual URG")
         self._listener = listener
         self._stop.clear()
         self._thread = threading.Thread(target=self._serve, name="virtual-urg", daemon=True)
