@@ -490,6 +490,11 @@ def test_viz_advertises_each_robots_camera_and_sends_its_frames() -> None:
                     size = len(frame) - 13
             # The CompressedImage carries the JPEG unchanged, so it is at least that large.
             assert size >= len(FRAME.data)
+        # The bridge counts a frame after handing it to the server, which may be just after the
+        # client has it: give the counter a moment instead of racing it.
+        deadline = time.monotonic() + 2.0
+        while served.bridge.sent[camera_topic("r2")] < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert served.bridge.sent[camera_topic("r2")] >= 2
     finally:
         served.close()
