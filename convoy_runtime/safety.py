@@ -9,8 +9,8 @@ States (``protocols.messages.RobotState``)::
                                                                   1.3 s, gap widened
     HOLD      latched stop: predecessor data older than 1.5 s,    controlled stop, stays
               leader's planner/operator silent > 2 s, latest      stopped until an operator
-              scan older than 2 s, operator "hold", or back       resume
-              from a FAULT
+              scan older than 2 s, the board's motor watchdog     resume
+              tripped, operator "hold", or back from a FAULT
     ESTOP     latched: operator emergency stop                    ESTOP to the board at once
     FAULT     the Arduino link is down, the board reset, or the   motors stopped (the board's
               control loop stalled > 200 ms                       own watchdog also stops them)
@@ -25,7 +25,8 @@ wins; ``docs/safety.md`` has the same table with the actions)::
     4  BOOT                      arduino up                                      READY
     5  HOLD                      any tick                                        HOLD
     6  RUNNING, DEGRADED         predecessor age > 1.5 s, planner silent > 2 s,  HOLD (latched)
-                                 or latest scan older than 2 s
+                                 latest scan older than 2 s, or the board's
+                                 motor watchdog tripped
     7  READY                     the same stale input                            READY (waits)
     8  READY                     predecessor fresh (<= 0.5 s) and start allowed  RUNNING
     9  RUNNING, DEGRADED         predecessor age > 0.5 s                         DEGRADED
@@ -105,6 +106,9 @@ class SafetyInputs:
     """Leaders with a scanner: age of the newest scan."""
     start_allowed: bool = True
     """A course leader waits for its whole column to be present before it starts."""
+    board_tripped: bool = False
+    """The board's motor watchdog stopped the motors (commands arrived late) and it ignores
+    SET_WHEELS until it is armed again."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -166,6 +170,8 @@ class SafetySupervisor:
             return f"planner silent for more than {lim.planner_silent_s} s"
         if inputs.scan_age_s is not None and inputs.scan_age_s > lim.scan_stale_s:
             return f"latest scan older than {lim.scan_stale_s} s"
+        if inputs.board_tripped:
+            return "the board's motor watchdog tripped (commands arrived late)"
         return ""
 
     def _degraded_scale(self, pred_age_s: float | None) -> float:
@@ -193,6 +199,8 @@ class SafetySupervisor:
             faults.append("planner:silent")
         if inputs.scan_age_s is not None and inputs.scan_age_s > lim.scan_stale_s:
             faults.append("scan:stale")
+        if inputs.board_tripped:
+            faults.append("arduino:watchdog")
         hard_fault = any(f in _FAULT_CAUSES for f in faults)
 
         state = self.state

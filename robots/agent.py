@@ -55,6 +55,10 @@ from robots.leader import LeaderRole
 
 log = logging.getLogger("convoy.agent")
 
+_REARM_STATES = frozenset({RobotState.READY, RobotState.HOLD})
+"""States in which a board whose motor watchdog tripped is armed again by the agent (the
+robot stands; a trip while RUNNING latches HOLD first)."""
+
 EXIT_OK = 0
 EXIT_CONFIG = 2
 EXIT_RUNTIME = 3
@@ -122,7 +126,7 @@ class Agent:
         self.fleet = settings.fleet
         self.role = Role(settings.role)
         self._bus = bus
-        self._link = link
+        self._link: Any = link  # an ArduinoLink, or a stand-in of the same shape
         self.latency = LatencyLog()
         self.supervisor = SafetySupervisor(SafetyLimits(
             predecessor_degraded_s=settings.safety.predecessor_degraded_s,
@@ -146,6 +150,7 @@ class Agent:
         self._status_seq = 0
         self._clock_offset_ns = clock_offset_ns_from_env()
         self._board_resets_seen = 0
+        self._rearm_after_ns = 0
         self.leader: LeaderRole | None = None
         self.follower: FollowerRole | None = None
         self.camera: CameraStreamer | None = None
@@ -181,10 +186,6 @@ class Agent:
         self.leader = LeaderRole(s, self._bus, link=self._link)
         self.follower = FollowerRole(s, self._bus, self._on_pred_pose)
         self.leader.open()
-        if self._link.status.watchdog_tripped:
-            # The board's watchdog tripped while the bus waited for its router; nothing has
-            # moved yet, so arming again here is what the operator would do.
-            self._link.arm()
         if s.camera.source:
             # Monitoring only: the streamer opens the camera on its own thread and retries, so
             # a missing camera never delays or stops the robot.
@@ -367,6 +368,7 @@ class Agent:
                 predecessor_age_s=pred_age, planner_age_s=planner_age,
                 scan_age_s=leader.scan_age_s(now_mono_ns) if leading else None,
                 start_allowed=start_allowed,
+                board_tripped=bool(st.connected and st.watchdog_tripped),
             ))
         self._faults = out.faults
         if leading and out.state is RobotState.RUNNING:
@@ -387,7 +389,7 @@ class Agent:
             # leaves the wheels at exactly zero rather than turning on the spot.
             v *= out.speed_scale
             w *= out.speed_scale
-        elif out.state is RobotState.FAULT:
+        elif out.state is RobotState.FAULT or st.watchdog_tripped:
             # The board has already stopped the motors (link lost, board reset, or its watchdog
             # after a stall): a braking ramp would only drive a re-armed board again.
             v, w = 0.0, 0.0
@@ -396,6 +398,9 @@ class Agent:
             v, w = self._stopping(dt_s)
             follower.reset_guard(v, w)
         self._last_cmd = (v, w)
+        if (st.connected and st.watchdog_tripped and not st.estop_latched
+                and out.state in _REARM_STATES):
+            self._rearm(now_mono_ns, out.state)
         if st.connected and not out.estop:
             try:
                 link.set_velocity(v, w, ttl_ms=self.s.safety.cmd_ttl_ms)
@@ -407,6 +412,20 @@ class Agent:
             # pose was read.
             self._publish_pose(pose, twist, odo, seq, stamp_ns=stamp_ns)
         return pose, twist
+
+    def _rearm(self, now_mono_ns: int, state: RobotState) -> None:
+        """Arm a board whose motor watchdog tripped while the robot stands (READY, or HOLD
+        after the trip latched it): its setpoints are zero, and only a RUNNING robot needs
+        the operator's resume. At most every 0.5 s; the telemetry shows when it took."""
+        if now_mono_ns < self._rearm_after_ns:
+            return
+        self._rearm_after_ns = now_mono_ns + 500_000_000
+        log.warning("the board's motor watchdog tripped (commands arrived late); arming it "
+                    "again in %s", state.value)
+        try:
+            self._link.request_arm()
+        except ConvoyError as exc:
+            log.warning("re-arm failed: %s", exc)
 
     def _publish_status(self, now_mono_ns: int, pose: Pose2D, twist: Twist2D) -> None:
         """Publish RobotStatus with the ``pose`` and ``twist`` of the tick just run."""

@@ -394,6 +394,15 @@ class ArduinoLink:
         """
         self._request(Arm())
 
+    def request_arm(self) -> int:
+        """Send ARM without waiting for its ACK (safe on the control loop's thread); the next
+        telemetry shows whether the board took it. Returns the frame's sequence number.
+
+        Raises:
+            DeviceError: not connected, or the write failed.
+        """
+        return self._write_frame(Arm())
+
     def ping(self) -> float:
         """Send PING and wait for its ACK; returns the round trip in seconds.
 

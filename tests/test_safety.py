@@ -80,6 +80,7 @@ def test_rule10_degraded_back_to_running() -> None:
     (SafetyInputs(arduino_ok=True, predecessor_age_s=1.51), "predecessor"),
     (SafetyInputs(arduino_ok=True, planner_age_s=2.01), "planner"),
     (SafetyInputs(arduino_ok=True, scan_age_s=2.01), "scan"),
+    (SafetyInputs(arduino_ok=True, predecessor_age_s=0.05, board_tripped=True), "watchdog"),
 ])
 def test_rule6_moving_to_hold_on_stale_input(state: S, inputs: SafetyInputs,
                                              reason: str) -> None:
@@ -88,6 +89,14 @@ def test_rule6_moving_to_hold_on_stale_input(state: S, inputs: SafetyInputs,
     assert out.state is S.HOLD and out.speed_scale == 0.0
     assert reason in sup.latched_reason
     assert any(f.startswith("latched:") for f in out.faults)
+
+
+def test_rule7_ready_waits_for_a_tripped_board_to_be_armed() -> None:
+    sup = in_state(S.READY)
+    out = sup.step(SafetyInputs(arduino_ok=True, predecessor_age_s=0.05, board_tripped=True))
+    assert out.state is S.READY and out.speed_scale == 0.0
+    assert "arduino:watchdog" in out.faults
+    assert sup.step(OK).state is S.RUNNING
 
 
 def test_rule5_hold_is_latched_until_resume() -> None:

@@ -408,6 +408,7 @@ class VirtualArduinoServer:
         self._step_period_s = 1.0 / self_step_hz if self_step_hz else None
         self._max_pending_bytes = max_pending_bytes
         self._out_lock = threading.Lock()
+        self._read_lock = threading.Lock()
         self._pending = bytearray()
         self._client: socket.socket | None = None
         self._listener: socket.socket | None = None
@@ -603,17 +604,40 @@ class VirtualArduinoServer:
         finally:
             selector.close()
 
+    def poll_input(self) -> None:
+        """Hand the board every byte already waiting from the client, at the board's current
+        time. The world calls this before it advances the board's clock: a real UART's
+        interrupt takes each byte as it arrives, so a command that reached the socket in time
+        must not trip the motor watchdog just because this server's thread had not run yet
+        (the simulator process is busy). A closed connection is left to the server thread."""
+        with self._out_lock:
+            client = self._client
+        if client is None:
+            return
+        with self._read_lock:
+            while True:
+                try:
+                    data = client.recv(4096)
+                except OSError:  # BlockingIOError: nothing waiting; others: the thread sees it
+                    return
+                if not data:
+                    return
+                self._arduino.receive(data, self._now_s())
+
     def _read_client(self, client: socket.socket) -> None:
-        try:
-            data = client.recv(4096)
-        except BlockingIOError:
-            return
-        except OSError:
-            data = b""
-        if not data:
-            with self._out_lock:
-                is_current = client is self._client
-            if is_current:
-                self._close_client()
-            return
-        self._arduino.receive(data, self._now_s())
+        with self._read_lock:
+            try:
+                data = client.recv(4096)
+            except BlockingIOError:
+                return
+            except OSError:
+                data = b""
+            if data:
+                # Under the lock: the physics thread's poll_input reads the same socket, and
+                # the board must see the bytes in the order they came.
+                self._arduino.receive(data, self._now_s())
+                return
+        with self._out_lock:
+            is_current = client is self._client
+        if is_current:
+            self._close_client()

@@ -734,6 +734,11 @@ class WorldRunner:
             stats = self.stats
             log.info("world stopped: %.1f s simulated in %d steps, %d overruns, %d collisions",
                      stats.sim_time_s, stats.steps, stats.overruns, stats.collisions)
+            for rid, slot in self._slots.items():
+                board = slot.arduino.stats
+                if board.watchdog_trips or board.nacks_sent:
+                    log.info("board of %s: %d motor watchdog trips, %d NACKs, %d boots", rid,
+                             board.watchdog_trips, board.nacks_sent, board.boots)
         self._started = False
 
     def __enter__(self) -> WorldRunner:
@@ -1064,6 +1069,10 @@ class WorldRunner:
         """One physics step: boards → motors, world, encoders → boards, board time, history."""
         world = self.world
         slots = list(self._slots.values())
+        for slot in slots:
+            if slot.plugged:
+                # Commands already in the socket count before the board's clock moves on.
+                slot.server.poll_input()
         with self._lock:
             for slot in slots:
                 left, right = slot.arduino.wheel_setpoints_radps if slot.plugged else (0.0, 0.0)
