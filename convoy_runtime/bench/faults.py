@@ -204,7 +204,8 @@ class FaultConvoy:
             thread.start()
             self._threads.append(thread)
         if not self.wait_tracking(since_s=time.monotonic(), timeout_s=RUNNING_TIMEOUT_S + 15):
-            raise RuntimeError(f"the convoy never ran; see the logs in {self.group.log_dir}")
+            raise RuntimeError(f"the convoy never ran ({self.describe_robots()}); "
+                               f"see the logs in {self.group.log_dir}{self.log_warnings()}")
 
     def _write_configs(self) -> tuple[list[str], str, dict[str, Path]]:
         """Write every process's config; (robot ids leader first, router endpoint, files)."""
@@ -350,6 +351,35 @@ class FaultConvoy:
         now = time.monotonic()
         with self._lock:
             return {rid: st for rid, (st, t) in self._status.items() if now - t <= max_age_s}
+
+    def describe_robots(self) -> str:
+        """One line per robot from its latest status (state, faults, link ages), or "silent",
+        for error messages."""
+        now = time.monotonic()
+        with self._lock:
+            heard = dict(self._status)
+        parts = []
+        for rid in self.robot_ids:
+            if rid not in heard:
+                parts.append(f"{rid}: silent")
+                continue
+            st, t = heard[rid]
+            ages = ", ".join(f"{k} {v:.1f} s" for k, v in sorted(st.link_ages_s.items()))
+            parts.append(f"{rid}: {st.state.value} {now - t:.1f} s ago, faults "
+                         f"{list(st.faults)}, v {st.v_mps:.2f} m/s, ages [{ages}]")
+        return "; ".join(parts)
+
+    def log_warnings(self, *, per_log: int = 6) -> str:
+        """The last warnings and errors of every process log, for an error message (CI keeps
+        the message, not the temporary directory)."""
+        if self.group is None or self.group.log_dir is None:
+            return ""
+        lines = []
+        for path in sorted(self.group.log_dir.glob("*.log")):
+            text = path.read_text(errors="replace").splitlines()
+            bad = [ln for ln in text if "WARNING" in ln or "ERROR" in ln or "Traceback" in ln]
+            lines += [f"  {path.stem}: {ln[:200]}" for ln in bad[-per_log:]]
+        return "\n" + "\n".join(lines) if lines else ""
 
     def rejected_counts(self) -> dict[str, int]:
         """Total rejections in each robot's latest status."""
@@ -523,8 +553,8 @@ class OffboardFaultConvoy(FaultConvoy):
                     and window[-1].v_mps[leader] >= CRUISING_FRACTION * OFFBOARD_CRUISE_MPS:
                 return
             time.sleep(0.1)
-        raise RuntimeError(f"the planner's leader never cruised; see the logs in "
-                           f"{self.out_dir / 'logs'}")
+        raise RuntimeError(f"the planner's leader never cruised ({self.describe_robots()}); "
+                           f"see the logs in {self.out_dir / 'logs'}{self.log_warnings()}")
 
     def _write_configs(self) -> tuple[list[str], str, dict[str, Path]]:
         from convoy_runtime.config import to_toml
