@@ -258,7 +258,9 @@ def test_the_streamer_publishes_at_its_rate() -> None:
     gaps_s = [(b - a) * 1e-9 for a, b in itertools.pairwise(stamps)]
     # Paced, not bursty: 0.1 s on average; a loaded machine may delay a single tick.
     assert sum(gaps_s) / len(gaps_s) == pytest.approx(0.1, abs=0.03), gaps_s
-    assert min(gaps_s) > 0.04 and max(gaps_s) < 0.5, gaps_s
+    # On a fixed grid: a late tick shortens the next gap, so the median is what holds.
+    assert sorted(gaps_s)[len(gaps_s) // 2] == pytest.approx(0.1, abs=0.02), gaps_s
+    assert max(gaps_s) < 0.5, gaps_s
     stats = streamer.stats
     # A drop needs the send thread to be 100 ms late for a frame: at most once on a busy box.
     assert stats.published == len(got) and stats.errors == 0 and stats.dropped <= 1

@@ -70,7 +70,8 @@ def test_two_goals_with_one_follower(tmp_path: Path) -> None:
     follower = report["robots"][1]
     assert follower["min_gap_m"] >= 0.15
     assert follower["cross_track_max_m"] <= 0.2
-    assert follower["distance_m"] > 3.0
+    # It kept up: the run ends when the leader reaches B, a delay T and a spacing behind.
+    assert follower["distance_m"] > 0.5 * report["robots"][0]["distance_m"] > 1.5
     assert report["mapper"]["scans_processed"] > 0
     assert report["map_distance_errors"]["L1"]["measured_m"] is not None
     assert (tmp_path / "report.json").exists() and (tmp_path / "map.png").exists()
