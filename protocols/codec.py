@@ -219,7 +219,7 @@ def _decode_scan(raw: bytes) -> LaserScan:
                           reason=reason)
     ranges = tuple(r / _MM for r in struct.unpack_from(f"<{n}H", raw, offset))
     return LaserScan(
-        **head,  # type: ignore[arg-type]
+        **head,
         angle_min_rad=a_min, angle_increment_rad=a_inc, range_min_m=r_min, range_max_m=r_max,
         scan_time_s=t_scan, ranges_m=ranges, odom_pose=Pose2D(x_m=ox, y_m=oy, yaw_rad=oyaw),
     )
@@ -245,7 +245,7 @@ def _decode_grid(raw: bytes) -> OccupancyGrid:
             f"grid cells decompress to {len(cells)} bytes, expected {expected}",
             reason="oversized" if len(cells) > expected else "truncated",
         )
-    return OccupancyGrid(**head, resolution_m=res, width=width,  # type: ignore[arg-type]
+    return OccupancyGrid(**head, resolution_m=res, width=width,
                          height=height, origin_x_m=ox, origin_y_m=oy, cells=cells)
 
 

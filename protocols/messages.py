@@ -18,11 +18,11 @@ from __future__ import annotations
 import math
 import time
 from enum import StrEnum
-from typing import Annotated, ClassVar, Literal
+from typing import Annotated, ClassVar, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION: Final = 1
 """The schema version every payload of this release carries."""
 
 _U32 = 2**32

@@ -172,7 +172,7 @@ def run_localization_bench(
     within = True
     for i in range(1, n_robots):
         err = np.asarray(errors[i])
-        entry = {
+        entry: dict[str, Any] = {
             "index": i,
             "error_m": [round(float(e), 5) for e in err],
             "rms_m": float(np.sqrt(np.mean(err**2))),

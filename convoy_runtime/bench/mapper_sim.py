@@ -58,7 +58,7 @@ def _densify(points: Sequence[tuple[float, float]], step_m: float = 0.05
 
 
 def _decode_scans(raw: bytes) -> list[scip.ScanReply]:
-    scans = []
+    scans: list[scip.ScanReply] = []
     start = 0
     while True:
         end = scip.find_reply_end(raw, start)

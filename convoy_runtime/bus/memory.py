@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Iterable
+from typing import Any
 
 import zenoh
 
@@ -68,7 +69,7 @@ class MemoryBus(Bus):
         for cb in targets:
             cb(key, payload)
 
-    def _register(self, table: dict, value: object) -> Subscription:  # type: ignore[type-arg]
+    def _register(self, table: dict[int, Any], value: object) -> Subscription:
         ident = self.network.new_id()
         with self.network.lock:
             table[ident] = value

@@ -11,7 +11,7 @@ import logging
 import sys
 import threading
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated, Any, NoReturn
 
 import typer
 
@@ -84,7 +84,7 @@ def _root(
 _ROLES = ("leader", "follower", "router", "world", "offboard")
 
 
-def _settings_class(role: str) -> type:
+def _settings_class(role: str) -> type[Any]:
     from convoy_runtime import config
 
     if role in ("leader", "follower"):
