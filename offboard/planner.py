@@ -289,12 +289,17 @@ class Planner:
         passable = fld.traversable
         if start_clear <= cfg.inflation_radius_m:
             passable = passable.copy()
-            # A start inside the inflation (but clear of the robot radius) may leave it.
-            rr, cc = np.ogrid[: passable.shape[0], : passable.shape[1]]
-            near = (rr - s_rc[0]) ** 2 + (cc - s_rc[1]) ** 2 <= (
-                2.0 * cfg.inflation_radius_m / res
-            ) ** 2
-            passable |= near & (fld.clearance_m >= cfg.robot_radius_m)
+            # A start inside the inflation (but clear of the robot radius) may leave it: open
+            # the cells within twice the inflation radius that are clear of the robot radius.
+            reach = 2.0 * cfg.inflation_radius_m / res
+            r0, c0 = s_rc
+            lo_r, lo_c = max(0, r0 - math.ceil(reach)), max(0, c0 - math.ceil(reach))
+            hi_r = min(passable.shape[0], r0 + math.ceil(reach) + 1)
+            hi_c = min(passable.shape[1], c0 + math.ceil(reach) + 1)
+            rr, cc = np.ogrid[lo_r:hi_r, lo_c:hi_c]
+            near = (rr - r0) ** 2 + (cc - c0) ** 2 <= reach**2
+            window = (slice(lo_r, hi_r), slice(lo_c, hi_c))
+            passable[window] |= near & (fld.clearance_m[window] >= cfg.robot_radius_m)
         cells = self._coarse_to_fine(fld, passable, s_rc, g_rc)
         if cells is None:
             return PlanResult(
@@ -375,12 +380,21 @@ class Planner:
         rows, cols = passable.shape
         cr, cc = math.ceil(rows / f), math.ceil(cols / f)
         pad = ((0, cr * f - rows), (0, cc * f - cols))
-        blocks_pass = np.pad(passable, pad, constant_values=False).reshape(cr, f, cc, f)
+        if pad != ((0, 0), (0, 0)):
+            passable = np.pad(passable, pad, constant_values=False)
+            cost = np.pad(cost, pad, mode="edge")
+        # Block reductions as f² strided views combined in place: several times faster than
+        # reducing a (cr, f, cc, f) reshape over its inner axes.
         # Optimistic coarse grid: a coarse cell is passable if any fine cell in it is; the
         # fine search inside the corridor decides for real.
-        coarse_pass: BoolArray = np.asarray(blocks_pass.any(axis=(1, 3)))
+        coarse_pass: BoolArray = passable[::f, ::f].copy()
         # Impassable cells carry the highest cost, so a block's minimum is a passable cell's.
-        coarse_cost = np.pad(cost, pad, mode="edge").reshape(cr, f, cc, f).min(axis=(1, 3))
+        coarse_cost: FloatArray = cost[::f, ::f].copy()
+        for dr in range(f):
+            for dc in range(f):
+                if dr or dc:
+                    np.logical_or(coarse_pass, passable[dr::f, dc::f], out=coarse_pass)
+                    np.minimum(coarse_cost, cost[dr::f, dc::f], out=coarse_cost)
         return coarse_pass, coarse_cost
 
     @staticmethod

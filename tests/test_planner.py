@@ -130,3 +130,19 @@ def test_planner_bench_40m_map_within_budget() -> None:
     assert figures["paths_found"] >= 4
     # The target is 100 ms; the test leaves room for a loaded CI machine.
     assert figures["plan_ms_mean"] < 300.0
+
+
+@pytest.mark.parametrize("shape", [(40, 40), (41, 39), (7, 13)])
+def test_coarse_grid_is_the_block_any_and_min(shape: tuple[int, int]) -> None:
+    rng = np.random.default_rng(sum(shape))
+    passable = rng.random(shape) < 0.3
+    cost = rng.uniform(1.0, 5.0, size=shape)
+    f = 4
+    coarse_pass, coarse_cost = Planner._coarsen(passable, cost, f)
+    rows, cols = -(-shape[0] // f), -(-shape[1] // f)
+    assert coarse_pass.shape == coarse_cost.shape == (rows, cols)
+    for r in range(rows):
+        for c in range(cols):
+            block = (slice(r * f, (r + 1) * f), slice(c * f, (c + 1) * f))
+            assert coarse_pass[r, c] == passable[block].any()
+            assert coarse_cost[r, c] == cost[block].min()
