@@ -414,9 +414,10 @@ class Agent:
         return pose, twist
 
     def _rearm(self, now_mono_ns: int, state: RobotState) -> None:
-        """Arm a board whose motor watchdog tripped while the robot stands (READY, or HOLD
-        after the trip latched it): its setpoints are zero, and only a RUNNING robot needs
-        the operator's resume. At most every 0.5 s; the telemetry shows when it took."""
+        """Arm a board whose motor watchdog tripped while the robot stands (READY, or HOLD,
+        which a trip while driving latches first): its setpoints are zero, so arming never
+        restarts motion; out of HOLD only the operator's resume does. At most every 0.5 s;
+        the telemetry shows when it took."""
         if now_mono_ns < self._rearm_after_ns:
             return
         self._rearm_after_ns = now_mono_ns + 500_000_000

@@ -103,9 +103,11 @@ class Scenario(_Strict):
     delay_s: float = Field(gt=0.0, le=60.0)
     """The time gap T."""
     dt_s: float = Field(default=0.01, gt=0.0, le=0.1)
-    control_rate_hz: float = Field(default=50.0, gt=0.0)
-    pose_rate_hz: float = Field(default=50.0, gt=0.0)
-    """Rate at which every robot broadcasts its pose to its follower."""
+    control_rate_hz: float = Field(default=20.0, gt=0.0)
+    """Follower control ticks; the agent ticks on each predecessor pose, at 20 Hz by default."""
+    pose_rate_hz: float = Field(default=20.0, gt=0.0)
+    """Rate at which every robot broadcasts its pose to its follower (the agent's
+    ``publish.pose_rate_hz``)."""
     seed: int = 0
     safety_distance_m: float = Field(default=0.15, ge=0.0)
     settle_s: float = Field(default=0.0, ge=0.0)
