@@ -371,6 +371,8 @@ class Agent:
                 board_tripped=bool(st.connected and st.watchdog_tripped),
             ))
         self._faults = out.faults
+        if leading and leader.obstacle_blocked:
+            self._faults += ("obstacle:ahead",)
         if leading and out.state is RobotState.RUNNING:
             leader.start_course(now_mono_ns * 1e-9)
 

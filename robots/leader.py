@@ -290,6 +290,8 @@ class LeaderRole:
         self.scans_published = 0
         self.scan_errors = 0
         self.obstacle_stops = 0
+        self.obstacle_blocked = False
+        """The latest command wanted to move and the scan stopped it (fault ``obstacle:ahead``)."""
         self._last_v = 0.0
         self._last_cmd_mono_ns: int | None = None
         if ls.source == "course" and settings.role == "leader":
@@ -470,11 +472,14 @@ class LeaderRole:
                 cmd = self._cmd
             v, w = (0.0, 0.0) if cmd is None or now_mono_ns > cmd[1] else (
                 cmd[0].v_mps, cmd[0].omega_radps)
-        if self._obstacle_limit(v):
-            if self._last_v > 0.0:
+        blocked = v > 0.0 and self._obstacle_limit(v)
+        if blocked:
+            if not self.obstacle_blocked:
+                # Once per stop, also when the leader is blocked before it ever moved.
                 self.obstacle_stops += 1
                 log.warning("obstacle inside the stopping distance: stop")
             v = 0.0
+        self.obstacle_blocked = blocked
         self._last_v = v
         return v, w
 

@@ -167,7 +167,24 @@ def test_leader_stops_at_an_obstacle_inside_its_stopping_distance() -> None:
     near, a_min, inc = _ranges_with_wall_ahead(0.15)  # 0.20 m ahead of the axle
     leader._latest_scan = _Scan(tuple(near), a_min, inc)
     assert leader.command(Pose2D(), now_mono_ns=now)[0] == 0.0
-    assert leader.obstacle_stops == 1
+    assert leader.obstacle_stops == 1 and leader.obstacle_blocked
+
+
+def test_a_leader_blocked_before_it_moved_counts_and_says_so() -> None:
+    net = MemoryNetwork()
+    leader = LeaderRole(_settings(), MemoryBus("r0", net))
+    op = MemoryBus("op", net)
+    now = time.monotonic_ns()
+    near, a_min, inc = _ranges_with_wall_ahead(0.15)
+    leader._latest_scan = _Scan(tuple(near), a_min, inc)
+    op.publish(robot_key("t", "r0", "cmd"), VelocityCommand(v_mps=0.2, omega_radps=0.0))
+    for _ in range(5):  # blocked from the first tick on: one stop, not five, and not none
+        assert leader.command(Pose2D(), now_mono_ns=now)[0] == 0.0
+    assert leader.obstacle_stops == 1 and leader.obstacle_blocked
+    far, a_min, inc = _ranges_with_wall_ahead(1.0)
+    leader._latest_scan = _Scan(tuple(far), a_min, inc)
+    assert leader.command(Pose2D(), now_mono_ns=now)[0] == pytest.approx(0.2)
+    assert not leader.obstacle_blocked
 
 
 def test_path_tracker_drives_a_unicycle_to_the_end_of_the_path() -> None:
