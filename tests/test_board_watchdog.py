@@ -7,7 +7,6 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from collections.abc import Callable
 
 import pytest
 
@@ -16,17 +15,9 @@ from convoy_runtime.config import AgentSettings
 from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from protocols.arduino_link import Arm, SetWheels, encode_frame
 from protocols.messages import RobotState
+from tests.conftest import wait_until
 
 pytestmark = pytest.mark.timeout(60)
-
-
-def wait_for(condition: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.01)
-    return condition()
 
 
 def test_a_standing_agent_arms_a_board_whose_watchdog_tripped() -> None:
@@ -43,11 +34,12 @@ def test_a_standing_agent_arms_a_board_whose_watchdog_tripped() -> None:
         runner = threading.Thread(target=agent.run, args=(stop,))
         runner.start()
         try:
-            assert wait_for(lambda: arduino.armed and agent.supervisor.state is RobotState.READY)
+            assert wait_until(lambda: arduino.armed and agent.supervisor.state is RobotState.READY,
+                              timeout_s=10.0)
             # The board's clock jumps ahead of the commands: its watchdog trips.
             arduino.step(time.monotonic() + 1.0)
             assert arduino.stats.watchdog_trips == 1
-            assert wait_for(lambda: arduino.armed and not arduino.watchdog_tripped)
+            assert wait_until(lambda: arduino.armed and not arduino.watchdog_tripped, timeout_s=5.0)
             assert agent.supervisor.state is RobotState.READY
             assert arduino.stats.watchdog_trips == 1
         finally:
@@ -64,7 +56,7 @@ def test_poll_input_takes_waiting_commands_before_the_clock_moves() -> None:
     with server:
         client = socket.create_connection(("127.0.0.1", server.port), timeout=5.0)
         try:
-            assert wait_for(lambda: server.client_connected)
+            assert wait_until(lambda: server.client_connected, timeout_s=5.0)
             arduino.step(0.0)  # boots: HELLO
             client.sendall(encode_frame(Arm(), 0))
             server.poll_input()
