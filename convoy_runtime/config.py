@@ -178,6 +178,11 @@ class ControlSettings(Section):
     controller: str = Field(
         "default", description="'default' (tracking law), 'paper' (law (5)) or 'direct'."
     )
+    follows: Literal["path", "pose"] | None = Field(
+        None, description="What the law tracks: 'path' (the reference points the robot ahead "
+        "hands down, the leader's path) or 'pose' (its poses); unset: the law's own choice "
+        "(path for 'default', pose for 'paper' and 'direct').",
+    )
     k1: float = Field(1.0, gt=0, description="Gain on the along-track error (paper's k1).")
     k2: float = Field(1.0, gt=0, description="Gain on the heading error (paper's k2).")
     delay_s: float = Field(2.0, gt=0, le=60, description="The time delay T behind the robot ahead.")

@@ -93,11 +93,23 @@ Covariance3 = Annotated[tuple[FiniteFloat, ...], Field(min_length=9, max_length=
 # --------------------------------------------------------------------------------------------
 
 
+class PathReference(BaseModel):
+    """A point of the column's path: where a follower's control law steered it to at the
+    message's stamp, with that point's speed and yaw rate along the path."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    pose: Pose2D
+    twist: Twist2D = Twist2D()
+
+
 class PoseEstimate(Message):
     """A robot's estimate of its own pose and velocity, with uncertainty.
 
     ``covariance`` is the 3x3 covariance of (x_m, y_m, yaw_rad), row-major, in m² / rad².
-    ``odom_stamp_ns`` is the sender-clock time of the odometry sample the estimate is for.
+    ``reference`` (followers only, while their law runs) is the point of the path the robot
+    steered to at ``stamp_ns``: the robot behind tracks these points, the leader's path handed
+    down the column, instead of this robot's own deviations from it (``docs/architecture.md``).
     """
 
     KIND: ClassVar[str] = "pose"
@@ -106,6 +118,7 @@ class PoseEstimate(Message):
     twist: Twist2D = Twist2D()
     covariance: Covariance3 = Field(default_factory=_identity_cov)
     frame: Literal["map", "odom"] = "map"
+    reference: PathReference | None = None
 
 
 class Odometry(Message):

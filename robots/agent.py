@@ -41,6 +41,7 @@ from protocols.messages import (
     Odometry,
     OperatorAction,
     OperatorCommand,
+    PathReference,
     Pose2D,
     PoseEstimate,
     RobotState,
@@ -298,8 +299,9 @@ class Agent:
                                                           omega_radps=odo.omega_radps), odo
 
     def _publish_pose(self, pose: Pose2D, twist: Twist2D, odo: Any, seq: int, *,
-                      stamp_ns: int) -> None:
-        """Publish this robot's pose estimate and odometry, stamped ``stamp_ns`` (wall ns)."""
+                      stamp_ns: int, reference: PathReference | None = None) -> None:
+        """Publish this robot's pose estimate (with the follower law's reference for this
+        tick, if it ran) and odometry, stamped ``stamp_ns`` (wall ns)."""
         assert self._bus is not None
         # Odometry error grows with distance: 1 % of it as σ, plus a floor.
         dist = abs(odo.left_m) + abs(odo.right_m)
@@ -308,6 +310,7 @@ class Agent:
         msg = PoseEstimate(
             pose=pose, twist=twist, seq=seq, sender=self.robot_id, stamp_ns=stamp_ns,
             covariance=(var_xy, 0.0, 0.0, 0.0, var_xy, 0.0, 0.0, 0.0, var_yaw),
+            reference=reference,
         )
         pose_pub, odom_pub = self._pose_pubs
         pose_pub.put(msg)
@@ -376,6 +379,7 @@ class Agent:
         if leading and out.state is RobotState.RUNNING:
             leader.start_course(now_mono_ns * 1e-9)
 
+        reference = None
         if out.estop:
             if not self._estop_sent:
                 link.estop()
@@ -387,6 +391,7 @@ class Agent:
             else:
                 v, w = follower.command(pose, twist, extra_gap_m=out.extra_gap_m,
                                         now_mono_ns=now_mono_ns)
+                reference = follower.reference
             # Scale the turn rate with the speed: the path's curvature is kept, and a scale of 0
             # leaves the wheels at exactly zero rather than turning on the spot.
             v *= out.speed_scale
@@ -412,7 +417,7 @@ class Agent:
             # After the wheels are commanded, so a predecessor pose's arrival → SET_WHEELS
             # path does not wait for two encodes and two puts; the stamp is still the time the
             # pose was read.
-            self._publish_pose(pose, twist, odo, seq, stamp_ns=stamp_ns)
+            self._publish_pose(pose, twist, odo, seq, stamp_ns=stamp_ns, reference=reference)
         return pose, twist
 
     def _rearm(self, now_mono_ns: int, state: RobotState) -> None:

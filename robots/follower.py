@@ -26,7 +26,7 @@ from typing import Any
 from convoy_runtime.bus import Bus, Received, Subscription
 from convoy_runtime.clock import ClockMap
 from convoy_runtime.config import AgentSettings
-from convoy_runtime.control import FollowerInputs
+from convoy_runtime.control import FollowerInputs, PathPoint
 from convoy_runtime.errors import ConvoyError
 from convoy_runtime.topology import (
     Manoeuvre,
@@ -38,6 +38,7 @@ from convoy_runtime.topology import (
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
     ConvoyTopology,
+    PathReference,
     Pose2D,
     PoseEstimate,
     TopologyMode,
@@ -80,6 +81,9 @@ class FollowerRole:
         self._controller = self._make_controller()
         self.gap_m: float | None = None
         """Body-to-body distance to the predecessor at the last tick (None: unknown)."""
+        self.reference: PathReference | None = None
+        """The point of the path the law steered to at the last :meth:`command` (None: the
+        law did not run), which the agent broadcasts with this robot's pose."""
         self.manoeuvre = Manoeuvre(delay_s=settings.control.delay_s)
         self.mode: TopologyMode | None = None
         """This robot's state in the topology (None: no topology, or in no column)."""
@@ -111,6 +115,7 @@ class FollowerRole:
             "alpha_max_radps2": g.max_alpha_radps2,
             "stale_after_s": self.s.safety.predecessor_hold_s,
             "max_duration_s": c.history_s,
+            "follows": c.follows,
         }
         if c.controller == "paper":
             params.update(k1=c.k1, k2=c.k2)
@@ -206,9 +211,11 @@ class FollowerRole:
         log.info("history of %s: %d samples", predecessor, len(samples))
 
     def _add(self, msg: PoseEstimate) -> None:
-        p, tw = msg.pose, msg.twist
-        self._controller.history.add(msg.stamp_ns * 1e-9, p.x_m, p.y_m, p.yaw_rad,
-                                     tw.v_mps, tw.omega_radps)
+        p, tw, r = msg.pose, msg.twist, msg.reference
+        point = None if r is None else PathPoint(r.pose.x_m, r.pose.y_m, r.pose.yaw_rad,
+                                                 r.twist.v_mps, r.twist.omega_radps)
+        self._controller.add(msg.stamp_ns * 1e-9, p.x_m, p.y_m, p.yaw_rad, tw.v_mps,
+                             tw.omega_radps, point)
 
     def _on_pred_pose(self, rec: Received[PoseEstimate]) -> None:
         msg = rec.msg
@@ -252,6 +259,7 @@ class FollowerRole:
                 now_mono_ns: int) -> tuple[float, float]:
         """The guarded (v, ω) for this tick. Without predecessor data yet, or while waiting
         for a new predecessor's path to come by, the last command ramped down to a stop."""
+        self.reference = None
         with self._lock:
             t_pred = self._clock.to_remote_s(now_mono_ns)
             latest = self._latest
@@ -294,6 +302,14 @@ class FollowerRole:
             cmd = ctrl.step(FollowerInputs(x, y, yaw, twist.v_mps, twist.omega_radps, gap_in),
                             t_pred)
         v, w = cmd.v_mps, cmd.omega_radps
+        ref = cmd.reference
+        # The law saw the pose shifted by the manoeuvre's offset: hand the point down only if
+        # the robot itself is on it.
+        if ref is not None and math.hypot(ref.x_m - pose.x_m, ref.y_m - pose.y_m) <= (
+                ctrl.reference_tolerance_m):
+            self.reference = PathReference(
+                pose=Pose2D(x_m=ref.x_m, y_m=ref.y_m, yaw_rad=ref.yaw_rad),
+                twist=Twist2D(v_mps=ref.v_mps, omega_radps=ref.omega_radps))
         if man.stop and man.in_place:
             self._in_place_s += dt_s
         else:

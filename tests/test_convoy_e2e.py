@@ -15,6 +15,8 @@ import pytest
 
 from convoy_runtime.launch import ROBOT_RADIUS_M, Fleet, FleetOptions, plan_fleet
 from convoy_runtime.report import build_report
+from protocols.keys import robot_wildcard
+from protocols.messages import PoseEstimate
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
@@ -28,11 +30,16 @@ def convoy_run(tmp_path_factory: pytest.TempPathFactory):
     try:
         fleet.start()
         ids = plan.robot_ids
+        poses: list[PoseEstimate] = []
+        assert fleet.bus is not None
+        fleet.bus.subscribe(robot_wildcard(plan.options.fleet, "pose"), PoseEstimate,
+                            lambda rec: poses.append(rec.msg))
         assert fleet.wait_for(lambda: fleet.view.states().get("r0") == "RUNNING"
                               and len(fleet.view.states()) == 3, timeout_s=40.0), (
             f"convoy did not start: {fleet.view.states()}; logs in {out / 'logs'}")
         # Drive ~22 s of the course: a straight, a 90° left turn, a straight and the stop.
         fleet.wait_for(lambda: False, timeout_s=22.0)
+        driving_poses = list(poses)
         moving = {rid: fleet.view.speed(rid) for rid in ids}
         tracks_before = fleet.view.snapshot()
         # The leader's stream stops: freeze its process (no pose, no liveliness change yet).
@@ -49,6 +56,7 @@ def convoy_run(tmp_path_factory: pytest.TempPathFactory):
             "plan": plan, "fleet": fleet, "tracks": tracks_before, "moving": moving,
             "stopped": stopped, "t_stop": t_stop, "states_after": states_after,
             "tracks_after": fleet.view.snapshot(), "collisions": len(fleet.view.collisions),
+            "poses": driving_poses,
         }
     finally:
         fleet.close()
@@ -64,6 +72,26 @@ def test_followers_track_the_leaders_path(convoy_run) -> None:
         assert r["distance_m"] > 1.0, f"{r['id']} barely moved: {r}"
         assert r["cross_track_max_m"] < 0.10, f"{r['id']} left the leader's path: {r}"
     assert report["collisions"] == 0
+
+
+def test_followers_hand_their_reference_down(convoy_run) -> None:
+    """A running follower's poses carry the point of the path its law steered to, always near
+    the robot; the leader's carry none. (At T = 2.5 s and 0.15 m/s the followers run close to
+    the distance guard's limit: while it slows them they hand down their poses instead.)"""
+    by_robot: dict[str, list[PoseEstimate]] = {}
+    for msg in convoy_run["poses"]:
+        by_robot.setdefault(msg.sender, []).append(msg)
+    assert set(by_robot) == {"r0", "r1", "r2"}, sorted(by_robot)
+    assert all(m.reference is None for m in by_robot["r0"])
+    for rid in ("r1", "r2"):
+        moving = [m for m in by_robot[rid] if m.twist.v_mps > 0.05]
+        with_ref = [m for m in moving if m.reference is not None]
+        assert len(moving) > 100, (rid, len(moving))
+        assert len(with_ref) > 5, (rid, len(with_ref), len(moving))
+        for m in with_ref:
+            assert m.reference is not None
+            off = math.hypot(m.reference.pose.x_m - m.pose.x_m, m.reference.pose.y_m - m.pose.y_m)
+            assert off <= 0.1 + 1e-9, (rid, m)
 
 
 def test_followers_keep_the_safety_distance(convoy_run) -> None:

@@ -77,3 +77,72 @@ def test_paper_steady_state_radius_matches_formula() -> None:
     assert out["radius_m"][1] == pytest.approx(expected_1, abs=0.01)
     for err in out["error_m"]:
         assert abs(err) < 0.01
+
+
+def _straight(ctrl, *, y_ref: float | None = None, n: int = 200) -> None:
+    """A predecessor driving +x at 0.2 m/s along y = 0, up to t = 0; with ``y_ref`` each sample
+    also carries a reference on the line y = y_ref."""
+    from convoy_runtime.control import PathPoint
+
+    for k in range(-n, 1):
+        t = k * 0.02
+        ref = None if y_ref is None else PathPoint(0.2 * t + 0.4, y_ref, 0.0, 0.2, 0.0)
+        ctrl.add(t, 0.2 * t + 0.4, 0.0, 0.0, 0.2, 0.0, ref)
+
+
+def test_which_stream_a_controller_tracks() -> None:
+    assert make_controller("default", delay_s=2.0).follows == "path"
+    assert make_controller("paper", delay_s=2.0).follows == "pose"
+    assert make_controller("direct", delay_s=2.0).follows == "pose"
+    assert make_controller("default", delay_s=2.0, follows="pose").follows == "pose"
+    with pytest.raises(ConfigError, match="follows"):
+        make_controller("default", delay_s=2.0, follows="leader")
+    with pytest.raises(ConfigError, match="reference_tolerance_m"):
+        make_controller("default", delay_s=2.0, reference_tolerance_m=0.0)
+    # A path follower stores the broadcast references, a pose follower the poses.
+    path = make_controller("default", delay_s=2.0)
+    pose = make_controller("default", delay_s=2.0, follows="pose")
+    for ctrl in (path, pose):
+        _straight(ctrl, y_ref=0.05)
+    assert path.history.at(-1.0).y_m == pytest.approx(0.05)
+    assert pose.history.at(-1.0).y_m == pytest.approx(0.0)
+    # With no reference in the samples (the leader's poses) both track the poses.
+    plain = make_controller("default", delay_s=2.0)
+    _straight(plain)
+    assert plain.history.at(-1.0).y_m == pytest.approx(0.0)
+
+
+def test_the_reference_a_step_hands_down() -> None:
+    ctrl = make_controller("default", delay_s=2.0, v_max_mps=0.3, a_max_mps2=10.0)
+    _straight(ctrl)
+    # On the path, 2 s behind: the reference is the predecessor's pose at t - T, with its speed.
+    cmd = ctrl.step(FollowerInputs(0.0, 0.0, 0.0, 0.2, 0.0), 0.0)
+    assert cmd.reference is not None
+    assert (cmd.reference.x_m, cmd.reference.y_m) == pytest.approx((0.0, 0.0), abs=1e-3)
+    assert cmd.reference.v_mps == pytest.approx(0.2, rel=1e-3)
+    assert cmd.reference.omega_radps == pytest.approx(0.0, abs=1e-6)
+    # Far from it (held back): no reference, the robot behind gets this robot's pose instead.
+    assert ctrl.step(FollowerInputs(-0.3, 0.0, 0.0, 0.2, 0.0), 0.02).reference is None
+    # Too close to the predecessor (the guard slows the robot): no reference either.
+    close = make_controller("default", delay_s=2.0, v_max_mps=0.3, a_max_mps2=10.0)
+    _straight(close)
+    cmd = close.step(FollowerInputs(0.0, 0.0, 0.0, 0.2, 0.0, gap_m=0.1), 0.0)
+    assert cmd.gap_limited and cmd.reference is None
+    # ``direct`` chases the predecessor itself: it tracks no point of a path.
+    direct = make_controller("direct", delay_s=2.0)
+    _straight(direct)
+    assert direct.step(FollowerInputs(0.0, 0.0, 0.0, 0.2, 0.0), 0.0).reference is None
+
+
+def test_the_guard_measures_to_the_predecessor_not_its_reference() -> None:
+    """References 3 m ahead of a predecessor that stands 0.32 m in front: the guard slows."""
+    from convoy_runtime.control import PathPoint
+
+    ctrl = make_controller("default", delay_s=2.0, safety_distance_m=0.3, v_max_mps=0.3,
+                           a_max_mps2=10.0)
+    for k in range(-200, 1):
+        t = k * 0.02
+        ctrl.add(t, 0.32, 0.0, 0.0, 0.0, 0.0, PathPoint(0.2 * t + 3.4, 0.0, 0.0, 0.2, 0.0))
+    cmd = ctrl.step(FollowerInputs(0.0, 0.0, 0.0, 0.2, 0.0), 0.0)
+    assert cmd.raw_v_mps > 1.0
+    assert cmd.gap_limited and cmd.v_mps < 0.05

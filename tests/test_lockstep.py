@@ -90,3 +90,20 @@ def test_localisation_biases_accumulate(tmp_path: Path) -> None:
         finals[bias] = [r["rms_m"] for r in out["robots"]]
     assert max(finals[0.0]) < 0.01
     assert finals[0.03][-1] > 3.0 * finals[0.0][-1]
+
+
+def test_handed_down_references_stop_noise_adding_up() -> None:
+    """figure8-noisy with 6 followers: tracking the predecessor's poses, every robot passes its
+    own actuation noise to all behind it (RMS grows like sqrt(i)); tracking the references
+    handed down the column (the default), the last robot is no worse than the first."""
+    from convoy_runtime.bench.control import evaluate
+
+    sc = load_scenario("figure8-noisy").model_copy(update={"followers": 6})
+    rms = {}
+    for follows in ("path", "pose"):
+        robots = evaluate(run_lockstep(sc, "default", follows=follows))["robots"]
+        rms[follows] = [r["cross_track_rms_m"] for r in robots]
+    assert rms["pose"][-1] / rms["pose"][0] > 1.8, rms
+    assert rms["path"][-1] / rms["path"][0] < 1.15, rms
+    assert max(rms["path"]) < 0.6 * rms["pose"][-1], rms
+

@@ -83,7 +83,8 @@ def grids(draw: st.DrawFn) -> m.OccupancyGrid:
 STRATEGIES: dict[type[m.Message], st.SearchStrategy[m.Message]] = {
     m.PoseEstimate: st.builds(
         m.PoseEstimate, pose=pose2d, twist=twist2d,
-        covariance=st.tuples(*[finite] * 9), frame=st.sampled_from(["map", "odom"]), **header(),
+        covariance=st.tuples(*[finite] * 9), frame=st.sampled_from(["map", "odom"]),
+        reference=st.none() | st.builds(m.PathReference, pose=pose2d, twist=twist2d), **header(),
     ),
     m.Odometry: st.builds(m.Odometry, pose=pose2d, twist=twist2d, left_m=finite, right_m=finite,
                           **header()),

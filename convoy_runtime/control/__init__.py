@@ -5,7 +5,9 @@ and the lockstep benchmark (laptop) step the very same classes. Typical use on a
 
     ctrl = make_controller("default", delay_s=2.0, safety_distance_m=0.15,
                            v_max_mps=0.3, omega_max_radps=2.0, a_max_mps2=0.5)
-    ctrl.history.add(t_pred_s, x_m, y_m, yaw_rad, v_mps, omega_radps)   # every pose received
+    # every predecessor pose received, with the reference (PathPoint or None) it carried:
+    ctrl.add(t_pred_s, x_m, y_m, yaw_rad, v_mps, omega_radps, reference)
+    # every tick; cmd.reference goes out with this robot's own pose:
     cmd = ctrl.step(FollowerInputs(x_m, y_m, yaw_rad, v_mps, omega_radps), t_on_pred_clock_s)
 """
 
@@ -19,7 +21,9 @@ from convoy_runtime.control.laws import (
     FollowerController,
     FollowerInputs,
     FollowerLaw,
+    LawOutput,
     PaperLaw,
+    PathPoint,
     TrackingLaw,
     make_controller,
 )
@@ -35,7 +39,9 @@ __all__ = [
     "GuardLimits",
     "GuardOutput",
     "HistoryLookup",
+    "LawOutput",
     "PaperLaw",
+    "PathPoint",
     "PoseEkf",
     "PoseHistory",
     "SafetyGuard",

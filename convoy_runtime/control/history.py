@@ -203,6 +203,11 @@ class PoseHistory:
         return self._t[self._head] if len(self._t) > self._head else None
 
     @property
+    def max_extrapolation_s(self) -> float:
+        """How far past the newest sample a lookup extrapolates (s)."""
+        return self._max_extrapolation_s
+
+    @property
     def newest_v_mps(self) -> float:
         """Speed of the newest stored sample (m/s); 0 when empty."""
         return self._v[-1] if len(self._t) > self._head else 0.0

@@ -26,6 +26,18 @@ guard and saturation. Laws by name (:func:`make_controller`):
     heading errors with speed-scheduled gains so the lateral error decays like a critically
     damped second-order system of natural frequency ``omega_n_radps`` at any speed.
 
+What a follower tracks (:attr:`FollowerController.follows`): every law returns its
+*reference*, the point of the path it steered to at this tick (:class:`PathPoint`), which the
+robot broadcasts with its pose. A follower whose controller follows ``"path"`` (the ``default``
+law's choice) stores its predecessor's broadcast reference in its history instead of the
+predecessor's pose, when there is one: it then tracks the leader's path handed down the column,
+not the predecessor's own deviations from it, which otherwise add up robot by robot (each
+robot's actuation noise and tracking error would reach every robot behind it). ``"pose"`` (the
+``paper`` and ``direct`` laws' choice, as in the paper) stores the poses. The leader broadcasts
+no reference, so the first follower tracks the leader's poses either way, and so does a robot
+whose predecessor stands or holds. The distance guard always works on the predecessor's real
+position.
+
 Pure Python, no numpy, no I/O.
 """
 
@@ -47,7 +59,9 @@ __all__ = [
     "FollowerController",
     "FollowerInputs",
     "FollowerLaw",
+    "LawOutput",
     "PaperLaw",
+    "PathPoint",
     "TrackingLaw",
     "make_controller",
 ]
@@ -68,6 +82,28 @@ class FollowerInputs(NamedTuple):
     derive it from the predecessor's newest broadcast pose."""
 
 
+class PathPoint(NamedTuple):
+    """A law's reference at one tick: where on the path it steered the robot to, and the
+    speed and yaw rate of that point along the path (units in the field names)."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    v_mps: float
+    omega_radps: float
+
+
+class LawOutput(NamedTuple):
+    """A law's raw command and the reference it steered to."""
+
+    v_mps: float
+    omega_radps: float
+    coverage: Coverage
+    """Where the law's reference time fell in the predecessor's history."""
+    reference: PathPoint | None
+    """The point tracked (None: the law tracks no point of a path, e.g. ``direct``)."""
+
+
 class FollowerCommand(NamedTuple):
     """A guarded wheel command plus why it is what it is."""
 
@@ -82,12 +118,19 @@ class FollowerCommand(NamedTuple):
     raw_v_mps: float
     raw_omega_radps: float
     """The law's output before the guard."""
+    reference: PathPoint | None = None
+    """The point of the path the law steered to, what the robot broadcasts as its reference
+    for the robot behind it. None for ``direct``, and when the guard stopped or slowed the
+    robot or the robot is not near the point (:class:`FollowerController`)."""
 
 
 class FollowerLaw(ABC):
     """Base of the follower laws: a pure function of history, own pose and time."""
 
     name: ClassVar[str] = ""
+    follows: ClassVar[str] = "pose"
+    """What a controller on this law tracks by default: ``"path"`` or ``"pose"`` (module
+    docstring)."""
 
     def __init__(self, *, delay_s: float) -> None:
         """``delay_s``: the time gap T to the predecessor (s)."""
@@ -96,10 +139,8 @@ class FollowerLaw(ABC):
         self.delay_s = float(delay_s)
 
     @abstractmethod
-    def command(
-        self, history: PoseHistory, own: FollowerInputs, t_s: float
-    ) -> tuple[float, float, Coverage]:
-        """Raw ``(v_mps, omega_radps, coverage)`` for time ``t_s`` on the predecessor's time
+    def command(self, history: PoseHistory, own: FollowerInputs, t_s: float) -> LawOutput:
+        """The raw command and its reference for time ``t_s`` on the predecessor's time
         line. ``history`` is not empty."""
 
 
@@ -114,14 +155,13 @@ class PaperLaw(FollowerLaw):
         self.k1 = float(k1)
         self.k2 = float(k2)
 
-    def command(
-        self, history: PoseHistory, own: FollowerInputs, t_s: float
-    ) -> tuple[float, float, Coverage]:
+    def command(self, history: PoseHistory, own: FollowerInputs, t_s: float) -> LawOutput:
         ref = history.at(t_s - self.delay_s)
         yaw = own.yaw_rad
         v = self.k1 * ((ref.x_m - own.x_m) * math.cos(yaw) + (ref.y_m - own.y_m) * math.sin(yaw))
         w = self.k2 * wrap_angle(ref.yaw_rad - yaw)
-        return v, w, ref.coverage
+        point = PathPoint(ref.x_m, ref.y_m, ref.yaw_rad, ref.v_mps, ref.omega_radps)
+        return LawOutput(v, w, ref.coverage, point)
 
 
 class DirectLaw(FollowerLaw):
@@ -139,9 +179,7 @@ class DirectLaw(FollowerLaw):
         self.k2 = float(k2)
         self.gap_min_m = float(gap_min_m)
 
-    def command(
-        self, history: PoseHistory, own: FollowerInputs, t_s: float
-    ) -> tuple[float, float, Coverage]:
+    def command(self, history: PoseHistory, own: FollowerInputs, t_s: float) -> LawOutput:
         pred = history.at(t_s)
         dx = pred.x_m - own.x_m
         dy = pred.y_m - own.y_m
@@ -149,7 +187,7 @@ class DirectLaw(FollowerLaw):
         bearing = wrap_angle(math.atan2(dy, dx) - own.yaw_rad) if dist > 1e-9 else 0.0
         gap_m = max(self.gap_min_m, abs(pred.v_mps) * self.delay_s)
         v = pred.v_mps * math.cos(bearing) + self.k1 * (dist - gap_m)
-        return v, self.k2 * bearing, pred.coverage
+        return LawOutput(v, self.k2 * bearing, pred.coverage, None)
 
 
 class TrackingLaw(FollowerLaw):
@@ -157,6 +195,7 @@ class TrackingLaw(FollowerLaw):
     speed-scheduled lateral feedback (the ``default`` law)."""
 
     name = "default"
+    follows = "path"
 
     def __init__(
         self,
@@ -193,14 +232,16 @@ class TrackingLaw(FollowerLaw):
         self._kth = 2.0 * self.zeta * self.omega_n_radps
         self._v0_sq = self.v_schedule_mps**2
 
-    def command(
-        self, history: PoseHistory, own: FollowerInputs, t_s: float
-    ) -> tuple[float, float, Coverage]:
+    def command(self, history: PoseHistory, own: FollowerInputs, t_s: float) -> LawOutput:
         m_ref = history.moving_time_at(t_s) - self.delay_s
-        ref = history.smoothed_at(history.time_at_moving_time(m_ref))
+        t_ref = history.time_at_moving_time(m_ref)
+        ref = history.smoothed_at(t_ref)
         t_ff = history.time_at_moving_time(m_ref + self.preview_s)
         half = 0.5 * self.ff_window_s
         v_r, _ = history.mean_rates(t_ff - half, t_ff + half)
+        # The reference point's own speed (no preview): what the robot behind reads as this
+        # robot's path speed, so its moving time stops where this reference stopped.
+        v_at_ref, _ = history.mean_rates(t_ref - half, t_ref + half)
         # Yaw rate fed forward from the smoothed path's curvature, consistent with the path the
         # follower tracks (the broadcast yaw rate carries the predecessor's own corrections).
         w_r = history.smoothed_at(t_ff).curvature_per_m * v_r
@@ -208,6 +249,7 @@ class TrackingLaw(FollowerLaw):
         # (moving rate back then) of real time: it halts when the predecessor halts, even
         # though the predecessor was at full speed where the reference stands.
         rate_ref = history.moving_rate(v_r)
+        scale = 1.0
         if rate_ref > 0.0:
             scale = min(1.0, history.moving_rate(history.newest_v_mps) / rate_ref)
             v_r *= scale
@@ -222,7 +264,9 @@ class TrackingLaw(FollowerLaw):
         eth = wrap_angle(ref.yaw_rad - yaw)
         v = v_r * math.cos(eth) + self.kx_per_s * ex
         w = w_r + self._wn2 * v_r / (v_r * v_r + self._v0_sq) * ey + self._kth * math.sin(eth)
-        return v, w, ref.coverage
+        v_pt = v_at_ref * scale
+        point = PathPoint(ref.x_m, ref.y_m, ref.yaw_rad, v_pt, ref.curvature_per_m * v_pt)
+        return LawOutput(v, w, ref.coverage, point)
 
 
 _LAWS: dict[str, type[FollowerLaw]] = {
@@ -237,17 +281,63 @@ CONTROLLER_NAMES: tuple[str, ...] = tuple(_LAWS)
 class FollowerController:
     """A follower law under the distance guard, owning the predecessor's history.
 
-    The agent feeds every predecessor sample into :attr:`history` (stamps on the predecessor's
-    clock) and calls :meth:`step` at its control rate with its own pose estimate and its
-    current time mapped onto the predecessor's time line.
+    The agent feeds every predecessor sample to :meth:`add` (stamps on the predecessor's clock),
+    which stores the pose or the reference it carries in :attr:`history` as :attr:`follows`
+    says, and calls :meth:`step` at its control rate with its own pose estimate and its current
+    time mapped onto the predecessor's time line.
     """
 
-    __slots__ = ("guard", "history", "law")
+    __slots__ = ("_pred", "follows", "guard", "history", "law", "reference_tolerance_m")
 
-    def __init__(self, law: FollowerLaw, guard: SafetyGuard, history: PoseHistory) -> None:
+    def __init__(self, law: FollowerLaw, guard: SafetyGuard, history: PoseHistory, *,
+                 follows: str | None = None, reference_tolerance_m: float = 0.1) -> None:
+        """Create the controller.
+
+        Args:
+            law, guard, history: its parts.
+            follows: ``"path"`` or ``"pose"`` (None: the law's choice,
+                :attr:`FollowerLaw.follows`).
+            reference_tolerance_m: a step's :attr:`FollowerCommand.reference` is withheld
+                (None) when the robot stands farther than this from it (m): a robot held back
+                (by the guard, a lowered speed, a manoeuvre) hands its own pose down the column,
+                not a path it is not on.
+        """
+        follows = law.follows if follows is None else follows
+        if follows not in _FOLLOWS:
+            raise ValueError(f"follows must be one of {list(_FOLLOWS)}, not {follows!r}")
+        if not reference_tolerance_m > 0.0:
+            raise ValueError("reference_tolerance_m must be > 0")
         self.law = law
         self.guard = guard
         self.history = history
+        self.follows = follows
+        self.reference_tolerance_m = float(reference_tolerance_m)
+        self._pred: tuple[float, float, float, float, float] | None = None
+
+    def add(self, t_s: float, x_m: float, y_m: float, yaw_rad: float, v_mps: float = 0.0,
+            omega_radps: float = 0.0, reference: PathPoint | None = None,
+            reference_t_s: float | None = None) -> bool:
+        """Store one predecessor sample: its pose at ``t_s`` and the reference it broadcast,
+        if any, which is for ``reference_t_s`` (default ``t_s``). Into :attr:`history` goes the
+        reference when this controller follows ``"path"`` and there is one, else the pose.
+        Returns False when the history dropped the sample (duplicate, too old or not finite)."""
+        newest = self._pred
+        if newest is None or t_s >= newest[0]:
+            self._pred = (t_s, x_m, y_m, yaw_rad, v_mps)
+        if reference is not None and self.follows == "path":
+            return self.history.add(t_s if reference_t_s is None else reference_t_s, *reference)
+        return self.history.add(t_s, x_m, y_m, yaw_rad, v_mps, omega_radps)
+
+    def _predecessor_xy(self, t_s: float) -> tuple[float, float]:
+        """The predecessor's position at ``t_s``: its newest pose given to :meth:`add`,
+        extrapolated at its speed as the history would, else the history's sample."""
+        newest = self._pred
+        if newest is None:
+            pred = self.history.at(t_s)
+            return pred.x_m, pred.y_m
+        t0, x, y, yaw, v = newest
+        ds = v * min(max(t_s - t0, 0.0), self.history.max_extrapolation_s)
+        return x + ds * math.cos(yaw), y + ds * math.sin(yaw)
 
     @property
     def name(self) -> str:
@@ -269,21 +359,31 @@ class FollowerController:
         if newest_t_s is None:
             out = self.guard.apply(0.0, 0.0, t_s=t_s, gap_m=None, data_age_s=math.inf)
             return FollowerCommand(out.v_mps, 0.0, out.gap_limited, True, Coverage.EMPTY, 0.0, 0.0)
-        v_raw, w_raw, coverage = self.law.command(history, inputs, t_s)
+        v_raw, w_raw, coverage, reference = self.law.command(history, inputs, t_s)
         gap_m = inputs.gap_m
         if gap_m is None:
-            pred = history.at(t_s)
-            dx = pred.x_m - inputs.x_m
-            dy = pred.y_m - inputs.y_m
+            px, py = self._predecessor_xy(t_s)
+            dx = px - inputs.x_m
+            dy = py - inputs.y_m
             # Only a robot in front limits forward speed.
             if dx * math.cos(inputs.yaw_rad) + dy * math.sin(inputs.yaw_rad) > 0.0:
                 gap_m = math.hypot(dx, dy)
         out = self.guard.apply(
             v_raw, w_raw, t_s=t_s, gap_m=gap_m, data_age_s=t_s - newest_t_s
         )
+        if reference is not None and (
+            out.stale or out.gap_limited or math.hypot(
+                reference.x_m - inputs.x_m, reference.y_m - inputs.y_m
+            ) > self.reference_tolerance_m
+        ):
+            reference = None
         return FollowerCommand(
-            out.v_mps, out.omega_radps, out.gap_limited, out.stale, coverage, v_raw, w_raw
+            out.v_mps, out.omega_radps, out.gap_limited, out.stale, coverage, v_raw, w_raw,
+            reference,
         )
+
+
+_FOLLOWS = ("path", "pose")
 
 
 # The default law tracks the predecessor's path smoothed over ±0.4 s (8 samples either side at
@@ -298,6 +398,7 @@ _HISTORY_KEYS = (
     "smooth_half_window_s",
 )
 _GUARD_KEYS = tuple(f.name for f in fields(GuardLimits))
+_CONTROLLER_KEYS = ("follows", "reference_tolerance_m")
 
 
 def _law_keys(cls: type[FollowerLaw]) -> tuple[str, ...]:
@@ -314,7 +415,9 @@ def make_controller(name: str, **params: Any) -> FollowerController:
             see each law), the guard's :class:`GuardLimits` fields (``safety_distance_m``,
             ``v_max_mps``, ``omega_max_radps``, ``a_max_mps2``, ``alpha_max_radps2``,
             ``allow_reverse``, ...), and the history's (``max_duration_s``, ``max_samples``,
-            ``max_extrapolation_s``, ``moving_speed_mps``). A ``None`` value means "default".
+            ``max_extrapolation_s``, ``moving_speed_mps``), and ``follows`` (``"path"`` or
+            ``"pose"``) and ``reference_tolerance_m`` (:class:`FollowerController`). A
+            ``None`` value means "default".
 
     Raises:
         ConfigError: unknown name, unknown parameter (named) or invalid value.
@@ -326,10 +429,13 @@ def make_controller(name: str, **params: Any) -> FollowerController:
     law_p: dict[str, Any] = {}
     guard_p: dict[str, Any] = {}
     hist_p: dict[str, Any] = {}
+    ctrl_p: dict[str, Any] = {}
     for key, value in params.items():
         if value is None:
             continue
-        if key in law_keys:
+        if key in _CONTROLLER_KEYS:
+            ctrl_p[key] = value
+        elif key in law_keys:
             law_p[key] = value
         elif key in _GUARD_KEYS:
             guard_p[key] = value
@@ -338,7 +444,7 @@ def make_controller(name: str, **params: Any) -> FollowerController:
         else:
             raise ConfigError(
                 f"controller {name!r}: unknown parameter {key!r}; accepted: "
-                f"{sorted((*law_keys, *_GUARD_KEYS, *_HISTORY_KEYS))}"
+                f"{sorted((*law_keys, *_GUARD_KEYS, *_HISTORY_KEYS, *_CONTROLLER_KEYS))}"
             )
     if "delay_s" not in law_p:
         raise ConfigError(f"controller {name!r}: parameter 'delay_s' is required")
@@ -351,6 +457,6 @@ def make_controller(name: str, **params: Any) -> FollowerController:
         if cls is TrackingLaw:
             hist_p.setdefault("smooth_half_window_s", min(_SMOOTH_HALF_WINDOW_S, 0.4 * delay_s))
         history = PoseHistory(**hist_p)
+        return FollowerController(law, guard, history, **ctrl_p)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"controller {name!r}: {exc}") from exc
-    return FollowerController(law, guard, history)

@@ -4,8 +4,9 @@ No Zenoh, no threads, no wall clock in the logic: one loop steps a leader that d
 profile and N followers, each running the very :class:`~convoy_runtime.control.FollowerController`
 the robot agent runs (history, law, guard), against unicycle robots with a first-order
 actuation lag, speed / yaw-rate / acceleration limits and actuation noise. Each robot broadcasts
-its pose (ground truth plus the scenario's broadcast noise) to its follower at ``pose_rate_hz``;
-each follower steers from its own ground-truth pose at ``control_rate_hz`` (localisation is
+its pose (ground truth plus the scenario's broadcast noise) to its follower at ``pose_rate_hz``,
+with the reference its law steered to at its latest control tick, stamped with that tick's time
+(exact: it is data the robot computed, not a measurement), as the agent does; each follower steers from its own ground-truth pose at ``control_rate_hz`` (localisation is
 evaluated separately, by :mod:`convoy_runtime.bench.localization`). The run is deterministic for
 the scenario's seed.
 
@@ -23,7 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from convoy_runtime.control.laws import FollowerController, FollowerInputs, make_controller
+from convoy_runtime.control.laws import (
+    FollowerController,
+    FollowerInputs,
+    PathPoint,
+    make_controller,
+)
 from convoy_runtime.sim.scenario import Scenario
 
 __all__ = ["LockstepResult", "build_controller", "leader_commands", "nominal_path", "run_lockstep"]
@@ -36,6 +42,8 @@ class LockstepResult:
 
     scenario: Scenario
     controller: str
+    follows: str
+    """What the followers tracked: ``"path"`` (the references handed down) or ``"pose"``."""
     t_s: np.ndarray
     x_m: np.ndarray
     y_m: np.ndarray
@@ -176,7 +184,7 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
     for i, ctrl in enumerate(controllers, start=1):
         for j in range(-pre_steps, 0):
             t_j = j / scenario.pose_rate_hz
-            ctrl.history.add(t_j, xs[i - 1] + v0 * t_j, 0.0, 0.0, v0, 0.0)
+            ctrl.add(t_j, xs[i - 1] + v0 * t_j, 0.0, 0.0, v0, 0.0)
         ctrl.guard.reset(v_mps=v0)
 
     def draws(sigma: float, rows: int) -> list[list[float]] | None:
@@ -215,6 +223,9 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
     rec_cw: list[float] = []
     control_s = 0.0
     control_calls = 0
+    # Each robot's reference at its latest control tick and that tick's time (the leader has none).
+    refs: list[PathPoint | None] = [None] * n_robots
+    ref_t: list[float | None] = [None] * n_robots
 
     wall0 = time.perf_counter()
     cpu0 = clock()
@@ -224,18 +235,22 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
             p = k // pose_every
             for i, ctrl in followers:
                 j = i - 1
-                ctrl.history.add(
+                ctrl.add(
                     t,
                     xs[j] + (pn_x[p][j] if pn_x else 0.0),
                     ys[j] + (pn_y[p][j] if pn_y else 0.0),
                     yaws[j] + (pn_yaw[p][j] if pn_yaw else 0.0),
                     vs[j] * (1.0 + od_v[p][j]) if od_v else vs[j],
                     ws[j] + (od_w[p][j] if od_w else 0.0),
+                    refs[j],
+                    ref_t[j],
                 )
         if k % ctrl_every == 0:
             c0 = clock()
             for i, ctrl in followers:
                 cmd = ctrl.step(FollowerInputs(xs[i], ys[i], yaws[i], vs[i], ws[i]), t)
+                refs[i] = cmd.reference
+                ref_t[i] = t
                 cmd_v[i] = cmd.v_mps
                 cmd_w[i] = cmd.omega_radps
             control_s += clock() - c0
@@ -280,6 +295,7 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
     return LockstepResult(
         scenario=scenario,
         controller=controller,
+        follows=controllers[0].follows if controllers else "pose",
         t_s=np.arange(n_steps + 1) * dt,
         x_m=arr(rec_x, n_steps + 1),
         y_m=arr(rec_y, n_steps + 1),

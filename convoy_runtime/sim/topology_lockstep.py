@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from convoy_runtime.control.laws import FollowerController, FollowerInputs
+from convoy_runtime.control.laws import FollowerController, FollowerInputs, PathPoint
 from convoy_runtime.errors import ConfigError
 from convoy_runtime.sim.lockstep import build_controller, leader_commands
 from convoy_runtime.sim.metrics import PathReference
@@ -202,20 +202,37 @@ def run_topology_lockstep(name: str, *, limits: ManoeuvreLimits | None = None
         t = k * dt
         return (t, rec[j][0][0] + v0 * t, rec[j][1][0], 0.0, v0, 0.0)
 
+    # Each robot's law reference at each control tick it ran (what its pose carried).
+    refs: list[list[PathPoint | None]] = [[None] * (n_steps + 1) for _ in range(n)]
+
+    def feed(ctrl: FollowerController, j: int, kk: int, k_now: int) -> None:
+        """Robot j's pose of step kk into ``ctrl``, with the reference of its latest control
+        tick by then (at kk = k_now this step's control has not run yet)."""
+        ref = None
+        ref_t = None
+        if kk >= 0:
+            kr = kk - kk % ctrl_every
+            if kr == k_now:
+                kr -= ctrl_every
+            if kr >= 0:
+                ref = refs[j][kr]
+                ref_t = kr * dt
+        ctrl.add(*sample(j, kk), ref, ref_t)
+
     def new_follower(j: int, target: int, k: int, backfill_s: float) -> _Follower:
         ctrl = build_controller(sc, "default")
         first = k - round(backfill_s / dt)
         if j >= n_col or target >= n_col:
             first = max(first, 0)
         for kk in range(first - first % pose_every, k + 1, pose_every):
-            ctrl.history.add(*sample(target, kk))
+            feed(ctrl, target, kk, k)
         ctrl.guard.reset(v_mps=vs[j], omega_radps=ws[j])
         return _Follower(ctrl, target, Manoeuvre(delay_s=sc.delay_s, limits=limits))
 
     for i in range(1, n_col):
         f = new_follower(i, i - 1, 0, 0.0)
         for j in range(-pre_steps, 0):
-            f.ctrl.history.add(*sample(i - 1, j * pose_every))
+            f.ctrl.add(*sample(i - 1, j * pose_every))
         followers[i] = f
 
     seen_version = -1
@@ -273,7 +290,7 @@ def run_topology_lockstep(name: str, *, limits: ManoeuvreLimits | None = None
             seen_version = core.version
         if k % pose_every == 0:
             for f in followers.values():
-                f.ctrl.history.add(*sample(f.target, k))
+                feed(f.ctrl, f.target, k, k)
         if k % ctrl_every == 0:
             for j, f in list(followers.items()):
                 man = f.man
@@ -286,6 +303,10 @@ def run_topology_lockstep(name: str, *, limits: ManoeuvreLimits | None = None
                 x, y, yaw = shifted_pose(xs[j], ys[j], yaws[j], man.offset_m)
                 cmd = f.ctrl.step(FollowerInputs(x, y, yaw, vs[j], ws[j], gap), t)
                 v, w = cmd.v_mps, cmd.omega_radps
+                ref = cmd.reference
+                if ref is not None and math.hypot(ref.x_m - xs[j], ref.y_m - ys[j]) <= (
+                        f.ctrl.reference_tolerance_m):
+                    refs[j][k] = ref
                 if man.stop and man.in_place:
                     prev = vs[j] if f.stop_v_mps is None else f.stop_v_mps
                     f.stop_v_mps = max(0.0, prev - man.limits.decel_mps2 * ctrl_dt)
