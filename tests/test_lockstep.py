@@ -107,3 +107,17 @@ def test_handed_down_references_stop_noise_adding_up() -> None:
     assert rms["path"][-1] / rms["path"][0] < 1.15, rms
     assert max(rms["path"]) < 0.6 * rms["pose"][-1], rms
 
+
+def test_gamma_over_seeds_counts_every_link() -> None:
+    from convoy_runtime.bench.control import gamma_over_seeds
+
+    sc = load_scenario("figure8-noisy").model_copy(update={"followers": 3})
+    sc = sc.model_copy(update={"leader": [s.model_copy(update={"duration_s": 10.0})
+                                          for s in sc.leader]})
+    out = gamma_over_seeds(sc, "default", 3)
+    assert out["seeds"] == 3 and out["links"] == 3 * 2
+    assert len(out["per_link_mean"]) == 2
+    assert out["min"] <= out["mean"] <= out["max"]
+    assert 0 <= out["links_above_1"] <= out["links"]
+    # Seeds differ: the runs are not copies of one another.
+    assert out["min"] < out["max"]

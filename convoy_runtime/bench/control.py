@@ -158,6 +158,8 @@ def evaluate(res: LockstepResult) -> dict[str, Any]:
     out: dict[str, Any] = {
         "scenario": sc.name,
         "controller": res.controller,
+        "follows": res.follows,
+        "seed": sc.seed,
         "realtime_factor": res.realtime_factor,
         "step_us_mean": res.step_us_mean,
         "duration_s": duration_s,
@@ -303,8 +305,16 @@ def print_tables(results: dict[str, Any] | list[dict[str, Any]]) -> None:
         console.print(
             f"[bold]{item['controller']}[/]: realtime ×{item['realtime_factor']:.0f}, "
             f"step {item['step_us_mean']:.1f} µs, leader ωTV {item['leader']['omega_tv']:.4f}, "
-            f"reverse {'yes' if any(r['reverse'] for r in item['robots']) else 'no'}" + extra
+            f"reverse {'yes' if any(r['reverse'] for r in item['robots']) else 'no'}, "
+            f"follows {item['follows']}" + extra
         )
+        over = item.get("gamma_over_seeds")
+        if over and over.get("links"):
+            console.print(
+                f"  γ over {over['seeds']} seeds: mean {over['mean']:.3f}, min {over['min']:.3f},"
+                f" max {over['max']:.3f}, {over['links_above_1']} of {over['links']} links > 1;"
+                " per link: " + " ".join(f"{g:.3f}" for g in over["per_link_mean"])
+            )
         for chk in item["checks"]:
             mark = "[green]PASS[/]" if chk["pass"] else "[red]FAIL[/]"
             console.print(f"  {mark} {chk['target']}: {_fmt(chk['value'], 4)}")
@@ -344,24 +354,61 @@ def plot_run(res: LockstepResult, out_png: str | Path) -> Path:
     return path
 
 
+def gamma_over_seeds(
+    sc: Scenario, controller: str, seeds: int, first: dict[str, Any] | None = None,
+    **overrides: Any,
+) -> dict[str, Any]:
+    """γ of every link over ``seeds`` runs, seeds ``sc.seed`` to ``sc.seed + seeds - 1``.
+
+    One run's γ_i carries sampling noise (a few % on ``figure8-noisy``); over seeds its mean
+    shows whether a link amplifies. ``first``: an already evaluated run with ``sc.seed``.
+    """
+    per_run: list[list[float]] = []
+    for k in range(seeds):
+        out = first if k == 0 and first is not None else evaluate(
+            run_lockstep(sc.model_copy(update={"seed": sc.seed + k}), controller, **overrides))
+        per_run.append([r["gamma"] for r in out["robots"] if r["gamma"] is not None])
+    flat = [g for run in per_run for g in run]
+    if not flat:
+        return {"seeds": seeds, "links": 0}
+    per_link = [float(np.mean(col)) for col in zip(*per_run, strict=True)]
+    return {
+        "seeds": seeds,
+        "per_link_mean": per_link,
+        "mean": float(np.mean(flat)),
+        "min": float(np.min(flat)),
+        "max": float(np.max(flat)),
+        "links": len(flat),
+        "links_above_1": sum(g > 1.0 for g in flat),
+    }
+
+
 def main(
     scenario: str = "figure8",
     controller: str = "default",
     *,
     as_json: bool = False,
     plot: str | Path | None = None,
+    seeds: int = 1,
+    follows: str | None = None,
 ) -> dict[str, Any] | list[dict[str, Any]]:
     """What ``convoy bench control`` does: run, print (JSON or tables), optionally plot.
 
     With ``plot`` and ``controller="all"`` one figure per controller is written, the
-    controller's name inserted before the suffix (``out-paper.png``).
+    controller's name inserted before the suffix (``out-paper.png``). ``seeds`` > 1 adds
+    ``gamma_over_seeds`` (:func:`gamma_over_seeds`) to each result; ``follows`` (``"path"``
+    or ``"pose"``) overrides what every controller tracks.
     """
     sc = load_scenario(scenario)
     names = list(CONTROLLER_NAMES) if controller == "all" else [controller]
+    overrides: dict[str, Any] = {} if follows is None else {"follows": follows}
     results = []
     for name in names:
-        res = run_lockstep(sc, name)
-        results.append(evaluate(res))
+        res = run_lockstep(sc, name, **overrides)
+        item = evaluate(res)
+        if seeds > 1:
+            item["gamma_over_seeds"] = gamma_over_seeds(sc, name, seeds, item, **overrides)
+        results.append(item)
         if plot is not None:
             target = Path(plot)
             if controller == "all":

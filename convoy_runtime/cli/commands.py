@@ -167,6 +167,15 @@ def bench_control(
     plot: Annotated[
         Path | None, typer.Option(help="Draw paths and the last robot's speed to this PNG.")
     ] = None,
+    seeds: Annotated[
+        int, typer.Option(min=1, max=100, help="Also run this many seeds (from the scenario's) "
+                          "and report each link's γ over them.")
+    ] = 1,
+    follows: Annotated[
+        str | None, typer.Option(help="Override what the followers track: path (the "
+                                 "references handed down the column) or pose (the "
+                                 "predecessor's poses). Default: each law's own choice.")
+    ] = None,
 ) -> None:
     """Lockstep simulation of the follower laws (no Zenoh): tracking, gaps, string stability.
 
@@ -174,12 +183,19 @@ def bench_control(
 
       convoy bench control --scenario figure8 --controller all
 
+      convoy bench control --scenario figure8-noisy --seeds 10
+
+      convoy bench control --scenario figure8-noisy --follows pose
+
       convoy bench control --scenario my-course.toml --controller paper --json --plot out.png
     """
     from convoy_runtime.bench.control import main as control_main
 
+    if follows not in (None, "path", "pose"):
+        fail(f"--follows must be path or pose, not {follows!r}")
     try:
-        control_main(scenario, controller, as_json=as_json, plot=plot)
+        control_main(scenario, controller, as_json=as_json, plot=plot, seeds=seeds,
+                     follows=follows)
     except ConvoyError as exc:
         fail(str(exc))
 
