@@ -302,11 +302,10 @@ class FollowerRole:
             cmd = ctrl.step(FollowerInputs(x, y, yaw, twist.v_mps, twist.omega_radps, gap_in),
                             t_pred)
         v, w = cmd.v_mps, cmd.omega_radps
-        ref = cmd.reference
         # The law saw the pose shifted by the manoeuvre's offset: hand the point down only if
         # the robot itself is on it.
-        if ref is not None and math.hypot(ref.x_m - pose.x_m, ref.y_m - pose.y_m) <= (
-                ctrl.reference_tolerance_m):
+        ref = ctrl.near(cmd.reference, pose.x_m, pose.y_m)
+        if ref is not None:
             self.reference = PathReference(
                 pose=Pose2D(x_m=ref.x_m, y_m=ref.y_m, yaw_rad=ref.yaw_rad),
                 twist=Twist2D(v_mps=ref.v_mps, omega_radps=ref.omega_radps))

@@ -328,6 +328,16 @@ class FollowerController:
             return self.history.add(t_s if reference_t_s is None else reference_t_s, *reference)
         return self.history.add(t_s, x_m, y_m, yaw_rad, v_mps, omega_radps)
 
+    def near(self, reference: PathPoint | None, x_m: float, y_m: float) -> PathPoint | None:
+        """``reference`` if the robot at ``(x_m, y_m)`` stands within
+        :attr:`reference_tolerance_m` of it, else None. :meth:`step` checks the pose it was
+        given; a caller that shifted that pose (a manoeuvre's lateral offset) checks the
+        robot's own pose again with this."""
+        if reference is None or math.hypot(reference.x_m - x_m, reference.y_m - y_m) > (
+                self.reference_tolerance_m):
+            return None
+        return reference
+
     def _predecessor_xy(self, t_s: float) -> tuple[float, float]:
         """The predecessor's position at ``t_s``: its newest pose given to :meth:`add`,
         extrapolated at its speed as the history would, else the history's sample."""
@@ -371,15 +381,11 @@ class FollowerController:
         out = self.guard.apply(
             v_raw, w_raw, t_s=t_s, gap_m=gap_m, data_age_s=t_s - newest_t_s
         )
-        if reference is not None and (
-            out.stale or out.gap_limited or math.hypot(
-                reference.x_m - inputs.x_m, reference.y_m - inputs.y_m
-            ) > self.reference_tolerance_m
-        ):
+        if out.stale or out.gap_limited:
             reference = None
         return FollowerCommand(
             out.v_mps, out.omega_radps, out.gap_limited, out.stale, coverage, v_raw, w_raw,
-            reference,
+            self.near(reference, inputs.x_m, inputs.y_m),
         )
 
 

@@ -303,10 +303,8 @@ def run_topology_lockstep(name: str, *, limits: ManoeuvreLimits | None = None
                 x, y, yaw = shifted_pose(xs[j], ys[j], yaws[j], man.offset_m)
                 cmd = f.ctrl.step(FollowerInputs(x, y, yaw, vs[j], ws[j], gap), t)
                 v, w = cmd.v_mps, cmd.omega_radps
-                ref = cmd.reference
-                if ref is not None and math.hypot(ref.x_m - xs[j], ref.y_m - ys[j]) <= (
-                        f.ctrl.reference_tolerance_m):
-                    refs[j][k] = ref
+                # The law saw the shifted pose: the robot itself must be on the point.
+                refs[j][k] = f.ctrl.near(cmd.reference, xs[j], ys[j])
                 if man.stop and man.in_place:
                     prev = vs[j] if f.stop_v_mps is None else f.stop_v_mps
                     f.stop_v_mps = max(0.0, prev - man.limits.decel_mps2 * ctrl_dt)
