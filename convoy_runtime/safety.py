@@ -9,7 +9,8 @@ States (``protocols.messages.RobotState``)::
                                                                   1.3 s, gap widened
     HOLD      latched stop: predecessor data older than 1.5 s,    controlled stop, stays
               leader's planner/operator silent > 2 s, latest      stopped until an operator
-              scan older than 2 s, the board's motor watchdog     resume
+              scan older than 2 s, a leader's column gone from    resume
+              the bus > 1.5 s, the board's motor watchdog
               tripped, operator "hold", or back from a FAULT
     ESTOP     latched: operator emergency stop                    ESTOP to the board at once
     FAULT     the Arduino link is down, the board reset, or the   motors stopped (the board's
@@ -25,8 +26,9 @@ wins; ``docs/safety.md`` has the same table with the actions)::
     4  BOOT                      arduino up                                      READY
     5  HOLD                      any tick                                        HOLD
     6  RUNNING, DEGRADED         predecessor age > 1.5 s, planner silent > 2 s,  HOLD (latched)
-                                 latest scan older than 2 s, or the board's
-                                 motor watchdog tripped
+                                 latest scan older than 2 s, no other robot of
+                                 a leader's column on the bus for 1.5 s, or the
+                                 board's motor watchdog tripped
     7  READY                     the same stale input                            READY (waits)
     8  READY                     predecessor fresh (<= 0.5 s) and start allowed  RUNNING
     9  RUNNING, DEGRADED         predecessor age > 0.5 s                         DEGRADED
@@ -68,6 +70,8 @@ class SafetyLimits:
     predecessor_hold_s: float = 1.5
     planner_silent_s: float = 2.0
     scan_stale_s: float = 2.0
+    column_lost_s: float = 1.5
+    """A leader that has seen no other robot of its column on the bus this long holds."""
     loop_stall_s: float = 0.2
     degraded_speed_scale: float = 0.5
     """Speed scale on entering DEGRADED (it ramps to 0 at ``predecessor_hold_s``)."""
@@ -109,6 +113,11 @@ class SafetyInputs:
     board_tripped: bool = False
     """The board's motor watchdog stopped the motors (commands arrived late) and it ignores
     SET_WHEELS until it is armed again."""
+    column_age_s: float | None = None
+    """Leaders of a column of more than one robot: time since another robot of the column was
+    last present on the bus (its liveliness token); inf if none was ever seen. A leader that
+    sees none has lost the bus (router gone, its own link down) or its whole column: nobody
+    follows it, and no operator command can reach it either."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,6 +179,8 @@ class SafetySupervisor:
             return f"planner silent for more than {lim.planner_silent_s} s"
         if inputs.scan_age_s is not None and inputs.scan_age_s > lim.scan_stale_s:
             return f"latest scan older than {lim.scan_stale_s} s"
+        if inputs.column_age_s is not None and inputs.column_age_s > lim.column_lost_s:
+            return f"no robot of the column on the bus for {lim.column_lost_s} s"
         if inputs.board_tripped:
             return "the board's motor watchdog tripped (commands arrived late)"
         return ""
@@ -199,6 +210,8 @@ class SafetySupervisor:
             faults.append("planner:silent")
         if inputs.scan_age_s is not None and inputs.scan_age_s > lim.scan_stale_s:
             faults.append("scan:stale")
+        if inputs.column_age_s is not None and inputs.column_age_s > lim.column_lost_s:
+            faults.append("column:lost")
         if inputs.board_tripped:
             faults.append("arduino:watchdog")
         hard_fault = any(f in _FAULT_CAUSES for f in faults)

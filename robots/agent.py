@@ -145,6 +145,7 @@ class Agent:
             maxlen=max(10, int(settings.control.history_s * settings.publish.pose_rate_hz))
         )
         self._present: set[str] = set()
+        self._column_seen_mono_ns: int | None = None
         self._last_cmd = (0.0, 0.0)
         self._faults: tuple[str, ...] = ()
         self._estop_sent = False
@@ -332,6 +333,24 @@ class Agent:
         found = topo.locate(self.robot_id)
         return found is not None and set(found[0].robots) <= present
 
+    def _column_age_s(self, now_mono_ns: int) -> float | None:
+        """Leaders: seconds since another robot of this robot's column was last present on
+        the bus (inf: never); None with no topology or a column of one."""
+        with self._lock:
+            topo = self._topology
+            present = set(self._present)
+        found = None if topo is None else topo.locate(self.robot_id)
+        if found is None:
+            return None
+        others = set(found[0].robots) - {self.robot_id}
+        if not others:
+            return None
+        if others & present:
+            self._column_seen_mono_ns = now_mono_ns
+        if self._column_seen_mono_ns is None:
+            return math.inf
+        return (now_mono_ns - self._column_seen_mono_ns) * 1e-9
+
     def _stopping(self, dt_s: float) -> tuple[float, float]:
         """A controlled stop: ramp the last command down at the configured deceleration."""
         v, w = self._last_cmd
@@ -365,6 +384,7 @@ class Agent:
         pred_age = None if leading else follower.predecessor_age_s(now_mono_ns)
         planner_age = leader.command_age_s(now_mono_ns) if leading else None
         start_allowed = not (leading and leader.waiting_to_start) or self._column_present()
+        column_age_s = self._column_age_s(now_mono_ns) if leading else None
         with self._lock:
             out = self.supervisor.step(SafetyInputs(
                 arduino_ok=bool(st.connected), loop_late_s=late_s, arduino_reset=board_reset,
@@ -372,6 +392,7 @@ class Agent:
                 scan_age_s=leader.scan_age_s(now_mono_ns) if leading else None,
                 start_allowed=start_allowed,
                 board_tripped=bool(st.connected and st.watchdog_tripped),
+                column_age_s=column_age_s,
             ))
         self._faults = out.faults
         if leading and leader.obstacle_blocked:

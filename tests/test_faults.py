@@ -100,6 +100,9 @@ def test_killed_predecessor_restarts_and_rejoins(convoy: FaultConvoy) -> None:
 def test_router_killed_and_restarted(convoy: FaultConvoy) -> None:
     result = _episode(convoy, "router_restart")
     assert "HOLD" in result["states_seen"]["r1"] and "HOLD" in result["states_seen"]["r2"]
+    # The leader saw its whole column vanish with the router: it held too.
+    assert "HOLD" in result["states_seen"]["r0"], result["states_seen"]
+    assert any("column" in f for f in result["faults_seen"]["r0"]), result["faults_seen"]
 
 
 @pytest.mark.timeout(40)

@@ -81,6 +81,7 @@ def test_rule10_degraded_back_to_running() -> None:
     (SafetyInputs(arduino_ok=True, planner_age_s=2.01), "planner"),
     (SafetyInputs(arduino_ok=True, scan_age_s=2.01), "scan"),
     (SafetyInputs(arduino_ok=True, predecessor_age_s=0.05, board_tripped=True), "watchdog"),
+    (SafetyInputs(arduino_ok=True, column_age_s=1.51), "column"),
 ])
 def test_rule6_moving_to_hold_on_stale_input(state: S, inputs: SafetyInputs,
                                              reason: str) -> None:
@@ -89,6 +90,20 @@ def test_rule6_moving_to_hold_on_stale_input(state: S, inputs: SafetyInputs,
     assert out.state is S.HOLD and out.speed_scale == 0.0
     assert reason in sup.latched_reason
     assert any(f.startswith("latched:") for f in out.faults)
+
+
+def test_a_leader_keeps_driving_while_its_column_is_on_the_bus() -> None:
+    sup = in_state(S.RUNNING)
+    for age in (0.0, 1.0, 1.5):
+        out = sup.step(SafetyInputs(arduino_ok=True, column_age_s=age))
+        assert out.state is S.RUNNING and "column:lost" not in out.faults
+    out = sup.step(SafetyInputs(arduino_ok=True, column_age_s=1.6))
+    assert out.state is S.HOLD and "column:lost" in out.faults
+    # A leader whose column never showed up waits in READY (rule 7), without latching.
+    ready = in_state(S.READY)
+    out = ready.step(SafetyInputs(arduino_ok=True, column_age_s=math.inf))
+    assert out.state is S.READY and "column:lost" in out.faults
+    assert ready.step(SafetyInputs(arduino_ok=True, column_age_s=0.0)).state is S.RUNNING
 
 
 def test_rule7_ready_waits_for_a_tripped_board_to_be_armed() -> None:

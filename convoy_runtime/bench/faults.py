@@ -91,6 +91,9 @@ TARGET_MIN_GAP_M = 0.15
 TARGET_PLANNER_LOSS_S = 2.0
 """The leader stops within 2 s when the planner goes silent (issue "Reliability and
 security", item 1)."""
+TARGET_COLUMN_LOSS_S = 2.0
+"""A leader that sees no robot of its column on the bus holds after 1.5 s and brakes to zero
+(``SafetyLimits.column_lost_s`` plus the controlled stop)."""
 CMD_TTL_MS = 250
 """The agents' SET_WHEELS ttl here: the board's watchdog then trips 250 ms after the last
 command; with the default 300 ms the stop lands at 0.30-0.31 s (the simulator's 10 ms physics
@@ -684,6 +687,7 @@ class Fault:
 _TARGETS = {"predecessor_loss": TARGET_PREDECESSOR_LOSS_S,
             "command_loss": TARGET_COMMAND_LOSS_S,
             "planner_loss": TARGET_PLANNER_LOSS_S,
+            "column_loss": TARGET_COLUMN_LOSS_S,
             "estop": TARGET_COMMAND_LOSS_S}
 
 
@@ -717,7 +721,7 @@ FAULTS: tuple[Fault, ...] = (
           (("r1", "command_loss"), ("r2", "predecessor_loss")),
           "SIGKILL of r1, restarted after 2.5 s (it rejoins from r0's history)"),
     Fault("router_restart", lambda c: c.kill_router(), lambda c: c.start_router(), 2.5,
-          (("r1", "predecessor_loss"), ("r2", "predecessor_loss")),
+          (("r0", "column_loss"), ("r1", "predecessor_loss"), ("r2", "predecessor_loss")),
           "SIGKILL of the router, restarted on the same port after 2.5 s"),
     Fault("link_delay", lambda c: _proxy(c).set_delay(0.2), lambda c: _proxy(c).set_normal(),
           4.0, (), "r2's link to the router delayed by 200 ms for 4 s"),
@@ -859,6 +863,7 @@ def run_faults_bench(*, only: Iterable[str] | None = None,
         "targets": {"predecessor_loss_stop_s": TARGET_PREDECESSOR_LOSS_S,
                     "command_loss_stop_s": TARGET_COMMAND_LOSS_S,
                     "planner_loss_stop_s": TARGET_PLANNER_LOSS_S,
+                    "column_loss_stop_s": TARGET_COLUMN_LOSS_S,
                     "min_gap_m": TARGET_MIN_GAP_M},
         "setup": {"robots": 3, "delay_s": 3.0, "course": "circle r = 1.5 m at 0.15 m/s",
                   "proxied_robot": PROXIED_ROBOT, "clock_offset_robot": OFFSET_ROBOT,
