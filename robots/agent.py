@@ -323,28 +323,29 @@ class Agent:
         with self._lock:
             self._own_history.append(msg)
 
-    def _column_present(self) -> bool:
-        """Every robot of this robot's column is on the bus (a course leader waits for it)."""
-        with self._lock:
-            topo = self._topology
-            present = set(self._present)
-        if topo is None:
-            return False
-        found = topo.locate(self.robot_id)
-        return found is not None and set(found[0].robots) <= present
-
-    def _column_age_s(self, now_mono_ns: int) -> float | None:
-        """Leaders: seconds since another robot of this robot's column was last present on
-        the bus (inf: never); None with no topology or a column of one."""
+    def _column(self) -> tuple[set[str], set[str]] | None:
+        """The robots of this robot's column other than itself, and the robots present on the
+        bus (liveliness); None when it is in no column (or there is no topology yet)."""
         with self._lock:
             topo = self._topology
             present = set(self._present)
         found = None if topo is None else topo.locate(self.robot_id)
         if found is None:
             return None
-        others = set(found[0].robots) - {self.robot_id}
-        if not others:
+        return set(found[0].robots) - {self.robot_id}, present
+
+    def _column_present(self) -> bool:
+        """Every robot of this robot's column is on the bus (a course leader waits for it)."""
+        column = self._column()
+        return column is not None and column[0] <= column[1]
+
+    def _column_age_s(self, now_mono_ns: int) -> float | None:
+        """Leaders: seconds since another robot of this robot's column was last present on
+        the bus (inf: never); None with no topology or a column of one."""
+        column = self._column()
+        if column is None or not column[0]:
             return None
+        others, present = column
         if others & present:
             self._column_seen_mono_ns = now_mono_ns
         if self._column_seen_mono_ns is None:

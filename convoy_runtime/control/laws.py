@@ -393,8 +393,9 @@ _FOLLOWS = ("path", "pose")
 
 
 # The default law tracks the predecessor's path smoothed over ±0.4 s (8 samples either side at
-# the agent's 20 Hz: the broadcast noise shrinks about 2x, 3x at 50 Hz). The window must end well before the reference, T behind
-# the newest sample, hence at most 0.4 T; much wider windows cut curvature steps measurably.
+# the agent's 20 Hz: the broadcast noise shrinks about 2x, 3x at 50 Hz). The window must end
+# well before the reference, T behind the newest sample, hence at most 0.4 T; much wider
+# windows cut curvature steps measurably.
 _SMOOTH_HALF_WINDOW_S = 0.4
 _HISTORY_KEYS = (
     "max_duration_s",

@@ -6,9 +6,10 @@ the robot agent runs (history, law, guard), against unicycle robots with a first
 actuation lag, speed / yaw-rate / acceleration limits and actuation noise. Each robot broadcasts
 its pose (ground truth plus the scenario's broadcast noise) to its follower at ``pose_rate_hz``,
 with the reference its law steered to at its latest control tick, stamped with that tick's time
-(exact: it is data the robot computed, not a measurement), as the agent does; each follower steers from its own ground-truth pose at ``control_rate_hz`` (localisation is
-evaluated separately, by :mod:`convoy_runtime.bench.localization`). The run is deterministic for
-the scenario's seed.
+(exact: it is data the robot computed, not a measurement), as the agent does. Each follower
+steers from its own ground-truth pose at ``control_rate_hz`` (localisation is evaluated
+separately, by :mod:`convoy_runtime.bench.localization`). The run is deterministic for the
+scenario's seed.
 
 The loop keeps the per-step cost low on purpose: plain Python floats and lists (tiny numpy
 arrays cost more per operation than they save), random numbers drawn up front, no allocation
