@@ -209,6 +209,23 @@ def test_no_tunnelling_through_a_wall(dt_s: float) -> None:
     assert len(events) == 1
 
 
+def test_pushing_on_a_wall_through_uneven_steps_is_one_episode() -> None:
+    """A late world tick (big step) then on-time ones: the robot pushing on stays in contact.
+    Stopped a sub-step short of the wall, the small steps would carry it out of the contact's
+    release distance and into the wall again: a second episode for one push."""
+    fast = RobotParams(motor_time_constant_s=0.0, max_wheel_accel_radps2=1e9,
+                       max_wheel_speed_radps=200.0)
+    world = World(_wall_map(1.0))
+    world.add_robot("a", x_m=0.0, y_m=0.0, params=fast)
+    world.set_wheel_setpoints("a", 30.0, 30.0)  # ~1 m/s: at the wall after ~0.9 s
+    events = []
+    for dt_s in [0.01] * 150 + [0.05, 0.002] * 10:
+        events += world.step(dt_s)
+    assert len(events) == 1, events
+    # Stopped at the wall, not short of it.
+    assert world.pose("a").x_m == pytest.approx(1.0 - fast.body_radius_m, abs=1e-4)
+
+
 def test_wall_contact_along_two_segments_is_one_episode() -> None:
     # Two collinear segments meeting right where the robot hits.
     walls = (Segment(1.0, -5.0, 1.0, 0.0), Segment(1.0, 0.0, 1.0, 5.0))

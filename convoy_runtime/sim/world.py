@@ -71,6 +71,9 @@ CONTACT_RELEASE_M = 0.005
 """A contact episode ends only once the bodies are this far apart (hysteresis): a robot that
 jitters against a wall, or is stopped a fraction of a millimetre from it, stays in one episode."""
 
+_CONTACT_BISECTIONS = 12
+"""A move stopped by a wall ends within 2^-12 of it (a sub-step is at most 4 cm: 10 µm)."""
+
 _MAX_SUBSTEP_FRACTION = 0.4
 """A sub-step moves a body at most this fraction of the smallest robot radius, so a contact is
 always seen before a body could pass through a wall or another robot (no tunnelling)."""
@@ -446,17 +449,32 @@ class World:
     ) -> None:
         """Stop every robot whose proposed move would penetrate a wall or another robot.
 
-        A stopped robot keeps its position (it may still turn on the spot: a disc turning in
-        place never overlaps anything new). Current positions are contact-free, so reverting
-        every offender always ends in a contact-free state. Contacts found are recorded in
+        A robot stopped by a wall moves up to it; one stopped by another robot keeps its
+        position. Either may still turn on the spot (a disc turning in place never overlaps
+        anything new). Current positions are contact-free and the part of a move kept is too,
+        so the result is always contact-free. Contacts found are recorded in
         ``wall_hits`` (robot → contact point) and ``pair_hits`` (sorted id pair → point).
         """
         robots = self._order
         for i, robot in enumerate(robots):
             nx, ny, nyaw, _ = proposals[i]
-            hit = self._wall_penetration(nx, ny, robot.p.body_radius_m)
+            radius = robot.p.body_radius_m
+            hit = self._wall_penetration(nx, ny, radius)
             if hit is not None:
-                proposals[i] = (robot.x, robot.y, nyaw, True)
+                # Up to the wall, not short of it: the largest part of the move that stays
+                # clear (bisection). Stopped a sub-step short instead, a robot pushing on with a
+                # smaller step (a late tick, then an on-time one) would leave the contact's
+                # release distance and hit again: one push, two contact episodes.
+                dx, dy = nx - robot.x, ny - robot.y
+                lo, hi = 0.0, 1.0
+                for _ in range(_CONTACT_BISECTIONS):
+                    mid = 0.5 * (lo + hi)
+                    if self._wall_penetration(robot.x + mid * dx, robot.y + mid * dy,
+                                              radius) is None:
+                        lo = mid
+                    else:
+                        hi = mid
+                proposals[i] = (robot.x + lo * dx, robot.y + lo * dy, nyaw, True)
                 wall_hits.setdefault(robot.id, hit)
         n = len(robots)
         changed = n > 1
