@@ -59,6 +59,8 @@ log = logging.getLogger("convoy.agent")
 _REARM_STATES = frozenset({RobotState.READY, RobotState.HOLD})
 """States in which a board whose motor watchdog tripped is armed again by the agent (the
 robot stands; a trip while RUNNING latches HOLD first)."""
+_STOP_STATES = frozenset({RobotState.HOLD, RobotState.ESTOP, RobotState.FAULT})
+"""Entering one of these is logged as a warning."""
 
 EXIT_OK = 0
 EXIT_CONFIG = 2
@@ -146,6 +148,7 @@ class Agent:
         )
         self._present: set[str] = set()
         self._column_seen_mono_ns: int | None = None
+        self._logged_state: RobotState | None = None
         self._last_cmd = (0.0, 0.0)
         self._faults: tuple[str, ...] = ()
         self._estop_sent = False
@@ -396,6 +399,14 @@ class Agent:
                 column_age_s=column_age_s,
             ))
         self._faults = out.faults
+        if out.state is not self._logged_state:
+            # Every change of state in the log, with what is wrong: a HOLD or FAULT in a run's
+            # log then says why, long after the status stream is gone.
+            was = "" if self._logged_state is None else f"{self._logged_state.value} -> "
+            log.log(logging.WARNING if out.state in _STOP_STATES else logging.INFO,
+                    "state %s%s%s", was, out.state.value,
+                    f" ({', '.join(out.faults)})" if out.faults else "")
+            self._logged_state = out.state
         if leading and leader.obstacle_blocked:
             self._faults += ("obstacle:ahead",)
         if leading and out.state is RobotState.RUNNING:

@@ -42,6 +42,17 @@ class _Statuses:
             return self.latest.get(robot)
 
 
+def _brief(statuses: _Statuses, robots: tuple[str, ...]) -> str:
+    """State, faults, predecessor and topology version of each robot (for failure messages)."""
+    out = []
+    for rid in robots:
+        st = statuses.get(rid)
+        out.append(f"{rid}: none" if st is None else
+                   f"{rid}: {st.state.value} {list(st.faults)} pred={st.predecessor} "
+                   f"v{st.topology_version}")
+    return "; ".join(out)
+
+
 def _wait(pred, timeout_s: float) -> bool:  # type: ignore[no-untyped-def]
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -109,7 +120,9 @@ def test_join_leave_split_merge_over_the_bus(tmp_path: Path) -> None:
         # merge main-2 behind main: r3 follows r2 again.
         manager.merge("main-2", behind="main")
         assert _wait(lambda: shows("r3", pred="r2", convoy="main")
-                     and shows("r1", pred="r3", convoy="main"), 10.0)
+                     and shows("r1", pred="r3", convoy="main"), 10.0), (
+            f"merge not taken: {_brief(statuses, ('r1', 'r3'))}; "
+            f"r3 {manager.state_of('r3')}; logs in {tmp_path / 'logs'}")
         assert manager.topology().columns[0].robots == ("r0", "r2", "r3", "r1")
         versions = [e.version for e in manager.events()]
         assert versions == sorted(versions) and len(set(versions)) == len(versions)
