@@ -33,39 +33,66 @@ def wait_for(condition: Callable[[], bool], timeout_s: float = 3.0) -> bool:
 
 
 class World:
-    """A minimal world: steps the board at 200 Hz and turns its setpoints into encoder counts."""
+    """A minimal world: steps the board at 200 Hz and turns its setpoints into encoder counts.
+
+    It also records, in the board's clock, each step at which the setpoints changed, with the
+    time since the step before: a test can judge the board's timing from these, however late a
+    loaded machine ran this thread or the test's own.
+    """
 
     def __init__(self, arduino: VirtualArduino) -> None:
         self.arduino = arduino
         self.stop = threading.Event()
         self.counts_f = [0.0, 0.0]
+        self.changes: list[tuple[float, tuple[float, float], float]] = []
         self.thread = threading.Thread(target=self.run, daemon=True)
 
     def run(self) -> None:
         last_s = time.monotonic()
+        setpoints = self.arduino.wheel_setpoints_radps
         while not self.stop.wait(0.005):
             now_s = time.monotonic()
             left, right = self.arduino.wheel_setpoints_radps
             for i, speed in enumerate((left, right)):
                 self.counts_f[i] += speed * (now_s - last_s) * TICKS_PER_REV / (2 * math.pi)
-            last_s = now_s
             self.arduino.set_encoder_counts(int(self.counts_f[0]), int(self.counts_f[1]))
             self.arduino.step(now_s)
+            if self.arduino.wheel_setpoints_radps != setpoints:
+                setpoints = self.arduino.wheel_setpoints_radps
+                self.changes.append((now_s, setpoints, now_s - last_s))
+            last_s = now_s
+
+    def first_change_to(
+        self, setpoints: tuple[float, float], after_s: float = -math.inf
+    ) -> tuple[float, float] | None:
+        """(step time, gap to the step before) of the first change to ``setpoints``."""
+        for step_s, seen, gap_s in list(self.changes):
+            if seen == setpoints and step_s > after_s:
+                return step_s, gap_s
+        return None
 
 
 @pytest.fixture
-def board() -> Iterator[tuple[VirtualArduino, VirtualArduinoServer]]:
+def world_board() -> Iterator[tuple[VirtualArduino, VirtualArduinoServer, World]]:
     arduino = VirtualArduino(ticks_per_rev=TICKS_PER_REV, boot_delay_s=0.05)
     world = World(arduino)
     world.thread.start()
     server = VirtualArduinoServer(arduino)
     server.start()
     try:
-        yield arduino, server
+        yield arduino, server, world
     finally:
         server.close()
         world.stop.set()
         world.thread.join(timeout=2.0)
+
+
+@pytest.fixture
+def board(
+    world_board: tuple[VirtualArduino, VirtualArduinoServer, World],
+) -> tuple[VirtualArduino, VirtualArduinoServer]:
+    arduino, server, _ = world_board
+    return arduino, server
 
 
 def make_link(url: str, **kwargs: object) -> ArduinoLink:
@@ -124,16 +151,23 @@ def test_commands_reach_setpoints_and_odometry_follows(
 
 
 def test_watchdog_stops_motors_within_300_ms(
-    board: tuple[VirtualArduino, VirtualArduinoServer],
+    world_board: tuple[VirtualArduino, VirtualArduinoServer, World],
 ) -> None:
-    arduino, server = board
+    arduino, server, world = world_board
     with make_link(server.url) as link:
         link.set_wheels(3.0, 3.0, ttl_ms=1000)  # clamped to 300
         assert wait_for(lambda: arduino.wheel_setpoints_radps == (3.0, 3.0))
-        last_command_s = time.monotonic()
         assert wait_for(lambda: arduino.wheel_setpoints_radps == (0.0, 0.0), 1.0)
-        stopped_after_s = time.monotonic() - last_command_s
-        assert stopped_after_s <= 0.3 + 0.02  # one world step of slack
+        # Judged in the board's clock: the command was taken after the step before the one
+        # that first showed it, and the stop shows at the first step after the deadline. So
+        # the stop comes 300 ms after the command, give or take those two steps' gaps, even
+        # if this machine stalled the world's thread or this one.
+        started = world.first_change_to((3.0, 3.0))
+        assert started is not None
+        stopped = world.first_change_to((0.0, 0.0), after_s=started[0])
+        assert stopped is not None
+        on_s = stopped[0] - started[0]
+        assert 0.3 - started[1] <= on_s <= 0.3 + stopped[1], (on_s, started, stopped)
         assert wait_for(lambda: link.status.watchdog_tripped)
         # Latched: further commands are refused until ARM.
         link.set_wheels(1.0, 1.0)
@@ -171,7 +205,8 @@ def test_garbage_on_the_line_is_survived(
         stats = link.stats
         assert stats.resyncs >= 20 and sum(stats.rejected.values()) == stats.resyncs
         assert link.status.connected and link.status.last_telemetry_age_s is not None
-        assert link.status.last_telemetry_age_s < 0.1
+        # Telemetry comes every 20 ms; the bound leaves room for a loaded machine's stalls.
+        assert link.status.last_telemetry_age_s < 0.5
 
 
 def test_board_reset_is_detected_and_rearmed_without_pose_jump(
@@ -182,6 +217,11 @@ def test_board_reset_is_detected_and_rearmed_without_pose_jump(
         for _ in range(25):
             link.set_wheels(5.0, 5.0)
             time.sleep(0.02)
+        # Stand still first, so the pose before the reset is a fixed figure however late the
+        # reset comes on a loaded machine.
+        link.set_wheels(0.0, 0.0)
+        assert wait_for(lambda: arduino.wheel_setpoints_radps == (0.0, 0.0))
+        assert wait_for(lambda: link.odometry.v_mps == 0.0)
         x_before_m = link.odometry.x_m
         assert x_before_m > 0.05
         arduino.reset("watchdog")
