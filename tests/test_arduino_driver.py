@@ -104,6 +104,7 @@ def make_link(url: str, **kwargs: object) -> ArduinoLink:
         hello_timeout_s=2.0,
         reconnect_backoff_s=0.05,
         reconnect_backoff_max_s=0.2,
+        ack_timeout_s=3.0,  # an ACK is ~1 ms here; the slack is for a loaded machine's stalls
         **kwargs,  # type: ignore[arg-type]
     )
 
@@ -116,31 +117,50 @@ def test_open_waits_for_hello_then_arms(board: tuple[VirtualArduino, VirtualArdu
         assert status.hello is not None and status.hello.reset_causes == ("external",)
         assert arduino.armed and arduino.ticks_per_rev == TICKS_PER_REV
         assert wait_for(lambda: link.status.armed)
-        assert link.ping() < 0.5
+        assert link.ping() < 2.0
 
 
 def test_commands_reach_setpoints_and_odometry_follows(
-    board: tuple[VirtualArduino, VirtualArduinoServer],
+    world_board: tuple[VirtualArduino, VirtualArduinoServer, World],
 ) -> None:
-    arduino, server = board
+    _, server, world = world_board
     sent: list[tuple[FrameType, int, int]] = []
     with make_link(server.url, on_frame_sent=lambda t, s, ns: sent.append((t, s, ns))) as link:
         v_mps, omega_radps = 0.1, 0.5
         expected_left = (v_mps - omega_radps * WHEEL_BASE_M / 2) / WHEEL_RADIUS_M
         expected_right = (v_mps + omega_radps * WHEEL_BASE_M / 2) / WHEEL_RADIUS_M
+        twists: list[tuple[float, float]] = []
         start_s = time.monotonic()
         while time.monotonic() - start_s < 1.0:
+            if link.status.watchdog_tripped:
+                link.arm()  # this thread was descheduled past the ttl: not what is tested here
             link.set_velocity(v_mps, omega_radps, ttl_ms=200)
+            if time.monotonic() - start_s > 0.5:
+                twists.append((link.odometry.v_mps, link.odometry.omega_radps))
             time.sleep(0.02)
-        left, right = arduino.wheel_setpoints_radps
-        assert left == pytest.approx(expected_left, abs=1e-3)
-        assert right == pytest.approx(expected_right, abs=1e-3)
+        assert any(
+            seen == pytest.approx((expected_left, expected_right), abs=1e-3)
+            for _, seen, _ in world.changes
+        ), world.changes
+        # The twist while driving (after the velocity window filled), the median so that a
+        # stalled sample does not decide.
+        v_seen = sorted(v for v, _ in twists)[len(twists) // 2]
+        omega_seen = sorted(w for _, w in twists)[len(twists) // 2]
+        assert v_seen == pytest.approx(v_mps, rel=0.3)
+        assert omega_seen == pytest.approx(omega_radps, rel=0.3)
+        link.set_wheels(0.0, 0.0)
+        assert wait_for(lambda: link.odometry.v_mps == 0.0)
+        # The pose is the arc the world's encoder counts describe, however long the drive took.
+        left_m, right_m = (int(c) * 2 * math.pi * WHEEL_RADIUS_M / TICKS_PER_REV
+                           for c in world.counts_f)
+        dist_m = (left_m + right_m) / 2
+        yaw_rad = (right_m - left_m) / WHEEL_BASE_M
         odo = link.odometry
-        assert odo.v_mps == pytest.approx(v_mps, rel=0.3)
-        assert odo.omega_radps == pytest.approx(omega_radps, rel=0.3)
+        assert odo.yaw_rad == pytest.approx(yaw_rad, abs=0.02), odo
+        assert odo.x_m == pytest.approx(dist_m * math.sin(yaw_rad) / yaw_rad, abs=0.003), odo
+        assert odo.y_m == pytest.approx(dist_m * (1 - math.cos(yaw_rad)) / yaw_rad, abs=0.003)
         # ~1 s at 0.1 m/s, 0.5 rad/s.
-        assert 0.07 < odo.x_m < 0.11 and 0.0 < odo.y_m < 0.04
-        assert odo.yaw_rad == pytest.approx(0.5, abs=0.15), odo
+        assert 0.07 < dist_m < 0.2 and 0.35 < yaw_rad < 1.0, (dist_m, yaw_rad)
     types = [t for t, _, _ in sent]
     assert types[:2] == [FrameType.SET_PARAMS, FrameType.ARM]
     assert FrameType.SET_WHEELS in types

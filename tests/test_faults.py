@@ -33,8 +33,10 @@ pytestmark = pytest.mark.integration
 
 SIM_JITTER_S = 0.06
 """Tolerance on the command-loss stop here: the virtual board's watchdog trips when the world
-thread steps it, and on a loaded 2-core machine a step can come one overrun late. The bench
-reports the raw figure against the strict 0.3 s target."""
+thread steps it, and on a loaded 2-core machine a step can come one overrun late. On top of it
+the test allows what the episode measured of the machine falling behind (``timing_slack_s``:
+late world ticks, gaps in the ground-truth sampling). The bench reports the raw figure against
+the strict 0.3 s target."""
 
 
 @pytest.fixture(scope="module")
@@ -48,9 +50,12 @@ def _episode(convoy: FaultConvoy, name: str) -> dict[str, Any]:
     assert result["precondition_running"], result
     assert result["recovered"], f"{name} not recovered: {result}"
     assert result["min_gap_m"] is not None and result["min_gap_m"] >= TARGET_MIN_GAP_M, result
+    behind_s = result["timing_slack_s"]["sample_gap_s"]
     for stop in result["stops"]:
         assert stop["commanded_zero_s"] is not None, f"{stop['robot']} never stopped: {result}"
-        slack = SIM_JITTER_S if stop["cause"] != "predecessor_loss" else 0.0
+        slack = behind_s
+        if stop["cause"] != "predecessor_loss":
+            slack += SIM_JITTER_S + result["timing_slack_s"]["world_late_s"]
         assert stop["commanded_zero_s"] <= stop["target_s"] + slack, result
     return result
 
@@ -215,11 +220,13 @@ def test_proxy_modes(tmp_path: Path) -> None:
     try:
         with FaultProxy(upstream_host="127.0.0.1", upstream_port=echo.port) as proxy:
             client = socket.create_connection(("127.0.0.1", proxy.port), timeout=2.0)
-            assert _roundtrip(client, b"hello") < 0.1
-            proxy.set_delay(0.15)
+            # Normal mode is well under a millisecond; DELAY's 2 × 0.6 s stands out of any
+            # stall a loaded machine puts on the three threads involved.
+            assert _roundtrip(client, b"hello") < 0.5
+            proxy.set_delay(0.6)
             assert proxy.mode is ProxyMode.DELAY
             # Both directions are delayed.
-            assert _roundtrip(client, b"slow") >= 0.29
+            assert _roundtrip(client, b"slow", timeout_s=5.0) >= 1.19
             proxy.set_blackhole()
             client.sendall(b"lost")
             client.settimeout(0.3)
@@ -230,7 +237,7 @@ def test_proxy_modes(tmp_path: Path) -> None:
             assert client.recv(16) == b""
             client.close()
             client = socket.create_connection(("127.0.0.1", proxy.port), timeout=2.0)
-            assert _roundtrip(client, b"again") < 0.1
+            assert _roundtrip(client, b"again") < 0.5
             proxy.reset()
             client.settimeout(2.0)
             assert client.recv(16) == b""

@@ -60,8 +60,13 @@ def test_scans_stream_to_the_bus_with_the_odometry_pose(urg_server: VirtualUrgSe
     s = s.model_copy(update={"initial_pose": s.initial_pose.model_copy(update={"x_m": 1.0})})
     got: list[LaserScan] = []
     listener = MemoryBus("listener", net)
-    listener.subscribe(robot_key("t", "r0", "scan"), LaserScan,
-                       lambda rec: got.append(rec.msg))
+    arrivals_ns: list[int] = []
+
+    def on_scan(rec: Received[LaserScan]) -> None:
+        arrivals_ns.append(time.monotonic_ns())
+        got.append(rec.msg)
+
+    listener.subscribe(robot_key("t", "r0", "scan"), LaserScan, on_scan)
     leader = LeaderRole(s, MemoryBus("r0", net), link=_Link())
     assert leader.scan_age_s(time.monotonic_ns()) == math.inf
     leader.open()
@@ -76,8 +81,9 @@ def test_scans_stream_to_the_bus_with_the_odometry_pose(urg_server: VirtualUrgSe
         assert scan.odom_pose.y_m == pytest.approx(-0.25, abs=1e-4)
         assert scan.odom_pose.yaw_rad == pytest.approx(0.3, abs=1e-4)
         assert [m.seq for m in got] == sorted(m.seq for m in got)
-        age = leader.scan_age_s(time.monotonic_ns())
-        assert age is not None and age < 0.5
+        # As a subscriber got the newest scan, the leader's own copy was fresh.
+        age = leader.scan_age_s(arrivals_ns[-1])
+        assert age is not None and age < 0.1
     finally:
         leader.close()
     count = len(got)
@@ -217,10 +223,13 @@ def test_plan_source_slows_then_stops_when_the_plan_ages() -> None:
     received: list[Received[Path]] = []
     planner = MemoryBus("offboard", net)
     planner.subscribe(fleet_key("t", "plan"), Path, received.append)
-    t0 = time.monotonic_ns()
     planner.publish(fleet_key("t", "plan"), Path(poses=tuple(
         Pose2D(x_m=0.1 * k) for k in range(30))))
-    assert leader.command_age_s(t0) is not None
+    # Ages count from the plan's arrival: take that as t0, whenever this thread got to run.
+    now_ns = time.monotonic_ns()
+    age_s = leader.command_age_s(now_ns)
+    assert age_s is not None
+    t0 = now_ns - int(age_s * 1e9)
     v_fresh = 0.0
     for k in range(10):  # ramp up at the acceleration limit
         v_fresh, _ = leader.command(Pose2D(), now_mono_ns=t0 + k * 50_000_000)

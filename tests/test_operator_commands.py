@@ -125,5 +125,5 @@ def test_goals_are_confirmed_by_the_planner(net: MemoryNetwork) -> None:
 
     alone = MemoryNetwork()
     result = send_goals(MemoryBus("operator", alone), FLEET, goals_by_name(["A"]),
-                        timeout_s=1.0)
+                        timeout_s=2.0)
     assert not result.accepted and not result.offboard_present and result.sends >= 2

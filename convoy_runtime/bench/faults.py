@@ -27,6 +27,11 @@ RUNNING and moving again. Figures:
     every robot RUNNING and moving (> 0.02 m/s ground truth) within 20 s of the resume.
 ``messages_rejected``
     growth of the rejection counters of every robot's status (``RobotStatus.rejected``).
+``timing_slack_s``
+    how far this machine fell behind during the fault: ``world_late_s``, the worst late
+    world tick (a virtual board's watchdog trips only when the world steps it), and
+    ``sample_gap_s``, the widest gap between ground-truth samples beyond their 5 ms period.
+    Both are 0 on a machine that kept up; the stop figures are uncertain by about their sum.
 
 The fault ``offboard_killed`` needs a leader the planner drives, so it runs on a second, smaller
 set-up (:class:`OffboardFaultConvoy`: the ``room`` map, the offboard service as a process,
@@ -41,6 +46,7 @@ min gap ≥ 0.15 m throughout; every fault recovered.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import logging
 import math
@@ -441,6 +447,20 @@ class FaultConvoy:
                     best = min(best, d)
         return None if math.isinf(best) else best
 
+    def timing_slack_s(self, t0_s: float, t1_s: float) -> dict[str, float]:
+        """How uncertain the stop times of [t0_s, t1_s] are on this machine, in seconds.
+
+        ``world_late_s``: the worst late world tick (a board's watchdog trips when the world
+        steps it); ``sample_gap_s``: the widest gap between ground-truth samples, beyond the
+        sampling period. Both are 0 on a machine that kept up.
+        """
+        window = self.samples(t0_s, t1_s)
+        gap = max((b.t_s - a.t_s for a, b in itertools.pairwise(window)), default=0.0)
+        runner = self.runner
+        late = runner.late_between(t0_s, t1_s) if runner is not None else 0.0
+        return {"world_late_s": round(late, 3),
+                "sample_gap_s": round(max(0.0, gap - 1.0 / SAMPLE_HZ), 3)}
+
     def stop_times(self, rid: str, t0_s: float, t1_s: float) -> tuple[float | None, float | None]:
         """(commanded zero, halted) of ``rid``, seconds after ``t0_s``, if it stayed so to t1_s.
 
@@ -812,6 +832,7 @@ def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
         "time_to_safe_stop_s": safe_stop,
         "stops": stops,
         "min_gap_m": _r(min_gap),
+        "timing_slack_s": convoy.timing_slack_s(t0, t_clear),
         "recovered": bool(recovered),
         "recovery_s": _r(t_recovered - t_resume) if recovered else None,
         "messages_rejected": rejected,
@@ -898,6 +919,12 @@ def print_faults_bench(result: dict[str, Any]) -> None:
                       "[green]yes[/]" if r["ok"] else "[red]NO[/]")
     console = Console()
     console.print(table)
+    behind = [(r["fault"], sum(r["timing_slack_s"].values())) for r in result["faults"]
+              if "timing_slack_s" in r]
+    worst = max(behind, key=lambda fb: fb[1], default=None)
+    if worst is not None and worst[1] > 0.02:
+        console.print(f"this machine fell behind by up to {worst[1]:.3f} s (during {worst[0]}): "
+                      "stop figures are uncertain by about that much (timing_slack_s)")
     t = result["targets"]
     console.print(f"targets: stop ≤ {t['predecessor_loss_stop_s']} s after predecessor loss, "
                   f"≤ {t['command_loss_stop_s']} s after command loss, ≤ "

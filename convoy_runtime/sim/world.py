@@ -672,6 +672,8 @@ class WorldRunner:
                                  for s in range(sensor.first_step, sensor.last_step + 1)]
         self._max_range_m = sensor.max_range_mm / 1000.0
         self._stats = RunnerStats()
+        # (monotonic s, lateness s) of the latest late ticks, for late_between().
+        self._late_ticks: collections.deque[tuple[float, float]] = collections.deque(maxlen=1024)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._control_thread: threading.Thread | None = None
@@ -799,6 +801,15 @@ class WorldRunner:
             snapshot.collisions = self.world.collision_count
             snapshot.sim_time_s = self.world.sim_time_s
             return snapshot
+
+    def late_between(self, t0_s: float, t1_s: float) -> float:
+        """Worst lateness (s) of a tick that began in [t0_s, t1_s] (monotonic s); 0 if none.
+
+        A measurement taken through the world (a board's watchdog trip, a stop) is uncertain
+        by this much on a loaded machine. Only the latest 1024 late ticks are kept.
+        """
+        with self._lock:
+            return max((late for t, late in self._late_ticks if t0_s <= t <= t1_s), default=0.0)
 
     def truth(self, robot_id: str) -> GroundTruth:
         """The ground truth of ``robot_id`` now (as it would be published)."""
@@ -1062,6 +1073,7 @@ class WorldRunner:
                     with self._lock:
                         self._stats.overruns += 1
                         self._stats.max_late_s = max(self._stats.max_late_s, late_s)
+                        self._late_ticks.append((now_s, late_s))
                         self._stats.lost_s += max(0.0, elapsed_s - cap_s)
                 step_s = min(elapsed_s, cap_s)
             else:
