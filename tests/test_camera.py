@@ -240,71 +240,153 @@ def _collect(bus: MemoryBus, robot: str = "r2") -> list[Received[CameraFrame]]:
     return got
 
 
+class GatedSource(FakeSource):
+    """A :class:`FakeSource` whose ``open()`` waits until ``gate`` is set (a camera that takes
+    its time to appear); it notes on which thread it was opened."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.gate = threading.Event()
+        self.opened_on: list[str] = []
+
+    def open(self) -> None:
+        self.opened_on.append(threading.current_thread().name)
+        self.gate.wait(timeout=30.0)
+        super().open()
+
+
+def _on_grid(gaps_s: list[float], period_s: float) -> list[float]:
+    """The gaps that are one period (±20 ms: the scheduling jitter of an unstalled thread)."""
+    return [g for g in gaps_s if abs(g - period_s) <= 0.02]
+
+
 def test_the_streamer_publishes_at_its_rate() -> None:
+    rate_hz, period_s = 10.0, 0.1
     net = MemoryNetwork()
     got = _collect(MemoryBus("viewer", net))
-    source = FakeSource()
+    source = GatedSource()
+    readings_ns: list[int] = []
+
+    def stamp_ns() -> int:  # the streamer reads its clock once per grab: this logs each grab
+        readings_ns.append(time.monotonic_ns())
+        return readings_ns[-1]
+
     streamer = CameraStreamer(source, MemoryBus("r2", net), robot_key(FLEET, "r2", "camera"),
-                              sender="r2", rate_hz=10.0)
-    started = time.monotonic()
-    streamer.start()
-    assert time.monotonic() - started < 0.1, "start() must not wait for the camera"
-    time.sleep(1.05)
+                              sender="r2", rate_hz=rate_hz, stamp_ns=stamp_ns)
+    # start() must not wait for the camera: open() blocks until the gate opens, and only this
+    # timer opens it before the test does, so a start() that waited would return after it.
+    timer = threading.Timer(3.0, source.gate.set)
+    timer.start()
+    try:
+        streamer.start()
+        returned_before_open = not source.gate.is_set()
+        opening = wait_until(lambda: bool(source.opened_on), timeout_s=10.0)
+    finally:
+        timer.cancel()
+    assert returned_before_open, "start() must not wait for the camera to open"
+    assert opening and source.opened_on[0] != threading.current_thread().name, source.opened_on
+
+    def published_gaps_s() -> list[float]:
+        stamps = [r.msg.stamp_ns for r in list(got)]
+        return [(b - a) * 1e-9 for a, b in itertools.pairwise(stamps)]
+
+    began_s = time.monotonic()
+    source.gate.set()
+    # Observe until ten frames have followed their predecessor by one period. A stalled thread
+    # only postpones that (a stall disturbs at most two gaps: a long one and, as the loop
+    # re-phases, a short one), a streamer at another rate or one that sends late never gets
+    # there.
+    wait_until(lambda: len(_on_grid(published_gaps_s(), period_s)) >= 10, timeout_s=15.0)
     streamer.stop()
-    assert 6 <= len(got) <= 13, len(got)
+    window_s = time.monotonic() - began_s
+
+    # The grab loop: paced, not bursty. A stall disturbs two gaps at most and delays grabs but
+    # never adds one: at most one grab per period from the first (+1: after the slow open()
+    # the loop re-phases with an immediate second grab).
+    grab_gaps_s = [(b - a) * 1e-9 for a, b in itertools.pairwise(readings_ns)]
+    assert len(_on_grid(grab_gaps_s, period_s)) * 3 >= len(grab_gaps_s), grab_gaps_s
+    assert len(readings_ns) <= window_s * rate_hz + 2, (len(readings_ns), window_s)
+    assert len(readings_ns) >= window_s * rate_hz / 3, (len(readings_ns), window_s)
+    # The send thread: a grabbed frame goes out at once (or is replaced by a newer one), so
+    # published frames too follow each other by one period.
+    gaps_s = published_gaps_s()
+    assert len(_on_grid(gaps_s, period_s)) >= 10, gaps_s
     assert [r.msg.seq for r in got] == list(range(len(got)))
     assert all(r.msg.sender == "r2" and r.msg.data == source.data for r in got)
     stamps = [r.msg.stamp_ns for r in got]
-    gaps_s = [(b - a) * 1e-9 for a, b in itertools.pairwise(stamps)]
-    # Paced, not bursty: 0.1 s on average; a loaded machine may delay a single tick.
-    assert sum(gaps_s) / len(gaps_s) == pytest.approx(0.1, abs=0.03), gaps_s
-    # On a fixed grid: a late tick shortens the next gap, so the median is what holds.
-    assert sorted(gaps_s)[len(gaps_s) // 2] == pytest.approx(0.1, abs=0.02), gaps_s
-    assert max(gaps_s) < 0.5, gaps_s
+    assert stamps == sorted(set(stamps)) and set(stamps) <= set(readings_ns)
     stats = streamer.stats
-    # A drop needs the send thread to be 100 ms late for a frame: at most once on a busy box.
-    assert stats.published == len(got) and stats.errors == 0 and stats.dropped <= 1
+    assert stats.published == len(got) and stats.errors == 0, stats
+    assert stats.grabbed == len(readings_ns), stats
+    # Every grab is published or dropped; one may still sit in the mailbox at stop().
+    assert stats.grabbed - 1 <= stats.published + stats.dropped <= stats.grabbed, stats
     assert source.closes >= 1 and not any(
         t.name.startswith("camera-") and t.is_alive() for t in threading.enumerate())
 
 
 def test_a_slow_bus_drops_frames_and_never_slows_the_grabbing() -> None:
+    block_s = 5.0
     net = MemoryNetwork()
     viewer = MemoryBus("viewer", net)
     delivered: list[int] = []
+    congested = threading.Event()
+    release = threading.Event()
 
     def slow(rec: Received[CameraFrame]) -> None:
-        time.sleep(0.3)  # MemoryBus delivers on the publisher's thread: a congested link
+        # MemoryBus delivers on the publisher's thread: a link congested for block_s per frame.
+        congested.set()
+        release.wait(block_s)
         delivered.append(rec.msg.seq)
 
     viewer.subscribe(robot_key(FLEET, "r2", "camera"), CameraFrame, slow)
     streamer = CameraStreamer(FakeSource(), MemoryBus("r2", net),
                               robot_key(FLEET, "r2", "camera"), sender="r2", rate_hz=20.0)
-    # A stand-in for the control loop: it must keep its 100 Hz while the camera is congested.
+    # A stand-in for the control loop at 100 Hz, reading the camera's counters as a status
+    # report would: neither may ever wait for the camera.
     ticks: list[float] = []
     stop = threading.Event()
 
     def control_loop() -> None:
         while not stop.wait(0.01):
+            _ = streamer.stats  # a snapshot: it must not wait for a publish
             ticks.append(time.monotonic())
 
-    loop = threading.Thread(target=control_loop)
+    loop = threading.Thread(target=control_loop, name="control")
+    # Should reading the counters wait for the bus, this ends the congestion after the grabs'
+    # deadline below, so that the test fails on the control loop's gap rather than hanging.
+    valve = threading.Timer(15.0, release.set)
     loop.start()
-    streamer.start()
-    time.sleep(1.5)
-    streamer.stop()
-    stop.set()
-    loop.join(timeout=2)
-    stats = streamer.stats
-    assert stats.grabbed >= 22, stats  # ~30 grabs in 1.5 s, whatever the bus does
-    assert stats.published <= 7, stats
-    assert stats.dropped >= stats.grabbed - stats.published - 1 >= 15, stats
-    assert delivered == sorted(delivered)
-    # A loop that waited for the camera would miss 0.3 s per frame; scheduling on a loaded
-    # machine costs a tick now and then, not that.
-    assert len(ticks) >= 75, len(ticks)
-    worst_gap_s = max(b - a for a, b in itertools.pairwise(ticks))
-    assert worst_gap_s < 0.3, worst_gap_s
+    try:
+        streamer.start()
+        assert congested.wait(10.0), "no frame reached the subscriber"
+        since_s = time.monotonic()
+        valve.start()
+        first = streamer.stats.grabbed
+        # While the subscriber sits on a frame for block_s, grabbing goes on at 20 Hz (ten
+        # grabs take 0.5 s); a grab loop that waited for the bus would get one per block_s.
+        # The control loop is watched for 2 s of congestion at least (and for as long as the
+        # test's own reading of the counters is held up, as a waiting control loop's would be).
+        wait_until(lambda: streamer.stats.grabbed >= first + 10
+                   and time.monotonic() - since_s >= 2.0, timeout_s=10.0)
+        stats = streamer.stats
+        until_s = time.monotonic()
+    finally:
+        valve.cancel()
+        release.set()
+        streamer.stop()
+        stop.set()
+        loop.join(timeout=5)
+    assert stats.grabbed >= first + 10, (first, stats)
+    # Nothing queues: every frame the bus could not take was replaced by a newer one (one frame
+    # is on the bus and one in the mailbox at most).
+    assert stats.grabbed - 2 <= stats.published + stats.dropped <= stats.grabbed, stats
+    assert stats.dropped >= stats.grabbed - stats.published - 2 >= 8, stats
+    assert delivered and delivered == sorted(set(delivered)), delivered
+    # A loop that waited for the camera would stop for block_s; a thread of a loaded machine
+    # misses half a second now and then, a few times in a row at worst.
+    during = [since_s, *(t for t in ticks if since_s < t < until_s), until_s]
+    worst_gap_s = max(b - a for a, b in itertools.pairwise(during))
+    assert worst_gap_s < block_s / 2, worst_gap_s
 
 
 def test_camera_failures_are_counted_and_the_camera_reopened() -> None:
@@ -345,6 +427,14 @@ def test_sources_are_made_from_the_settings_and_name_what_to_install(
         PiCamera2Source(width=320, height=240).open()
 
 
+def _unacknowledged(sock: socket.socket) -> int:
+    """Bytes ``sock`` has sent that its peer has not acknowledged yet (Linux ``SIOCOUTQ``)."""
+    import fcntl
+    import termios
+
+    return int(struct.unpack("i", fcntl.ioctl(sock.fileno(), termios.TIOCOUTQ, b"\0" * 4))[0])
+
+
 def test_tcp_source_keeps_the_newest_frame_and_refuses_a_broken_stream() -> None:
     listener = socket.create_server(("127.0.0.1", 0))
     port = listener.getsockname()[1]
@@ -355,7 +445,8 @@ def test_tcp_source_keeps_the_newest_frame_and_refuses_a_broken_stream() -> None
         old, new = _jpeg(8, 8), _jpeg(24, 16)
         server_side.sendall(camera_link.frame(old) + camera_link.frame(old)
                             + camera_link.frame(new))
-        time.sleep(0.1)
+        # All three frames are in the client's buffer once the client has acknowledged them.
+        assert wait_until(lambda: _unacknowledged(server_side) == 0, timeout_s=10.0)
         image = source.grab(1.0)
         assert (image.data, image.width, image.height) == (new, 24, 16)
         with pytest.raises(CameraError, match="timeout"):
@@ -459,7 +550,7 @@ def test_viz_advertises_each_robots_camera_and_sends_its_frames() -> None:
     from websockets.typing import Subprotocol
 
     from convoy_runtime.operator.viz import camera_topic, start_viz
-    from tests.test_viz import MESSAGE_DATA, SUBPROTOCOLS, _recv
+    from tests.test_viz import MESSAGE_DATA, SUBPROTOCOLS, _recv, _unknown_channel
 
     net = MemoryNetwork()
     robot = MemoryBus("r2", net)
@@ -479,22 +570,30 @@ def test_viz_advertises_each_robots_camera_and_sends_its_frames() -> None:
                             channel = c
             assert channel is not None, "no camera channel advertised"
             assert channel["schemaName"] == "foxglove.CompressedImage"
-            ws.send(json.dumps({"op": "subscribe",
-                                "subscriptions": [{"id": 1, "channelId": channel["id"]}]}))
-            time.sleep(0.3)
-            robot.publish(robot_key(FLEET, "r2", "camera"),
-                          FRAME.model_copy(update={"seq": 8}))
+            subscribe = json.dumps({"op": "subscribe",
+                                    "subscriptions": [{"id": 1, "channelId": channel["id"]}]})
+            ws.send(subscribe)
+            # A frame is sent once, and the server may take its time to see the subscription:
+            # the robot publishes a new frame every 0.2 s until one reaches the client.
             size = 0
+            seq = itertools.count(8)
+            fed_s = float("-inf")
             deadline = time.monotonic() + 10
             while not size and time.monotonic() < deadline:
-                frame = _recv(ws, 1.0)
+                if time.monotonic() - fed_s >= 0.2:
+                    robot.publish(robot_key(FLEET, "r2", "camera"),
+                                  FRAME.model_copy(update={"seq": next(seq)}))
+                    fed_s = time.monotonic()
+                frame = _recv(ws, 0.2)
+                if _unknown_channel(frame):
+                    ws.send(subscribe)
                 if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
                     size = len(frame) - 13
             # The CompressedImage carries the JPEG unchanged, so it is at least that large.
             assert size >= len(FRAME.data)
         # The bridge counts a frame after handing it to the server, which may be just after the
         # client has it: give the counter a moment instead of racing it.
-        deadline = time.monotonic() + 2.0
+        deadline = time.monotonic() + 5.0
         while served.bridge.sent[camera_topic("r2")] < 2 and time.monotonic() < deadline:
             time.sleep(0.01)
         assert served.bridge.sent[camera_topic("r2")] >= 2

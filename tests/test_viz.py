@@ -63,6 +63,18 @@ def _recv(ws: Any, timeout_s: float) -> Any:
         return None
 
 
+def _unknown_channel(frame: Any) -> bool:
+    """Whether ``frame`` is the server's refusal of a subscription to a channel it does not know.
+
+    foxglove-sdk may advertise a channel made while a client is connected a moment before it
+    accepts subscriptions to it: a client that subscribes at once is refused and must ask again.
+    """
+    if not isinstance(frame, str):
+        return False
+    op = json.loads(frame)
+    return bool(op["op"] == "status" and "unknown channel" in op.get("message", "").lower())
+
+
 @pytest.mark.timeout(60)
 def test_channels_are_advertised_and_messages_arrive(tmp_path: Path) -> None:
     net = MemoryNetwork()
@@ -87,14 +99,22 @@ def test_channels_are_advertised_and_messages_arrive(tmp_path: Path) -> None:
             assert channels["/convoy/scan"]["schemaName"] == "foxglove.LaserScan"
             assert channels["/convoy/map"]["schemaName"] == "foxglove.Grid"
             subs = {topic: i + 1 for i, topic in enumerate(TOPICS)}
-            ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                {"id": sid, "channelId": channels[topic]["id"]} for topic, sid in subs.items()]}))
-            time.sleep(0.3)  # the subscription reaches the server before the data
-            _feed(robots)
+            subscribe = json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": sid, "channelId": channels[topic]["id"]} for topic, sid in subs.items()]})
+            ws.send(subscribe)
+            # The scan is sent once when new, and the server may take its time to see the
+            # subscription: the fleet publishes everything again every 0.2 s until each
+            # subscription has had a message.
             arrived: dict[int, int] = {}
+            fed_s = float("-inf")
             deadline = time.monotonic() + 10
             while len(arrived) < len(subs) and time.monotonic() < deadline:
-                frame = _recv(ws, 1.0)
+                if time.monotonic() - fed_s >= 0.2:
+                    _feed(robots)
+                    fed_s = time.monotonic()
+                frame = _recv(ws, 0.2)
+                if _unknown_channel(frame):
+                    ws.send(subscribe)
                 if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
                     sid, _log_time_ns = struct.unpack_from("<IQ", frame, 1)
                     arrived[sid] = len(frame) - 13
