@@ -10,8 +10,9 @@ import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
-from convoy_runtime.bus import MemoryBus
+from convoy_runtime.bus import MemoryBus, Subscription
 from convoy_runtime.bus.zenoh_bus import ZenohBus
 from convoy_runtime.config import ZenohSettings
 from convoy_runtime.operator import OperatorError, RecordingError
@@ -32,6 +33,27 @@ from tests.conftest import start_router, stop_router, wait_until
 from tests.operator_run import ROBOTS, shared_live_run
 
 RATE = 4.0
+#: Not in the recording, under the listener's subscription: proves the route before the replay.
+PROBE_KEY = "convoy/@v1/demo/test/route-probe"
+
+
+class _BlockingPlayer:
+    """The player's bus, with puts that wait when the router falls behind instead of dropping.
+
+    ``ZenohBus.put_raw`` drops a put when its queue is full (Zenoh's default congestion
+    control): with the router or the listener descheduled for a few hundred ms on a loaded
+    machine, a ~250 kB/s replay then loses messages, the transport's choice, not the replay's.
+    The pacing checks allow for the wait, as for any stall.
+    """
+
+    def __init__(self, bus: ZenohBus) -> None:
+        self._bus = bus
+
+    def put_raw(self, key: str, payload: bytes) -> None:
+        self._bus.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def declare_token(self, key: str) -> Subscription:
+        return self._bus.declare_token(key)
 
 
 def test_sender_header_reads_json_and_binary_stamps() -> None:
@@ -130,8 +152,10 @@ def test_recorded_demo_replays_byte_for_byte(tmp_path_factory: pytest.TempPathFa
                 with lock:
                     got.append((key, payload, time.monotonic_ns()))
 
-            listener.subscribe_raw("convoy/@v1/demo/**", on_sample)
+            # The board first, so its subscriptions are declared before the probe below finds
+            # the route of the raw one.
             board = StatusBoard(listener, "demo")
+            listener.subscribe_raw("convoy/@v1/demo/**", on_sample)
             seen_present: set[str] = set()
 
             def watch() -> None:
@@ -139,33 +163,49 @@ def test_recorded_demo_replays_byte_for_byte(tmp_path_factory: pytest.TempPathFa
                     seen_present.update(r.robot_id for r in board.snapshot().robots)
                     done.wait(0.1)
 
+            def probe_arrived() -> bool:
+                player.put_raw(PROBE_KEY, b"probe")
+                with lock:
+                    return any(k == PROBE_KEY for k, _, _ in got)
+
+            def replayed_count() -> int:
+                with lock:
+                    return sum(1 for k, _, _ in got if k != PROBE_KEY)
+
             done = threading.Event()
-            watcher = threading.Thread(target=watch)
+            watcher = threading.Thread(target=watch, daemon=True)
             watcher.start()
-            time.sleep(0.5)  # let the router learn the subscriber before the first put
-            stats = replay(player, run.mcap, stop=threading.Event(), rate=RATE)
-            assert wait_until(lambda: len(got) >= len(recorded), timeout_s=5.0)
-            done.set()
-            watcher.join(timeout=5)
-            board.close()
+            try:
+                # Until the router routes the player's puts to the listener, they are dropped.
+                assert wait_until(probe_arrived, timeout_s=20.0, poll_s=0.05), "no route"
+                called_ns = time.monotonic_ns()
+                stats = replay(_BlockingPlayer(player), run.mcap, stop=threading.Event(),
+                               rate=RATE)
+                assert wait_until(lambda: replayed_count() >= len(recorded), timeout_s=20.0), (
+                    f"{replayed_count()} of {len(recorded)} replayed messages arrived")
+            finally:
+                done.set()
+                watcher.join(timeout=5)
+                board.close()
         finally:
             player.close()
             listener.close()
     finally:
         stop_router(router)
 
+    replayed = [g for g in got if g[0] != PROBE_KEY]
     assert stats.messages == len(recorded)
     assert sorted(seen_present) == ROBOTS, "replayed liveliness tokens were not seen"
     # Same keys, same bytes, same order on every key.
     for key in keys:
         sent = [m.payload for m in recorded if m.key == key]
-        received = [p for k, p, _ in got if k == key]
+        received = [p for k, p, _ in replayed if k == key]
         assert received == sent, key
     # Pair the i-th payload received on a key with the i-th recorded on it (some payloads
     # repeat byte for byte, e.g. the demo's topology).
     rx_times: dict[str, list[int]] = {}
     rx_index: dict[str, list[int]] = {}
-    for i, (k, _, t) in enumerate(got):
+    for i, (k, _, t) in enumerate(replayed):
         rx_times.setdefault(k, []).append(t)
         rx_index.setdefault(k, []).append(i)
     nth: dict[str, int] = {}
@@ -178,9 +218,29 @@ def test_recorded_demo_replays_byte_for_byte(tmp_path_factory: pytest.TempPathFa
     # The interleaving of keys is kept too (nearly: two keys put within microseconds may swap).
     swaps = sum(1 for a, b in itertools.pairwise(order) if b < a)
     assert swaps <= len(order) * 0.02, swaps
-    # Paced by log time / rate, within a tolerance for two busy cores.
-    t0_log, t0_rx = recorded[0].log_time_ns, rx[0]
-    late = [abs((t - t0_rx) - (m.log_time_ns - t0_log) / RATE) * 1e-9
-            for m, t in zip(recorded, rx, strict=True)]
-    assert max(late) < 0.3, max(late)
-    assert stats.wall_s == pytest.approx(info.duration_s / RATE, abs=0.5)
+    # Paced by log time / rate: each message is put at start + (log time - first log time) / RATE.
+    # A stall of the player, the router or the listener delays messages and never advances
+    # them, so the checks are: exact where a stall cannot matter, robust where it can.
+    due_s = [(m.log_time_ns - info.start_ns) * 1e-9 / RATE for m in recorded]
+    late_s = [(t - called_ns) * 1e-9 - d for d, t in zip(due_s, rx, strict=True)]
+    # Never early: nothing arrives before its schedule, counted from the call to replay().
+    assert min(late_s) > -1e-3, min(late_s)
+    # No drift: the least delayed message of the last third of the schedule is as late as that
+    # of the first third (a stall delays a stretch of messages, never a whole third), within
+    # 5 % of the time between them: the replay keeps the pace of log time / RATE.
+    third = len(due_s) // 3
+    first = min(zip(late_s[:third], due_s[:third], strict=True))
+    last = min(zip(late_s[-third:], due_s[-third:], strict=True))
+    drift = (last[0] - first[0]) / (last[1] - first[1])
+    assert abs(drift) < 0.05, (drift, first, last)
+    # Prompt, counted from the least delayed message: a quarter of the messages arrive within
+    # 50 ms of their schedule. Puts bunched every P seconds make that quartile P / 4 late (so
+    # P >= 0.2 s fails; the old max < 0.3 s let P < 0.3 s through), while stalls have to delay
+    # three quarters of the replay to move it. Nothing is held back for long either: a stall
+    # delays a message by at most its own length.
+    lateness = sorted(late - min(late_s) for late in late_s)
+    assert lateness[len(lateness) // 4] < 0.05, lateness[len(lateness) // 4]
+    assert lateness[-1] < 2.0, lateness[-1]
+    # The replay lasts the recording's span / RATE: never less, and not much more.
+    span_s = info.duration_s / RATE
+    assert span_s - 1e-3 <= stats.wall_s < span_s + 1.5, (stats.wall_s, span_s)

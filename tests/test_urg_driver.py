@@ -18,6 +18,10 @@ from robots.urg import NO_RETURN_M, UrgDriver, UrgScan
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
 
 BEAMS = 682
+PERIOD_MS = 100
+#: How long a test waits for something that normally takes one or two scan periods. The waits
+#: return as soon as it happens, so this only has to outlast a stall of a loaded machine.
+WAIT_S = 5.0
 
 
 def _wait_until(predicate: Callable[[], bool], *, timeout_s: float) -> bool:
@@ -41,10 +45,13 @@ def server(urg: VirtualUrg) -> Iterator[VirtualUrgServer]:
 
 
 def _driver(url: str, **kwargs: object) -> UrgDriver:
+    # A reply normally takes milliseconds and a scan comes every 0.1 s; the timeouts are long
+    # enough that a virtual URG or driver thread descheduled for half a second on a loaded
+    # machine causes no failed handshake, no timeout and no reconnection.
     options: dict[str, object] = {
-        "reply_timeout_s": 0.5,
+        "reply_timeout_s": 2.0,
         "reconnect_delay_s": 0.05,
-        "timeout_scans": 4.0,
+        "timeout_scans": 10.0,
     }
     options.update(kwargs)
     return UrgDriver(url, **options)  # type: ignore[arg-type]
@@ -72,13 +79,21 @@ def test_scans_at_10_hz_with_682_beams_and_right_angles(
     server: VirtualUrgServer, urg: VirtualUrg
 ) -> None:
     received: list[UrgScan] = []
+    opened = time.monotonic()
     with _driver(server.url, on_scan=received.append) as driver:
-        first = driver.wait_for_scan(timeout_s=1.0)
+        first = driver.wait_for_scan(timeout_s=WAIT_S)
         assert first is not None
-        time.sleep(1.0)
+        # Watch one second of the device's own clock (a stall of this thread or of the device
+        # lengthens the wait, it does not change what is counted); the stream must still run.
+        assert _wait_until(
+            lambda: (
+                (s := driver.latest_scan()) is not None
+                and s.device_stamp_ms - first.device_stamp_ms >= 10 * PERIOD_MS
+            ),
+            timeout_s=WAIT_S,
+        ), driver.latest_scan()
+    closed = time.monotonic()
     stats = driver.stats()
-    # 1 s plus the first scan: 10 Hz, with slack for a loaded machine.
-    assert 9 <= len(received) <= 13, len(received)
     assert stats.scans_ok == len(received)
     assert stats.rejected == {}
     assert [s.seq for s in received] == list(range(1, len(received) + 1))
@@ -91,10 +106,22 @@ def test_scans_at_10_hz_with_682_beams_and_right_angles(
         assert len(scan.ranges_m) == BEAMS
         errors = [abs(a - b) for a, b in zip(scan.ranges_m, truth, strict=True)]
         assert max(errors) < 0.03  # 5 mm sigma, 1 mm quantisation
+    # The device stamps each scan with its timer at the start of a mirror turn, one turn per
+    # 100 ms. Polled two periods late (its server descheduled), it skips the stale scans, so a
+    # gap is a whole number of periods: one for a delivered scan, more after a skip. A scan
+    # repeated or invented by the driver would make a gap of 0 or of a fraction of a period.
     stamps = [s.device_stamp_ms for s in received]
-    # One scan every 100 ms of the device's timer (a scan may be skipped on a loaded machine).
-    assert all(b - a in (100, 200) for a, b in itertools.pairwise(stamps))
-    assert not urg.streaming  # close() sent QT
+    gaps = [b - a for a, b in itertools.pairwise(stamps)]
+    assert gaps and all(g > 0 and g % PERIOD_MS == 0 for g in gaps), gaps
+    # Hence at most one scan per turn of the span ...
+    assert len(received) <= (stamps[-1] - stamps[0]) // PERIOD_MS + 1
+    # ... and the span is the device's real time, inside the wall time the driver ran.
+    assert stamps[-1] - stamps[0] <= (closed - opened) * 1000.0, (stamps, closed - opened)
+    # Every scan is asked for and delivered (10 Hz): most gaps are one period. A skip costs one
+    # long gap per stall; asking for every other scan, or losing scans, makes them all long.
+    assert sum(1 for g in gaps if g == PERIOD_MS) * 2 >= len(gaps), gaps
+    # close() sent QT (the device may read it a stall later).
+    assert _wait_until(lambda: not urg.streaming, timeout_s=WAIT_S)
 
 
 def test_no_returns_and_error_codes_are_inf(server: VirtualUrgServer) -> None:
@@ -104,7 +131,7 @@ def test_no_returns_and_error_codes_are_inf(server: VirtualUrgServer) -> None:
 
     urg = VirtualUrg(range_fn=ranges, noise_sigma_m=0.0, dropout_probability=0.05, seed=1)
     with VirtualUrgServer(urg) as srv, _driver(srv.url) as driver:
-        scan = driver.wait_for_scan(timeout_s=1.0)
+        scan = driver.wait_for_scan(timeout_s=WAIT_S)
         assert scan is not None
     assert all(r == NO_RETURN_M for r in scan.ranges_m[:100])
     rest = scan.ranges_m[100:]
@@ -117,63 +144,94 @@ def test_garbage_and_checksum_errors_are_survived_and_counted(
     server: VirtualUrgServer, urg: VirtualUrg
 ) -> None:
     with _driver(server.url) as driver:
-        assert driver.wait_for_scan(timeout_s=1.0) is not None
+
+        def rejected(reason: str) -> int:
+            return driver.stats().rejected.get(reason, 0)
+
+        assert driver.wait_for_scan(timeout_s=WAIT_S) is not None
         urg.corrupt_next_scans(2)
-        assert _wait_until(lambda: driver.stats().rejected.get("checksum", 0) >= 2, timeout_s=2.0)
+        assert _wait_until(lambda: rejected("checksum") >= 2, timeout_s=WAIT_S)
         urg.inject_raw(b"\x00\xff\x13noise without end ")  # glued in front of the next scan
-        assert _wait_until(lambda: driver.stats().rejected.get("garbage", 0) >= 1, timeout_s=2.0)
+        assert _wait_until(lambda: rejected("garbage") >= 1, timeout_s=WAIT_S)
         urg.inject_raw(b"\n\n#!garbage\n\xfe\xfe\n\n")  # blank-line terminated junk
-        assert _wait_until(lambda: driver.stats().rejected.get("malformed", 0) >= 1, timeout_s=2.0)
+        assert _wait_until(lambda: rejected("malformed") >= 1, timeout_s=WAIT_S)
         before = driver.stats().scans_ok
-        assert _wait_until(lambda: driver.stats().scans_ok >= before + 3, timeout_s=2.0)
+        assert _wait_until(lambda: driver.stats().scans_ok >= before + 3, timeout_s=WAIT_S)
         latest = driver.latest_scan()
         assert latest is not None and len(latest.ranges_m) == BEAMS
         stats = driver.stats()
+    # Bad replies are skipped, not a reason to reconnect (a stall of the device shorter than
+    # timeout_scans, 1 s, is not one either).
     assert stats.reconnects == 0
     assert urg.stats().scans_corrupted == 2
 
 
 def test_dropped_client_reconnects(server: VirtualUrgServer) -> None:
     with _driver(server.url) as driver:
-        assert driver.wait_for_scan(timeout_s=1.0) is not None
+        assert driver.wait_for_scan(timeout_s=WAIT_S) is not None
         server.drop_client()
-        assert _wait_until(lambda: driver.stats().reconnects >= 1, timeout_s=3.0)
+        # A handshake cut short by a stall costs a reply timeout and another attempt.
+        assert _wait_until(lambda: driver.stats().reconnects >= 1, timeout_s=2 * WAIT_S)
         seq = driver.stats().scans_ok
-        assert driver.wait_for_scan(after_seq=seq, timeout_s=1.0) is not None
+        assert driver.wait_for_scan(after_seq=seq, timeout_s=WAIT_S) is not None
         stats = driver.stats()
     assert stats.disconnects >= 1
     assert server.connections >= 2
 
 
 def test_silent_device_times_out_and_reconnects(server: VirtualUrgServer, urg: VirtualUrg) -> None:
-    with _driver(server.url, timeout_scans=3.0) as driver:
-        assert driver.wait_for_scan(timeout_s=1.0) is not None
+    # A shorter reply timeout keeps the failing attempts quick; 1 s still outlasts a stall.
+    with _driver(server.url, reply_timeout_s=1.0) as driver:
+        assert driver.wait_for_scan(timeout_s=WAIT_S) is not None
         urg.set_stalled(True)
-        assert _wait_until(lambda: driver.stats().timeouts >= 1, timeout_s=2.0)
-        time.sleep(0.3)  # reconnection attempts fail while the device stays mute
+        assert _wait_until(lambda: driver.stats().timeouts >= 1, timeout_s=WAIT_S)
+        # Each attempt is a new connection (1 is the first); a third one means a whole attempt
+        # failed while the device stays mute, and it did not count as a reconnection.
+        assert _wait_until(lambda: server.connections >= 3, timeout_s=2 * WAIT_S)
         assert driver.stats().reconnects == 0
         urg.set_stalled(False)
-        assert _wait_until(lambda: driver.stats().reconnects >= 1, timeout_s=3.0)
+        assert _wait_until(lambda: driver.stats().reconnects >= 1, timeout_s=2 * WAIT_S)
         seq = driver.stats().scans_ok
-        assert driver.wait_for_scan(after_seq=seq, timeout_s=1.0) is not None
+        assert driver.wait_for_scan(after_seq=seq, timeout_s=WAIT_S) is not None
 
 
 def test_device_gone_for_good_keeps_retrying_and_stops_cleanly(urg: VirtualUrg) -> None:
     srv = VirtualUrgServer(urg)
     srv.start()
-    driver = _driver(srv.url)
+    # The first reconnection attempt fails within 1.3 s (refused, or the 0.3 s SCIP2.0 probe
+    # and a 1 s reply timeout), then the reader waits 5 s before the next one. Closing 2.5 s
+    # after the disconnect finds it in that wait, which close() must interrupt: the stop
+    # latency is bounded by read_timeout_s (20 ms), not by the reconnect delay.
+    driver = _driver(srv.url, reply_timeout_s=1.0, reconnect_delay_s=5.0)
     driver.start()
     try:
-        assert driver.wait_for_scan(timeout_s=1.0) is not None
+        assert driver.wait_for_scan(timeout_s=WAIT_S) is not None
         srv.close()
-        assert _wait_until(lambda: driver.stats().disconnects >= 1, timeout_s=2.0)
-        time.sleep(0.2)
-        assert driver.is_running
+        assert _wait_until(lambda: driver.stats().disconnects >= 1, timeout_s=WAIT_S)
+        time.sleep(2.5)
+        assert driver.is_running  # a failed attempt does not end the reader
     finally:
         started = time.monotonic()
         driver.close()
-    assert time.monotonic() - started < 2.0
+    # Nominally a few ms; the margin is for a stall of this thread or the reader.
+    assert time.monotonic() - started < 1.5
     assert not driver.is_running
+
+
+def test_close_interrupts_a_reconnection_handshake(
+    server: VirtualUrgServer, urg: VirtualUrg
+) -> None:
+    # The device goes mute: after the scan timeout the reader reconnects, and its handshake
+    # waits up to 0.3 s + 3 s for replies that never come. close() must not wait that out.
+    with _driver(server.url, reply_timeout_s=3.0) as driver:
+        assert driver.wait_for_scan(timeout_s=WAIT_S) is not None
+        urg.set_stalled(True)
+        assert _wait_until(lambda: server.connections >= 2, timeout_s=WAIT_S)  # reconnecting
+        time.sleep(0.3)  # well inside the handshake
+        started = time.monotonic()
+    # Nominally a few ms; a reader that finished the handshake first would take > 2 s (and
+    # stop() would raise after 2 s).
+    assert time.monotonic() - started < 1.5
 
 
 def test_callback_errors_are_counted(server: VirtualUrgServer) -> None:
@@ -181,13 +239,13 @@ def test_callback_errors_are_counted(server: VirtualUrgServer) -> None:
         raise RuntimeError("consumer bug")
 
     with _driver(server.url, on_scan=explode) as driver:
-        assert _wait_until(lambda: driver.stats().callback_errors >= 2, timeout_s=2.0)
+        assert _wait_until(lambda: driver.stats().callback_errors >= 2, timeout_s=WAIT_S)
         assert driver.is_running
 
 
 def test_cluster_count_halves_the_beams(server: VirtualUrgServer) -> None:
     with _driver(server.url, cluster_count=2) as driver:
-        scan = driver.wait_for_scan(timeout_s=1.0)
+        scan = driver.wait_for_scan(timeout_s=WAIT_S)
     assert scan is not None
     assert len(scan.ranges_m) == BEAMS // 2
     increment = 2 * math.pi / 1024
@@ -211,11 +269,15 @@ def test_missing_device_raises_device_error() -> None:
 
 
 def test_mute_device_raises_device_error() -> None:
-    # loop:// echoes the commands back but never completes a reply.
+    # loop:// echoes the commands back but never completes a reply: open() gives up after
+    # the 0.3 s SCIP2.0 probe and one reply timeout for QT, 0.5 s; the bound leaves 1 s for a
+    # stall of this thread (the only one involved) and fails a driver that waits for longer.
+    reply_timeout_s = 0.2
     started = time.monotonic()
     with pytest.raises(DeviceError):
-        UrgDriver("loop://", reply_timeout_s=0.2).open()
-    assert time.monotonic() - started < 2.0
+        UrgDriver("loop://", reply_timeout_s=reply_timeout_s).open()
+    elapsed = time.monotonic() - started
+    assert reply_timeout_s <= elapsed < 1.5, elapsed
 
 
 def test_refused_md_raises_device_error(server: VirtualUrgServer) -> None:
