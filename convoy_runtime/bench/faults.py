@@ -919,8 +919,7 @@ def print_faults_bench(result: dict[str, Any]) -> None:
                       "[green]yes[/]" if r["ok"] else "[red]NO[/]")
     console = Console()
     console.print(table)
-    behind = [(r["fault"], sum(r["timing_slack_s"].values())) for r in result["faults"]
-              if "timing_slack_s" in r]
+    behind = [(r["fault"], sum(r["timing_slack_s"].values())) for r in result["faults"]]
     worst = max(behind, key=lambda fb: fb[1], default=None)
     if worst is not None and worst[1] > 0.02:
         console.print(f"this machine fell behind by up to {worst[1]:.3f} s (during {worst[0]}): "
