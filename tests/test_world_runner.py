@@ -21,8 +21,9 @@ from pathlib import Path
 import pytest
 
 from convoy_runtime.bus import MemoryBus, MemoryNetwork, Received
+from convoy_runtime.config import GeometrySettings
 from convoy_runtime.sim.world import WorldRunner, run_world
-from convoy_runtime.sim.world_config import WorldSettings
+from convoy_runtime.sim.world_config import DynamicsSettings, WorldSettings
 from protocols import scip
 from protocols.arduino_link import (
     Ack,
@@ -49,10 +50,12 @@ WAIT_S = 10.0
 
 # The motor model of the test world (the default [dynamics] and [geometry]): a first-order lag
 # of TAU_S behind the setpoint, at most ACCEL_RADPS2 of wheel acceleration.
-WHEEL_RADIUS_M = 0.033
-TICKS_PER_RAD = 1440 / (2 * math.pi)
-TAU_S = 0.05
-ACCEL_RADPS2 = 40.0
+_GEOMETRY = GeometrySettings()
+_DYNAMICS = DynamicsSettings()
+WHEEL_RADIUS_M = _GEOMETRY.wheel_radius_m
+TICKS_PER_RAD = _GEOMETRY.ticks_per_rev / (2 * math.pi)
+TAU_S = _DYNAMICS.motor_time_constant_s
+ACCEL_RADPS2 = _DYNAMICS.max_wheel_accel_radps2
 
 
 def _braking_time_s(from_radps: float, to_radps: float) -> float:
