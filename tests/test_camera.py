@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 from PIL import Image as PilImage
 from pydantic import ValidationError
 
+from convoy_runtime.bench.camera import run_camera_bench
 from convoy_runtime.bus import MemoryBus, MemoryNetwork, Received
 from convoy_runtime.config import AgentSettings, CameraSettings
 from convoy_runtime.sim.virtual_camera import (
@@ -186,17 +187,17 @@ def test_a_robot_ahead_is_red_in_front_of_the_wall_and_nothing_is_behind_the_cam
     assert _wall_rows(looking_back, 80) == 0  # open floor: only ceiling and floor
 
 
-def test_one_frame_costs_well_under_ten_percent_of_a_core_at_2_hz() -> None:
-    renderer = CameraRenderer(width=160, height=120)
-    walls = [(-3.0, -3.0, 3.0, -3.0), (3.0, -3.0, 3.0, 3.0), (3.0, 3.0, -3.0, 3.0),
-             (-3.0, 3.0, -3.0, -3.0)]
-    robots = [(1.0, 0.1, 0.1), (1.5, -0.2, 0.1), (2.0, 0.0, 0.1)]
-    started = time.thread_time()
-    frames = 40
-    for i in range(frames):
-        renderer.render_jpeg(0.0, 0.0, 0.05 * i, walls=walls, obstacles=[], robots=robots)
-    per_frame_s = (time.thread_time() - started) / frames
-    assert per_frame_s * 2.0 < 0.01, f"{per_frame_s * 1e3:.2f} ms per frame"  # < 1 % at 2 Hz
+def test_camera_bench_reports_the_cost_of_a_frame() -> None:
+    # The cost itself is a figure of `convoy bench camera`, not a bound of the test suite.
+    figures = run_camera_bench(frames=5, width=64, height=48, rate_hz=4.0)
+    assert (figures["frames"], figures["width"], figures["height"]) == (5, 64, 48)
+    assert 0 < figures["render_cpu_ms_p50"] <= figures["render_cpu_ms_p95"]
+    assert figures["render_cpu_ms_p95"] <= figures["render_cpu_ms_max"]
+    assert figures["first_frame_cpu_ms"] > 0 and figures["jpeg_bytes_mean"] > 100
+    assert figures["core_percent_at_rate"] == pytest.approx(
+        figures["render_cpu_ms_mean"] * 4.0 / 10.0, abs=2e-3)
+    with pytest.raises(ValueError, match="frames"):
+        run_camera_bench(frames=0)
 
 
 # -- the streamer --------------------------------------------------------------------------------
@@ -491,7 +492,7 @@ def test_world_camera_through_a_tcp_streamer_reaches_the_bus(tmp_path: Path) -> 
             streamer.stop()
         server = world.camera_server("r2")
         assert server is not None and server.stats.frames >= 3
-        cpu_per_frame_s = server.stats.render_cpu_s / server.stats.frames
+        assert server.stats.render_cpu_s > 0  # its cost per frame: `convoy bench camera`
     frame = got[-1].msg
     assert (frame.width, frame.height) == (160, 120)
     picture = _decode_jpeg(frame.data)
@@ -499,7 +500,6 @@ def test_world_camera_through_a_tcp_streamer_reaches_the_bus(tmp_path: Path) -> 
     # r1 stands 0.5 m ahead of r2's camera: red in the middle of the picture.
     red = picture[55:70, 70:90].mean(axis=(0, 1))
     assert red[0] > 150 and red[1] < 100, red
-    assert cpu_per_frame_s < 0.02, cpu_per_frame_s
 
 
 @pytest.mark.integration

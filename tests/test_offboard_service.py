@@ -193,17 +193,20 @@ def test_leader_stops_within_2_s_when_the_planner_dies(router: RouterProcess,
 
         assert wait_until(moving, timeout_s=20.0, poll_s=0.2)
         proc.send_signal(signal.SIGKILL)  # the laptop's process dies without a word
-        killed_s = time.monotonic()
+        killed_ns = time.monotonic_ns()
         proc.wait(timeout=5.0)
 
         def stopped() -> bool:
             bus.publish(robot_key(FLEET, "r0", "pose"), PoseEstimate(pose=pose, sender="r0"))
             return leader.command(pose, now_mono_ns=time.monotonic_ns()) == (0.0, 0.0)
 
-        assert wait_until(stopped, timeout_s=3.0, poll_s=0.05)
-        assert time.monotonic() - killed_s <= 2.0
-        age = leader.command_age_s(time.monotonic_ns())
-        assert age is not None and age < 2.5  # the supervisor's HOLD follows at planner_silent_s
+        assert wait_until(stopped, timeout_s=10.0, poll_s=0.05)
+        # The plan was fresh when the planner died, so the stop comes from the silence; and a
+        # leader's tick 2 s after the kill stops it (judged at that instant of the leader's
+        # clock, not at when this thread got round to looking).
+        age = leader.command_age_s(killed_ns)
+        assert age is not None and age < 1.0, age
+        assert leader.command(pose, now_mono_ns=killed_ns + 2_000_000_000) == (0.0, 0.0)
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -221,6 +221,42 @@ def bench_localization(
     loc_main(followers, error_bound, seed, as_json=as_json, plot=plot)
 
 
+@bench_app.command("camera")
+def bench_camera(
+    frames: Annotated[int, typer.Option(min=1, help="Frames to render.")] = 200,
+    width: Annotated[int | None, typer.Option(min=16, help="Image width (default: the "
+                                              "world's [camera] width).")] = None,
+    height: Annotated[int | None, typer.Option(min=16, help="Image height (default: the "
+                                               "world's [camera] height).")] = None,
+    rate_hz: Annotated[float | None, typer.Option(help="Frame rate the core share is given "
+                                                  "for (default: the world's).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """CPU time of one simulated camera frame (ray cast + JPEG) and the core share at a rate.
+
+    Examples:
+
+      convoy bench camera --json
+
+      convoy bench camera --width 320 --height 240 --rate-hz 5
+    """
+    from rich.progress import Progress
+
+    from convoy_runtime.bench.camera import print_camera_bench, run_camera_bench
+
+    if rate_hz is not None and rate_hz <= 0:
+        fail(f"--rate-hz must be positive, not {rate_hz}")
+    with Progress(transient=True, disable=as_json) as progress:
+        task = progress.add_task("rendering", total=frames)
+        result = run_camera_bench(
+            frames=frames, width=width, height=height, rate_hz=rate_hz,
+            progress=lambda done, total: progress.update(task, completed=done))
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+    else:
+        print_camera_bench(result)
+
+
 @bench_app.command("agent")
 def bench_agent(
     duration: Annotated[float, typer.Option(help="Measurement window (s).")] = 30.0,
