@@ -176,14 +176,17 @@ def test_watchdog_stops_motors_within_300_ms(
     arduino, server, world = world_board
     with make_link(server.url) as link:
         link.set_wheels(3.0, 3.0, ttl_ms=1000)  # clamped to 300
-        assert wait_for(lambda: arduino.wheel_setpoints_radps == (3.0, 3.0))
-        assert wait_for(lambda: arduino.wheel_setpoints_radps == (0.0, 0.0), 1.0)
         # Judged in the board's clock: the command was taken after the step before the one
         # that first showed it, and the stop shows at the first step after the deadline. So
         # the stop comes 300 ms after the command, give or take those two steps' gaps, even
-        # if this machine stalled the world's thread or this one.
+        # if this machine stalled the world's thread or this one. The test waits for the
+        # world's records, not for the setpoints: a stalled test thread may see neither the
+        # run nor the stop, and the world may not yet have recorded a stop the test just saw.
+        assert wait_for(lambda: world.first_change_to((3.0, 3.0)) is not None)
         started = world.first_change_to((3.0, 3.0))
         assert started is not None
+        assert wait_for(
+            lambda: world.first_change_to((0.0, 0.0), after_s=started[0]) is not None, 5.0)
         stopped = world.first_change_to((0.0, 0.0), after_s=started[0])
         assert stopped is not None
         on_s = stopped[0] - started[0]
