@@ -202,6 +202,11 @@ class SafetySettings(Section):
         "(≤ 300 ms with the board's 10 ms step).",
     )
     loop_stall_s: float = Field(0.2, gt=0, description="A control loop late by this stops.")
+    stall_recover_s: float = Field(
+        1.0, ge=0,
+        description="A stall of the loop at most this late, with no other fault, goes on by "
+        "itself through READY; a longer one latches HOLD (0: every stall latches).",
+    )
     predecessor_degraded_s: float = Field(
         0.5, gt=0, description="Predecessor data this old: widen the gap and slow down."
     )

@@ -12,6 +12,7 @@ States (``protocols.messages.RobotState``)::
               scan older than 2 s, a leader's column gone from    resume
               the bus > 1.5 s, the board's motor watchdog
               tripped, operator "hold", or back from a FAULT
+              (but a short stall of the loop, below)
     ESTOP     latched: operator emergency stop                    ESTOP to the board at once
     FAULT     the Arduino link is down, the board reset, or the   motors stopped (the board's
               control loop stalled > 200 ms                       own watchdog also stops them)
@@ -22,7 +23,8 @@ wins; ``docs/safety.md`` has the same table with the actions)::
     #  from                      event / guard                                   to
     1  ESTOP                     any tick                                        ESTOP
     2  any but ESTOP             arduino down, board reset, or loop late > 0.2 s FAULT
-    3  FAULT                     arduino up and loop on time                     HOLD (latched)
+    3a FAULT                     a short stall only, loop on time for 10 ticks   READY
+    3  FAULT                     arduino up and loop on time (any other fault)   HOLD (latched)
     4  BOOT                      arduino up                                      READY
     5  HOLD                      any tick                                        HOLD
     6  RUNNING, DEGRADED         predecessor age > 1.5 s, planner silent > 2 s,  HOLD (latched)
@@ -42,6 +44,17 @@ A follower starts from READY only when it has fresh predecessor data, so a robot
 predecessor is gone never drives off on its own, and nothing but an operator's resume ever
 leaves HOLD or ESTOP.
 
+A *short stall* (rule 3a) is a FAULT episode whose only cause was the control loop running
+late, by at most ``stall_recover_s`` (1 s), entered from READY, RUNNING or DEGRADED, and not
+within ``stall_repeat_ticks`` (200 ticks, 10 s at 20 Hz) of the previous short stall's
+recovery. The process was descheduled: nothing about the robot or its inputs is wrong, the
+board's watchdog stopped the motors meanwhile, and the robot goes on by itself through READY
+(rule 8: fresh predecessor data, the board armed again by the agent) instead of latching HOLD
+for an operator. It waits ``stall_settle_ticks`` (10) on-time ticks in FAULT first, so that
+the board's telemetry has reported its watchdog trip before READY looks at it. Any other
+cause during the episode, a longer stall (a frozen process), or a second stall soon after the
+first latches HOLD as every other fault does.
+
 Speed in DEGRADED: ``degraded_speed_scale`` at ``predecessor_degraded_s``, falling linearly to
 0 at ``predecessor_hold_s - degraded_stop_margin_s`` (1.3 s), so the robot is already commanded
 to zero when HOLD latches — the stop after a predecessor loss is complete within 1.5 s of the
@@ -60,6 +73,8 @@ MOVING_STATES = frozenset({RobotState.RUNNING, RobotState.DEGRADED})
 """States in which the robot may be commanded a non-zero speed."""
 
 _FAULT_CAUSES = ("arduino:down", "arduino:reset", "control:loop_stall")
+_STALL_RECOVERABLE = frozenset({RobotState.READY, RobotState.RUNNING, RobotState.DEGRADED})
+"""States from which a short stall's FAULT may end in READY (never a latched one)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,6 +88,14 @@ class SafetyLimits:
     column_lost_s: float = 1.5
     """A leader that has seen no other robot of its column on the bus this long holds."""
     loop_stall_s: float = 0.2
+    stall_recover_s: float = 1.0
+    """A FAULT whose only cause was the loop running at most this late recovers into READY
+    (rule 3a) rather than the latched HOLD; below ``loop_stall_s``, every stall latches."""
+    stall_settle_ticks: int = 10
+    """On-time ticks a short stall's FAULT waits before READY (the board's telemetry reports
+    a watchdog trip meanwhile)."""
+    stall_repeat_ticks: int = 200
+    """A short stall this few ticks after the previous one's recovery latches HOLD."""
     degraded_speed_scale: float = 0.5
     """Speed scale on entering DEGRADED (it ramps to 0 at ``predecessor_hold_s``)."""
     degraded_extra_gap_m: float = 0.10
@@ -90,6 +113,11 @@ class SafetyLimits:
             raise ValueError("degraded_stop_margin_s must be shorter than the DEGRADED window")
         if not 0.0 <= self.degraded_speed_scale <= 1.0:
             raise ValueError("degraded_speed_scale must be in [0, 1]")
+        if self.stall_recover_s < 0.0:
+            raise ValueError("stall_recover_s must be >= 0 (below loop_stall_s: every stall "
+                             "latches)")
+        if self.stall_settle_ticks < 1 or self.stall_repeat_ticks < 0:
+            raise ValueError("stall_settle_ticks must be >= 1, stall_repeat_ticks >= 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -145,6 +173,11 @@ class SafetySupervisor:
     state: RobotState = RobotState.BOOT
     latched_reason: str = ""
     transitions: int = 0
+    stall_recoveries: int = 0
+    """Short stalls recovered by rule 3a."""
+    _fault_latches: bool = field(default=False, repr=False)
+    _on_time_ticks: int = field(default=0, repr=False)
+    _ticks_since_recovery: int | None = field(default=None, repr=False)
 
     def _go(self, state: RobotState, reason: str = "") -> None:
         if state is not self.state:
@@ -214,15 +247,33 @@ class SafetySupervisor:
             faults.append("column:lost")
         if inputs.board_tripped:
             faults.append("arduino:watchdog")
-        hard_fault = any(f in _FAULT_CAUSES for f in faults)
+        causes = {f for f in faults if f in _FAULT_CAUSES}
+        if self._ticks_since_recovery is not None:
+            self._ticks_since_recovery += 1
 
         state = self.state
         if state is RobotState.ESTOP:  # 1
             pass
-        elif hard_fault:  # 2
+        elif causes:  # 2
+            if state is not RobotState.FAULT:
+                # A new episode: only a short stall of a robot that was not latched may end in
+                # READY (rule 3a); anything else in it, now or on a later tick, latches.
+                recent = (self._ticks_since_recovery is not None
+                          and self._ticks_since_recovery <= lim.stall_repeat_ticks)
+                self._fault_latches = recent or state not in _STALL_RECOVERABLE
+            if causes != {"control:loop_stall"} or inputs.loop_late_s > lim.stall_recover_s:
+                self._fault_latches = True
+            self._on_time_ticks = 0
             self._go(RobotState.FAULT)
-        elif state is RobotState.FAULT:  # 3: back, but stay stopped until an operator looks
-            self._go(RobotState.HOLD, "recovered from a fault")
+        elif state is RobotState.FAULT:
+            if self._fault_latches:  # 3: back, but stay stopped until an operator looks
+                self._go(RobotState.HOLD, "recovered from a fault")
+            else:  # 3a: the process was late, nothing else: go on once the board has reported
+                self._on_time_ticks += 1
+                if self._on_time_ticks >= lim.stall_settle_ticks:
+                    self.stall_recoveries += 1
+                    self._ticks_since_recovery = 0
+                    self._go(RobotState.READY)
         elif state is RobotState.BOOT:  # 4
             self._go(RobotState.READY)
         elif state is RobotState.HOLD:  # 5

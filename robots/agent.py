@@ -137,6 +137,7 @@ class Agent:
             planner_silent_s=settings.safety.planner_silent_s,
             scan_stale_s=settings.safety.scan_stale_s,
             loop_stall_s=settings.safety.loop_stall_s,
+            stall_recover_s=settings.safety.stall_recover_s,
         ))
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)

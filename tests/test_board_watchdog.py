@@ -1,6 +1,6 @@
 """The board's motor watchdog after a trip: a standing agent arms the board again (a moving one
-latches HOLD, see test_safety.py), and the simulated board does not trip on commands that
-reached its socket in time."""
+latches HOLD, see test_safety.py, unless its own loop's short stall caused the trip), and the
+simulated board does not trip on commands that reached its socket in time."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ from convoy_runtime.bus.memory import MemoryBus, MemoryNetwork
 from convoy_runtime.config import AgentSettings
 from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from protocols.arduino_link import Arm, SetWheels, encode_frame
-from protocols.messages import RobotState
+from protocols.keys import robot_key
+from protocols.messages import RobotState, VelocityCommand
 from tests.conftest import wait_until
 
 pytestmark = pytest.mark.timeout(60)
@@ -74,3 +75,67 @@ def test_poll_input_takes_waiting_commands_before_the_clock_moves() -> None:
             assert arduino.stats.watchdog_trips == 1
         finally:
             client.close()
+
+
+def test_a_short_stall_of_a_driving_agent_goes_on_without_an_operator() -> None:
+    from robots.agent import Agent
+
+    arduino = VirtualArduino(ticks_per_rev=360, boot_delay_s=0.05)
+    net = MemoryNetwork()
+    with VirtualArduinoServer(arduino, self_step_hz=200.0) as server:
+        settings = AgentSettings.model_validate({
+            "fleet": "lab", "robot_id": "r0", "role": "leader", "leader": {"source": "bus"},
+            "serial": {"port": server.url}})
+        agent = Agent(settings, bus=MemoryBus("r0", net))
+        states: list[RobotState] = []
+        step = agent.supervisor.step
+
+        def recording_step(inputs):  # type: ignore[no-untyped-def]
+            out = step(inputs)
+            if not states or states[-1] is not out.state:
+                states.append(out.state)
+            return out
+
+        agent.supervisor.step = recording_step  # type: ignore[method-assign]
+        # One tick of the loop takes 0.45 s, as if the process were descheduled: the next tick
+        # comes 0.4 s late, and the board's watchdog stops the motors meanwhile.
+        stall = threading.Event()
+        tick = agent._tick
+
+        def stalling_tick(*args):  # type: ignore[no-untyped-def]
+            out = tick(*args)
+            if stall.is_set():
+                stall.clear()
+                time.sleep(0.45)
+            return out
+
+        agent._tick = stalling_tick  # type: ignore[method-assign]
+        operator = MemoryBus("operator", net)
+        stop = threading.Event()
+
+        def drive() -> None:
+            while not stop.wait(0.05):
+                operator.publish(robot_key("lab", "r0", "cmd"),
+                                 VelocityCommand(v_mps=0.1, omega_radps=0.0, ttl_ms=300))
+
+        threads = [threading.Thread(target=agent.run, args=(stop,)),
+                   threading.Thread(target=drive)]
+        for thread in threads:
+            thread.start()
+        try:
+            assert wait_until(lambda: agent.supervisor.state is RobotState.RUNNING
+                              and arduino.wheel_setpoints_radps[0] > 0, timeout_s=10.0)
+            stall.set()
+            assert wait_until(lambda: arduino.stats.watchdog_trips >= 1, timeout_s=5.0)
+            assert wait_until(lambda: agent.supervisor.stall_recoveries == 1
+                              and agent.supervisor.state is RobotState.RUNNING
+                              and arduino.wheel_setpoints_radps[0] > 0, timeout_s=10.0), states
+        finally:
+            stop.set()
+            for thread in threads:
+                thread.join(timeout=10.0)
+        assert not any(thread.is_alive() for thread in threads)
+        # FAULT (the late tick), READY (the board armed again), RUNNING: never HOLD.
+        after = states[states.index(RobotState.FAULT):]
+        assert after[:3] == [RobotState.FAULT, RobotState.READY, RobotState.RUNNING], states
+        assert RobotState.HOLD not in states, states

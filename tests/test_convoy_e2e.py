@@ -50,6 +50,9 @@ def convoy_run(tmp_path_factory: pytest.TempPathFactory):
             lambda: all(abs(fleet.view.speed(r) or 0.0) < 0.01 for r in ids[1:]),
             timeout_s=10.0)
         t_stop = time.monotonic() - t_freeze
+        # Followers that already stood (behind a leader the course had stopped) stop at once;
+        # r1's HOLD comes 1.5 s after the leader's last pose either way.
+        fleet.wait_for(lambda: fleet.view.states().get("r1") == "HOLD", timeout_s=5.0)
         states_after = fleet.view.states()
         leader.popen.send_signal(signal.SIGCONT)
         yield {

@@ -114,9 +114,10 @@ def _states_the_fault_explains(result: dict[str, Any], rid: str) -> set[str]:
     """``rid``'s states in the episode, less a FAULT → HOLD of its own stalled loop.
 
     On a loaded machine an agent process can be descheduled past the SET_WHEELS ttl: its board
-    stops, the loop sees its own stall and latches HOLD "recovered from a fault" (rules 2, 3 of
-    docs/safety.md). That is the machine, not the fault under test, and the fault's reasons
-    (predecessor data, the link) never appear in that latch.
+    stops and the loop sees its own stall. A stall of up to 1 s goes on by itself (rule 3a of
+    docs/safety.md); a longer one latches HOLD "recovered from a fault" (rule 3). That is the
+    machine, not the fault under test, and the fault's reasons (predecessor data, the link)
+    never appear in that latch.
     """
     states = set(result["states_seen"][rid])
     if "latched:recovered from a fault" in result["faults_seen"][rid]:

@@ -179,6 +179,82 @@ def test_rule3_fault_recovers_into_latched_hold() -> None:
     assert sup.resume() and sup.step(OK).state is S.RUNNING
 
 
+STALL = SafetyInputs(arduino_ok=True, predecessor_age_s=0.05, loop_late_s=0.4)
+TRIPPED = SafetyInputs(arduino_ok=True, predecessor_age_s=0.05, board_tripped=True)
+
+
+def _settle(sup: SafetySupervisor, inputs: SafetyInputs = OK) -> list[S]:
+    return [sup.step(inputs).state for _ in range(sup.limits.stall_settle_ticks)]
+
+
+@pytest.mark.parametrize("state", [S.READY, S.RUNNING, S.DEGRADED])
+def test_rule3a_a_short_stall_goes_on_through_ready(state: S) -> None:
+    sup = in_state(state)
+    assert sup.step(STALL).state is S.FAULT
+    # Stopped for the settle ticks (the board's telemetry reports its trip meanwhile) ...
+    states = _settle(sup, TRIPPED)
+    assert states[:-1] == [S.FAULT] * (len(states) - 1) and states[-1] is S.READY
+    assert sup.stall_recoveries == 1 and not sup.latched_reason
+    # ... then READY waits for the board to be armed again, and starts on fresh data.
+    assert sup.step(TRIPPED).state is S.READY
+    assert sup.step(OK).state is S.RUNNING
+
+
+def test_rule3a_the_settle_ticks_restart_with_each_late_tick() -> None:
+    sup = in_state(S.RUNNING)
+    sup.step(STALL)
+    for _ in range(sup.limits.stall_settle_ticks - 1):
+        assert sup.step(OK).state is S.FAULT
+    assert sup.step(STALL).state is S.FAULT  # late again: the count starts over
+    assert _settle(sup)[-2:] == [S.FAULT, S.READY]
+
+
+@pytest.mark.parametrize("episode", [
+    [SafetyInputs(arduino_ok=True, loop_late_s=1.2)],  # a frozen process, not a stall
+    [STALL, SafetyInputs(arduino_ok=False)],  # the link went down too
+    [SafetyInputs(arduino_ok=True, loop_late_s=0.4, arduino_reset=True)],
+])
+def test_rule3_anything_more_than_a_short_stall_latches(episode: list[SafetyInputs]) -> None:
+    sup = in_state(S.RUNNING)
+    for inputs in episode:
+        assert sup.step(inputs).state is S.FAULT
+    assert sup.step(OK).state is S.HOLD and "fault" in sup.latched_reason
+    assert sup.stall_recoveries == 0
+
+
+def test_rule3a_can_be_switched_off() -> None:
+    sup = SafetySupervisor(SafetyLimits(stall_recover_s=0.0))
+    sup.state = S.RUNNING
+    sup.step(STALL)
+    assert sup.step(OK).state is S.HOLD
+
+
+@pytest.mark.parametrize("state", [S.HOLD, S.BOOT])
+def test_rule3_a_stall_never_unlatches_a_hold(state: S) -> None:
+    sup = in_state(state)
+    sup.step(STALL)
+    assert _settle(sup)[-1] is S.HOLD
+
+
+def test_rule3_a_second_stall_soon_after_the_first_latches() -> None:
+    sup = in_state(S.RUNNING)
+    sup.step(STALL)
+    _settle(sup)
+    assert sup.step(OK).state is S.RUNNING
+    for _ in range(sup.limits.stall_repeat_ticks - 2):
+        sup.step(OK)
+    sup.step(STALL)
+    assert _settle(sup)[0] is S.HOLD
+    # Long enough after a recovery, a stall is short again.
+    sup = in_state(S.RUNNING)
+    sup.step(STALL)
+    _settle(sup)
+    for _ in range(sup.limits.stall_repeat_ticks + 1):
+        sup.step(OK)
+    sup.step(STALL)
+    assert _settle(sup)[-1] is S.READY and sup.stall_recoveries == 2
+
+
 def test_transitions_are_counted() -> None:
     sup = SafetySupervisor()
     sup.step(OK)  # BOOT → READY
@@ -194,4 +270,8 @@ def test_limits_are_checked() -> None:
         SafetyLimits(degraded_speed_scale=1.5)
     with pytest.raises(ValueError):
         SafetyLimits(degraded_stop_margin_s=1.0)
+    with pytest.raises(ValueError):
+        SafetyLimits(stall_recover_s=-1.0)
+    with pytest.raises(ValueError):
+        SafetyLimits(stall_settle_ticks=0)
 
