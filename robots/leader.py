@@ -5,6 +5,7 @@
 ``course``
     A scripted velocity profile (:mod:`convoy_runtime.course`). It starts once every robot of
     the leader's column is present on the bus, ``start_delay_s`` after the robot is RUNNING.
+    Its clock counts driving ticks only: after a stall or a HOLD it goes on where it stopped.
 ``bus``
     :class:`VelocityCommand` on the robot's ``cmd`` key, each valid for its ttl (≤ 300 ms)
     from arrival; silence longer than ``planner_silent_s`` makes the supervisor HOLD.
@@ -53,6 +54,8 @@ _MIN_APPROACH_MPS = 0.03
 """Slowest speed while approaching the path's end, so the leader always gets there."""
 _ARRIVED_M = 0.05
 """The end of a path is reached within this distance (then the leader waits)."""
+_COURSE_STEP_MAX_S = 0.1
+"""Most course time one driving tick adds (two 20 Hz periods): a pause does not advance it."""
 
 
 def _compose(base: tuple[float, float, float],
@@ -277,6 +280,8 @@ class LeaderRole:
         self._offboard_alive = False
         self.course = None
         self.course_start_mono_s: float | None = None
+        self._course_t_s = 0.0  # course time of the last driving tick
+        self._course_tick_s: float | None = None  # monotonic time of that tick
         self.correction = CorrectionBlender(blend_s=ls.correction_blend_s)
         self.tracker = PathTracker(
             lookahead_m=ls.lookahead_m, cruise_mps=min(ls.cruise_mps, settings.geometry.max_v_mps),
@@ -419,6 +424,20 @@ class LeaderRole:
             self.course_start_mono_s = now_mono_s + self.s.leader.start_delay_s
             log.info("course %s starts in %.1f s", self.course.name, self.s.leader.start_delay_s)
 
+    def _course_time(self, now_s: float) -> float:
+        """The course's time at this driving tick. It runs with the monotonic clock from the
+        start, but a gap between driving ticks (a stall of the loop, a HOLD until a resume)
+        adds at most ``_COURSE_STEP_MAX_S``: the course goes on from where the leader stopped
+        rather than skipping what it missed, so the path keeps its shape."""
+        start = self.course_start_mono_s
+        assert start is not None
+        last, self._course_tick_s = self._course_tick_s, now_s
+        if last is None or now_s <= start:
+            self._course_t_s = now_s - start
+        else:
+            self._course_t_s += min(now_s - max(last, start), _COURSE_STEP_MAX_S)
+        return self._course_t_s
+
     def command_age_s(self, now_mono_ns: int) -> float | None:
         """Age of the newest bus command or plan (None when the source is the course)."""
         source = self.s.leader.source
@@ -464,7 +483,7 @@ class LeaderRole:
             if self.course_start_mono_s is None:
                 v, w = 0.0, 0.0
             else:
-                v, w = self.course.command_at(now_s - self.course_start_mono_s)
+                v, w = self.course.command_at(self._course_time(now_s))
         elif self.s.leader.source == "planner":
             v, w = self._track(pose, now_mono_ns)
         else:

@@ -239,3 +239,31 @@ def test_plan_source_slows_then_stops_when_the_plan_ages() -> None:
     assert 0.0 < v_late < v_fresh
     v_gone, w_gone = leader.command(Pose2D(), now_mono_ns=t0 + int(1.6e9))
     assert (v_gone, w_gone) == (0.0, 0.0)
+
+
+def test_a_pause_between_driving_ticks_does_not_advance_the_course() -> None:
+    s = AgentSettings.model_validate({"fleet": "t", "robot_id": "r0", "role": "leader",
+                                      "leader": {"source": "course", "course": "lab",
+                                                 "start_delay_s": 0.0}})
+    leader = LeaderRole(s, MemoryBus("r0"))
+    course = leader.course
+    assert course is not None and leader.waiting_to_start
+    pose = Pose2D(x_m=0.0, y_m=0.0)
+    start_s = 1000.0
+    leader.start_course(start_s)
+
+    def at(t_s: float) -> tuple[float, float]:
+        return leader.command(pose, now_mono_ns=round((start_s + t_s) * 1e9))
+
+    # Driving ticks at 20 Hz follow the course's own clock: straight, then the turn at 7 s.
+    for k in range(1, 140):
+        assert at(0.05 * k) == course.command_at(0.05 * k), k
+    assert at(7.5) == (0.15, 0.5)
+    # The loop stood for 3 s (a stall, or a HOLD and a resume): the turn goes on where it
+    # stopped instead of being skipped (at 10.5 s the course is on the next straight).
+    v, w = at(10.5)
+    assert (v, w) == (0.15, 0.5)
+    for k in range(1, 20):
+        at(10.5 + 0.05 * k)
+    assert at(11.5) == (0.15, 0.5)  # 8.15 s of course time: still in the turn
+    assert course.command_at(11.5) == (0.2, 0.0)
