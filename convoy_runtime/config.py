@@ -204,8 +204,9 @@ class SafetySettings(Section):
     loop_stall_s: float = Field(0.2, gt=0, description="A control loop late by this stops.")
     stall_recover_s: float = Field(
         1.0, ge=0,
-        description="A stall of the loop at most this late, with no other fault, goes on by "
-        "itself through READY; a longer one latches HOLD (0: every stall latches).",
+        description="A stall of the loop at most this late, or a trip of the board's watchdog, "
+        "with no other fault and none in the last 10 s, goes on by itself through READY; "
+        "anything else latches HOLD (0: every stall and trip latches).",
     )
     predecessor_degraded_s: float = Field(
         0.5, gt=0, description="Predecessor data this old: widen the gap and slow down."

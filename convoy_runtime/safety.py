@@ -27,6 +27,8 @@ wins; ``docs/safety.md`` has the same table with the actions)::
     3  FAULT                     arduino up and loop on time (any other fault)   HOLD (latched)
     4  BOOT                      arduino up                                      READY
     5  HOLD                      any tick                                        HOLD
+    6a RUNNING, DEGRADED         the board's motor watchdog tripped, nothing     READY
+                                 else stale, no short stall in 200 ticks
     6  RUNNING, DEGRADED         predecessor age > 1.5 s, planner silent > 2 s,  HOLD (latched)
                                  latest scan older than 2 s, no other robot of
                                  a leader's column on the bus for 1.5 s, or the
@@ -53,7 +55,11 @@ board's watchdog stopped the motors meanwhile, and the robot goes on by itself t
 for an operator. It waits ``stall_settle_ticks`` (10) on-time ticks in FAULT first, so that
 the board's telemetry has reported its watchdog trip before READY looks at it. Any other
 cause during the episode, a longer stall (a frozen process), or a second stall soon after the
-first latches HOLD as every other fault does.
+first latches HOLD as every other fault does. A trip of the board's motor watchdog while
+driving, with every input fresh (rule 6a), is the same event seen from the board: commands
+reached it late, from a loop stalled just under the 0.2 s bound or a serial link that held
+them up. It goes on through READY under the same repeat window; ``stall_recover_s = 0``
+turns off both.
 
 Speed in DEGRADED: ``degraded_speed_scale`` at ``predecessor_degraded_s``, falling linearly to
 0 at ``predecessor_hold_s - degraded_stop_margin_s`` (1.3 s), so the robot is already commanded
@@ -73,6 +79,7 @@ MOVING_STATES = frozenset({RobotState.RUNNING, RobotState.DEGRADED})
 """States in which the robot may be commanded a non-zero speed."""
 
 _FAULT_CAUSES = ("arduino:down", "arduino:reset", "control:loop_stall")
+_TRIP_REASON = "the board's motor watchdog tripped (commands arrived late)"
 _STALL_RECOVERABLE = frozenset({RobotState.READY, RobotState.RUNNING, RobotState.DEGRADED})
 """States from which a short stall's FAULT may end in READY (never a latched one)."""
 
@@ -175,7 +182,7 @@ class SafetySupervisor:
     transitions: int = 0
     stall_recoveries: int = 0
     """Short stalls recovered by rule 3a."""
-    _fault_latches: bool = field(default=False, repr=False)
+    _fault_latches: bool = field(default=True, repr=False)  # a FAULT not entered by rule 2
     _on_time_ticks: int = field(default=0, repr=False)
     _ticks_since_recovery: int | None = field(default=None, repr=False)
 
@@ -215,8 +222,18 @@ class SafetySupervisor:
         if inputs.column_age_s is not None and inputs.column_age_s > lim.column_lost_s:
             return f"no robot of the column on the bus for {lim.column_lost_s} s"
         if inputs.board_tripped:
-            return "the board's motor watchdog tripped (commands arrived late)"
+            return _TRIP_REASON
         return ""
+
+    def _may_recover(self) -> bool:
+        """Whether a short stall may go on by itself: no other recovered in the repeat window."""
+        since = self._ticks_since_recovery
+        return since is None or since > self.limits.stall_repeat_ticks
+
+    def _recover(self) -> None:
+        self.stall_recoveries += 1
+        self._ticks_since_recovery = 0
+        self._go(RobotState.READY)
 
     def _degraded_scale(self, pred_age_s: float | None) -> float:
         lim = self.limits
@@ -258,9 +275,8 @@ class SafetySupervisor:
             if state is not RobotState.FAULT:
                 # A new episode: only a short stall of a robot that was not latched may end in
                 # READY (rule 3a); anything else in it, now or on a later tick, latches.
-                recent = (self._ticks_since_recovery is not None
-                          and self._ticks_since_recovery <= lim.stall_repeat_ticks)
-                self._fault_latches = recent or state not in _STALL_RECOVERABLE
+                self._fault_latches = (not self._may_recover()
+                                       or state not in _STALL_RECOVERABLE)
             if causes != {"control:loop_stall"} or inputs.loop_late_s > lim.stall_recover_s:
                 self._fault_latches = True
             self._on_time_ticks = 0
@@ -271,16 +287,19 @@ class SafetySupervisor:
             else:  # 3a: the process was late, nothing else: go on once the board has reported
                 self._on_time_ticks += 1
                 if self._on_time_ticks >= lim.stall_settle_ticks:
-                    self.stall_recoveries += 1
-                    self._ticks_since_recovery = 0
-                    self._go(RobotState.READY)
+                    self._recover()
         elif state is RobotState.BOOT:  # 4
             self._go(RobotState.READY)
         elif state is RobotState.HOLD:  # 5
             pass
         else:
             stale = self._stale_reason(inputs)
-            if stale and state in MOVING_STATES:  # 6
+            # The board's trip is the last reason _stale_reason checks: alone if it is named.
+            trip_only = inputs.board_tripped and stale == _TRIP_REASON
+            if (stale and state in MOVING_STATES and trip_only and lim.stall_recover_s > 0.0
+                    and self._may_recover()):  # 6a: commands reached the board late, once
+                self._recover()
+            elif stale and state in MOVING_STATES:  # 6
                 self._go(RobotState.HOLD, stale)
             elif stale:  # 7: READY never moved: nothing to stop, wait for fresh data
                 pass

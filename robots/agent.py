@@ -58,7 +58,7 @@ log = logging.getLogger("convoy.agent")
 
 _REARM_STATES = frozenset({RobotState.READY, RobotState.HOLD})
 """States in which a board whose motor watchdog tripped is armed again by the agent (the
-robot stands; a trip while RUNNING latches HOLD first)."""
+robot stands; a trip while RUNNING leads to READY (safety rule 6a) or HOLD first)."""
 _STOP_STATES = frozenset({RobotState.HOLD, RobotState.ESTOP, RobotState.FAULT})
 """Entering one of these is logged as a warning."""
 
@@ -455,9 +455,9 @@ class Agent:
         return pose, twist
 
     def _rearm(self, now_mono_ns: int, state: RobotState) -> None:
-        """Arm a board whose motor watchdog tripped while the robot stands (READY, or HOLD,
-        which a trip while driving latches first): its setpoints are zero, so arming never
-        restarts motion; out of HOLD only the operator's resume does. At most every 0.5 s;
+        """Arm a board whose motor watchdog tripped while the robot stands (READY, or HOLD;
+        a trip while driving leads to one of them first): its setpoints are zero, so arming
+        never restarts motion by itself; out of HOLD only the operator's resume does. At most every 0.5 s;
         the telemetry shows when it took."""
         if now_mono_ns < self._rearm_after_ns:
             return

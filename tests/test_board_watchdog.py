@@ -1,6 +1,7 @@
-"""The board's motor watchdog after a trip: a standing agent arms the board again (a moving one
-latches HOLD, see test_safety.py, unless its own loop's short stall caused the trip), and the
-simulated board does not trip on commands that reached its socket in time."""
+"""The board's motor watchdog after a trip: a standing agent arms the board again, a moving one
+goes on through READY after a short stall of its own loop (safety rules 3a and 6a; a repeat
+latches HOLD, see test_safety.py), and the simulated board does not trip on commands that
+reached its socket in time."""
 
 from __future__ import annotations
 

@@ -10,6 +10,12 @@ from convoy_runtime.safety import SafetyInputs, SafetyLimits, SafetySupervisor
 from protocols.messages import RobotState as S
 
 OK = SafetyInputs(arduino_ok=True, predecessor_age_s=0.05)
+STALL = SafetyInputs(arduino_ok=True, predecessor_age_s=0.05, loop_late_s=0.4)
+TRIPPED = SafetyInputs(arduino_ok=True, predecessor_age_s=0.05, board_tripped=True)
+
+
+def _settle(sup: SafetySupervisor, inputs: SafetyInputs = OK) -> list[S]:
+    return [sup.step(inputs).state for _ in range(sup.limits.stall_settle_ticks)]
 
 
 def in_state(state: S) -> SafetySupervisor:
@@ -80,7 +86,7 @@ def test_rule10_degraded_back_to_running() -> None:
     (SafetyInputs(arduino_ok=True, predecessor_age_s=1.51), "predecessor"),
     (SafetyInputs(arduino_ok=True, planner_age_s=2.01), "planner"),
     (SafetyInputs(arduino_ok=True, scan_age_s=2.01), "scan"),
-    (SafetyInputs(arduino_ok=True, predecessor_age_s=0.05, board_tripped=True), "watchdog"),
+    (SafetyInputs(arduino_ok=True, predecessor_age_s=1.51, board_tripped=True), "predecessor"),
     (SafetyInputs(arduino_ok=True, column_age_s=1.51), "column"),
 ])
 def test_rule6_moving_to_hold_on_stale_input(state: S, inputs: SafetyInputs,
@@ -90,6 +96,34 @@ def test_rule6_moving_to_hold_on_stale_input(state: S, inputs: SafetyInputs,
     assert out.state is S.HOLD and out.speed_scale == 0.0
     assert reason in sup.latched_reason
     assert any(f.startswith("latched:") for f in out.faults)
+
+
+@pytest.mark.parametrize("state", [S.RUNNING, S.DEGRADED])
+def test_rule6a_a_board_trip_alone_goes_on_through_ready(state: S) -> None:
+    sup = in_state(state)
+    out = sup.step(TRIPPED)
+    assert out.state is S.READY and out.speed_scale == 0.0 and "arduino:watchdog" in out.faults
+    assert sup.stall_recoveries == 1 and not sup.latched_reason
+    assert sup.step(TRIPPED).state is S.READY  # rule 7: waits for the board to be armed
+    assert sup.step(OK).state is S.RUNNING
+
+
+def test_rule6_a_second_trip_or_a_stall_soon_after_latches() -> None:
+    sup = in_state(S.RUNNING)
+    sup.step(TRIPPED)
+    assert sup.step(OK).state is S.RUNNING
+    out = sup.step(TRIPPED)
+    assert out.state is S.HOLD and "watchdog" in sup.latched_reason
+    # A trip, then a stall: the stall latches (the window is shared).
+    sup = in_state(S.RUNNING)
+    sup.step(TRIPPED)
+    sup.step(OK)
+    sup.step(STALL)
+    assert _settle(sup)[0] is S.HOLD
+    # Switched off: every trip latches.
+    sup = SafetySupervisor(SafetyLimits(stall_recover_s=0.0))
+    sup.state = S.RUNNING
+    assert sup.step(TRIPPED).state is S.HOLD
 
 
 def test_a_leader_keeps_driving_while_its_column_is_on_the_bus() -> None:
@@ -177,14 +211,6 @@ def test_rule3_fault_recovers_into_latched_hold() -> None:
     assert out.state is S.HOLD and "fault" in sup.latched_reason
     assert sup.step(OK).state is S.HOLD
     assert sup.resume() and sup.step(OK).state is S.RUNNING
-
-
-STALL = SafetyInputs(arduino_ok=True, predecessor_age_s=0.05, loop_late_s=0.4)
-TRIPPED = SafetyInputs(arduino_ok=True, predecessor_age_s=0.05, board_tripped=True)
-
-
-def _settle(sup: SafetySupervisor, inputs: SafetyInputs = OK) -> list[S]:
-    return [sup.step(inputs).state for _ in range(sup.limits.stall_settle_ticks)]
 
 
 @pytest.mark.parametrize("state", [S.READY, S.RUNNING, S.DEGRADED])
