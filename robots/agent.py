@@ -457,8 +457,8 @@ class Agent:
     def _rearm(self, now_mono_ns: int, state: RobotState) -> None:
         """Arm a board whose motor watchdog tripped while the robot stands (READY, or HOLD;
         a trip while driving leads to one of them first): its setpoints are zero, so arming
-        never restarts motion by itself; out of HOLD only the operator's resume does. At most every 0.5 s;
-        the telemetry shows when it took."""
+        never restarts motion by itself; out of HOLD only the operator's resume does. At most
+        every 0.5 s; the telemetry shows when it took."""
         if now_mono_ns < self._rearm_after_ns:
             return
         self._rearm_after_ns = now_mono_ns + 500_000_000
