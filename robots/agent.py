@@ -150,6 +150,7 @@ class Agent:
         self._present: set[str] = set()
         self._column_seen_mono_ns: int | None = None
         self._logged_state: RobotState | None = None
+        self._stall_recoveries_logged = 0
         self._last_cmd = (0.0, 0.0)
         self._faults: tuple[str, ...] = ()
         self._estop_sent = False
@@ -408,6 +409,12 @@ class Agent:
                     "state %s%s%s", was, out.state.value,
                     f" ({', '.join(out.faults)})" if out.faults else "")
             self._logged_state = out.state
+            recoveries = self.supervisor.stall_recoveries
+            if recoveries != self._stall_recoveries_logged:
+                self._stall_recoveries_logged = recoveries
+                log.warning("commands reached the board late (a stall of this process or of the "
+                            "serial link): stopped, going on by itself (%d so far; another "
+                            "within 10 s latches HOLD)", recoveries)
         if leading and leader.obstacle_blocked:
             self._faults += ("obstacle:ahead",)
         if leading and out.state is RobotState.RUNNING:

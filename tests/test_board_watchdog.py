@@ -5,6 +5,7 @@ reached its socket in time."""
 
 from __future__ import annotations
 
+import logging
 import socket
 import threading
 import time
@@ -78,8 +79,12 @@ def test_poll_input_takes_waiting_commands_before_the_clock_moves() -> None:
             client.close()
 
 
-def test_a_short_stall_of_a_driving_agent_goes_on_without_an_operator() -> None:
+def test_a_short_stall_of_a_driving_agent_goes_on_without_an_operator(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     from robots.agent import Agent
+
+    caplog.set_level(logging.WARNING, logger="convoy.agent")
 
     arduino = VirtualArduino(ticks_per_rev=360, boot_delay_s=0.05)
     net = MemoryNetwork()
@@ -140,3 +145,4 @@ def test_a_short_stall_of_a_driving_agent_goes_on_without_an_operator() -> None:
         after = states[states.index(RobotState.FAULT):]
         assert after[:3] == [RobotState.FAULT, RobotState.READY, RobotState.RUNNING], states
         assert RobotState.HOLD not in states, states
+        assert any("going on by itself (1 so far" in r.getMessage() for r in caplog.records)
