@@ -206,7 +206,7 @@ class SafetySettings(Section):
         1.0, ge=0,
         description="A stall of the loop at most this late, or a trip of the board's watchdog, "
         "with no other fault and none in the last 10 s, goes on by itself through READY; "
-        "anything else latches HOLD (0: every stall and trip latches).",
+        "anything else latches HOLD (below loop_stall_s, e.g. 0: every stall and trip latches).",
     )
     predecessor_degraded_s: float = Field(
         0.5, gt=0, description="Predecessor data this old: widen the gap and slow down."

@@ -24,15 +24,18 @@ wins; ``docs/safety.md`` has the same table with the actions)::
     1  ESTOP                     any tick                                        ESTOP
     2  any but ESTOP             arduino down, board reset, or loop late > 0.2 s FAULT
     3a FAULT                     a short stall only, loop on time for 10 ticks   READY
+                                 (nothing else stale, no second late tick)
     3  FAULT                     arduino up and loop on time (any other fault)   HOLD (latched)
     4  BOOT                      arduino up                                      READY
     5  HOLD                      any tick                                        HOLD
-    6a RUNNING, DEGRADED         the board's motor watchdog tripped, nothing     READY
-                                 else stale, no short stall in 200 ticks
+    6a RUNNING, DEGRADED         the board's motor watchdog tripped, predecessor READY
+                                 fresh, nothing else stale, no recovery (3a, 6a)
+                                 in the last 200 ticks
     6  RUNNING, DEGRADED         predecessor age > 1.5 s, planner silent > 2 s,  HOLD (latched)
                                  latest scan older than 2 s, no other robot of
                                  a leader's column on the bus for 1.5 s, or the
                                  board's motor watchdog tripped
+    7a READY after 3a or 6a      the same stale input, other than the trip       HOLD (latched)
     7  READY                     the same stale input                            READY (waits)
     8  READY                     predecessor fresh (<= 0.5 s) and start allowed  RUNNING
     9  RUNNING, DEGRADED         predecessor age > 0.5 s                         DEGRADED
@@ -47,19 +50,20 @@ predecessor is gone never drives off on its own, and nothing but an operator's r
 leaves HOLD or ESTOP.
 
 A *short stall* (rule 3a) is a FAULT episode whose only cause was the control loop running
-late, by at most ``stall_recover_s`` (1 s), entered from READY, RUNNING or DEGRADED, and not
-within ``stall_repeat_ticks`` (200 ticks, 10 s at 20 Hz) of the previous short stall's
-recovery. The process was descheduled: nothing about the robot or its inputs is wrong, the
-board's watchdog stopped the motors meanwhile, and the robot goes on by itself through READY
-(rule 8: fresh predecessor data, the board armed again by the agent) instead of latching HOLD
-for an operator. It waits ``stall_settle_ticks`` (10) on-time ticks in FAULT first, so that
-the board's telemetry has reported its watchdog trip before READY looks at it. Any other
-cause during the episode, a longer stall (a frozen process), or a second stall soon after the
-first latches HOLD as every other fault does. A trip of the board's motor watchdog while
-driving, with every input fresh (rule 6a), is the same event seen from the board: commands
-reached it late, from a loop stalled just under the 0.2 s bound or a serial link that held
-them up. It goes on through READY under the same repeat window; ``stall_recover_s = 0``
-turns off both.
+late, once, by at most ``stall_recover_s`` (1 s), entered from READY, RUNNING or DEGRADED, and
+not within ``stall_repeat_ticks`` (the agent: 10 s of ticks) of the previous recovery. The
+process was descheduled: nothing about the robot or its inputs is wrong, the board's watchdog
+stopped the motors meanwhile, and the robot goes on by itself through READY instead of
+latching HOLD for an operator. It waits ``stall_settle_ticks`` (the agent: 0.5 s of ticks) on
+time in FAULT first, so that the board's telemetry has reported its watchdog trip. A trip of
+the board's motor watchdog while driving with fresh predecessor data and nothing else stale
+(rule 6a) is the same event seen from the board: commands reached it late, from a loop stalled
+just under the 0.2 s bound or a serial link that held them up. Either way the robot was moving
+when it stopped, so until it is RUNNING again a stale input latches HOLD (rule 7a) as in
+RUNNING, and the agent starts it (rule 8) only once the board's telemetry is newer than the
+recovery. Any other cause in the episode, a second late tick in it, a longer stall (a frozen
+process), an input gone stale, or a second stall or trip soon after a recovery latches HOLD as
+every other fault does. ``stall_recover_s`` below ``loop_stall_s`` (0, say) turns off both.
 
 Speed in DEGRADED: ``degraded_speed_scale`` at ``predecessor_degraded_s``, falling linearly to
 0 at ``predecessor_hold_s - degraded_stop_margin_s`` (1.3 s), so the robot is already commanded
@@ -73,13 +77,18 @@ from dataclasses import dataclass, field
 
 from protocols.messages import RobotState
 
-__all__ = ["MOVING_STATES", "SafetyInputs", "SafetyLimits", "SafetyOutput", "SafetySupervisor"]
+__all__ = ["MOVING_STATES", "STALL_REPEAT_S", "STALL_SETTLE_S", "SafetyInputs", "SafetyLimits",
+           "SafetyOutput", "SafetySupervisor"]
 
 MOVING_STATES = frozenset({RobotState.RUNNING, RobotState.DEGRADED})
 """States in which the robot may be commanded a non-zero speed."""
 
 _FAULT_CAUSES = ("arduino:down", "arduino:reset", "control:loop_stall")
 _TRIP_REASON = "the board's motor watchdog tripped (commands arrived late)"
+STALL_SETTLE_S = 0.5
+"""How long a short stall's FAULT waits, on time, before READY (rule 3a)."""
+STALL_REPEAT_S = 10.0
+"""A second stall or trip this soon after a recovery latches HOLD (rules 3a, 6a)."""
 _STALL_RECOVERABLE = frozenset({RobotState.READY, RobotState.RUNNING, RobotState.DEGRADED})
 """States from which a short stall's FAULT may end in READY (never a latched one)."""
 
@@ -100,9 +109,10 @@ class SafetyLimits:
     (rule 3a) rather than the latched HOLD; below ``loop_stall_s``, every stall latches."""
     stall_settle_ticks: int = 10
     """On-time ticks a short stall's FAULT waits before READY (the board's telemetry reports
-    a watchdog trip meanwhile)."""
+    a watchdog trip meanwhile). The agent sets it to ``STALL_SETTLE_S`` of its ticks."""
     stall_repeat_ticks: int = 200
-    """A short stall this few ticks after the previous one's recovery latches HOLD."""
+    """A stall or trip this few ticks after the previous recovery latches HOLD. The agent sets
+    it to ``STALL_REPEAT_S`` of its ticks."""
     degraded_speed_scale: float = 0.5
     """Speed scale on entering DEGRADED (it ramps to 0 at ``predecessor_hold_s``)."""
     degraded_extra_gap_m: float = 0.10
@@ -181,12 +191,18 @@ class SafetySupervisor:
     latched_reason: str = ""
     transitions: int = 0
     stall_recoveries: int = 0
-    """Short stalls recovered by rule 3a."""
+    """Short stalls and lone board trips that went on by themselves (rules 3a and 6a)."""
+    recovering: bool = False
+    """READY after such a recovery, not yet RUNNING again: the robot was moving, so a stale
+    input latches HOLD (rule 7a) rather than waiting, and the agent starts only once the
+    board's telemetry is newer than the recovery."""
     _fault_latches: bool = field(default=True, repr=False)  # a FAULT not entered by rule 2
     _on_time_ticks: int = field(default=0, repr=False)
     _ticks_since_recovery: int | None = field(default=None, repr=False)
 
     def _go(self, state: RobotState, reason: str = "") -> None:
+        if state is not RobotState.READY:
+            self.recovering = False
         if state is not self.state:
             self.state = state
             self.transitions += 1
@@ -234,6 +250,7 @@ class SafetySupervisor:
         self.stall_recoveries += 1
         self._ticks_since_recovery = 0
         self._go(RobotState.READY)
+        self.recovering = True
 
     def _degraded_scale(self, pred_age_s: float | None) -> float:
         lim = self.limits
@@ -265,6 +282,10 @@ class SafetySupervisor:
         if inputs.board_tripped:
             faults.append("arduino:watchdog")
         causes = {f for f in faults if f in _FAULT_CAUSES}
+        stale = self._stale_reason(inputs)
+        # A stale input other than the board's trip (the last reason _stale_reason checks):
+        # what a moving robot latches HOLD for.
+        lost = stale if stale and stale != _TRIP_REASON else ""
         if self._ticks_since_recovery is not None:
             self._ticks_since_recovery += 1
 
@@ -277,13 +298,18 @@ class SafetySupervisor:
                 # READY (rule 3a); anything else in it, now or on a later tick, latches.
                 self._fault_latches = (not self._may_recover()
                                        or state not in _STALL_RECOVERABLE)
-            if causes != {"control:loop_stall"} or inputs.loop_late_s > lim.stall_recover_s:
+            else:  # a second late tick (or any cause again) in one episode: latch
+                self._fault_latches = True
+            if (causes != {"control:loop_stall"} or inputs.loop_late_s > lim.stall_recover_s
+                    or lost):
                 self._fault_latches = True
             self._on_time_ticks = 0
             self._go(RobotState.FAULT)
         elif state is RobotState.FAULT:
             if self._fault_latches:  # 3: back, but stay stopped until an operator looks
                 self._go(RobotState.HOLD, "recovered from a fault")
+            elif lost:  # 3: an input went stale meanwhile, which a moving robot latches for
+                self._go(RobotState.HOLD, lost)
             else:  # 3a: the process was late, nothing else: go on once the board has reported
                 self._on_time_ticks += 1
                 if self._on_time_ticks >= lim.stall_settle_ticks:
@@ -293,19 +319,19 @@ class SafetySupervisor:
         elif state is RobotState.HOLD:  # 5
             pass
         else:
-            stale = self._stale_reason(inputs)
-            # The board's trip is the last reason _stale_reason checks: alone if it is named.
-            trip_only = inputs.board_tripped and stale == _TRIP_REASON
-            if (stale and state in MOVING_STATES and trip_only and lim.stall_recover_s > 0.0
+            pred_fresh = pred is None or pred <= lim.predecessor_degraded_s
+            if (state in MOVING_STATES and stale == _TRIP_REASON and pred_fresh
+                    and lim.stall_recover_s >= lim.loop_stall_s
                     and self._may_recover()):  # 6a: commands reached the board late, once
                 self._recover()
             elif stale and state in MOVING_STATES:  # 6
                 self._go(RobotState.HOLD, stale)
+            elif lost and self.recovering:  # 7a: it was moving: latch as rule 6 would
+                self._go(RobotState.HOLD, lost)
             elif stale:  # 7: READY never moved: nothing to stop, wait for fresh data
                 pass
             elif state is RobotState.READY:  # 8
-                fresh = pred is None or pred <= lim.predecessor_degraded_s
-                if fresh and inputs.start_allowed:
+                if pred_fresh and inputs.start_allowed:
                     self._go(RobotState.RUNNING)
             elif pred is not None and pred > lim.predecessor_degraded_s:  # 9
                 self._go(RobotState.DEGRADED)

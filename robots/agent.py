@@ -33,7 +33,13 @@ from typing import Any
 from convoy_runtime.bus import Bus, Publisher, Received
 from convoy_runtime.config import AgentSettings, load_settings
 from convoy_runtime.errors import ConvoyError
-from convoy_runtime.safety import SafetyInputs, SafetyLimits, SafetySupervisor
+from convoy_runtime.safety import (
+    STALL_REPEAT_S,
+    STALL_SETTLE_S,
+    SafetyInputs,
+    SafetyLimits,
+    SafetySupervisor,
+)
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
     ConvoyTopology,
@@ -131,7 +137,11 @@ class Agent:
         self._bus = bus
         self._link: Any = link  # an ArduinoLink, or a stand-in of the same shape
         self.latency = LatencyLog()
+        # The supervisor counts its windows in ticks: those of this agent's loop rate.
+        rate_hz = settings.publish.pose_rate_hz
         self.supervisor = SafetySupervisor(SafetyLimits(
+            stall_settle_ticks=max(1, math.ceil(STALL_SETTLE_S * rate_hz)),
+            stall_repeat_ticks=math.ceil(STALL_REPEAT_S * rate_hz),
             predecessor_degraded_s=settings.safety.predecessor_degraded_s,
             predecessor_hold_s=settings.safety.predecessor_hold_s,
             planner_silent_s=settings.safety.planner_silent_s,
@@ -151,6 +161,7 @@ class Agent:
         self._column_seen_mono_ns: int | None = None
         self._logged_state: RobotState | None = None
         self._stall_recoveries_logged = 0
+        self._recovered_mono_ns = 0
         self._last_cmd = (0.0, 0.0)
         self._faults: tuple[str, ...] = ()
         self._estop_sent = False
@@ -390,6 +401,11 @@ class Agent:
         pred_age = None if leading else follower.predecessor_age_s(now_mono_ns)
         planner_age = leader.command_age_s(now_mono_ns) if leading else None
         start_allowed = not (leading and leader.waiting_to_start) or self._column_present()
+        if self.supervisor.recovering:
+            # Back from a stall or a trip: start only on a board state reported since then.
+            age_s = st.last_telemetry_age_s
+            start_allowed = start_allowed and age_s is not None and (
+                age_s < (now_mono_ns - self._recovered_mono_ns) * 1e-9)
         column_age_s = self._column_age_s(now_mono_ns) if leading else None
         with self._lock:
             out = self.supervisor.step(SafetyInputs(
@@ -412,9 +428,10 @@ class Agent:
             recoveries = self.supervisor.stall_recoveries
             if recoveries != self._stall_recoveries_logged:
                 self._stall_recoveries_logged = recoveries
+                self._recovered_mono_ns = now_mono_ns
                 log.warning("commands reached the board late (a stall of this process or of the "
                             "serial link): stopped, going on by itself (%d so far; another "
-                            "within 10 s latches HOLD)", recoveries)
+                            "within %.0f s latches HOLD)", recoveries, STALL_REPEAT_S)
         if leading and leader.obstacle_blocked:
             self._faults += ("obstacle:ahead",)
         if leading and out.state is RobotState.RUNNING:

@@ -54,8 +54,6 @@ _MIN_APPROACH_MPS = 0.03
 """Slowest speed while approaching the path's end, so the leader always gets there."""
 _ARRIVED_M = 0.05
 """The end of a path is reached within this distance (then the leader waits)."""
-_COURSE_STEP_MAX_S = 0.1
-"""Most course time one driving tick adds (two 20 Hz periods): a pause does not advance it."""
 
 
 def _compose(base: tuple[float, float, float],
@@ -282,6 +280,9 @@ class LeaderRole:
         self.course_start_mono_s: float | None = None
         self._course_t_s = 0.0  # course time of the last driving tick
         self._course_tick_s: float | None = None  # monotonic time of that tick
+        # The most course time one driving tick adds: two periods of the loop, so that a pause
+        # (a stall, a HOLD) does not advance the course while its jitter is still followed.
+        self._course_step_max_s = 2.0 / settings.publish.pose_rate_hz
         self.correction = CorrectionBlender(blend_s=ls.correction_blend_s)
         self.tracker = PathTracker(
             lookahead_m=ls.lookahead_m, cruise_mps=min(ls.cruise_mps, settings.geometry.max_v_mps),
@@ -427,15 +428,19 @@ class LeaderRole:
     def _course_time(self, now_s: float) -> float:
         """The course's time at this driving tick. It runs with the monotonic clock from the
         start, but a gap between driving ticks (a stall of the loop, a HOLD until a resume)
-        adds at most ``_COURSE_STEP_MAX_S``: the course goes on from where the leader stopped
-        rather than skipping what it missed, so the path keeps its shape."""
+        adds at most two loop periods, and a tick after one the leader stood at an obstacle
+        adds nothing: the course goes on from where the leader stopped rather than skipping
+        what it missed, so the path keeps its shape."""
         start = self.course_start_mono_s
         assert start is not None
         last, self._course_tick_s = self._course_tick_s, now_s
-        if last is None or now_s <= start:
+        cap = self._course_step_max_s
+        if now_s <= start:  # the start delay
             self._course_t_s = now_s - start
-        else:
-            self._course_t_s += min(now_s - max(last, start), _COURSE_STEP_MAX_S)
+        elif last is None or last <= start:  # the first tick of the course
+            self._course_t_s = min(now_s - start, cap)
+        elif not self.obstacle_blocked:
+            self._course_t_s += min(now_s - last, cap)
         return self._course_t_s
 
     def command_age_s(self, now_mono_ns: int) -> float | None:

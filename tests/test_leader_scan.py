@@ -267,3 +267,32 @@ def test_a_pause_between_driving_ticks_does_not_advance_the_course() -> None:
         at(10.5 + 0.05 * k)
     assert at(11.5) == (0.15, 0.5)  # 8.15 s of course time: still in the turn
     assert course.command_at(11.5) == (0.2, 0.0)
+
+
+def test_the_course_clock_through_its_start_delay_at_a_low_rate_and_behind_an_obstacle() -> None:
+    s = AgentSettings.model_validate({"fleet": "t", "robot_id": "r0", "role": "leader",
+                                      "leader": {"source": "course", "course": "lab",
+                                                 "start_delay_s": 1.0},
+                                      "publish": {"pose_rate_hz": 5.0}})
+    leader = LeaderRole(s, MemoryBus("r0"))
+    course = leader.course
+    assert course is not None
+    pose = Pose2D(x_m=0.0, y_m=0.0)
+    leader.start_course(0.0)  # the course itself starts at 1.0
+
+    def at(t_s: float) -> tuple[float, float]:
+        return leader.command(pose, now_mono_ns=round(t_s * 1e9))
+
+    assert at(0.3) == (0.0, 0.0) and at(0.9) == (0.0, 0.0)  # the start delay: standing
+    # 5 Hz ticks follow the course's clock exactly, from its start on: no lag, no slowing.
+    for k in range(1, 40):
+        t_s = 1.0 + 0.2 * k
+        assert at(t_s) == course.command_at(0.2 * k), k
+    assert at(9.2) == (0.15, 0.5)  # course time 8.2 s: in the first turn
+    # An obstacle stopped the leader on each of these ticks (as its scan would; the flag is
+    # the previous tick's): the course waits for it.
+    for k in range(1, 31):
+        leader.obstacle_blocked = True
+        assert at(9.2 + 0.2 * k) == (0.15, 0.5)  # course time stays at 8.2 s
+    assert at(15.4) == (0.15, 0.5)  # clear again: 8.4 s, still in the turn
+    assert course.command_at(14.4) == (0.0, 0.0)  # where the wall clock would be: a stop

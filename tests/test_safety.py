@@ -98,9 +98,8 @@ def test_rule6_moving_to_hold_on_stale_input(state: S, inputs: SafetyInputs,
     assert any(f.startswith("latched:") for f in out.faults)
 
 
-@pytest.mark.parametrize("state", [S.RUNNING, S.DEGRADED])
-def test_rule6a_a_board_trip_alone_goes_on_through_ready(state: S) -> None:
-    sup = in_state(state)
+def test_rule6a_a_board_trip_alone_goes_on_through_ready() -> None:
+    sup = in_state(S.RUNNING)
     out = sup.step(TRIPPED)
     assert out.state is S.READY and out.speed_scale == 0.0 and "arduino:watchdog" in out.faults
     assert sup.stall_recoveries == 1 and not sup.latched_reason
@@ -120,10 +119,24 @@ def test_rule6_a_second_trip_or_a_stall_soon_after_latches() -> None:
     sup.step(OK)
     sup.step(STALL)
     assert _settle(sup)[0] is S.HOLD
-    # Switched off: every trip latches.
-    sup = SafetySupervisor(SafetyLimits(stall_recover_s=0.0))
-    sup.state = S.RUNNING
-    assert sup.step(TRIPPED).state is S.HOLD
+    # Switched off (any bound below loop_stall_s): every trip latches.
+    for bound in (0.0, 0.1):
+        sup = SafetySupervisor(SafetyLimits(stall_recover_s=bound))
+        sup.state = S.RUNNING
+        assert sup.step(TRIPPED).state is S.HOLD
+    # The window is counted from the recovery: just past it, a trip goes on again.
+    sup = in_state(S.RUNNING)
+    sup.step(TRIPPED)
+    for _ in range(sup.limits.stall_repeat_ticks):
+        sup.step(OK)
+    assert sup.step(TRIPPED).state is S.READY and sup.stall_recoveries == 2
+
+
+def test_rule6_a_degraded_robot_whose_board_trips_latches() -> None:
+    # Its predecessor data is already old: the trip is not alone.
+    sup = in_state(S.DEGRADED)
+    out = sup.step(SafetyInputs(arduino_ok=True, predecessor_age_s=1.4, board_tripped=True))
+    assert out.state is S.HOLD and "watchdog" in sup.latched_reason
 
 
 def test_a_leader_keeps_driving_while_its_column_is_on_the_bus() -> None:
@@ -226,13 +239,65 @@ def test_rule3a_a_short_stall_goes_on_through_ready(state: S) -> None:
     assert sup.step(OK).state is S.RUNNING
 
 
-def test_rule3a_the_settle_ticks_restart_with_each_late_tick() -> None:
+def test_rule3_a_second_late_tick_in_one_episode_latches() -> None:
     sup = in_state(S.RUNNING)
     sup.step(STALL)
     for _ in range(sup.limits.stall_settle_ticks - 1):
         assert sup.step(OK).state is S.FAULT
-    assert sup.step(STALL).state is S.FAULT  # late again: the count starts over
-    assert _settle(sup)[-2:] == [S.FAULT, S.READY]
+    assert sup.step(STALL).state is S.FAULT  # late again: the process keeps stalling
+    assert sup.step(OK).state is S.HOLD and sup.stall_recoveries == 0
+
+
+def test_rule3a_holds_at_the_bound_and_latches_past_it() -> None:
+    limits = SafetyLimits()
+    at = in_state(S.RUNNING)
+    at.step(SafetyInputs(arduino_ok=True, loop_late_s=limits.stall_recover_s))
+    assert _settle(at)[-1] is S.READY
+    past = in_state(S.RUNNING)
+    past.step(SafetyInputs(arduino_ok=True, loop_late_s=limits.stall_recover_s + 0.01))
+    assert past.step(OK).state is S.HOLD
+
+
+@pytest.mark.parametrize("stale", [
+    SafetyInputs(arduino_ok=True, predecessor_age_s=1.6),
+    SafetyInputs(arduino_ok=True, column_age_s=2.0),
+])
+def test_rule3_an_input_gone_stale_during_the_settle_latches(stale: SafetyInputs) -> None:
+    sup = in_state(S.RUNNING)
+    sup.step(STALL)
+    assert sup.step(OK).state is S.FAULT
+    assert sup.step(stale).state is S.HOLD and sup.stall_recoveries == 0
+    assert _settle(sup)[-1] is S.HOLD
+
+
+def test_rule7a_a_recovered_robot_latches_a_stale_input_until_it_runs() -> None:
+    sup = in_state(S.RUNNING)
+    sup.step(STALL)
+    _settle(sup, TRIPPED)
+    assert sup.state is S.READY and sup.recovering
+    # Still READY behind a tripped board, the predecessor goes: HOLD, as it would have driving.
+    sup.step(SafetyInputs(arduino_ok=True, predecessor_age_s=1.0, board_tripped=True))
+    assert sup.state is S.READY  # old, but not yet past the hold bound: waits
+    out = sup.step(SafetyInputs(arduino_ok=True, predecessor_age_s=1.6))
+    assert out.state is S.HOLD and "predecessor" in sup.latched_reason
+    assert not sup.recovering
+    # Once RUNNING again it is an ordinary robot, and a READY that never moved just waits.
+    sup = in_state(S.RUNNING)
+    sup.step(TRIPPED)
+    assert sup.step(OK).state is S.RUNNING and not sup.recovering
+    assert in_state(S.READY).step(SafetyInputs(arduino_ok=True, predecessor_age_s=1.6)).state \
+        is S.READY
+
+
+def test_an_operator_hold_or_estop_during_the_settle_wins() -> None:
+    sup = in_state(S.RUNNING)
+    sup.step(STALL)
+    sup.hold()
+    assert _settle(sup)[-1] is S.HOLD
+    sup = in_state(S.RUNNING)
+    sup.step(STALL)
+    sup.estop()
+    assert _settle(sup)[-1] is S.ESTOP
 
 
 @pytest.mark.parametrize("episode", [
