@@ -23,14 +23,14 @@ wins; ``docs/safety.md`` has the same table with the actions)::
     #  from                      event / guard                                   to
     1  ESTOP                     any tick                                        ESTOP
     2  any but ESTOP             arduino down, board reset, or loop late > 0.2 s FAULT
-    3a FAULT                     a short stall only, loop on time for 10 ticks   READY
-                                 (nothing else stale, no second late tick)
+    3a FAULT                     a short stall only, loop on time for 0.5 s of   READY
+                                 ticks (nothing else stale, no second late tick)
     3  FAULT                     arduino up and loop on time (any other fault)   HOLD (latched)
     4  BOOT                      arduino up                                      READY
     5  HOLD                      any tick                                        HOLD
     6a RUNNING, DEGRADED         the board's motor watchdog tripped, predecessor READY
                                  fresh, nothing else stale, no recovery (3a, 6a)
-                                 in the last 200 ticks
+                                 in the last 10 s of ticks
     6  RUNNING, DEGRADED         predecessor age > 1.5 s, planner silent > 2 s,  HOLD (latched)
                                  latest scan older than 2 s, no other robot of
                                  a leader's column on the bus for 1.5 s, or the
@@ -242,7 +242,7 @@ class SafetySupervisor:
         return ""
 
     def _may_recover(self) -> bool:
-        """Whether a short stall may go on by itself: no other recovered in the repeat window."""
+        """Whether a stall or trip may go on by itself: no recovery in the repeat window."""
         since = self._ticks_since_recovery
         return since is None or since > self.limits.stall_repeat_ticks
 
