@@ -200,17 +200,19 @@ class _Echo:
             threading.Thread(target=self._echo, args=(conn,), daemon=True).start()
 
     def _echo(self, conn: socket.socket) -> None:
-        conn.settimeout(0.2)
-        while not self._stop.is_set():
-            try:
-                data = conn.recv(4096)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            if not data:
-                return
-            conn.sendall(data)
+        # close() may close the connection at any point of this thread, even before it starts.
+        try:
+            conn.settimeout(0.2)
+            while not self._stop.is_set():
+                try:
+                    data = conn.recv(4096)
+                except TimeoutError:
+                    continue
+                if not data:
+                    return
+                conn.sendall(data)
+        except OSError:
+            return
 
     def close(self) -> None:
         self._stop.set()
