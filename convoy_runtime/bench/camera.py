@@ -39,16 +39,14 @@ def run_camera_bench(
     if frames < 1:
         raise ValueError("frames must be at least 1")
     cam = CameraSimSettings()
-    width = cam.width if width is None else width
-    height = cam.height if height is None else height
+    overrides = {k: v for k, v in (("width", width), ("height", height)) if v is not None}
+    cam = cam.model_copy(update=overrides)
+    width, height = cam.width, cam.height
     rate_hz = cam.rate_hz if rate_hz is None else rate_hz
     world_map = load_map(shipped_maps()["lab"])
     walls = [w.as_tuple() for w in world_map.walls]
     obstacles = [c.as_tuple() for c in world_map.circles]
-    renderer = CameraRenderer(width=width, height=height, fov_deg=cam.fov_deg,
-                              mount_z_m=cam.mount_z_m, wall_height_m=cam.wall_height_m,
-                              robot_height_m=cam.robot_height_m, max_range_m=cam.max_range_m,
-                              quality=cam.quality)
+    renderer = CameraRenderer.from_settings(cam)
     # The demo's column in the lab: the camera robot last, three robots 0.5 m apart ahead.
     x0, y0 = 2.0, 3.0
     robots = [(x0 + 0.5 * k, y0, 0.1) for k in (1, 2, 3)]

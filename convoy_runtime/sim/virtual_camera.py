@@ -31,12 +31,15 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from convoy_runtime.errors import DeviceError
 from convoy_runtime.sim.net import listen_tcp
 from convoy_runtime.sim.raycast import Circle, Segment, cast_rays
 from protocols import camera_link
+
+if TYPE_CHECKING:
+    from convoy_runtime.sim.world_config import CameraSimSettings
 
 __all__ = [
     "CEILING_RGB",
@@ -113,6 +116,13 @@ class CameraRenderer:
         self._background = background
         self._np = np
 
+    @classmethod
+    def from_settings(cls, cam: CameraSimSettings) -> CameraRenderer:
+        """The renderer of the world's ``[camera]`` settings."""
+        return cls(width=cam.width, height=cam.height, fov_deg=cam.fov_deg,
+                   mount_z_m=cam.mount_z_m, wall_height_m=cam.wall_height_m,
+                   robot_height_m=cam.robot_height_m, max_range_m=cam.max_range_m,
+                   quality=cam.quality)
     def cast(self, x_m: float, y_m: float, yaw_rad: float, *, walls: Sequence[Segment],
              obstacles: Sequence[Circle], robots: Sequence[Circle]) -> tuple[list[float],
                                                                             list[float]]:

@@ -1013,12 +1013,7 @@ class WorldRunner:
         cam = self.settings.camera
         if self._camera_renderer is None:
             # One renderer serves every camera robot: it holds no per-robot state.
-            self._camera_renderer = CameraRenderer(
-                width=cam.width, height=cam.height, fov_deg=cam.fov_deg,
-                mount_z_m=cam.mount_z_m, wall_height_m=cam.wall_height_m,
-                robot_height_m=cam.robot_height_m, max_range_m=cam.max_range_m,
-                quality=cam.quality,
-            )
+            self._camera_renderer = CameraRenderer.from_settings(cam)
         renderer = self._camera_renderer
         robot_id = robot.id
 
