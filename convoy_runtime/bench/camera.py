@@ -29,8 +29,8 @@ def run_camera_bench(
     """Render ``frames`` views of the lab map with three robots ahead of the camera.
 
     ``width``, ``height`` and ``rate_hz`` default to the world's ``[camera]`` defaults. Returns
-    the per-frame CPU time (mean, p50, p95, max, in ms), the mean JPEG size, and the share of
-    one core the camera takes at ``rate_hz``.
+    the first frame's CPU time, that of the others (mean, p50, p95, max, in ms), the mean JPEG
+    size, and the share of one core the camera takes at ``rate_hz``.
     """
     from convoy_runtime.sim.virtual_camera import CameraRenderer
     from convoy_runtime.sim.world_config import CameraSimSettings
