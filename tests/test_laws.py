@@ -146,3 +146,35 @@ def test_the_guard_measures_to_the_predecessor_not_its_reference() -> None:
     cmd = ctrl.step(FollowerInputs(0.0, 0.0, 0.0, 0.2, 0.0), 0.0)
     assert cmd.raw_v_mps > 1.0
     assert cmd.gap_limited and cmd.v_mps < 0.05
+
+
+def _circle(ctrl, *, radius_m: float = 0.5, v_mps: float = 0.2, n: int = 300) -> None:
+    """A predecessor driving a left circle of ``radius_m`` around (0, radius_m) from (0, 0)
+    (heading +x) at ``v_mps``, up to t = 0; its sample at ``-n·0.02`` s is at the origin."""
+    w = v_mps / radius_m
+    for k in range(-n, 1):
+        t = k * 0.02
+        a = w * (t + n * 0.02)
+        ctrl.add(t, radius_m * math.sin(a), radius_m * (1.0 - math.cos(a)), a, v_mps, w)
+
+
+def test_a_robot_behind_its_schedule_steers_along_the_path_not_across_it() -> None:
+    """On a 0.5 m circle, 0.25 m of arc behind the scheduled point (held back by the guard,
+    say), on the path and along it: the default law turns with the circle and speeds up to
+    catch up; aiming at the scheduled point instead cuts the chord."""
+    radius, v = 0.5, 0.2
+    cmds = {}
+    for project in (True, False):
+        ctrl = make_controller("default", delay_s=2.0, project=project, v_max_mps=0.5,
+                               omega_max_radps=5.0, a_max_mps2=100.0, alpha_max_radps2=100.0)
+        _circle(ctrl, radius_m=radius, v_mps=v)
+        a = v / radius * (6.0 - 2.0) - 0.25 / radius  # 2 s behind the newest, 0.25 m short
+        own = FollowerInputs(radius * math.sin(a), radius * (1.0 - math.cos(a)), a, v, v / radius)
+        cmds[project] = ctrl.step(own, 0.0)
+    on_path = cmds[True]
+    assert on_path.raw_omega_radps == pytest.approx(v / radius, rel=0.05)
+    assert on_path.raw_v_mps == pytest.approx(v + 0.25, rel=0.05)  # kx = 1/s on 0.25 m
+    # The chord to a point 0.5 rad further round: a yaw rate well above the circle's.
+    assert cmds[False].raw_omega_radps > 1.5 * v / radius
+    # 0.25 m from its scheduled point, more than the tolerance: it hands down its pose.
+    assert on_path.reference is None

@@ -121,3 +121,19 @@ def test_gamma_over_seeds_counts_every_link() -> None:
     assert 0 <= out["links_above_1"] <= out["links"]
     # Seeds differ: the runs are not copies of one another.
     assert out["min"] < out["max"]
+
+
+def test_followers_held_back_by_the_guard_stay_on_the_corner() -> None:
+    """corner with the guard at 0.15 m between bodies of radius 0.1 m (the agent's setting):
+    the followers run behind their time gap, and the default law keeps them on the leader's
+    path; aiming at the scheduled point instead cuts the corner by decimetres."""
+    from convoy_runtime.bench.control import evaluate
+
+    sc = load_scenario("corner")
+    worst = {}
+    for project in (True, False):
+        out = evaluate(run_lockstep(sc, "default", project=project, safety_distance_m=0.35))
+        worst[project] = max(r["cross_track_max_m"] for r in out["robots"])
+        assert max(r["time_gap_error_s"] for r in out["robots"]) > 0.3  # held back
+    assert worst[True] < 0.05, worst
+    assert worst[False] > 0.1, worst

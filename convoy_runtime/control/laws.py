@@ -24,7 +24,11 @@ guard and saturation. Laws by name (:func:`make_controller`):
     the history already holds the samples after the reference point) and taken
     ``preview_s`` ahead to cancel the actuation lag; feedback on the longitudinal, lateral and
     heading errors with speed-scheduled gains so the lateral error decays like a critically
-    damped second-order system of natural frequency ``omega_n_radps`` at any speed.
+    damped second-order system of natural frequency ``omega_n_radps`` at any speed. The
+    scheduled point sets only the speed (the along-track error is the distance along the path
+    to it); the lateral and heading errors and the curvature are taken at the path point
+    abreast of the robot (``project``), so a robot held back behind its schedule drives along
+    the path instead of cutting the chord to the scheduled point.
 
 What a follower tracks (:attr:`FollowerController.follows`): every law returns its
 *reference*, the point of the path it steered to at this tick (:class:`PathPoint`), which the
@@ -49,7 +53,7 @@ from dataclasses import fields
 from typing import Any, ClassVar, NamedTuple
 
 from convoy_runtime.control.guard import GuardLimits, SafetyGuard
-from convoy_runtime.control.history import Coverage, PoseHistory, wrap_angle
+from convoy_runtime.control.history import Coverage, PathLookup, PoseHistory, wrap_angle
 from convoy_runtime.errors import ConfigError
 
 __all__ = [
@@ -207,6 +211,7 @@ class TrackingLaw(FollowerLaw):
         preview_s: float = 0.1,
         ff_window_s: float = 0.4,
         v_schedule_mps: float = 0.02,
+        project: bool = True,
     ) -> None:
         """Create the law.
 
@@ -220,6 +225,8 @@ class TrackingLaw(FollowerLaw):
                 robot's actuation lag plus one control period (s).
             ff_window_s: width of the centred averaging window of the feed-forward (s).
             v_schedule_mps: below about this reference speed the lateral gain fades out (m/s).
+            project: steer to the path point abreast of the robot (True), or to the scheduled
+                point itself (False, which cuts corners when the robot runs behind it).
         """
         super().__init__(delay_s=delay_s)
         self.omega_n_radps = float(omega_n_radps)
@@ -228,6 +235,7 @@ class TrackingLaw(FollowerLaw):
         self.preview_s = float(preview_s)
         self.ff_window_s = float(ff_window_s)
         self.v_schedule_mps = float(v_schedule_mps)
+        self.project = bool(project)
         self._wn2 = self.omega_n_radps**2
         self._kth = 2.0 * self.zeta * self.omega_n_radps
         self._v0_sq = self.v_schedule_mps**2
@@ -262,11 +270,41 @@ class TrackingLaw(FollowerLaw):
         ex = c * dx + s * dy
         ey = c * dy - s * dx
         eth = wrap_angle(ref.yaw_rad - yaw)
+        if self.project:
+            near, s_back = self._project(history, own, ref, t_ref)
+            ndx = near.x_m - own.x_m
+            ndy = near.y_m - own.y_m
+            if s_back > 0.0 and ndx * ndx + ndy * ndy < dx * dx + dy * dy:
+                # Steer to the path where the robot is; the scheduled point sets the speed only.
+                ex = s_back + c * ndx + s * ndy
+                ey = c * ndy - s * ndx
+                eth = wrap_angle(near.yaw_rad - yaw)
+                s_ff = history.distance_at(t_ref) - s_back + max(v_r, 0.0) * self.preview_s
+                w_r = history.smoothed_at(history.time_at_distance(s_ff)).curvature_per_m * v_r
         v = v_r * math.cos(eth) + self.kx_per_s * ex
         w = w_r + self._wn2 * v_r / (v_r * v_r + self._v0_sq) * ey + self._kth * math.sin(eth)
         v_pt = v_at_ref * scale
         point = PathPoint(ref.x_m, ref.y_m, ref.yaw_rad, v_pt, ref.curvature_per_m * v_pt)
         return LawOutput(v, w, ref.coverage, point)
+
+    @staticmethod
+    def _project(history: PoseHistory, own: FollowerInputs, ref: PathLookup,
+                 t_ref: float) -> tuple[PathLookup, float]:
+        """The point of the smoothed path abreast of the robot, searched back from the
+        scheduled point ``ref`` (at ``t_ref``) along the distance travelled, and how far
+        before ``ref`` it lies (m, 0 when the robot is level with or ahead of ``ref``)."""
+        s_ref = history.distance_at(t_ref)
+        s_p = s_ref
+        near = ref
+        for _ in range(_PROJECT_STEPS):
+            along = (math.cos(near.yaw_rad) * (own.x_m - near.x_m)
+                     + math.sin(near.yaw_rad) * (own.y_m - near.y_m))
+            s_next = min(s_p + along, s_ref)
+            if abs(s_next - s_p) < _PROJECT_TOL_M:
+                break
+            s_p = s_next
+            near = history.smoothed_at(history.time_at_distance(s_p))
+        return near, s_ref - s_p
 
 
 _LAWS: dict[str, type[FollowerLaw]] = {
@@ -390,6 +428,11 @@ class FollowerController:
 
 
 _FOLLOWS = ("path", "pose")
+# The default law's search for the path point abreast of the robot: Newton steps along the
+# distance travelled, which converge in one or two on a path curved less than the robot is
+# off it.
+_PROJECT_STEPS = 3
+_PROJECT_TOL_M = 1e-4
 
 
 # The default law tracks the predecessor's path smoothed over ±0.4 s (8 samples either side at
