@@ -70,8 +70,9 @@ def test_guard_keeps_distance_when_leader_stops() -> None:
     sc = load_scenario("stop-and-go")
     for name in ("paper", "direct", "default"):
         res = run_lockstep(sc, name)
-        gaps = np.hypot(res.x_m[1:] - res.x_m[:-1], res.y_m[1:] - res.y_m[:-1])
-        assert gaps.min() >= sc.safety_distance_m, name
+        centres = np.hypot(res.x_m[1:] - res.x_m[:-1], res.y_m[1:] - res.y_m[:-1])
+        assert sc.robot_radius_m == 0.1
+        assert centres.min() - 2.0 * sc.robot_radius_m >= sc.safety_distance_m, name
         assert res.v_mps.min() >= -1e-9, name
 
 
@@ -124,16 +125,36 @@ def test_gamma_over_seeds_counts_every_link() -> None:
 
 
 def test_followers_held_back_by_the_guard_stay_on_the_corner() -> None:
-    """corner with the guard at 0.15 m between bodies of radius 0.1 m (the agent's setting):
-    the followers run behind their time gap, and the default law keeps them on the leader's
-    path; aiming at the scheduled point instead cuts the corner by decimetres."""
+    """corner keeps 0.15 m between bodies of radius 0.1 m (the agent's setting). v·T = 0.4 m
+    between centres leaves the guard's speed ramp no room, so it holds the followers back and
+    they run behind their time gap. The default law keeps them on the leader's path anyway;
+    aiming at the scheduled point instead cuts the corner by decimetres."""
     from convoy_runtime.bench.control import evaluate
 
     sc = load_scenario("corner")
     worst = {}
     for project in (True, False):
-        out = evaluate(run_lockstep(sc, "default", project=project, safety_distance_m=0.35))
+        out = evaluate(run_lockstep(sc, "default", project=project))
         worst[project] = max(r["cross_track_max_m"] for r in out["robots"])
         assert max(r["time_gap_error_s"] for r in out["robots"]) > 0.3  # held back
     assert worst[True] < 0.05, worst
     assert worst[False] > 0.1, worst
+
+
+def test_bodies_set_the_guard_the_gaps_and_the_corridor(tmp_path: Path) -> None:
+    from convoy_runtime.bench.control import evaluate
+
+    sc = load_scenario("stop-and-go")
+    assert sc.guard_distance_m == pytest.approx(0.35)
+    res = run_lockstep(sc, "default")
+    centres = np.hypot(res.x_m[1:] - res.x_m[:-1], res.y_m[1:] - res.y_m[:-1])
+    robots = evaluate(res)["robots"]
+    assert [r["min_gap_m"] for r in robots] == pytest.approx(list(centres.min(axis=1) - 0.2))
+    assert load_scenario("figure8").robot_radius_m == 0.0
+    bend = load_scenario("s-bend")
+    assert bend.body_radius_m == 0.1
+    text = (Path(load_scenario.__code__.co_filename).with_name("scenarios") / "s-bend.toml")
+    wide = tmp_path / "wide.toml"
+    wide.write_text(text.read_text().replace("robot_radius_m = 0.1", "robot_radius_m = 0.3"))
+    with pytest.raises(ConfigError, match="wider than a robot"):
+        load_scenario(wide)

@@ -116,7 +116,7 @@ def evaluate(res: LockstepResult) -> dict[str, Any]:
             return 0
         return wall_contacts(
             corridor, res.x_m[i], res.y_m[i], width_m=sc.corridor.width_m,
-            robot_radius_m=sc.corridor.robot_radius_m,
+            robot_radius_m=sc.body_radius_m,
         )
 
     def radius(i: int) -> float | None:
@@ -141,7 +141,7 @@ def evaluate(res: LockstepResult) -> dict[str, Any]:
             "cross_track_max_m": ct.max_m,
             "signed_mean_m": ct.signed_mean_m,
             "gamma": (ct.rms_m / prev_rms) if i > 1 and prev_rms > 0.0 else None,
-            "min_gap_m": float(np.min(gaps)),
+            "min_gap_m": float(np.min(gaps)) - 2.0 * sc.robot_radius_m,
             "time_gap_error_s": time_gap_error_s(
                 res.t_s, res.x_m[i], res.y_m[i], res.v_mps[i], pred_path, sc.delay_s
             ),

@@ -132,7 +132,7 @@ def build_controller(scenario: Scenario, controller: str, **overrides: Any) -> F
     lim = scenario.limits
     params: dict[str, Any] = {
         "delay_s": scenario.delay_s,
-        "safety_distance_m": scenario.safety_distance_m,
+        "safety_distance_m": scenario.guard_distance_m,
         "v_max_mps": lim.v_max_mps,
         "omega_max_radps": lim.omega_max_radps,
         "a_max_mps2": lim.a_max_mps2,

@@ -85,13 +85,8 @@ class Corridor(_Strict):
     """Walls parallel to the leader's nominal path (its profile integrated without lag)."""
 
     width_m: float = Field(gt=0.0)
-    robot_radius_m: float = Field(default=0.1, ge=0.0)
-
-    @model_validator(mode="after")
-    def _fits(self) -> Corridor:
-        if 2.0 * self.robot_radius_m >= self.width_m:
-            raise ValueError("the corridor must be wider than a robot")
-        return self
+    robot_radius_m: float | None = Field(default=None, ge=0.0)
+    """Body radius for wall contacts; unset: the scenario's ``robot_radius_m``."""
 
 
 class Scenario(_Strict):
@@ -110,6 +105,11 @@ class Scenario(_Strict):
     ``publish.pose_rate_hz``)."""
     seed: int = 0
     safety_distance_m: float = Field(default=0.15, ge=0.0)
+    """The distance between bodies the guard never undercuts (m)."""
+    robot_radius_m: float = Field(default=0.0, ge=0.0, le=5.0)
+    """Radius of every robot's body (m). The guard keeps ``safety_distance_m`` between bodies,
+    so centres at least that plus two radii apart, as the agent does, and gaps are measured
+    between bodies. 0: points (the paper's simulation)."""
     settle_s: float = Field(default=0.0, ge=0.0)
     """Extra simulated time after the leader's profile ends (lets the column finish)."""
     limits: Limits
@@ -118,6 +118,24 @@ class Scenario(_Strict):
     corridor: Corridor | None = None
     controllers: dict[str, dict[str, float | bool]] = Field(default_factory=dict)
     """Per-controller parameter overrides, e.g. ``[controllers.paper] k1 = 1.0``."""
+
+    @model_validator(mode="after")
+    def _fits(self) -> Scenario:
+        if self.corridor is not None and 2.0 * self.body_radius_m >= self.corridor.width_m:
+            raise ValueError("corridor: the corridor must be wider than a robot")
+        return self
+
+    @property
+    def body_radius_m(self) -> float:
+        """The radius wall contacts are counted with: the corridor's, else the scenario's."""
+        if self.corridor is not None and self.corridor.robot_radius_m is not None:
+            return self.corridor.robot_radius_m
+        return self.robot_radius_m
+
+    @property
+    def guard_distance_m(self) -> float:
+        """Centre-to-centre distance the guard keeps: safety distance plus two radii (m)."""
+        return self.safety_distance_m + 2.0 * self.robot_radius_m
 
     @model_validator(mode="after")
     def _rates(self) -> Scenario:
@@ -140,8 +158,9 @@ class Scenario(_Strict):
     @property
     def spacing_m(self) -> float:
         """Initial centre-to-centre spacing: v·T on the straight pre-history, at least
-        twice the safety distance plus 0.1 m (m)."""
-        return max(abs(self.initial_speed_mps) * self.delay_s, 2.0 * self.safety_distance_m + 0.1)
+        twice the safety distance plus 0.1 m between bodies (m)."""
+        return max(abs(self.initial_speed_mps) * self.delay_s,
+                   2.0 * (self.safety_distance_m + self.robot_radius_m) + 0.1)
 
 
 def scenario_names() -> list[str]:
