@@ -271,15 +271,15 @@ class TrackingLaw(FollowerLaw):
         ey = c * dy - s * dx
         eth = wrap_angle(ref.yaw_rad - yaw)
         if self.project:
-            near, s_back = self._project(history, own, ref, t_ref)
+            near, s_ref, s_near = self._project(history, own, ref, t_ref)
             ndx = near.x_m - own.x_m
             ndy = near.y_m - own.y_m
-            if s_back > 0.0 and ndx * ndx + ndy * ndy < dx * dx + dy * dy:
+            if s_near < s_ref and ndx * ndx + ndy * ndy < dx * dx + dy * dy:
                 # Steer to the path where the robot is; the scheduled point sets the speed only.
-                ex = s_back + c * ndx + s * ndy
+                ex = s_ref - s_near + c * ndx + s * ndy
                 ey = c * ndy - s * ndx
                 eth = wrap_angle(near.yaw_rad - yaw)
-                s_ff = history.distance_at(t_ref) - s_back + max(v_r, 0.0) * self.preview_s
+                s_ff = s_near + max(v_r, 0.0) * self.preview_s
                 w_r = history.smoothed_at(history.time_at_distance(s_ff)).curvature_per_m * v_r
         v = v_r * math.cos(eth) + self.kx_per_s * ex
         w = w_r + self._wn2 * v_r / (v_r * v_r + self._v0_sq) * ey + self._kth * math.sin(eth)
@@ -289,10 +289,11 @@ class TrackingLaw(FollowerLaw):
 
     @staticmethod
     def _project(history: PoseHistory, own: FollowerInputs, ref: PathLookup,
-                 t_ref: float) -> tuple[PathLookup, float]:
+                 t_ref: float) -> tuple[PathLookup, float, float]:
         """The point of the smoothed path abreast of the robot, searched back from the
-        scheduled point ``ref`` (at ``t_ref``) along the distance travelled, and how far
-        before ``ref`` it lies (m, 0 when the robot is level with or ahead of ``ref``)."""
+        scheduled point ``ref`` (at ``t_ref``) along the distance travelled, with the distance
+        travelled at ``ref`` and at that point (m; equal when the robot is level with or ahead
+        of ``ref``)."""
         s_ref = history.distance_at(t_ref)
         s_p = s_ref
         near = ref
@@ -304,7 +305,7 @@ class TrackingLaw(FollowerLaw):
                 break
             s_p = s_next
             near = history.smoothed_at(history.time_at_distance(s_p))
-        return near, s_ref - s_p
+        return near, s_ref, s_p
 
 
 _LAWS: dict[str, type[FollowerLaw]] = {
@@ -429,8 +430,8 @@ class FollowerController:
 
 _FOLLOWS = ("path", "pose")
 # The default law's search for the path point abreast of the robot: Newton steps along the
-# distance travelled, which converge in one or two on a path curved less than the robot is
-# off it.
+# distance travelled, which converge in one or two while the robot is much closer to the path
+# than the path's radius of curvature.
 _PROJECT_STEPS = 3
 _PROJECT_TOL_M = 1e-4
 
