@@ -10,10 +10,27 @@ pytestmark = pytest.mark.timeout(20)
 
 
 def test_saturates_and_refuses_reverse() -> None:
-    g = SafetyGuard(GuardLimits(v_max_mps=0.3, omega_max_radps=2.0))
+    g = SafetyGuard(GuardLimits(v_max_mps=0.3, omega_max_radps=2.0, keep_curvature=False))
     out = g.apply(5.0, -9.0, t_s=0.0, gap_m=None)
     assert (out.v_mps, out.omega_radps) == (0.3, -2.0)
     assert g.apply(-1.0, 0.0, t_s=0.0, gap_m=None).v_mps == 0.0
+
+
+def test_a_saturated_yaw_rate_slows_the_robot_onto_the_same_arc() -> None:
+    g = SafetyGuard(GuardLimits(v_max_mps=0.3, omega_max_radps=2.0))
+    out = g.apply(0.25, 2.5, t_s=0.0, gap_m=None)  # a 0.1 m radius arc
+    assert out.omega_radps == 2.0
+    assert out.v_mps == pytest.approx(0.2)
+    assert out.v_mps / out.omega_radps == pytest.approx(0.25 / 2.5)
+    # Over the speed limit only: the yaw rate stays.
+    out = g.apply(0.6, 1.0, t_s=0.0, gap_m=None)
+    assert (out.v_mps, out.omega_radps) == pytest.approx((0.3, 1.0))
+    # Over both: the speed limit, then the yaw rate's share of it.
+    out = g.apply(5.0, -9.0, t_s=0.0, gap_m=None)
+    assert (out.v_mps, out.omega_radps) == pytest.approx((0.3 * 2.0 / 9.0, -2.0))
+    # Within the limits nothing changes; standing, it turns in place at the limit.
+    assert g.apply(0.25, 1.5, t_s=0.0, gap_m=None)[:2] == pytest.approx((0.25, 1.5))
+    assert g.apply(0.0, 3.0, t_s=0.0, gap_m=None)[:2] == pytest.approx((0.0, 2.0))
 
 
 def test_acceleration_limit() -> None:

@@ -33,6 +33,11 @@ class GuardLimits:
     alpha_max_radps2: float = 4.0
     """Yaw acceleration limit."""
     allow_reverse: bool = False
+    keep_curvature: bool = True
+    """Driving forward, a yaw rate over its limit lowers the speed by the same factor, so the
+    robot turns as tightly as the law asked, more slowly, instead of running wide. (A speed
+    over its limit leaves the yaw rate alone: the law's speed includes its catching up, and
+    scaling the yaw rate down with it would widen the turn.)"""
     stale_after_s: float = 1.5
     """Predecessor data older than this stops the follower."""
 
@@ -111,6 +116,8 @@ class SafetyGuard:
         v_lo = -lim.v_max_mps if lim.allow_reverse else 0.0
         v = min(max(v_mps, v_lo), lim.v_max_mps)
         w = min(max(omega_radps, -lim.omega_max_radps), lim.omega_max_radps)
+        if lim.keep_curvature and v > 0.0 and w != omega_radps:
+            v *= lim.omega_max_radps / abs(omega_radps)
         gap_limited = False
         if gap_m is not None:
             v_gap = self.max_speed_for_gap(gap_m)
