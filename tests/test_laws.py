@@ -121,12 +121,26 @@ def test_the_reference_a_step_hands_down() -> None:
     assert (cmd.reference.x_m, cmd.reference.y_m) == pytest.approx((0.0, 0.0), abs=1e-3)
     assert cmd.reference.v_mps == pytest.approx(0.2, rel=1e-3)
     assert cmd.reference.omega_radps == pytest.approx(0.0, abs=1e-6)
-    # Far from it (held back): no reference, the robot behind gets this robot's pose instead.
-    assert ctrl.step(FollowerInputs(-0.3, 0.0, 0.0, 0.2, 0.0), 0.02).reference is None
-    # Too close to the predecessor (the guard slows the robot): no reference either.
+    # Held back 0.3 m behind that point, 2 cm off the path: the point abreast of it, at the
+    # speed it drives, so the robot behind keeps its time gap to where this robot is.
+    cmd = ctrl.step(FollowerInputs(-0.3, 0.02, 0.0, 0.1, 0.0), 0.02)
+    assert cmd.reference is not None
+    assert (cmd.reference.x_m, cmd.reference.y_m) == pytest.approx((-0.3, 0.0), abs=1e-3)
+    assert cmd.reference.v_mps == pytest.approx(0.1)
+    # Slowed by the guard, on the path: the same.
     close = make_controller("default", delay_s=2.0, v_max_mps=0.3, a_max_mps2=10.0)
     _straight(close)
     cmd = close.step(FollowerInputs(0.0, 0.0, 0.0, 0.2, 0.0, gap_m=0.1), 0.0)
+    assert cmd.gap_limited and cmd.reference is not None
+    assert (cmd.reference.x_m, cmd.reference.y_m) == pytest.approx((0.0, 0.0), abs=1e-3)
+    # Off the path by more than the tolerance: its pose goes down instead.
+    assert ctrl.step(FollowerInputs(-0.3, 0.15, 0.0, 0.1, 0.0), 0.04).reference is None
+    # Steering to the scheduled point (no projection), held back: no reference.
+    sched = make_controller("default", delay_s=2.0, v_max_mps=0.3, a_max_mps2=10.0,
+                            project=False)
+    _straight(sched)
+    assert sched.step(FollowerInputs(-0.3, 0.0, 0.0, 0.2, 0.0), 0.0).reference is None
+    cmd = sched.step(FollowerInputs(0.0, 0.0, 0.0, 0.2, 0.0, gap_m=0.1), 0.02)
     assert cmd.gap_limited and cmd.reference is None
     # ``direct`` chases the predecessor itself: it tracks no point of a path.
     direct = make_controller("direct", delay_s=2.0)
@@ -176,5 +190,7 @@ def test_a_robot_behind_its_schedule_steers_along_the_path_not_across_it() -> No
     assert on_path.raw_v_mps == pytest.approx(v + 0.25, rel=0.05)  # kx = 1/s on 0.25 m
     # The chord to a point 0.5 rad further round: a yaw rate well above the circle's.
     assert cmds[False].raw_omega_radps > 1.5 * v / radius
-    # 0.25 m from its scheduled point, more than the tolerance: it hands down its pose.
-    assert on_path.reference is None
+    # It hands down where it is on the circle, not the scheduled point 0.25 m ahead.
+    assert on_path.reference is not None
+    assert (on_path.reference.x_m, on_path.reference.y_m) == pytest.approx(
+        (own.x_m, own.y_m), abs=2e-3)

@@ -141,6 +141,16 @@ def test_followers_held_back_by_the_guard_stay_on_the_corner() -> None:
     assert worst[False] > 0.1, worst
 
 
+def test_followers_held_back_hand_down_the_path_not_their_deviations() -> None:
+    """Held back, each follower hands down the path point abreast of it, so its own error
+    does not reach the robots behind: on corner none of them does worse than the first."""
+    from convoy_runtime.bench.control import evaluate
+
+    robots = evaluate(run_lockstep(load_scenario("corner"), "default"))["robots"]
+    first, *rest = [r["cross_track_max_m"] for r in robots]
+    assert max(rest) <= first, (first, rest)
+
+
 def test_bodies_set_the_guard_the_gaps_and_the_corridor(tmp_path: Path) -> None:
     from convoy_runtime.bench.control import evaluate
 

@@ -28,11 +28,12 @@ guard and saturation. Laws by name (:func:`make_controller`):
     scheduled point sets only the speed (the along-track error is the distance along the path
     to it); the lateral and heading errors and the curvature are taken at the path point
     abreast of the robot (``project``), so a robot held back behind its schedule drives along
-    the path instead of cutting the chord to the scheduled point.
+    the path instead of cutting the chord to the scheduled point. That abreast point, with the
+    robot's own speed, is also the reference it hands down.
 
 What a follower tracks (:attr:`FollowerController.follows`): every law returns its
-*reference*, the point of the path it steered to at this tick (:class:`PathPoint`), which the
-robot broadcasts with its pose. A follower whose controller follows ``"path"`` (the ``default``
+*reference*, the point of the path it tracked at this tick (:class:`PathPoint`; for
+``default`` the point abreast of the robot), which the robot broadcasts with its pose. A follower whose controller follows ``"path"`` (the ``default``
 law's choice) stores its predecessor's broadcast reference in its history instead of the
 predecessor's pose, when there is one: it then tracks the leader's path handed down the column,
 not the predecessor's own deviations from it, which otherwise add up robot by robot (each
@@ -106,6 +107,9 @@ class LawOutput(NamedTuple):
     """Where the law's reference time fell in the predecessor's history."""
     reference: PathPoint | None
     """The point tracked (None: the law tracks no point of a path, e.g. ``direct``)."""
+    abreast: bool = False
+    """``reference`` is the path point abreast of the robot, where the robot is on the path
+    whatever its speed, rather than a point it is asked to reach."""
 
 
 class FollowerCommand(NamedTuple):
@@ -123,9 +127,10 @@ class FollowerCommand(NamedTuple):
     raw_omega_radps: float
     """The law's output before the guard."""
     reference: PathPoint | None = None
-    """The point of the path the law steered to, what the robot broadcasts as its reference
-    for the robot behind it. None for ``direct``, and when the guard stopped or slowed the
-    robot or the robot is not near the point (:class:`FollowerController`)."""
+    """The point of the path the law tracked, what the robot broadcasts as its reference
+    for the robot behind it. None for ``direct``, when the guard stopped the robot for stale
+    data, when it slowed the robot short of a scheduled point (not of an abreast one), and when
+    the robot is not near the point (:class:`FollowerController`)."""
 
 
 class FollowerLaw(ABC):
@@ -270,37 +275,47 @@ class TrackingLaw(FollowerLaw):
         ex = c * dx + s * dy
         ey = c * dy - s * dx
         eth = wrap_angle(ref.yaw_rad - yaw)
+        abreast = False
         if self.project:
             near, s_ref, s_near = self._project(history, own, ref, t_ref)
             ndx = near.x_m - own.x_m
             ndy = near.y_m - own.y_m
-            if s_near < s_ref and ndx * ndx + ndy * ndy < dx * dx + dy * dy:
+            if ndx * ndx + ndy * ndy <= dx * dx + dy * dy:
                 # Steer to the path where the robot is; the scheduled point sets the speed only.
-                ex = s_ref - s_near + c * ndx + s * ndy
-                ey = c * ndy - s * ndx
-                eth = wrap_angle(near.yaw_rad - yaw)
-                s_ff = s_near + max(v_r, 0.0) * self.preview_s
-                w_r = history.smoothed_at(history.time_at_distance(s_ff)).curvature_per_m * v_r
+                abreast = True
+                if near is not ref:
+                    ex = s_ref - s_near + c * ndx + s * ndy
+                    ey = c * ndy - s * ndx
+                    eth = wrap_angle(near.yaw_rad - yaw)
+                    s_ff = s_near + max(v_r, 0.0) * self.preview_s
+                    w_r = history.smoothed_at(
+                        history.time_at_distance(s_ff)).curvature_per_m * v_r
         v = v_r * math.cos(eth) + self.kx_per_s * ex
         w = w_r + self._wn2 * v_r / (v_r * v_r + self._v0_sq) * ey + self._kth * math.sin(eth)
-        v_pt = v_at_ref * scale
-        point = PathPoint(ref.x_m, ref.y_m, ref.yaw_rad, v_pt, ref.curvature_per_m * v_pt)
-        return LawOutput(v, w, ref.coverage, point)
+        if abreast:
+            # Handed down: where this robot is on the path and how fast it moves along it, so
+            # the robot behind keeps its time gap to this robot, not to this robot's schedule.
+            v_pt = own.v_mps
+            point = PathPoint(near.x_m, near.y_m, near.yaw_rad, v_pt, near.curvature_per_m * v_pt)
+        else:
+            v_pt = v_at_ref * scale
+            point = PathPoint(ref.x_m, ref.y_m, ref.yaw_rad, v_pt, ref.curvature_per_m * v_pt)
+        return LawOutput(v, w, ref.coverage, point, abreast)
 
     @staticmethod
     def _project(history: PoseHistory, own: FollowerInputs, ref: PathLookup,
                  t_ref: float) -> tuple[PathLookup, float, float]:
-        """The point of the smoothed path abreast of the robot, searched back from the
+        """The point of the smoothed path abreast of the robot, searched from the
         scheduled point ``ref`` (at ``t_ref``) along the distance travelled, with the distance
-        travelled at ``ref`` and at that point (m; equal when the robot is level with or ahead
-        of ``ref``)."""
+        travelled at ``ref`` and at that point (m). ``ref`` itself when the robot is level
+        with it."""
         s_ref = history.distance_at(t_ref)
         s_p = s_ref
         near = ref
         for _ in range(_PROJECT_STEPS):
             along = (math.cos(near.yaw_rad) * (own.x_m - near.x_m)
                      + math.sin(near.yaw_rad) * (own.y_m - near.y_m))
-            s_next = min(s_p + along, s_ref)
+            s_next = s_p + along
             if abs(s_next - s_p) < _PROJECT_TOL_M:
                 break
             s_p = s_next
@@ -408,7 +423,7 @@ class FollowerController:
         if newest_t_s is None:
             out = self.guard.apply(0.0, 0.0, t_s=t_s, gap_m=None, data_age_s=math.inf)
             return FollowerCommand(out.v_mps, 0.0, out.gap_limited, True, Coverage.EMPTY, 0.0, 0.0)
-        v_raw, w_raw, coverage, reference = self.law.command(history, inputs, t_s)
+        v_raw, w_raw, coverage, reference, abreast = self.law.command(history, inputs, t_s)
         gap_m = inputs.gap_m
         if gap_m is None:
             px, py = self._predecessor_xy(t_s)
@@ -420,7 +435,8 @@ class FollowerController:
         out = self.guard.apply(
             v_raw, w_raw, t_s=t_s, gap_m=gap_m, data_age_s=t_s - newest_t_s
         )
-        if out.stale or out.gap_limited:
+        if out.stale or (out.gap_limited and not abreast):
+            # A point the robot was asked to reach but is held back from is not its path.
             reference = None
         return FollowerCommand(
             out.v_mps, out.omega_radps, out.gap_limited, out.stale, coverage, v_raw, w_raw,
