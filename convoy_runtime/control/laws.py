@@ -33,11 +33,12 @@ guard and saturation. Laws by name (:func:`make_controller`):
 
 What a follower tracks (:attr:`FollowerController.follows`): every law returns its
 *reference*, the point of the path it tracked at this tick (:class:`PathPoint`; for
-``default`` the point abreast of the robot), which the robot broadcasts with its pose. A follower whose controller follows ``"path"`` (the ``default``
-law's choice) stores its predecessor's broadcast reference in its history instead of the
-predecessor's pose, when there is one: it then tracks the leader's path handed down the column,
-not the predecessor's own deviations from it, which otherwise add up robot by robot (each
-robot's actuation noise and tracking error would reach every robot behind it). ``"pose"`` (the
+``default`` the point abreast of the robot), which the robot broadcasts with its pose. A
+follower whose controller follows ``"path"`` (the ``default`` law's choice) stores its
+predecessor's broadcast reference in its history instead of the predecessor's pose, when there
+is one: it then tracks the leader's path handed down the column, not the predecessor's own
+deviations from it, which otherwise add up robot by robot (each robot's actuation noise and
+tracking error would reach every robot behind it). ``"pose"`` (the
 ``paper`` and ``direct`` laws' choice, as in the paper) stores the poses. The leader broadcasts
 no reference, so the first follower tracks the leader's poses either way, and so does a robot
 whose predecessor stands or holds. The distance guard always works on the predecessor's real
