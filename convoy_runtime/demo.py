@@ -217,10 +217,16 @@ def _phase(live: FleetView, ids: list[str], course_s: float) -> tuple[str, bool]
         moving = [i for i, v in enumerate(lead.v_mps) if v > 0.02]
         if not moving:
             return "waiting for the convoy", False
-        t_start = lead.t_s[moving[0]]
-        t_now = lead.t_s[-1]
-        if t_now - t_start < course_s:
-            return f"course {t_now - t_start:4.0f}/{course_s:.0f} s", False
+        # The leader's own course clock when its status carries one: it stands while the
+        # leader is held, so the course is not taken for done while the leader still owes part
+        # of it. Else the time since the leader first moved.
+        status = live.status.get(ids[0])
+        if status is not None and status.course_s is not None:
+            t_course = status.course_s
+        else:
+            t_course = lead.t_s[-1] - lead.t_s[moving[0]]
+        if t_course < course_s:
+            return f"course {t_course:4.0f}/{course_s:.0f} s", False
         all_still = all(live.tracks.get(r) is not None and abs(live.tracks[r].v_mps[-1]) < 0.01
                         for r in ids)
         return "course done, convoy settling", all_still

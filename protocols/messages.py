@@ -284,6 +284,11 @@ class RobotStatus(Message):
     ``link_ages_s`` maps a link name (``"predecessor"``, ``"arduino"``, ``"scan"``, ``"plan"``,
     ``"router"``) to the age in seconds of the last valid data on it. ``rejected`` counts
     rejected inputs by source and reason (``"serial:crc"``, ``"bus:pose:malformed"``, ...).
+    ``recoveries`` counts the short stalls of the agent's loop and lone trips of its board's
+    watchdog that went on by themselves since the agent started (safety rules 3a and 6a).
+    ``course_s`` is a course leader's course clock (s; negative during the start delay, None
+    for any other robot or before the course is started): it stands while the leader is held
+    or blocked, so it says how far through its course the leader is.
     """
 
     KIND: ClassVar[str] = "status"
@@ -302,6 +307,8 @@ class RobotStatus(Message):
     v_mps: FiniteFloat = 0.0
     gap_m: FiniteFloat | None = None
     controller: str = Field(default="", max_length=32)
+    recoveries: int = Field(default=0, ge=0)
+    course_s: FiniteFloat | None = None
 
 
 class Column(BaseModel):

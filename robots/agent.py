@@ -527,6 +527,8 @@ class Agent:
             faults=self._faults, link_ages_s=ages, rejected=rejected, pose=pose,
             v_mps=twist.v_mps, gap_m=gap if gap is not None and math.isfinite(gap) else None,
             controller="" if leading else self.s.control.controller,
+            recoveries=self.supervisor.stall_recoveries,
+            course_s=self.leader.course_time_s if leading and self.leader is not None else None,
             seq=self._status_seq % 2**32, sender=self.robot_id, stamp_ns=self._stamp_ns(),
         ))
 

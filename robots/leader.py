@@ -425,6 +425,14 @@ class LeaderRole:
             self.course_start_mono_s = now_mono_s + self.s.leader.start_delay_s
             log.info("course %s starts in %.1f s", self.course.name, self.s.leader.start_delay_s)
 
+    @property
+    def course_time_s(self) -> float | None:
+        """The course clock at the latest driving tick (s; negative during the start delay),
+        or None before the course is started or without a course."""
+        if self.course is None or self.course_start_mono_s is None:
+            return None
+        return self._course_t_s
+
     def _course_time(self, now_s: float) -> float:
         """The course's time at this driving tick. It runs with the monotonic clock from the
         start, but a gap between driving ticks (a stall of the loop, a HOLD until a resume)

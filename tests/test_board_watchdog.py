@@ -17,7 +17,7 @@ from convoy_runtime.config import AgentSettings
 from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from protocols.arduino_link import Arm, SetWheels, encode_frame
 from protocols.keys import robot_key
-from protocols.messages import RobotState, VelocityCommand
+from protocols.messages import RobotState, RobotStatus, VelocityCommand
 from tests.conftest import wait_until
 
 pytestmark = pytest.mark.timeout(60)
@@ -117,6 +117,9 @@ def test_a_short_stall_of_a_driving_agent_goes_on_without_an_operator(
 
         agent._tick = stalling_tick  # type: ignore[method-assign]
         operator = MemoryBus("operator", net)
+        statuses: list[RobotStatus] = []
+        operator.subscribe(robot_key("lab", "r0", "status"), RobotStatus,
+                           lambda rec: statuses.append(rec.msg))
         stop = threading.Event()
 
         def drive() -> None:
@@ -136,6 +139,11 @@ def test_a_short_stall_of_a_driving_agent_goes_on_without_an_operator(
             assert wait_until(lambda: agent.supervisor.stall_recoveries == 1
                               and agent.supervisor.state is RobotState.RUNNING
                               and arduino.wheel_setpoints_radps[0] > 0, timeout_s=10.0), states
+            # The count reaches the status (and `convoy status`); a bus-driven leader runs no
+            # course, so it reports no course clock.
+            assert wait_until(lambda: bool(statuses) and statuses[-1].recoveries == 1,
+                              timeout_s=5.0)
+            assert statuses[-1].course_s is None
         finally:
             stop.set()
             for thread in threads:

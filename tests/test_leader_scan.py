@@ -278,12 +278,14 @@ def test_the_course_clock_through_its_start_delay_at_a_low_rate_and_behind_an_ob
     course = leader.course
     assert course is not None
     pose = Pose2D(x_m=0.0, y_m=0.0)
+    assert leader.course_time_s is None  # not started: nothing for the status to report
     leader.start_course(0.0)  # the course itself starts at 1.0
 
     def at(t_s: float) -> tuple[float, float]:
         return leader.command(pose, now_mono_ns=round(t_s * 1e9))
 
     assert at(0.3) == (0.0, 0.0) and at(0.9) == (0.0, 0.0)  # the start delay: standing
+    assert leader.course_time_s == pytest.approx(-0.1)
     # 5 Hz ticks follow the course's clock exactly, from its start on: no lag, no slowing.
     for k in range(1, 40):
         t_s = 1.0 + 0.2 * k
@@ -295,4 +297,5 @@ def test_the_course_clock_through_its_start_delay_at_a_low_rate_and_behind_an_ob
         leader.obstacle_blocked = True
         assert at(9.2 + 0.2 * k) == (0.15, 0.5)  # course time stays at 8.2 s
     assert at(15.4) == (0.15, 0.5)  # clear again: 8.4 s, still in the turn
+    assert leader.course_time_s == pytest.approx(8.4)  # what the status reports
     assert course.command_at(14.4) == (0.0, 0.0)  # where the wall clock would be: a stop

@@ -118,6 +118,7 @@ STRATEGIES: dict[type[m.Message], st.SearchStrategy[m.Message]] = {
         link_ages_s=st.dictionaries(st.text(max_size=16), finite, max_size=6),
         rejected=st.dictionaries(st.text(max_size=24), st.integers(0, 2**62), max_size=6),
         pose=pose2d, v_mps=finite, gap_m=st.none() | finite, controller=st.text(max_size=32),
+        recoveries=st.integers(0, 2**40), course_s=st.none() | finite,
         **header(),
     ),
     m.ConvoyTopology: topologies(),

@@ -50,7 +50,7 @@ def test_board_lists_present_robots_in_convoy_order(fleet: tuple[MemoryBus, Memo
             version=3, columns=(Column(robots=("c", "a", "b")),)))
         robots.publish(robot_key(FLEET, "a", "status"), _status(
             "a", 1, RobotState.DEGRADED, gap_m=0.31, predecessor="c",
-            link_ages_s={"predecessor": 0.7}, faults=("predecessor_stale",)))
+            link_ages_s={"predecessor": 0.7}, faults=("predecessor_stale",), recoveries=2))
         robots.publish(robot_key(FLEET, "a", "pose"), PoseEstimate(
             pose=Pose2D(x_m=1.5, y_m=-2.0, yaw_rad=0.5), twist=Twist2D(v_mps=0.12)))
         snap = board.snapshot()
@@ -61,6 +61,7 @@ def test_board_lists_present_robots_in_convoy_order(fleet: tuple[MemoryBus, Memo
         assert (a.x_m, a.y_m, a.v_mps) == (1.5, -2.0, 0.12)
         assert a.predecessor == "c" and a.predecessor_age_s == 0.7
         assert a.faults == ("predecessor_stale",)
+        assert a.recoveries == 2
         assert a.pose_age_s is not None and 0.0 <= a.pose_age_s < 1.0
         assert snap.row("b") is not None and snap.row("b").state is None  # type: ignore[union-attr]
         assert snap.topology_version == 3
@@ -90,14 +91,19 @@ def test_table_json_and_summary_show_every_robot(fleet: tuple[MemoryBus, MemoryB
     with StatusBoard(op, FLEET) as board:
         for i, rid in enumerate(("r0", "r1")):
             robots.declare_token(robot_key(FLEET, rid, "alive"))
-            robots.publish(robot_key(FLEET, rid, "status"), _status(rid, i, RobotState.RUNNING))
+            robots.publish(robot_key(FLEET, rid, "status"),
+                           _status(rid, i, RobotState.RUNNING, recoveries=7 * i))
         snap = board.snapshot()
-    console = Console(width=200, record=True)
+    console = Console(width=250, record=True)
     console.print(render_table(snap))
     text = console.export_text()
     assert "r0" in text and "r1" in text and "RUNNING" in text and "offboard service" in text
+    assert "recoveries" in text
+    r1_line = next(line for line in text.splitlines() if line.lstrip("│ ").startswith("r1"))
+    assert " 7 " in r1_line
     data = snapshot_json(snap)
     assert [r["robot_id"] for r in data["robots"]] == ["r0", "r1"]
+    assert [r["recoveries"] for r in data["robots"]] == [0, 7]
     assert summary_line(snap) == "fleet lab: 2 robot(s) (2 RUNNING); offboard service absent"
 
 

@@ -48,6 +48,9 @@ class RobotRow:
     predecessor_age_s: float | None = None
     """The age of the predecessor's data as the robot itself measured it (from its status)."""
     faults: tuple[str, ...] = ()
+    recoveries: int = 0
+    """Short stalls and lone board trips the robot went on from by itself (safety rules 3a and
+    6a); a count that keeps growing points at a loaded computer or a slow serial link."""
 
 
 @dataclass(frozen=True)
@@ -157,7 +160,7 @@ class StatusBoard:
                           predecessor=st.predecessor,
                           predecessor_age_s=st.link_ages_s.get("predecessor"),
                           faults=st.faults, x_m=st.pose.x_m, y_m=st.pose.y_m,
-                          yaw_rad=st.pose.yaw_rad, v_mps=st.v_mps)
+                          yaw_rad=st.pose.yaw_rad, v_mps=st.v_mps, recoveries=st.recoveries)
         if pose is not None:
             msg, t_ns = pose
             # The pose stream is 10x fresher than the status, so it wins for position and speed.
@@ -214,8 +217,9 @@ def render_table(snap: BoardSnapshot, *, title_suffix: str = "") -> Any:
         title += f", topology v{snap.topology_version}"
     table = Table(title=title + title_suffix, expand=False)
     for col in ("robot", "role", "index", "state", "x (m)", "y (m)", "yaw (rad)", "v (m/s)",
-                "gap (m)", "pose age (s)", "pred age (s)", "faults"):
-        table.add_column(col, justify="right" if "(" in col or col == "index" else "left")
+                "gap (m)", "pose age (s)", "pred age (s)", "recoveries", "faults"):
+        table.add_column(col, justify="right" if "(" in col or col in ("index", "recoveries")
+                         else "left")
     for r in snap.robots:
         if not r.present:
             state = "[red]absent[/]"
@@ -228,6 +232,7 @@ def render_table(snap: BoardSnapshot, *, title_suffix: str = "") -> Any:
             state, _num(r.x_m), _num(r.y_m), _num(r.yaw_rad), _num(r.v_mps), _num(r.gap_m),
             _age(r.pose_age_s),
             "-" if r.predecessor is None else f"{_age(r.predecessor_age_s)} ({r.predecessor})",
+            str(r.recoveries) if r.recoveries else "-",
             ", ".join(r.faults)[:60] or "-",
         )
     offboard = "[green]present[/]" if snap.offboard_present else "[yellow]absent[/]"
