@@ -33,6 +33,16 @@ def test_a_saturated_yaw_rate_slows_the_robot_onto_the_same_arc() -> None:
     assert g.apply(0.0, 3.0, t_s=0.0, gap_m=None)[:2] == pytest.approx((0.0, 2.0))
 
 
+def test_a_robot_held_by_the_gap_stops_rather_than_creeps() -> None:
+    """Near its stopping point the gap's speed is 1.5/s × the free distance, an approach that
+    never ends; within 5 mm of that point the robot stops instead."""
+    g = SafetyGuard(GuardLimits(safety_distance_m=0.15, stop_margin_m=0.03))
+    assert g.max_speed_for_gap(0.15 + 0.03 + 0.006) == pytest.approx(1.5 * 0.006)
+    assert g.max_speed_for_gap(0.15 + 0.03 + 0.004) == 0.0
+    out = g.apply(0.2, 0.0, t_s=0.0, gap_m=0.15 + 0.03 + 0.004)
+    assert out.v_mps == 0.0 and out.gap_limited
+
+
 def test_acceleration_limit() -> None:
     g = SafetyGuard(GuardLimits(a_max_mps2=0.5, alpha_max_radps2=4.0))
     g.apply(0.0, 0.0, t_s=0.0, gap_m=None)

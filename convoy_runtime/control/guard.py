@@ -15,6 +15,11 @@ from typing import NamedTuple
 
 __all__ = ["GuardLimits", "GuardOutput", "SafetyGuard"]
 
+# Within this much of its stopping point a robot held by the gap stops instead of creeping up
+# on it at gap_gain_per_s × the free distance, which never quite ends and which each robot
+# behind a creeping one would add to.
+_CREEP_M = 0.005
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class GuardLimits:
@@ -82,7 +87,7 @@ class SafetyGuard:
         distance, given the centre-to-centre distance ``gap_m`` to the robot ahead."""
         lim = self.limits
         free = gap_m - lim.safety_distance_m - lim.stop_margin_m
-        if free <= 0.0:
+        if free <= _CREEP_M:
             return 0.0
         return min(math.sqrt(2.0 * lim.a_max_mps2 * free), lim.gap_gain_per_s * free)
 
