@@ -167,8 +167,10 @@ class LidarSettings(Section):
     mount_x_m: float = Field(0.05, description="Scanner position ahead of the wheel axle.")
     scan_latency_s: float = Field(
         0.1, ge=0, le=1.0,
-        description="From a scan's measurement to its arrival (one scan period on a URG-04LX); "
-        "the odometry pose sent with the scan is taken this far back.",
+        description="From a scan's measurement to its arrival (one scan period on a URG-04LX), "
+        "used only for a scanner without the time-stamp mode (the driver otherwise dates each "
+        "scan from the scanner's own timer); the odometry pose sent with the scan is taken "
+        "this far back.",
     )
 
 

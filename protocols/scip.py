@@ -45,11 +45,13 @@ __all__ = [
     "build_pp",
     "build_qt",
     "build_rs",
+    "build_tm",
     "build_vv",
     "checksum",
     "decode_info",
     "decode_parameters",
     "decode_scan",
+    "decode_time_reply",
     "decode_timestamp",
     "decode_value",
     "decode_values",
@@ -127,12 +129,44 @@ _SCAN_STATUS: dict[str, str] = {
     "99": "scan data follows",
 }
 
+# TM, SS, CR and HS as C-42-03320B sections 8.6 to 8.9 give them.
+_TM_STATUS: dict[str, str] = {
+    "01": "invalid control code",
+    "02": "time-adjust mode is already on",
+    "03": "time-adjust mode is already off",
+    "04": "time requested while time-adjust mode is off",
+}
+
+_SS_STATUS: dict[str, str] = {
+    "01": "bit rate has a non-numeric value",
+    "02": "invalid bit rate",
+    "03": "sensor is already running at that bit rate",
+    "04": "not compatible with the sensor model",
+}
+
+_CR_STATUS: dict[str, str] = {
+    "01": "invalid speed ratio",
+    "02": "speed ratio is out of range",
+    "03": "motor is already running at that speed",
+    "04": "incompatible with the sensor model",
+}
+
+_HS_STATUS: dict[str, str] = {
+    "01": "parameter error",
+    "02": "already running in that mode",
+    "03": "incompatible with the sensor model",
+}
+
 _COMMAND_STATUS: dict[str, dict[str, str]] = {
     "BM": {"01": "unable to control the laser", "02": "laser is already on"},
     "MD": _SCAN_STATUS,
     "MS": _SCAN_STATUS,
     "GD": _SCAN_STATUS,
     "GS": _SCAN_STATUS,
+    "TM": _TM_STATUS,
+    "SS": _SS_STATUS,
+    "CR": _CR_STATUS,
+    "HS": _HS_STATUS,
 }
 
 
@@ -276,6 +310,34 @@ def build_qt(tag: str = "") -> bytes:
 def build_rs(tag: str = "") -> bytes:
     """``RS``: reset the sensor to its power-on state (laser off, settings restored)."""
     return build_command("RS", tag=tag)
+
+
+def build_tm(control: int, tag: str = "") -> bytes:
+    """``TM``: time-adjust mode on (``0``), read the sensor's timer (``1``), mode off (``2``).
+
+    While the mode is on the laser is off and the sensor takes no other command (section 8.6).
+    """
+    if control not in (0, 1, 2):
+        raise ValueError(f"TM control code must be 0, 1 or 2, got {control}")
+    return build_command("TM", str(control), tag)
+
+
+def decode_time_reply(reply: Reply) -> int:
+    """The sensor's 24-bit timer (ms) from a ``TM1`` reply.
+
+    Raises:
+        DecodeError: reason ``status`` for a status other than ``00``, ``malformed`` for a
+            reply that is not a ``TM1`` answer or has no 4-character time line.
+    """
+    if reply.command != "TM" or reply.echo[2:3] != b"1":
+        raise DecodeError(f"not a TM1 reply: {reply.echo[:16]!r}", reason="malformed")
+    if reply.status != "00":
+        raise DecodeError(
+            f"TM1 failed: {reply.status} ({status_meaning('TM', reply.status)})", reason="status"
+        )
+    if len(reply.lines) != 1:
+        raise DecodeError(f"TM1 reply with {len(reply.lines)} time lines", reason="malformed")
+    return decode_timestamp(reply.lines[0])
 
 
 def _check_steps(start_step: int, end_step: int, cluster_count: int) -> None:

@@ -361,7 +361,10 @@ class LeaderRole:
 
     def _on_scan(self, scan: Any) -> None:
         """URG reader thread: stream the scan; keep it for the obstacle check."""
-        measured_ns = scan.stamp_ns - int(self.s.lidar.scan_latency_s * 1e9)
+        measured_ns = scan.measured_ns
+        if measured_ns is None or not 0 <= scan.stamp_ns - measured_ns <= 1_000_000_000:
+            # No time-stamp mode, or a mapping a sensor reset has made stale: date by arrival.
+            measured_ns = scan.stamp_ns - int(self.s.lidar.scan_latency_s * 1e9)
         with self._lock:
             self._latest_scan = scan
             self._scan_mono_ns = scan.stamp_ns

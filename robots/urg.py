@@ -12,6 +12,16 @@ device vanishing, closes the port and reconnects (retrying until stopped). :meth
 ``QT``; :meth:`close` closes the port.
 
 No-return readings (the sensor's error codes, < 20 mm) are reported as ``math.inf``.
+
+Scan times: at each connection the driver reads the sensor's timer with the time-stamp mode
+(``TM0``, ten ``TM1`` probes, ``TM2``; SCIP 2.0 section 8.6) and keeps the probe with the shortest
+round trip: the host time half-way through it is taken for the timer's reading. Each scan's
+24-bit stamp (its first step) is then unwrapped and mapped to the host clock
+(:attr:`UrgScan.measured_ns`). The sensor's crystal drifts against the host's by tens of ppm, so
+the mapping is also corrected by the arrivals: the shortest delay from a scan's first step to
+its arrival over each window of scans is the same while the clocks keep pace, and a change of it
+is drift (:class:`ScannerClock`). A sensor without the time-stamp mode leaves ``measured_ns``
+``None``, and the caller dates the scan by its arrival.
 """
 
 from __future__ import annotations
@@ -29,7 +39,7 @@ from convoy_runtime.errors import DeviceError
 from protocols import scip
 from protocols.errors import DecodeError
 
-__all__ = ["NO_RETURN_M", "UrgDriver", "UrgScan", "UrgStats"]
+__all__ = ["NO_RETURN_M", "ScannerClock", "UrgDriver", "UrgScan", "UrgStats"]
 
 _log = logging.getLogger(__name__)
 
@@ -54,6 +64,8 @@ class UrgScan:
         angle_increment_rad: angle between consecutive beams (rad).
         range_min_m, range_max_m: the sensor's valid measuring range (m).
         scan_period_s: time of one scan (s).
+        measured_ns: host clock (``clock_ns``) at the scan's first step, mapped from
+            ``device_stamp_ms`` through the time-stamp mode; ``None`` if the sensor has none.
     """
 
     seq: int
@@ -65,6 +77,7 @@ class UrgScan:
     range_min_m: float
     range_max_m: float
     scan_period_s: float
+    measured_ns: int | None = None
 
     @property
     def angle_max_rad(self) -> float:
@@ -94,6 +107,63 @@ class UrgStats:
     disconnects: int
     reconnects: int
     callback_errors: int
+
+
+class ScannerClock:
+    """Maps the sensor's 24-bit millisecond timer to the host clock (pure; one per connection).
+
+    ``sync`` anchors it: the host time (ns) at which the timer read ``device_ms``. :meth:`map`
+    unwraps each scan's stamp (stamps come in order, less than 2**23 ms apart) and adds the
+    drift correction: for every ``window`` scans, the shortest delay from first step to arrival
+    is compared with the first window's, and the difference (the host clock gained or lost
+    against the sensor's) is applied from then on, half of each new step at a time so one late
+    window cannot jerk it.
+    """
+
+    def __init__(self, host_ns: int, device_ms: int, *, window: int = 50) -> None:
+        """Anchor the map at one (host time, timer reading) pair; ``window`` scans per drift step."""
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        self._host_ns = host_ns
+        self._device_ms = device_ms
+        self._last_stamp_ms = device_ms
+        self._unwrapped_ms = device_ms
+        self._window = window
+        self._count = 0
+        self._window_min_ns: int | None = None
+        self._reference_ns: int | None = None
+        self._correction_ns = 0
+
+    @property
+    def anchor(self) -> tuple[int, int]:
+        """The sync point: (host time in ns, timer reading in ms)."""
+        return self._host_ns, self._device_ms
+
+    @property
+    def correction_ns(self) -> int:
+        """The drift correction applied so far (ns; positive: the host clock runs fast)."""
+        return self._correction_ns
+
+    def map(self, stamp_ms: int, arrival_ns: int) -> int:
+        """Host time (ns) of the scan stamped ``stamp_ms`` that arrived at ``arrival_ns``."""
+        step = (stamp_ms - self._last_stamp_ms) % scip.TIMESTAMP_MODULUS_MS
+        if step >= scip.TIMESTAMP_MODULUS_MS // 2:
+            step -= scip.TIMESTAMP_MODULUS_MS
+        self._last_stamp_ms = stamp_ms
+        self._unwrapped_ms += step
+        synced_ns = self._host_ns + (self._unwrapped_ms - self._device_ms) * 1_000_000
+        delay_ns = arrival_ns - synced_ns
+        if self._window_min_ns is None or delay_ns < self._window_min_ns:
+            self._window_min_ns = delay_ns
+        self._count += 1
+        if self._count % self._window == 0:
+            if self._reference_ns is None:
+                self._reference_ns = self._window_min_ns
+            else:
+                target = self._window_min_ns - self._reference_ns
+                self._correction_ns += (target - self._correction_ns) // 2
+            self._window_min_ns = None
+        return synced_ns + self._correction_ns
 
 
 @dataclass(slots=True)
@@ -130,6 +200,7 @@ class UrgDriver:
         read_timeout_s: float = 0.02,
         on_scan: Callable[[UrgScan], None] | None = None,
         clock_ns: Callable[[], int] = time.time_ns,
+        clock_probes: int = 10,
     ) -> None:
         """Configure the driver; nothing is opened until :meth:`open` or :meth:`start`.
 
@@ -144,6 +215,8 @@ class UrgDriver:
             read_timeout_s: longest a single port read blocks (s); bounds stop latency.
             on_scan: called on the reader thread with every scan; keep it short.
             clock_ns: host clock stamping the scans (ns).
+            clock_probes: ``TM1`` readings of the sensor's timer per connection (0: do not use
+                the time-stamp mode; scans then have no ``measured_ns``).
         """
         if timeout_scans <= 0 or reply_timeout_s <= 0 or reconnect_delay_s < 0:
             raise ValueError("timeouts must be positive and the reconnect delay non-negative")
@@ -158,6 +231,8 @@ class UrgDriver:
         self._read_timeout_s = read_timeout_s
         self._on_scan = on_scan
         self._clock_ns = clock_ns
+        self._clock_probes = clock_probes
+        self._scanner_clock: ScannerClock | None = None
         self._port: serial.SerialBase | None = None
         self._buffer = bytearray()
         self._version: dict[str, str] = {}
@@ -195,6 +270,11 @@ class UrgDriver:
         if self._params is None:
             raise DeviceError(f"URG on {self._url} has not been opened")
         return self._params
+
+    @property
+    def scanner_clock(self) -> ScannerClock | None:
+        """The map from the sensor's timer to the host clock of the last connection, if any."""
+        return self._scanner_clock
 
     @property
     def is_running(self) -> bool:
@@ -304,9 +384,12 @@ class UrgDriver:
         try:
             # A URG booting in SCIP 1.1 switches here; one already in 2.0 refuses it, harmlessly.
             self._try_transact(b"SCIP2.0\n", timeout_s=0.3)
+            # A host that died in time-adjust mode left the sensor refusing everything but TM.
+            self._try_transact(scip.build_tm(2), timeout_s=0.3)
             self._transact(scip.build_qt())
             version = scip.decode_info(self._transact(scip.build_vv()))
             params = scip.decode_parameters(scip.decode_info(self._transact(scip.build_pp())))
+            self._scanner_clock = self._sync_clock()
         except DecodeError as exc:
             self._close_port()
             raise DeviceError(f"URG on {self._url} sent an invalid VV/PP reply: {exc}") from exc
@@ -315,6 +398,57 @@ class UrgDriver:
             raise
         self._version = version
         self._params = params
+
+    def _sync_clock(self) -> ScannerClock | None:
+        """Read the sensor's timer in time-stamp mode; ``None`` if it has no such mode."""
+        if self._clock_probes <= 0:
+            return None
+        reply = self._try_transact(scip.build_tm(0), timeout_s=min(self._reply_timeout_s, 0.5))
+        if reply is None or reply.status not in ("00", "02"):
+            status = "no reply" if reply is None else reply.status
+            _log.info("URG on %s has no time-stamp mode (%s); scans dated by arrival",
+                      self._url, status)
+            return None
+        best: tuple[int, int, int] | None = None  # (round trip, host mid-point, timer)
+        try:
+            for _ in range(self._clock_probes):
+                sent_ns, reply, received_ns = self._timed_tm1()
+                device_ms = scip.decode_time_reply(reply)
+                round_trip_ns = received_ns - sent_ns
+                if best is None or round_trip_ns < best[0]:
+                    best = (round_trip_ns, sent_ns + round_trip_ns // 2, device_ms)
+        finally:
+            self._try_transact(scip.build_tm(2))
+        assert best is not None
+        _log.debug("URG on %s: timer %d ms at host %d ns (round trip %.2f ms)",
+                   self._url, best[2], best[1], best[0] * 1e-6)
+        return ScannerClock(best[1], best[2])
+
+    def _timed_tm1(self) -> tuple[int, scip.Reply, int]:
+        """Send ``TM1``; (host time sent, reply, host time its last byte was read).
+
+        The reply is read up to its blank line byte by byte (it is a dozen bytes), so its
+        arrival is seen when it lands, not when a chunked read times out.
+        """
+        assert self._port is not None
+        command = scip.build_tm(1)
+        deadline = time.monotonic() + self._reply_timeout_s
+        sent_ns = self._clock_ns()
+        self._write(command)
+        while time.monotonic() < deadline:
+            try:
+                frame = bytes(self._port.read_until(b"\n\n", 256))
+            except (serial.SerialException, OSError) as exc:
+                raise DeviceError(f"URG on {self._url}: read failed: {exc}") from exc
+            received_ns = self._clock_ns()
+            start = frame.find(b"TM1\n")
+            if start < 0 or not frame.endswith(b"\n\n"):
+                continue  # noise, or a late reply to something else
+            try:
+                return sent_ns, scip.parse_reply(frame[start:]), received_ns
+            except DecodeError:
+                continue
+        raise DeviceError(f"URG on {self._url} did not answer TM1")
 
     def _start_stream(self) -> None:
         params = self.parameters
@@ -479,6 +613,8 @@ class UrgDriver:
         first_step = decoded.start_step + (cluster - 1) / 2.0
         now_ns = self._clock_ns()
         self._last_scan_s = time.monotonic()
+        clock = self._scanner_clock
+        measured_ns = None if clock is None else clock.map(decoded.timestamp_ms, now_ns)
         with self._new_scan:
             self._seq += 1
             scan = UrgScan(
@@ -491,6 +627,7 @@ class UrgDriver:
                 range_min_m=params.min_range_mm * 0.001,
                 range_max_m=params.max_range_mm * 0.001,
                 scan_period_s=params.scan_period_s,
+                measured_ns=measured_ns,
             )
             self._latest = scan
             self._counters.scans_ok += 1

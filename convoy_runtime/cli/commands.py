@@ -257,6 +257,39 @@ def bench_camera(
         print_camera_bench(result)
 
 
+@bench_app.command("scanner-clock")
+def bench_scanner_clock(
+    scans: Annotated[int, typer.Option(min=10, help="Scans to read (10 per second).")] = 300,
+    drift_ppm: Annotated[float, typer.Option(help="How fast the virtual scanner's timer runs "
+                                             "against the host clock (ppm).")] = 100.0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """How well scans are dated: by arrival, by the URG's time-stamp mode, and with drift.
+
+    Examples:
+
+      convoy bench scanner-clock
+
+      convoy bench scanner-clock --scans 1200 --drift-ppm 50 --json
+    """
+    from rich.progress import Progress
+
+    from convoy_runtime.bench.scanner_clock import (
+        print_scanner_clock_bench,
+        run_scanner_clock_bench,
+    )
+
+    with Progress(transient=True, disable=as_json) as progress:
+        task = progress.add_task("reading scans", total=scans)
+        result = run_scanner_clock_bench(
+            scans=scans, drift_ppm=drift_ppm,
+            progress=lambda done, total: progress.update(task, completed=done))
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+    else:
+        print_scanner_clock_bench(result)
+
+
 @bench_app.command("agent")
 def bench_agent(
     duration: Annotated[float, typer.Option(help="Measurement window (s).")] = 30.0,

@@ -45,6 +45,12 @@ DROPOUT_CODES = (6, 7, 8, 9)
 
 _MAX_LINE_BYTES = 256
 _MAX_BACKLOG_SCANS = 2
+#: Scans whose readings are kept, so every request for one scan gets the same data set.
+_KEPT_SCANS = 4
+#: Bit rates ``SS`` accepts (C-42-03320B section 8.7).
+SS_BIT_RATES = frozenset({19200, 38400, 57600, 115200, 250000, 500000, 750000})
+#: The bit rate a URG-04LX ships with.
+DEFAULT_BIT_RATE = 115200
 
 
 def square_room_ranges(*, half_size_m: float = 2.0) -> RangeFn:
@@ -89,9 +95,22 @@ class VirtualUrg:
     """The SCIP 2.0 state machine of a URG-04LX (no sockets, no threads; thread-safe).
 
     Commands answered: ``VV``, ``PP``, ``II``, ``BM``, ``QT``, ``RS``, ``MD``/``MS``,
-    ``GD``/``GS``; anything else gets status ``0E``. The mirror turns once per scan period; a
-    continuous scan is sent when the mirror completes it, stamped with the device's 24-bit
-    millisecond timer at its first step.
+    ``GD``/``GS``, ``TM``, ``SS``, ``CR``, ``HS``; anything else gets status ``0E``, as ``ND``,
+    ``ME`` and ``RB`` do on a real URG-04LX. The mirror turns once per scan period; a continuous
+    scan is sent when the mirror completes it, stamped with the device's 24-bit millisecond
+    timer at its first step.
+
+    Each scan is measured once: every reply that carries it (a ``GD`` or a stream's ``MD``)
+    has the same time stamp and the same ranges. A ``GD`` answers with the latest scan
+    completed with the laser on; when none is complete yet (just after power-on or ``BM``) the
+    reply waits for the first one, so no time stamp is ever from before the laser came on.
+
+    ``TM0`` enters the time-adjust mode (laser off, stream stopped), ``TM1`` reads the timer,
+    ``TM2`` leaves the mode; while it is on every other command is refused with ``0E``
+    (section 8.6 says the sensor takes no other command; it names no status for that). ``SS``
+    checks and records the bit rate but changes nothing on a TCP link, as on USB. ``CR`` and
+    ``HS`` check and record their parameter; the mirror keeps its standard speed and the range
+    noise its sigma (neither effect is modelled).
     """
 
     def __init__(
@@ -104,6 +123,7 @@ class VirtualUrg:
         params: scip.SensorParameters = scip.DEFAULT_PARAMETERS,
         serial_number: str = "H0000000",
         now_s: float | None = None,
+        clock_drift_ppm: float = 0.0,
     ) -> None:
         """Create the device, powered on at ``now_s`` (default ``time.monotonic()``).
 
@@ -115,6 +135,9 @@ class VirtualUrg:
             dropout_probability: chance per beam per scan of an error code instead of a range.
             params: what ``PP`` reports and how the scan is laid out.
             serial_number: what ``VV`` reports as ``SERI``.
+            now_s: power-on time (s, the clock of every ``now_s`` given to this device).
+            clock_drift_ppm: how fast the device's timer runs against that clock (ppm; a
+                real sensor's crystal is off by tens of ppm).
         """
         if noise_sigma_m < 0.0:
             raise ValueError(f"noise_sigma_m must be >= 0, got {noise_sigma_m}")
@@ -126,6 +149,7 @@ class VirtualUrg:
         self._params = params
         self._serial_number = serial_number
         self._rng = random.Random(seed)
+        self._timer_rate = 1.0 + clock_drift_ppm * 1e-6
         self._lock = threading.Lock()
         self._line = bytearray()
         self._pending_raw = bytearray()
@@ -138,7 +162,15 @@ class VirtualUrg:
         self._lines_discarded = 0
         self._boot_s = time.monotonic() if now_s is None else now_s
         self._laser_on = False
+        self._laser_on_s = self._boot_s
         self._stream: _Stream | None = None
+        self._time_adjust = False
+        self._bit_rate = DEFAULT_BIT_RATE
+        self._motor_speed = 0
+        self._high_sensitivity = False
+        # GD requests waiting for the first complete scan: (due time, command line, steps).
+        self._pending_gd: list[tuple[float, bytes, tuple[int, int, int], int]] = []
+        self._scans: dict[int, list[int]] = {}
 
     # ------------------------------------------------------------------ public API
 
@@ -169,14 +201,24 @@ class VirtualUrg:
                 lines_discarded=self._lines_discarded,
             )
 
+    def time_of_stamp(self, stamp_ms: int) -> float:
+        """When (s, in the ``now_s`` clock) the timer read ``stamp_ms`` since the last power-on.
+
+        The ground truth a benchmark compares a driver's scan times with (first 2**24 ms only).
+        """
+        with self._lock:
+            return self._boot_s + stamp_ms / 1000.0 / self._timer_rate
+
     def power_cycle(self, now_s: float) -> None:
         """Return to the power-on state (laser off, no stream, timer restarted) at ``now_s``."""
         with self._lock:
             self._line.clear()
             self._pending_raw.clear()
             self._boot_s = now_s
-            self._laser_on = False
-            self._stream = None
+            self._reset(now_s)
+            self._bit_rate = DEFAULT_BIT_RATE
+            self._motor_speed = 0
+            self._high_sensitivity = False
 
     def inject_raw(self, data: bytes) -> None:
         """Send ``data`` verbatim with the next output (line noise, garbage, partial replies)."""
@@ -223,6 +265,7 @@ class VirtualUrg:
         """
         out = bytearray()
         with self._lock:
+            out += self._answer_pending_gd(now_s)
             stream = self._stream
             period_s = self.scan_period_s
             while stream is not None and stream.next_scan_start_s + period_s <= now_s:
@@ -248,9 +291,10 @@ class VirtualUrg:
     def next_event_s(self) -> float | None:
         """When :meth:`poll` will next have a scan to send (s), or ``None`` if not streaming."""
         with self._lock:
-            if self._stream is None:
-                return None
-            return self._stream.next_scan_start_s + self.scan_period_s
+            due = [entry[0] for entry in self._pending_gd]
+            if self._stream is not None:
+                due.append(self._stream.next_scan_start_s + self.scan_period_s)
+            return min(due) if due else None
 
     # ------------------------------------------------------------------ internals
 
@@ -262,11 +306,29 @@ class VirtualUrg:
         return raw
 
     def _timer_ms(self, at_s: float) -> int:
-        return round((at_s - self._boot_s) * 1000.0)
+        return round((at_s - self._boot_s) * 1000.0 * self._timer_rate)
+
+    def _reset(self, now_s: float) -> None:
+        """Laser off, no stream, no waiting request, time-adjust mode off."""
+        self._laser_on = False
+        self._laser_on_s = now_s
+        self._stream = None
+        self._time_adjust = False
+        self._pending_gd.clear()
+        self._scans.clear()
+
+    def _laser_on_at(self, now_s: float) -> None:
+        if not self._laser_on:
+            self._laser_on = True
+            self._laser_on_s = now_s
 
     def _handle(self, line: bytes, now_s: float) -> bytes:
         self._commands += 1
         code = line[:2]
+        if code == b"TM":
+            return self._handle_tm(line, now_s)
+        if self._time_adjust:
+            return scip.encode_reply(line, "0E")
         if code in (b"MD", b"MS"):
             return self._handle_md(line, now_s)
         if code in (b"GD", b"GS"):
@@ -282,15 +344,87 @@ class VirtualUrg:
             return scip.encode_info_reply(line, "00", self._state_items(now_s))
         if code == b"BM":
             status = "02" if self._laser_on else "00"
-            self._laser_on = True
+            self._laser_on_at(now_s)
             return scip.encode_reply(line, status)
         if code in (b"QT", b"RS"):
-            self._stream = None
-            self._laser_on = False
+            self._reset(now_s)
             if code == b"RS":
                 self._boot_s = now_s
+                self._laser_on_s = now_s
+                self._bit_rate = DEFAULT_BIT_RATE
+                self._motor_speed = 0
+                self._high_sensitivity = False
             return scip.encode_reply(line, "00")
+        if code == b"SS":
+            return self._handle_ss(line)
+        if code == b"CR":
+            return self._handle_cr(line)
+        if code == b"HS":
+            return self._handle_hs(line)
         return scip.encode_reply(line, "0E")
+
+    def _handle_tm(self, line: bytes, now_s: float) -> bytes:
+        if len(line) - 3 > scip.MAX_TAG_CHARS:
+            return scip.encode_reply(line, "0G")
+        control = line[2:3]
+        if control == b"0":
+            if self._time_adjust:
+                return scip.encode_reply(line, "02")
+            self._reset(now_s)
+            self._time_adjust = True
+            return scip.encode_reply(line, "00")
+        if control == b"1":
+            if not self._time_adjust:
+                return scip.encode_reply(line, "04")
+            return scip.encode_reply(line, "00", [scip.encode_timestamp(self._timer_ms(now_s))])
+        if control == b"2":
+            if not self._time_adjust:
+                return scip.encode_reply(line, "03")
+            self._time_adjust = False
+            return scip.encode_reply(line, "00")
+        return scip.encode_reply(line, "01")
+
+    def _handle_ss(self, line: bytes) -> bytes:
+        field = line[2:8]
+        if len(line) - 8 > scip.MAX_TAG_CHARS:
+            return scip.encode_reply(line, "0G")
+        if len(field) != 6 or not field.isdigit():
+            return scip.encode_reply(line, "01")
+        bit_rate = int(field)
+        if bit_rate not in SS_BIT_RATES:
+            return scip.encode_reply(line, "02")
+        if bit_rate == self._bit_rate:
+            return scip.encode_reply(line, "03")
+        self._bit_rate = bit_rate
+        return scip.encode_reply(line, "00")
+
+    def _handle_cr(self, line: bytes) -> bytes:
+        field = line[2:4]
+        if len(line) - 4 > scip.MAX_TAG_CHARS:
+            return scip.encode_reply(line, "0G")
+        if len(field) != 2 or not field.isdigit():
+            return scip.encode_reply(line, "01")
+        speed = int(field)
+        if speed == 99:
+            speed = 0
+        elif speed > 10:
+            return scip.encode_reply(line, "02")
+        if speed == self._motor_speed:
+            return scip.encode_reply(line, "03")
+        self._motor_speed = speed
+        return scip.encode_reply(line, "00")
+
+    def _handle_hs(self, line: bytes) -> bytes:
+        field = line[2:3]
+        if len(line) - 3 > scip.MAX_TAG_CHARS:
+            return scip.encode_reply(line, "0G")
+        if field not in (b"0", b"1"):
+            return scip.encode_reply(line, "01")
+        high = field == b"1"
+        if high == self._high_sensitivity:
+            return scip.encode_reply(line, "02")
+        self._high_sensitivity = high
+        return scip.encode_reply(line, "00")
 
     def _version_items(self) -> list[tuple[str, str]]:
         return [
@@ -343,7 +477,7 @@ class VirtualUrg:
         period_s = self.scan_period_s
         # The mirror turns continuously: the first scan is the next one to begin after now.
         turns = math.ceil((now_s - self._boot_s) / period_s - 1e-9)
-        self._laser_on = True
+        self._laser_on_at(now_s)
         self._stream = _Stream(
             start_step=start_step,
             end_step=end_step,
@@ -364,15 +498,49 @@ class VirtualUrg:
             return scip.encode_reply(line, status)
         if not self._laser_on:
             return scip.encode_reply(line, "10")
-        start_step, end_step, cluster_count = values
         encoding_chars = 3 if line[1:2] == b"D" else 2
-        # The latest complete scan is the one that began a full period before the last turn.
+        steps = (values[0], values[1], values[2])
+        # The latest complete scan is the one that began a full period before the last turn;
+        # it must have been measured with the laser on.
         period_s = self.scan_period_s
-        start_s = self._boot_s + (math.floor((now_s - self._boot_s) / period_s) - 1) * period_s
-        ranges = self._measure(start_s, start_step, end_step, cluster_count, encoding_chars)
+        index = math.floor((now_s - self._boot_s) / period_s + 1e-9) - 1
+        first = self._first_scan_index()
+        if index < first:
+            due_s = self._boot_s + (first + 1) * period_s
+            self._pending_gd.append((due_s, line, steps, encoding_chars))
+            return b""
+        return self._gd_reply(line, steps, encoding_chars, index)
+
+    def _first_scan_index(self) -> int:
+        """Index of the first scan that begins with the laser on."""
+        return max(0, math.ceil((self._laser_on_s - self._boot_s) / self.scan_period_s - 1e-9))
+
+    def _gd_reply(
+        self, line: bytes, steps: tuple[int, int, int], encoding_chars: int, index: int
+    ) -> bytes:
+        start_s = self._boot_s + index * self.scan_period_s
+        try:
+            ranges = self._measure(start_s, *steps, encoding_chars)
+        except Exception:
+            self._scans_failed += 1
+            _log.exception("virtual URG: range source failed, GD not answered with data")
+            return scip.encode_reply(line, "0A")
         return scip.encode_scan_reply(
             line, "00", self._timer_ms(start_s), ranges, encoding_chars=encoding_chars
         )
+
+    def _answer_pending_gd(self, now_s: float) -> bytes:
+        out = bytearray()
+        waiting = []
+        for entry in self._pending_gd:
+            due_s, line, steps, encoding_chars = entry
+            if due_s > now_s:
+                waiting.append(entry)
+                continue
+            index = math.floor((now_s - self._boot_s) / self.scan_period_s + 1e-9) - 1
+            out += self._gd_reply(line, steps, encoding_chars, index)
+        self._pending_gd = waiting
+        return bytes(out)
 
     def _scan_reply(self, stream: _Stream, start_s: float) -> bytes:
         try:
@@ -424,35 +592,19 @@ class VirtualUrg:
         cluster_count: int,
         encoding_chars: int,
     ) -> list[int]:
+        """The readings of steps ``start..end`` of the scan that began at ``start_s``."""
         params = self._params
-        true_m = self._range_fn(start_s)
-        beams = params.last_step - params.first_step + 1
-        if len(true_m) != beams:
-            raise ValueError(f"range_fn returned {len(true_m)} ranges, expected {beams}")
-        max_mm = params.max_range_mm
-        if encoding_chars == 2:
-            max_mm = min(max_mm, 4095)
-        min_mm = params.min_range_mm
-        gauss = self._rng.gauss
-        uniform = self._rng.random
+        readings_all = self._scan_readings(start_s)
+        max_mm = 4095 if encoding_chars == 2 else params.max_range_mm
         readings = []
         for step in range(start_step, end_step + 1):
             index = step - params.first_step
-            if not 0 <= index < beams:
+            if not 0 <= index < len(readings_all):
                 readings.append(NON_MEASURABLE_CODE)
                 continue
-            if self._dropout_probability and uniform() < self._dropout_probability:
-                readings.append(DROPOUT_CODES[int(uniform() * len(DROPOUT_CODES))])
-                continue
-            true_range_m = true_m[index]
-            if not math.isfinite(true_range_m) or true_range_m * 1000.0 > max_mm:
-                readings.append(NO_ECHO_CODE)
-                continue
-            noisy_mm = round((true_range_m + gauss(0.0, self._noise_sigma_m)) * 1000.0)
-            if noisy_mm < min_mm or noisy_mm > max_mm:
-                readings.append(NO_ECHO_CODE)
-            else:
-                readings.append(noisy_mm)
+            reading = readings_all[index]
+            # 2-character encoding cannot carry more than 4095 mm: beyond it, no echo.
+            readings.append(NO_ECHO_CODE if reading > max_mm else reading)
         if cluster_count <= 1:
             return readings
         clustered = []
@@ -461,6 +613,36 @@ class VirtualUrg:
             valid = [r for r in group if r >= scip.MIN_VALID_RANGE_MM]
             clustered.append(min(valid) if valid else group[0])
         return clustered
+
+    def _scan_readings(self, start_s: float) -> list[int]:
+        """Every measurable step of one scan (mm, or an error code), measured once per scan."""
+        key = round((start_s - self._boot_s) / self.scan_period_s)
+        kept = self._scans.get(key)
+        if kept is not None:
+            return kept
+        params = self._params
+        true_m = self._range_fn(start_s)
+        beams = params.last_step - params.first_step + 1
+        if len(true_m) != beams:
+            raise ValueError(f"range_fn returned {len(true_m)} ranges, expected {beams}")
+        max_mm = params.max_range_mm
+        min_mm = params.min_range_mm
+        gauss = self._rng.gauss
+        uniform = self._rng.random
+        readings = []
+        for true_range_m in true_m:
+            if self._dropout_probability and uniform() < self._dropout_probability:
+                readings.append(DROPOUT_CODES[int(uniform() * len(DROPOUT_CODES))])
+                continue
+            if not math.isfinite(true_range_m) or true_range_m * 1000.0 > max_mm:
+                readings.append(NO_ECHO_CODE)
+                continue
+            noisy_mm = round((true_range_m + gauss(0.0, self._noise_sigma_m)) * 1000.0)
+            readings.append(NO_ECHO_CODE if noisy_mm < min_mm or noisy_mm > max_mm else noisy_mm)
+        self._scans[key] = readings
+        for old in [k for k in self._scans if k <= key - _KEPT_SCANS]:
+            del self._scans[old]
+        return readings
 
 
 class VirtualUrgServer:
