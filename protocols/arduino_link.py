@@ -16,6 +16,7 @@ multi-byte fields are little-endian, like the AVR.
 
 from __future__ import annotations
 
+import binascii
 import enum
 import struct
 from collections.abc import Iterable
@@ -356,27 +357,13 @@ class ReceivedFrame:
     frame: Frame
 
 
-def _crc16_table() -> tuple[int, ...]:
-    """The CRC of every byte value as the top byte of a zero register: one step per byte."""
-    table = []
-    for top in range(256):
-        crc = top << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
-        table.append(crc)
-    return tuple(table)
-
-
-_CRC16_TABLE = _crc16_table()
-
-
 def crc16_ccitt_false(data: bytes | bytearray | memoryview) -> int:
-    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor."""
-    crc = 0xFFFF
-    table = _CRC16_TABLE
-    for byte in bytes(data):
-        crc = ((crc << 8) & 0xFF00) ^ table[(crc >> 8) ^ byte]
-    return crc
+    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor.
+
+    The standard library's ``binascii.crc_hqx`` is this CRC when started from 0xFFFF (the
+    golden vectors in ``protocols/golden/`` check it against the firmware's own C code).
+    """
+    return binascii.crc_hqx(data, 0xFFFF)
 
 
 def cobs_encode(data: bytes | bytearray) -> bytes:
