@@ -1,17 +1,7 @@
-"""The project's error tree, rooted here because every layer imports ``protocols``.
+"""The root of the project's error tree, here because every layer imports ``protocols``.
 
-::
-
-    ConvoyError                 root of every error this project raises on purpose
-    ├── ProtocolError           bytes on a wire did not make a valid message
-    │   └── DecodeError         malformed, truncated, oversized or wrong-version payload
-    ├── KeySpaceError           a robot/fleet id or key expression is not valid
-    ├── ConfigError             (convoy_runtime.errors) a config file or env value is wrong
-    ├── BusError                (convoy_runtime.errors) the Zenoh session failed
-    └── DeviceError             (convoy_runtime.errors) a serial device is missing or misbehaves
-
-Foreign exceptions (pydantic's ValidationError, zenoh.ZError, serial.SerialException) are
-mapped to these where they enter the project, so callers catch one family.
+The whole tree, with where each class lives, is written down once, in ``docs/architecture.md``
+("Errors"); ``tests/test_error_tree.py`` keeps that page equal to the code.
 """
 
 from __future__ import annotations

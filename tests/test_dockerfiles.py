@@ -90,10 +90,9 @@ def compose_builds() -> dict[Path, Path]:
 
 def convoy_subcommands() -> set[str]:
     """The commands ``convoy --help`` lists."""
-    from convoy_runtime.cli import main as cli_main
-
-    cli_main._register_optional_commands()
     import typer.main
+
+    from convoy_runtime.cli import main as cli_main
 
     group = typer.main.get_command(cli_main.app)
     names = set(getattr(group, "commands", {}))

@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from convoy_runtime.sim.virtual_urg import VirtualUrg, VirtualUrgServer
+from convoy_runtime.tools.sim.virtual_urg import VirtualUrg, VirtualUrgServer
 from protocols import scip
 from robots.urg import ScannerClock, UrgDriver
 

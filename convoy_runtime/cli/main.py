@@ -1,81 +1,22 @@
-"""The ``convoy`` command line.
+"""The ``convoy`` command line: the setup and run commands, and the entry point.
 
 Each command imports what it needs inside its body, so ``convoy --help`` and the robot-side
-commands start fast and never load numpy.
+commands start fast and never load numpy. The other commands live in one module per topic and
+are put on the application by the imports at the end of this module.
 """
 
 from __future__ import annotations
 
 import json
-import logging
-import sys
 import threading
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import Annotated, Any
 
 import typer
 
 from convoy_runtime import __version__
-from convoy_runtime.errors import ConvoyError
-
-app = typer.Typer(
-    name="convoy",
-    help=(
-        "Run a convoy of small robots over Zenoh: agents on the robots, a router and the "
-        "offboard mapper on a laptop, or the whole fleet simulated on one machine.\n\n"
-        "Start here:\n\n"
-        "  convoy demo                      # router + world + leader + 4 followers, live\n\n"
-        "  convoy router --listen tcp/0.0.0.0:7447\n\n"
-        "  convoy agent --config r1.toml    # on a robot\n\n"
-        "  convoy config dump --role follower > r1.toml"
-    ),
-    no_args_is_help=True,
-    rich_markup_mode="rich",
-    pretty_exceptions_enable=False,
-    context_settings={"help_option_names": ["-h", "--help"]},
-)
-config_app = typer.Typer(help="Check and write config files.", no_args_is_help=True)
-bench_app = typer.Typer(help="Benchmarks that print figures (JSON with --json).",
-                        no_args_is_help=True)
-app.add_typer(config_app, name="config", rich_help_panel="Setup")
-app.add_typer(bench_app, name="bench", rich_help_panel="Benchmarks")
-
-RUN = "Run"
-SETUP = "Setup"
-OPERATE = "Operate"
-
-
-def fail(message: str, *, code: int = 2) -> NoReturn:
-    """Print ``message`` as an error on stderr and exit with ``code``."""
-    from rich.console import Console
-
-    Console(stderr=True).print(f"[bold red]error:[/] {message}", highlight=False)
-    raise typer.Exit(code)
-
-
-def setup_logging(level: str = "INFO") -> None:
-    """One line per event on stderr, journal-friendly (no colour codes, no timestamps twice)."""
-    logging.basicConfig(
-        level=getattr(logging, level.upper(), logging.INFO),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
-
-
-def _version(value: bool) -> None:
-    if value:
-        typer.echo(f"convoy-runtime {__version__}")
-        raise typer.Exit()
-
-
-@app.callback()
-def _root(
-    version: Annotated[
-        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")
-    ] = False,
-) -> None:
-    """Root options."""
-
+from convoy_runtime.cli.app import RUN, SETUP, app, config_app, fail, setup_logging
+from convoy_runtime.engine.errors import ConvoyError
 
 # ------------------------------------------------------------------------------------------
 # Setup
@@ -85,14 +26,14 @@ _ROLES = ("leader", "follower", "router", "world", "offboard")
 
 
 def _settings_class(role: str) -> type[Any]:
-    from convoy_runtime import config
+    from convoy_runtime.engine import config
 
     if role in ("leader", "follower"):
         return config.AgentSettings
     if role == "router":
         return config.RouterSettings
     if role == "world":
-        from convoy_runtime.sim.world_config import WorldSettings
+        from convoy_runtime.tools.sim.world_config import WorldSettings
 
         return WorldSettings
     if role == "offboard":
@@ -129,7 +70,7 @@ def config_check(
 
     Example: convoy config check robots/examples/r1.toml
     """
-    from convoy_runtime.config import load_settings
+    from convoy_runtime.engine.config import load_settings
 
     chosen = role or _guess_role(file)
     try:
@@ -147,7 +88,7 @@ def config_dump(
 
     Example: convoy config dump --role leader > r0.toml
     """
-    from convoy_runtime.config import dump_default_toml
+    from convoy_runtime.engine.config import dump_default_toml
 
     overrides: dict[str, object] = {}
     if role == "leader":
@@ -180,13 +121,13 @@ def doctor(
 
     Example: convoy doctor --endpoint tcp/192.168.1.10:7447
     """
-    from convoy_runtime.doctor import run_doctor
+    from convoy_runtime.tools.doctor import run_doctor
 
     report = run_doctor(endpoint=endpoint, timeout_s=timeout_s)
     if as_json:
         typer.echo(json.dumps(report, indent=2))
     else:
-        from convoy_runtime.doctor import print_doctor
+        from convoy_runtime.tools.doctor import print_doctor
 
         print_doctor(report)
     if not report["ok"]:
@@ -210,8 +151,8 @@ def router(
 
     Example: convoy router --listen tcp/0.0.0.0:7447
     """
-    from convoy_runtime.config import RouterSettings, load_settings
-    from convoy_runtime.router import run_router
+    from convoy_runtime.engine.config import RouterSettings, load_settings
+    from convoy_runtime.tools.router import run_router
 
     try:
         settings = load_settings(RouterSettings, config)
@@ -221,7 +162,7 @@ def router(
             )
         setup_logging(settings.log_level)
         stop = threading.Event()
-        from convoy_runtime.proc import install_stop_signals
+        from convoy_runtime.engine.proc import install_stop_signals
 
         install_stop_signals(stop)
         run_router(settings, stop=stop)
@@ -229,36 +170,24 @@ def router(
         fail(str(exc))
 
 
+# One module per topic; importing it puts its commands on the application.
+from convoy_runtime.cli import (  # noqa: E402
+    commands,
+    deploy,
+    faults,
+    offboard,
+    operate,
+    security,
+    topology,
+)
+
+_COMMAND_MODULES = (commands, security, deploy, operate, faults, offboard, topology)
+
+
 def main() -> None:
     """Console-script entry point."""
-    _register_optional_commands()
     app()
 
 
-_COMMAND_MODULES: tuple[str, ...] = (
-    "convoy_runtime.cli.commands",
-    "convoy_runtime.cli.security",
-    "convoy_runtime.cli.deploy",
-    "convoy_runtime.cli.operate",
-    "convoy_runtime.cli.faults",
-    "convoy_runtime.cli.offboard",
-    "convoy_runtime.cli.topology",
-)
-"""Modules whose import registers more commands on :data:`app` (one per topic)."""
-
-
-def _register_optional_commands() -> None:
-    # Commands defined in other modules register themselves on import; importing them here
-    # (not at module top) keeps the command modules free to import this one.
-    import importlib
-
-    for name in _COMMAND_MODULES:
-        importlib.import_module(name)
-
-
 if __name__ == "__main__":
-    # Run the importable module's app (not this __main__ copy), so that the commands
-    # registered by convoy_runtime.cli.commands are on it.
-    from convoy_runtime.cli.main import main as _main
-
-    _main()
+    main()
