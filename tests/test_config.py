@@ -16,6 +16,7 @@ from convoy_runtime.engine.config import (
     RouterSettings,
     dump_default_toml,
     load_settings,
+    to_toml,
 )
 from convoy_runtime.engine.errors import ConfigError
 
@@ -282,3 +283,11 @@ def test_cli_config_dump_unknown_role() -> None:
     result = runner.invoke(app, ["config", "dump", "--role", "pilot"])
     assert result.exit_code == 2
     assert "unknown role" in _flat(result.output)
+
+
+def test_generated_files_escape_every_string() -> None:
+    # A newline, a quote, a backslash and a tab in a value: the old hand-written writer left
+    # the newline raw and produced a file TOML cannot parse.
+    data = {"name": 'two\nlines "quoted" \\ and\ttab', "robots": [{"id": "r0", "x_m": 1.5}]}
+    text = to_toml(data)
+    assert tomllib.loads(text) == data

@@ -15,13 +15,13 @@ where it came from (the file, or the environment variable).
 
 from __future__ import annotations
 
-import math
 import os
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
+import tomlkit
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -433,15 +433,19 @@ def dump_default_toml(
     """A commented TOML file of the defaults of ``cls`` (``convoy config dump``).
 
     ``overrides`` (nested dict) changes some defaults, e.g. ``{"role": "leader"}``. The
-    environment is not read: the dump shows what a file would hold.
+    environment is not read: the dump shows what a file would hold. Written with tomlkit,
+    which keeps the comments and escapes every string; the result is parsed back as a check.
     """
-    out: list[str] = []
+    doc = tomlkit.document()
     if header:
-        out.extend(f"# {line}".rstrip() for line in header.splitlines())
-        out.append("")
+        for line in header.splitlines():
+            doc.add(tomlkit.comment(line))
+        doc.add(tomlkit.nl())
     instance = _without_environment(cls).model_validate(dict(overrides or {}))
-    _dump_section(instance, [], out)
-    return "\n".join(out).rstrip() + "\n"
+    _dump_section(instance, doc)
+    text = tomlkit.dumps(doc).rstrip() + "\n"
+    tomllib.loads(text)
+    return text
 
 
 def _without_environment(cls: type[BaseModel]) -> type[BaseModel]:
@@ -462,8 +466,8 @@ def _without_environment(cls: type[BaseModel]) -> type[BaseModel]:
     return FileOnly
 
 
-def _dump_section(model: BaseModel, path: list[str], out: list[str], *,
-                  array: bool = False) -> None:
+def _dump_section(model: BaseModel, container: Any) -> None:
+    """Add ``model``'s fields to a tomlkit document or table: scalars, then tables, arrays."""
     fields = type(model).model_fields
 
     def kind(name: str) -> str:
@@ -474,28 +478,33 @@ def _dump_section(model: BaseModel, path: list[str], out: list[str], *,
             return "array"
         return "scalar"
 
-    if path:
-        doc = (type(model).__doc__ or "").strip().splitlines()
-        out.append("")
-        if doc:
-            out.append(f"# {doc[0]}")
-        out.append(f"[[{'.'.join(path)}]]" if array else f"[{'.'.join(path)}]")
     for name, info in fields.items():
         if kind(name) != "scalar":
             continue
         value = getattr(model, name)
         if info.description:
-            out.append(f"# {info.description}")
+            container.add(tomlkit.comment(info.description))
         if value is None:
-            out.append(f"# {name} =")
+            container.add(tomlkit.comment(f"{name} ="))
         else:
-            out.append(f"{name} = {_toml_value(value)}")
+            container.add(name, _plain(value))
     for name in fields:
         if kind(name) == "table":
-            _dump_section(getattr(model, name), [*path, name], out)
+            container.add(name, _section_table(getattr(model, name)))
         elif kind(name) == "array":
+            tables = tomlkit.aot()
             for item in getattr(model, name):
-                _dump_section(item, [*path, name], out, array=True)
+                tables.append(_section_table(item))
+            container.add(name, tables)
+
+
+def _section_table(model: BaseModel) -> Any:
+    table = tomlkit.table()
+    doc = (type(model).__doc__ or "").strip().splitlines()
+    if doc:
+        table.add(tomlkit.comment(doc[0]))
+    _dump_section(model, table)
+    return table
 
 
 def to_toml(data: Mapping[str, Any]) -> str:
@@ -504,44 +513,19 @@ def to_toml(data: Mapping[str, Any]) -> str:
     Used to write the config files a launcher generates (demo, tests); the result is checked
     by parsing it back.
     """
-    out: list[str] = []
-    _write_table(data, [], out)
-    text = "\n".join(out).strip() + "\n"
+    text = tomlkit.dumps(_plain(data)).strip() + "\n"
     tomllib.loads(text)
     return text
 
 
-def _write_table(data: Mapping[str, Any], path: list[str], out: list[str]) -> None:
-    def is_tables(v: Any) -> bool:
-        return isinstance(v, list) and bool(v) and all(isinstance(i, Mapping) for i in v)
-
-    for key, value in data.items():
-        if not isinstance(value, Mapping) and not is_tables(value):
-            out.append(f"{key} = {_toml_value(value)}")
-    for key, value in data.items():
-        if isinstance(value, Mapping):
-            out.extend(["", f"[{'.'.join([*path, key])}]"])
-            _write_table(value, [*path, key], out)
-        elif is_tables(value):
-            for item in value:
-                out.extend(["", f"[[{'.'.join([*path, key])}]]"])
-                _write_table(item, [*path, key], out)
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        return repr(value) if math.isfinite(value) else ("inf" if value > 0 else "-inf")
+def _plain(value: Any) -> Any:
+    """``value`` in the types TOML has: paths as strings, tuples as lists, nested alike."""
+    if isinstance(value, bool | int | float | str):
+        return value
     if isinstance(value, Path):
-        return _toml_value(str(value))
-    if isinstance(value, str):
-        escaped = value.replace("\\", "\\\\").replace('"', '\\"')
-        return f'"{escaped}"'
+        return str(value)
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
+        return [_plain(v) for v in value]
     raise TypeError(f"cannot write {type(value).__name__} as TOML")
