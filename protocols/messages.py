@@ -519,6 +519,8 @@ class SimEventKind(StrEnum):
     COLLISION_ROBOT = "collision_robot"
     COLLISION_WALL = "collision_wall"
     STARTED = "started"
+    BOARD_FAULT = "board_fault"
+    """A firmware board's simulator fell behind real time (or died): the board was cut off."""
 
 
 class SimEvent(Message):

@@ -35,6 +35,7 @@ from pathlib import Path
 from convoy_runtime.bus.base import Bus, Received, Subscription
 from convoy_runtime.config import GeometrySettings
 from convoy_runtime.errors import ConfigError, DeviceError
+from convoy_runtime.sim.firmware_board import FirmwareBoard
 from convoy_runtime.sim.raycast import cast_rays
 from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from convoy_runtime.sim.virtual_camera import CameraRenderer, VirtualCameraServer
@@ -286,6 +287,11 @@ class World:
         """Actual (left, right) wheel angular speeds after the motor lag (rad/s)."""
         robot = self._robot(robot_id)
         return (robot.speed_l, robot.speed_r)
+
+    def wheel_angles_rad(self, robot_id: str) -> tuple[float, float]:
+        """Cumulative (left, right) wheel rotation since the start (rad, forward positive)."""
+        robot = self._robot(robot_id)
+        return (robot.angle_l, robot.angle_r)
 
     def encoder_counts(self, robot_id: str) -> tuple[int, int]:
         """Cumulative (left, right) encoder counts: floor of the wheel's turns × ticks_per_rev."""
@@ -568,18 +574,25 @@ class RunnerStats:
     """SimControl orders applied."""
     controls_rejected: int = 0
     """SimControl orders refused (unknown robot, device error)."""
+    board_faults: int = 0
+    """Firmware boards cut off because their bridge fell behind real time or died."""
+    board_max_lag_s: float = 0.0
+    """The worst lag of a firmware board's AVR clock behind real time (s)."""
 
 
 class _Slot:
     """One robot's devices and bus publisher."""
 
-    def __init__(self, robot: SimRobot, arduino: VirtualArduino,
+    def __init__(self, robot: SimRobot, arduino: VirtualArduino | FirmwareBoard,
                  server: VirtualArduinoServer, history_len: int) -> None:
         self.robot = robot
         self.id = robot.id
         self.arduino = arduino
         self.server = server
         self.plugged = False
+        self.firmware = isinstance(arduino, FirmwareBoard)
+        self.faulted = False
+        """A firmware board that fell behind real time: unpowered until replugged."""
         self.urg: VirtualUrg | None = None
         self.urg_server: VirtualUrgServer | None = None
         self.lidar_port = robot.lidar_port
@@ -633,6 +646,7 @@ class WorldRunner:
             path = settings.map_path()
             world_map = load_map(path) if path is not None else open_floor()
         self.world = World(world_map, seed=settings.seed)
+        self._boards: list[FirmwareBoard] = []
         self._lock = threading.Lock()
         self._slots: dict[str, _Slot] = {}
         history_len = max(4, math.ceil(_HISTORY_S / settings.dt_s) + 2)
@@ -641,15 +655,20 @@ class WorldRunner:
             params = RobotParams.from_settings(geometry, settings.dynamics_of(robot))
             self.world.add_robot(robot.id, x_m=robot.x_m, y_m=robot.y_m, yaw_rad=robot.yaw_rad,
                                  params=params)
-            arduino = VirtualArduino(
-                ticks_per_rev=geometry.ticks_per_rev,
-                telemetry_hz=settings.arduino.telemetry_hz,
-                watchdog_ms=settings.arduino.watchdog_ms,
-                # Like an Uno's bootloader after the DTR reset: HELLO comes a little after the
-                # connection, never inside the port-open of the client (pyserial's socket://
-                # open flushes its input, which would swallow an instant HELLO).
-                boot_delay_s=0.3,
-            )
+            arduino: VirtualArduino | FirmwareBoard
+            if settings.board_of(robot) == "firmware":
+                arduino = self._firmware_board(geometry.ticks_per_rev,
+                                               settings.dynamics_of(robot).full_duty_speed_radps)
+            else:
+                arduino = VirtualArduino(
+                    ticks_per_rev=geometry.ticks_per_rev,
+                    telemetry_hz=settings.arduino.telemetry_hz,
+                    watchdog_ms=settings.arduino.watchdog_ms,
+                    # Like an Uno's bootloader after the DTR reset: HELLO comes a little after
+                    # the connection, never inside the port-open of the client (pyserial's
+                    # socket:// open flushes its input, which would swallow an instant HELLO).
+                    boot_delay_s=0.3,
+                )
             server = VirtualArduinoServer(arduino, host=settings.host, port=robot.arduino_port)
             slot = _Slot(robot, arduino, server, history_len)
             slot.history.append((time.monotonic(), robot.x_m, robot.y_m, robot.yaw_rad))
@@ -685,6 +704,27 @@ class WorldRunner:
         self._started = False
         self.error: BaseException | None = None
         """The exception that stopped the physics thread, if one did."""
+
+    def _firmware_board(self, ticks_per_rev: int, full_duty_speed_radps: float) -> FirmwareBoard:
+        fw = self.settings.firmware
+        try:
+            board = FirmwareBoard(
+                ticks_per_rev=ticks_per_rev,
+                boot_delay_s=fw.boot_delay_ms / 1000.0,
+                elf=Path(fw.elf) if fw.elf else None,
+                bridge=Path(fw.bridge) if fw.bridge else None,
+                full_duty_speed_radps=full_duty_speed_radps,
+            )
+        except BaseException:
+            self._close_boards()
+            raise
+        self._boards.append(board)
+        return board
+
+    def _close_boards(self) -> None:
+        for board in self._boards:
+            board.close()
+        self._boards.clear()
 
     # -- lifecycle ------------------------------------------------------------------------------
 
@@ -750,6 +790,7 @@ class WorldRunner:
                     slot.urg_server = None
                 if slot.camera_server is not None:
                     slot.camera_server.close()
+        self._close_boards()
         if self._started:
             stats = self.stats
             log.info("world stopped: %.1f s simulated in %d steps, %d overruns, %d collisions",
@@ -853,6 +894,8 @@ class WorldRunner:
                 return
             slot.server.close()
             slot.plugged = False
+            if isinstance(slot.arduino, FirmwareBoard):
+                slot.arduino.power_off()
         log.info("%s: Arduino unplugged", robot_id)
 
     def replug(self, robot_id: str) -> None:
@@ -869,6 +912,7 @@ class WorldRunner:
             slot.arduino.reset("power_on")
             slot.server.start()
             slot.plugged = True
+            slot.faulted = False
         log.info("%s: Arduino replugged on port %d", robot_id, slot.server.port)
 
     def reset_board(self, robot_id: str, cause: str = "external") -> None:
@@ -1100,7 +1144,8 @@ class WorldRunner:
                 slot.server.poll_input()
         with self._lock:
             for slot in slots:
-                left, right = slot.arduino.wheel_setpoints_radps if slot.plugged else (0.0, 0.0)
+                left, right = (slot.arduino.wheel_setpoints_radps
+                               if slot.plugged and not slot.faulted else (0.0, 0.0))
                 world.set_wheel_setpoints(slot.id, left, right)
             events = world.step(step_s)
             sim_s = world.sim_time_s
@@ -1109,14 +1154,50 @@ class WorldRunner:
                 slot.history.append((now_s, x, y, yaw))
             self._stats.steps += 1
         for slot in slots:
-            # Even an unplugged board follows the wheels, so that a replug starts counting
-            # from where the wheels really are.
-            slot.arduino.set_encoder_counts(*world.encoder_counts(slot.id))
+            if isinstance(slot.arduino, FirmwareBoard):
+                # The bridge makes the encoder edges up to the wheels' angles over the next
+                # step; an unpowered board sees none and restarts from where the wheels are.
+                slot.arduino.set_wheel_angles(*world.wheel_angles_rad(slot.id), step_s)
+                self._check_board(slot)
+            else:
+                # Even an unplugged board follows the wheels, so that a replug starts counting
+                # from where the wheels really are.
+                slot.arduino.set_encoder_counts(*world.encoder_counts(slot.id))
             if slot.plugged:
                 # A served board hands its bytes to the server; anything returned had no
                 # client to go to, like a UART with nothing attached.
                 slot.arduino.step(sim_s)
         return events
+
+    def _check_board(self, slot: _Slot) -> None:
+        """A firmware board whose AVR clock fell behind real time by more than ``max_lag_ms``
+        (or whose bridge died) is a fault, not slower physics: the world cuts its power
+        (the port closes, the motors stop, as if unplugged) and reports ``board_fault``."""
+        board = slot.arduino
+        assert isinstance(board, FirmwareBoard)
+        lag_s = board.lag_s
+        with self._lock:
+            self._stats.board_max_lag_s = max(self._stats.board_max_lag_s, lag_s)
+        if slot.faulted or not slot.plugged:
+            return
+        limit_s = self.settings.firmware.max_lag_ms / 1000.0
+        if lag_s <= limit_s and board.alive:
+            return
+        slot.faulted = True
+        with self._lock:
+            self._stats.board_faults += 1
+        why = ("its bridge exited" if not board.alive
+               else f"its AVR clock is {lag_s * 1000:.0f} ms behind real time (limit "
+                    f"{limit_s * 1000:.0f} ms): this machine cannot run it in real time")
+        log.error("%s: firmware board fault, board powered off: %s", slot.id, why)
+        self._publish_event(SimEvent(kind=SimEventKind.BOARD_FAULT, robots=(slot.id,),
+                                     sim_time_s=self.world.sim_time_s, sender=self._bus.node_id))
+        # Closing the server joins its thread: the control thread does it.
+        try:
+            self._controls.put_nowait(SimControl(action=SimAction.UNPLUG, robot_id=slot.id,
+                                                 sender=self._bus.node_id))
+        except queue.Full:
+            board.power_off()
 
     def _publish_truths(self) -> None:
         with self._lock:

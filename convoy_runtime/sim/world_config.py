@@ -7,6 +7,7 @@ unknown keys are errors naming the key and the file)::
     fleet = "demo"
     map_file = "lab"            # a shipped map name, a path to a map TOML file, or "" (open floor)
     ports_file = "ports.json"   # where the bound TCP ports are written
+    board = "python"            # every robot's board: "python" model or "firmware" in simavr
 
     [dynamics]                  # shared by every robot unless a robot overrides it
     motor_time_constant_s = 0.05
@@ -15,6 +16,7 @@ unknown keys are errors naming the key and the file)::
     id = "r1"
     x_m = 1.0
     y_m = 3.0
+    board = "firmware"          # this robot's Uno runs the firmware in simavr (default: board)
     lidar = true                # carries a virtual URG-04LX
     lidar_port = 0              # 0 = pick a free port (see ports_file)
     camera = true               # carries a simulated camera (first-person view, JPEG on TCP)
@@ -32,6 +34,7 @@ The map format is documented in ``docs/world.md``; shipped maps live in
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, model_validator
 
@@ -39,12 +42,18 @@ from convoy_runtime.config import GeometrySettings, ProcessSettings, RobotId, Se
 
 __all__ = [
     "ArduinoSimSettings",
+    "BoardKind",
     "CameraSimSettings",
     "DynamicsSettings",
+    "FirmwareSimSettings",
     "LidarSimSettings",
     "SimRobot",
     "WorldSettings",
 ]
+
+BoardKind = Literal["python", "firmware"]
+"""A simulated robot's board: the Python model of the firmware, or the firmware in simavr."""
+
 
 class DynamicsSettings(Section):
     """Drive train and odometry errors of a simulated robot."""
@@ -74,6 +83,11 @@ class DynamicsSettings(Section):
         0.0, gt=-0.5, lt=0.5,
         description="Odometry bias: true right wheel radius = nominal * (1 + this).",
     )
+    full_duty_speed_radps: float = Field(
+        10.2, gt=0,
+        description="Firmware boards: the motor's no-load wheel speed at 100 % PWM duty (the "
+        "duty drives the wheel towards duty * this; 10.2 = 255 / the host's default kff 25).",
+    )
 
 
 class ArduinoSimSettings(Section):
@@ -82,6 +96,27 @@ class ArduinoSimSettings(Section):
     telemetry_hz: float = Field(50.0, gt=0, le=500, description="TELEMETRY frame rate.")
     watchdog_ms: int = Field(
         300, ge=1, le=300, description="Motor watchdog the board boots with (latched until ARM)."
+    )
+
+
+class FirmwareSimSettings(Section):
+    """Robots whose board is the firmware in simavr (``board = "firmware"``)."""
+
+    elf: str = Field(
+        "", description="Firmware ELF to run ('' = build robots/firmware with make and use it)."
+    )
+    bridge: str = Field(
+        "", description="The board bridge executable ('' = build it with make bridge)."
+    )
+    boot_delay_ms: int = Field(
+        300, ge=0, le=5000,
+        description="The bootloader's wait after a reset (DTR on connect, replug) before the "
+        "firmware starts; bytes sent meanwhile are lost, as on an Uno.",
+    )
+    max_lag_ms: float = Field(
+        100.0, gt=0,
+        description="A bridge whose AVR clock falls this far behind real time is a fault: the "
+        "world cuts the board's power (its port closes) and reports board_fault.",
     )
 
 
@@ -135,6 +170,9 @@ class SimRobot(Section):
         0, ge=0, le=65535,
         description="TCP port of its simulated camera if it has one (0: a free port).",
     )
+    board: BoardKind | None = Field(
+        None, description="This robot's board (default: the world's board)."
+    )
     geometry: GeometrySettings | None = Field(
         None, description="This robot's own geometry (default: the world's [geometry])."
     )
@@ -171,6 +209,11 @@ class WorldSettings(ProcessSettings):
         "as JSON here ('' = do not write).",
     )
     host: str = Field("127.0.0.1", description="Address the virtual devices listen on.")
+    board: BoardKind = Field(
+        "python",
+        description="Every robot's board: 'python' (the fast model of the firmware) or "
+        "'firmware' (the firmware ELF in simavr); a robot's own board overrides it.",
+    )
     seed: int = Field(0, description="Seed of every random draw (slip, range noise).")
     geometry: GeometrySettings = Field(
         default_factory=GeometrySettings,
@@ -182,6 +225,9 @@ class WorldSettings(ProcessSettings):
     )
     arduino: ArduinoSimSettings = Field(
         default_factory=ArduinoSimSettings, description="Every robot's virtual Arduino."
+    )
+    firmware: FirmwareSimSettings = Field(
+        default_factory=FirmwareSimSettings, description="The boards that run the firmware."
     )
     lidar: LidarSimSettings = Field(
         default_factory=LidarSimSettings, description="The virtual scanner of lidar robots."
@@ -210,6 +256,10 @@ class WorldSettings(ProcessSettings):
     def geometry_of(self, robot: SimRobot) -> GeometrySettings:
         """The geometry that applies to ``robot``."""
         return robot.geometry if robot.geometry is not None else self.geometry
+
+    def board_of(self, robot: SimRobot) -> BoardKind:
+        """The board that ``robot`` carries."""
+        return robot.board if robot.board is not None else self.board
 
     def dynamics_of(self, robot: SimRobot) -> DynamicsSettings:
         """The dynamics that apply to ``robot``."""

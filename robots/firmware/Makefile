@@ -4,6 +4,10 @@
 #   make test       compile link.c with the host gcc and check it against the golden vectors
 #   make flash      upload with avrdude (PORT=/dev/ttyACM0)
 #   make sim        optional: boot the .hex in simavr and check it sends HELLO on the UART
+#   make bridge     the simulator's board bridge (host gcc + libsimavr): runs the ELF as a
+#                   simulated robot's Uno in `convoy world` ([world] board = "firmware")
+#   make test-elf   build/test/convoy_firmware.elf: the firmware with its test hooks
+#                   (-DCONVOY_TEST_HOOKS: a frame that hangs the main loop, for the watchdog test)
 #   make clean
 
 MCU      ?= atmega328p
@@ -31,7 +35,7 @@ LDFLAGS := -mmcu=$(MCU) -Wl,--gc-sections
 SOURCES := main.c link.c
 OBJECTS := $(SOURCES:%.c=$(BUILD)/%.o)
 
-.PHONY: all size test flash sim clean
+.PHONY: all size test flash sim bridge test-elf clean
 
 all: $(BUILD)/convoy_firmware.hex size
 
@@ -62,6 +66,23 @@ size: $(BUILD)/convoy_firmware.elf
 
 $(BUILD)/host:
 	mkdir -p $@
+
+$(BUILD)/test:
+	mkdir -p $@
+
+$(BUILD)/test/%.o: %.c link.h | $(BUILD)/test
+	$(CC) $(CFLAGS) -DCONVOY_TEST_HOOKS -c $< -o $@
+
+$(BUILD)/test/convoy_firmware.elf: $(SOURCES:%.c=$(BUILD)/test/%.o)
+	$(CC) $(LDFLAGS) $^ -o $@
+
+test-elf: $(BUILD)/test/convoy_firmware.elf
+
+# The bridge links Debian's libsimavr (package libsimavr-dev).
+$(BUILD)/host/board_bridge: bridge/board_bridge.c | $(BUILD)/host
+	$(HOST_CC) -std=gnu11 -O2 -Wall -Wextra -Werror $< -o $@ -lsimavr -lm
+
+bridge: $(BUILD)/host/board_bridge $(BUILD)/convoy_firmware.elf
 
 $(BUILD)/host/golden_vectors.h: $(GOLDEN) gen_golden.py | $(BUILD)/host
 	$(PYTHON) gen_golden.py $(GOLDEN) > $@.tmp && mv $@.tmp $@

@@ -70,6 +70,9 @@ int link_payload_len(uint8_t type)
     case LINK_ARM:
     case LINK_ESTOP:
     case LINK_PING: return 0;
+#ifdef CONVOY_TEST_HOOKS
+    case LINK_TEST_HANG: return 0;
+#endif
     case LINK_HELLO: return 5;
     case LINK_TELEMETRY: return 17;
     case LINK_ACK:

@@ -26,6 +26,9 @@ enum link_type {
     LINK_ARM = 0x03,
     LINK_ESTOP = 0x04,
     LINK_PING = 0x05,
+#ifdef CONVOY_TEST_HOOKS
+    LINK_TEST_HANG = 0x7F, /* test builds only: hang the main loop (watchdog test) */
+#endif
     LINK_HELLO = 0x81,
     LINK_TELEMETRY = 0x82,
     LINK_ACK = 0x83,

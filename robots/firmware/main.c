@@ -8,6 +8,7 @@
  */
 #include <avr/interrupt.h>
 #include <avr/io.h>
+#include <avr/sleep.h>
 #include <avr/wdt.h>
 #include <util/atomic.h>
 
@@ -200,6 +201,10 @@ static uint32_t command_at_ms;
 static uint16_t command_ttl_ms;
 static uint8_t tx_seq;
 
+/* Frames dropped by the receiver, per enum link_reject reason (saturating). Nothing reads
+ * them on the board; they are where a debugger (or the simulator's bridge) looks. */
+uint8_t link_rejected[LINK_REJECT_OVERSIZED + 1];
+
 static void stop_motors(void)
 {
     left.setpoint_mradps = right.setpoint_mradps = 0;
@@ -268,6 +273,12 @@ static void handle(const link_frame_t *f, uint32_t now)
         break;
     case LINK_PING:
         break;
+#ifdef CONVOY_TEST_HOOKS
+    case LINK_TEST_HANG:
+        /* Test builds only: the main loop hangs here and stops feeding the watchdog. */
+        for (;;) {
+        }
+#endif
     default: /* board→host types are not commands */
         status = LINK_STATUS_UNKNOWN_TYPE;
         break;
@@ -364,6 +375,7 @@ int main(void)
     OCR2A = 249;
     TIMSK2 = _BV(OCIE2A);
     uart_init();
+    set_sleep_mode(SLEEP_MODE_IDLE); /* timers and the UART keep running */
     /* Hardware watchdog: a main loop stuck for 120 ms resets the board (motors off). */
     wdt_enable(WDTO_120MS);
     sei();
@@ -388,8 +400,12 @@ int main(void)
         while (uart_read(&byte)) {
             link_frame_t frame;
             enum link_reject reject;
-            if (link_rx_byte(&rx, byte, &frame, &reject) && reject == LINK_REJECT_NONE) {
-                handle(&frame, now);
+            if (link_rx_byte(&rx, byte, &frame, &reject)) {
+                if (reject == LINK_REJECT_NONE) {
+                    handle(&frame, now);
+                } else if (link_rejected[reject] != 0xFFu) {
+                    link_rejected[reject]++;
+                }
             }
         }
         if (armed && (uint32_t)(now - command_at_ms) >= command_ttl_ms) {
@@ -406,5 +422,17 @@ int main(void)
             send_telemetry(now);
         }
         if (armed) PORTB |= _BV(PB5); else PORTB &= (uint8_t)~_BV(PB5);
+        /* Nothing to do until the next interrupt (the 1 kHz tick at the latest): idle. The
+         * check and the sleep are atomic (SEI delays interrupts by one instruction), so a
+         * byte received after the read loop wakes the board instead of waiting a tick. */
+        cli();
+        if (rx_head == rx_tail) {
+            sleep_enable();
+            sei();
+            sleep_cpu();
+            sleep_disable();
+        } else {
+            sei();
+        }
     }
 }
