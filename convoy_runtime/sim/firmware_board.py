@@ -218,6 +218,7 @@ class FirmwareBoard:
         self.elf = Path(elf)
         self._full_duty_speed_radps = full_duty_speed_radps
         self._lock = threading.RLock()
+        self._send_lock = threading.Lock()
         self._boot_delay_s = boot_delay_s
         self._record = record
         self.events: list[BoardEvent] = []
@@ -266,8 +267,9 @@ class FirmwareBoard:
 
     def _send(self, kind: str, payload: bytes = b"") -> None:
         msg = struct.pack("<BH", ord(kind), len(payload)) + payload
-        # A send to a bridge that is gone fails; the reader thread reports its exit.
-        with contextlib.suppress(OSError):
+        # One writer at a time (the world's physics thread and the server thread both send);
+        # a send to a bridge that is gone fails, and the reader thread reports its exit.
+        with self._send_lock, contextlib.suppress(OSError):
             self._sock.sendall(msg)
 
     def _stderr_tail(self) -> str:

@@ -387,6 +387,10 @@ int main(void)
     hello.u.hello.fw_minor = FW_MINOR;
     hello.u.hello.fw_patch = FW_PATCH;
     hello.u.hello.reset_flags = reset_flags;
+    /* A reset can cut a frame short on the line (the UART stops mid-frame); a delimiter
+     * first ends that fragment, so the host's receiver drops it alone and not the HELLO. */
+    static const uint8_t delimiter = 0;
+    uart_write(&delimiter, 1);
     send(&hello);
 
     link_rx_t rx;

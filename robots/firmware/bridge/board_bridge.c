@@ -94,6 +94,7 @@ static int powered = 1;
 static uint64_t held_until; /* total_cycles (bootloader wait: the AVR is held in reset) */
 static uint8_t pending_mcusr;
 static uint32_t boots, watchdog_resets;
+static uint8_t wdrf_seen;
 
 /* UART */
 static uint8_t rx_queue[MAX_MSG * 4];
@@ -366,6 +367,7 @@ static void firmware_start(void)
     /* The bootloader's wait is over: the firmware starts from its reset vector with the
      * reset cause in MCUSR (the bootloader itself is not simulated). */
     avr->data[R_MCUSR] = pending_mcusr;
+    wdrf_seen = pending_mcusr & 0x08u; /* an ordered reset, not the hardware watchdog */
     avr->cycle = 0;
     restart_timers();
     boots++;
@@ -488,11 +490,12 @@ static void run_until(uint64_t end)
         }
         avr_cycle_count_t before = avr->cycle;
         int state = avr_run(avr);
-        if (avr->cycle >= before) {
-            total_cycles += avr->cycle - before;
-        } else {
-            /* simavr reset the core: the hardware watchdog fired */
-            total_cycles += avr->cycle;
+        /* simavr's watchdog reset may restart avr->cycle at 0 */
+        total_cycles += avr->cycle >= before ? avr->cycle - before : avr->cycle;
+        /* The hardware watchdog fired: simavr reset the core and set WDRF in MCUSR, which the
+         * firmware's early_init clears a few instructions later. */
+        uint8_t wdrf = avr->data[R_MCUSR] & 0x08u;
+        if (wdrf && !wdrf_seen) {
             watchdog_resets++;
             boots++;
             wdr_count = 0;
@@ -502,6 +505,7 @@ static void run_until(uint64_t end)
             p[8] = avr->data[R_MCUSR];
             send_msg(M_BOOT, p, sizeof p);
         }
+        wdrf_seen = wdrf;
         if (state == cpu_Done || state == cpu_Crashed) {
             fprintf(stderr, "board_bridge: the AVR stopped (state %d) at pc 0x%04x\n", state,
                     (unsigned)avr->pc);

@@ -1,0 +1,197 @@
+"""The firmware in simavr as a robot's board: conformance with the Python board, and the
+board's promises measured in AVR cycles (see robots/firmware/README.md, docs/world.md)."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
+from protocols.arduino_link import (
+    Ack,
+    Arm,
+    Hello,
+    Nack,
+    NackStatus,
+    ResetCause,
+    SetParams,
+    SetWheels,
+    Telemetry,
+    TelemetryFlags,
+    encode_frame,
+)
+from tests.firmware_script import GAINS_Q8, LinkClient, raw_wire, run_conformance_script
+
+pytestmark = [
+    pytest.mark.timeout(120),
+    pytest.mark.skipif(
+        shutil.which("avr-gcc") is None or not Path("/usr/include/simavr/sim_avr.h").exists(),
+        reason="needs gcc-avr, avr-libc and libsimavr-dev",
+    ),
+]
+
+
+@pytest.fixture(scope="module")
+def built() -> tuple[Path, Path, Path]:
+    from convoy_runtime.sim.firmware_board import build_firmware
+
+    elf, bridge = build_firmware()
+    test_elf, _ = build_firmware(test_hooks=True)
+    return elf, test_elf, bridge
+
+
+def test_python_and_firmware_boards_answer_the_same_script(built: tuple[Path, Path, Path]) -> None:
+    from convoy_runtime.sim.firmware_board import FirmwareBoard
+
+    elf, _, bridge = built
+    python_board = VirtualArduino(ticks_per_rev=1440, boot_delay_s=0.3)
+    with VirtualArduinoServer(python_board, self_step_hz=500) as server:
+        expected = run_conformance_script(server.port)
+    with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge) as board, \
+            VirtualArduinoServer(board) as server:
+        got = run_conformance_script(server.port)
+    assert [s["step"] for s in got] == [s["step"] for s in expected]
+    differences = [(e["step"], e, g) for e, g in zip(expected, got, strict=True) if e != g]
+    assert not differences, "\n".join(f"{name}:\n  python   {e}\n  firmware {g}"
+                                      for name, e, g in differences)
+
+
+def _duty_zero_cycle(board: object, after_cycle: int) -> int | None:
+    """The AVR cycle from which both duties are zero for good, after ``after_cycle``."""
+    zero_at = None
+    for event in board.events:  # type: ignore[attr-defined]
+        if event.kind != "duty" or event.cycle < after_cycle:
+            continue
+        zero_at = event.cycle if event.value == (0.0, 0.0) else None
+    return zero_at
+
+
+def _ack_cycle(board: object, seq: int) -> int:
+    for event in board.events:  # type: ignore[attr-defined]
+        if event.kind == "frame" and isinstance(event.value.frame, Ack) \
+                and event.value.frame.acked_seq == seq:
+            return event.cycle
+    raise AssertionError(f"no ACK of seq {seq}")
+
+
+def test_firmware_stops_the_motors_within_the_ttl_and_latches_until_arm(
+        built: tuple[Path, Path, Path]) -> None:
+    from convoy_runtime.sim.firmware_board import FirmwareBoard
+
+    elf, _, bridge = built
+    with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge, record=True) as board, \
+            VirtualArduinoServer(board) as server:
+        client = LinkClient(server.port)
+        try:
+            client.wait_for(Hello)
+            client.send(SetParams(1440, *GAINS_Q8, 300))
+            client.send(Arm())
+            last = 0
+            for _ in range(5):  # 0.5 s of commands at 10 Hz, each valid for the maximum
+                last = client.send(SetWheels(4000, -4000, 300))
+                time.sleep(0.1)
+            left, right = board.motor_duties
+            assert left > 0.0 > right, "the firmware drives the motors (left forward, right back)"
+            time.sleep(0.5)
+            freq = board.frequency_hz
+            stop_cycle = _duty_zero_cycle(board, _ack_cycle(board, last))
+            assert stop_cycle is not None, "the motors never stopped"
+            ttl_stop_s = (stop_cycle - _ack_cycle(board, last)) / freq
+            # the bridge samples the duty every 0.5 ms of AVR time
+            assert ttl_stop_s <= 0.300 + 0.0005, f"motors at zero {ttl_stop_s * 1000:.1f} ms after"
+            assert ttl_stop_s >= 0.290, f"stopped early: {ttl_stop_s * 1000:.1f} ms"
+            assert board.watchdog_tripped and not board.armed
+            # Latched: commands are refused and the motors stay off until ARM.
+            answer = client.wait_answer(client.send(SetWheels(4000, 4000, 300)))
+            assert isinstance(answer, Nack) and answer.status == NackStatus.NOT_ARMED
+            time.sleep(0.05)
+            assert board.motor_duties == (0.0, 0.0)
+            client.send(Arm())
+            answer = client.wait_answer(client.send(SetWheels(4000, 4000, 300)))
+            assert isinstance(answer, Ack)
+            time.sleep(0.05)
+            assert board.motor_duties[0] > 0.0 and not board.watchdog_tripped
+        finally:
+            client.close()
+
+
+def test_hardware_watchdog_resets_a_hung_main_loop(built: tuple[Path, Path, Path]) -> None:
+    from convoy_runtime.sim.firmware_board import FirmwareBoard
+
+    _, test_elf, bridge = built
+    with FirmwareBoard(ticks_per_rev=1440, elf=test_elf, bridge=bridge, record=True) as board, \
+            VirtualArduinoServer(board) as server:
+        client = LinkClient(server.port)
+        try:
+            client.wait_for(Hello)
+            client.send(SetParams(1440, *GAINS_Q8, 300))
+            client.send(Arm())
+            for _ in range(3):
+                client.send(SetWheels(3000, 3000, 300))
+                time.sleep(0.05)
+            assert board.motor_duties[0] > 0.0
+            mark = client.mark()
+            raw_mark = len(client.raw)
+            boots = len([e for e in board.events if e.kind == "boot"])
+            client.send_raw(raw_wire(0x7F, client.next_seq()))  # test build: hang the loop
+            hello = client.wait_for(Hello, since=mark, timeout_s=2.0)
+            assert hello.frame.reset_flags & ResetCause.WATCHDOG
+            time.sleep(0.05)  # the bridge reports its counters every 5 ms
+            assert board.stats.watchdog_resets == 1
+            boot = [e for e in board.events if e.kind == "boot"][boots]
+            assert boot.value & ResetCause.WATCHDOG
+            # The hang began after the last frame the board sent before it: WDTO_120MS is
+            # 2048 << 3 cycles of the 128 kHz watchdog oscillator, 128 ms.
+            before = [e.cycle for e in board.events if e.kind == "frame" and e.cycle < boot.cycle]
+            hang_to_reset_s = (boot.cycle - before[-1]) / board.frequency_hz
+            assert 0.100 <= hang_to_reset_s <= 0.150, hang_to_reset_s
+            # The reset stopped the motors (pins back to inputs) and the board is disarmed.
+            assert board.motor_duties == (0.0, 0.0)
+            time.sleep(0.1)
+            flags = client.latest_flags(since=mark)
+            assert flags & TelemetryFlags.HW_WATCHDOG_RESET and not flags & TelemetryFlags.ARMED
+            # The reset cut the line mid-frame; the delimiter before HELLO ends the fragment.
+            hello_at = bytes(client.raw).index(encode_frame(hello.frame, 0), raw_mark)
+            assert client.raw[hello_at - 1] == 0
+        finally:
+            client.close()
+
+
+def test_malformed_frames_are_counted_and_never_acted_on(built: tuple[Path, Path, Path]) -> None:
+    from convoy_runtime.sim.firmware_board import FirmwareBoard
+
+    elf, _, bridge = built
+    with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge) as board, \
+            VirtualArduinoServer(board) as server:
+        client = LinkClient(server.port)
+        try:
+            client.wait_for(Hello)
+            client.send(SetParams(1440, *GAINS_Q8, 300))
+            client.send(Arm())
+            time.sleep(0.05)
+            mark = client.mark()
+            bad = [
+                raw_wire(0x04, client.next_seq(), crc_delta=1),  # ESTOP, bad CRC
+                raw_wire(0x01, client.next_seq(), b"\xa0\x0f\xa0\x0f\x2c\x01", crc_delta=-1),
+                b"\x05\x01\x02\x00",  # COBS code past the end
+                b"\x01" * 40 + b"\x00",  # oversized
+                b"\x02\x05\x00",  # truncated
+                raw_wire(0x06, client.next_seq()),  # unknown type
+                raw_wire(0x03, client.next_seq(), b"\x01"),  # ARM with a payload
+            ]
+            for data in bad:
+                client.send_raw(data)
+            time.sleep(0.1)
+            assert [type(f.frame) for f in client.since(mark)
+                    if not isinstance(f.frame, Telemetry)] == []
+            assert board.armed and not board.estop_latched
+            assert board.motor_duties == (0.0, 0.0)  # the bad SET_WHEELS moved nothing
+            counts = dict(zip(("none", "cobs", "truncated", "crc", "unknown_type", "length",
+                               "oversized"), board.peek_symbol("link_rejected", 7), strict=True))
+            assert counts == {"none": 0, "cobs": 1, "truncated": 1, "crc": 2,
+                              "unknown_type": 1, "length": 1, "oversized": 1}
+        finally:
+            client.close()
