@@ -50,12 +50,15 @@ class DemoOptions:
     secure: bool = False
     topology: bool = False
     """Run the topology script: index 2 leaves and re-joins at the tail, split, merge."""
+    board: str = "python"
+    """Every robot's board in the world: ``"python"`` or ``"firmware"`` (simavr)."""
 
     def fleet_options(self) -> FleetOptions:
         """The fleet this demo starts."""
         return FleetOptions(followers=self.followers, controller=self.controller,
                             delay_s=self.delay_s, course=self.course, fleet=self.fleet,
-                            k1=self.k1, k2=self.k2, seed=self.seed, secure=self.secure)
+                            k1=self.k1, k2=self.k2, seed=self.seed, secure=self.secure,
+                            world_overrides={"board": self.board})
 
 
 def plan_demo(opts: DemoOptions) -> FleetPlan:

@@ -3,13 +3,19 @@ board's promises measured in AVR cycles (see robots/firmware/README.md, docs/wor
 
 from __future__ import annotations
 
+import os
 import shutil
+import signal
 import time
 from pathlib import Path
 
 import pytest
 
+from convoy_runtime.bus.memory import MemoryBus
+from convoy_runtime.sim.firmware_board import FirmwareBoard
 from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
+from convoy_runtime.sim.world import WorldRunner
+from convoy_runtime.sim.world_config import FirmwareSimSettings, SimRobot, WorldSettings
 from protocols.arduino_link import (
     Ack,
     Arm,
@@ -23,6 +29,8 @@ from protocols.arduino_link import (
     TelemetryFlags,
     encode_frame,
 )
+from protocols.keys import sim_events_key
+from protocols.messages import SimEvent, SimEventKind
 from tests.firmware_script import GAINS_Q8, LinkClient, raw_wire, run_conformance_script
 
 pytestmark = [
@@ -44,8 +52,6 @@ def built() -> tuple[Path, Path, Path]:
 
 
 def test_python_and_firmware_boards_answer_the_same_script(built: tuple[Path, Path, Path]) -> None:
-    from convoy_runtime.sim.firmware_board import FirmwareBoard
-
     elf, _, bridge = built
     python_board = VirtualArduino(ticks_per_rev=1440, boot_delay_s=0.3)
     with VirtualArduinoServer(python_board, self_step_hz=500) as server:
@@ -79,8 +85,6 @@ def _ack_cycle(board: object, seq: int) -> int:
 
 def test_firmware_stops_the_motors_within_the_ttl_and_latches_until_arm(
         built: tuple[Path, Path, Path]) -> None:
-    from convoy_runtime.sim.firmware_board import FirmwareBoard
-
     elf, _, bridge = built
     with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge, record=True) as board, \
             VirtualArduinoServer(board) as server:
@@ -119,8 +123,6 @@ def test_firmware_stops_the_motors_within_the_ttl_and_latches_until_arm(
 
 
 def test_hardware_watchdog_resets_a_hung_main_loop(built: tuple[Path, Path, Path]) -> None:
-    from convoy_runtime.sim.firmware_board import FirmwareBoard
-
     _, test_elf, bridge = built
     with FirmwareBoard(ticks_per_rev=1440, elf=test_elf, bridge=bridge, record=True) as board, \
             VirtualArduinoServer(board) as server:
@@ -161,8 +163,6 @@ def test_hardware_watchdog_resets_a_hung_main_loop(built: tuple[Path, Path, Path
 
 
 def test_malformed_frames_are_counted_and_never_acted_on(built: tuple[Path, Path, Path]) -> None:
-    from convoy_runtime.sim.firmware_board import FirmwareBoard
-
     elf, _, bridge = built
     with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge) as board, \
             VirtualArduinoServer(board) as server:
@@ -195,3 +195,65 @@ def test_malformed_frames_are_counted_and_never_acted_on(built: tuple[Path, Path
                               "unknown_type": 1, "length": 1, "oversized": 1}
         finally:
             client.close()
+
+
+def _world(board: str = "firmware", **firmware: object) -> WorldRunner:
+    settings = WorldSettings(board="python", firmware=FirmwareSimSettings(**firmware),
+                             robots=[SimRobot(id="r1", x_m=1.0, y_m=1.0, board=board)])
+    return WorldRunner(settings, bus=MemoryBus())
+
+
+def test_firmware_board_drives_the_simulated_robot_in_closed_loop() -> None:
+    with _world() as runner:
+        client = LinkClient(runner.ports["r1"]["arduino"])
+        try:
+            client.wait_for(Hello)
+            client.send(SetParams(1440, *GAINS_Q8, 300))
+            client.send(Arm())
+            mark = client.mark()
+            angles = []
+            for i in range(14):  # 1.4 s: forward left, backward right (turning on the spot)
+                client.send(SetWheels(5000, -3000, 250))
+                time.sleep(0.1)
+                if i in (7, 13):
+                    angles.append((time.monotonic(), *runner.world.wheel_angles_rad("r1")))
+            (t0, l0, r0), (t1, l1, r1) = angles
+            # the firmware's PID holds the simulated motors at the setpoints (mean over 0.6 s)
+            assert (l1 - l0) / (t1 - t0) == pytest.approx(5.0, rel=0.1)
+            assert (r1 - r0) / (t1 - t0) == pytest.approx(-3.0, rel=0.1)
+            telemetry = [f.frame for f in client.since(mark) if isinstance(f.frame, Telemetry)]
+            first, last = telemetry[0], telemetry[-1]
+            # the quadrature edges on D2/D4 and D3/D5 count with the wheels' true sign, at
+            # 1440 counts a revolution
+            rate_l = (last.left_count - first.left_count) / ((last.millis_ms - first.millis_ms) / 1e3)
+            rate_r = (last.right_count - first.right_count) / ((last.millis_ms - first.millis_ms) / 1e3)
+            assert rate_l > 0 > rate_r
+            world_l, world_r = runner.world.encoder_counts("r1")
+            assert last.left_count == pytest.approx(world_l, abs=0.1 * abs(world_l) + 20)
+            assert last.right_count == pytest.approx(world_r, abs=0.1 * abs(world_r) + 20)
+            assert last.left_pwm > 0 > last.right_pwm
+        finally:
+            client.close()
+        assert runner.stats.board_faults == 0
+
+
+def test_a_board_that_falls_behind_real_time_is_a_fault() -> None:
+    events: list[SimEvent] = []
+    with _world(max_lag_ms=50.0) as runner:
+        runner._bus.subscribe(sim_events_key(runner.settings.fleet), SimEvent,
+                              lambda r: events.append(r.msg))
+        board = runner.arduino("r1")
+        assert isinstance(board, FirmwareBoard)
+        os.kill(board.pid, signal.SIGSTOP)  # the host cannot run the AVR for 0.2 s
+        time.sleep(0.2)
+        os.kill(board.pid, signal.SIGCONT)
+        deadline = time.monotonic() + 3.0
+        while runner.plugged("r1") and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert runner.stats.board_faults == 1
+        assert not runner.plugged("r1")  # cut off: its port refuses connections
+        assert [e.robots for e in events if e.kind == SimEventKind.BOARD_FAULT] == [("r1",)]
+        assert runner.stats.board_max_lag_s > 0.05
+        runner.replug("r1")  # a replug powers it up again, in real time
+        time.sleep(0.3)
+        assert runner.plugged("r1") and runner.stats.board_faults == 1

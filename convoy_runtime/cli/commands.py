@@ -89,6 +89,10 @@ def demo(
         bool, typer.Option(help="The unknown room: the leader maps it and passes goals A-D "
                            "through the offboard service.")
     ] = False,
+    firmware: Annotated[
+        bool, typer.Option(help="Every robot's board runs the Uno firmware in simavr "
+                           "(needs gcc-avr, libsimavr-dev) instead of its Python model.")
+    ] = False,
 ) -> None:
     """Run a whole convoy on this machine: router, world, leader and followers as processes.
 
@@ -105,6 +109,8 @@ def demo(
       convoy demo --topology       # leave, join, split, merge while driving
 
       convoy demo --explore        # map the unknown room, pass goals A-D
+
+      convoy demo --firmware --headless   # the boards run the real firmware in simavr
     """
     from convoy_runtime.demo import DemoOptions, demo_ok, run_demo
     from convoy_runtime.proc import install_stop_signals
@@ -114,12 +120,15 @@ def demo(
     install_stop_signals(stop)
     if topology and explore:
         fail("choose one of --topology and --explore")
+    if firmware and explore:
+        fail("--firmware runs the course demo; --explore keeps the Python boards")
     if topology and followers < 3:
         fail("--topology needs at least 3 followers")
     opts = DemoOptions(followers=followers, duration_s=duration, headless=headless, out_dir=out,
                        controller=controller, delay_s=delay, k1=k1, k2=k2, seed=seed,
                        secure=secure, topology=topology,
-                       course="lab-loop" if topology else "lab")
+                       course="lab-loop" if topology else "lab",
+                       board="firmware" if firmware else "python")
     try:
         if explore:
             from convoy_runtime.explore import ExploreOptions, run_explore

@@ -493,6 +493,11 @@ class FirmwareBoard:
             return self._stats.lag_s
 
     @property
+    def pid(self) -> int:
+        """The bridge's process id."""
+        return self._proc.pid
+
+    @property
     def alive(self) -> bool:
         """The bridge process runs."""
         return self._proc.poll() is None

@@ -38,6 +38,7 @@
 #include <time.h>
 #include <unistd.h>
 
+#include <simavr/avr_extint.h>
 #include <simavr/avr_ioport.h>
 #include <simavr/avr_uart.h>
 #include <simavr/sim_avr.h>
@@ -291,6 +292,8 @@ static void uart_start(void)
 
 /* -- encoders ------------------------------------------------------------------------------- */
 
+static uint8_t port_d_driven; /* the encoders' outputs on PD2..PD5 */
+
 static void encoder_pins(struct encoder *e)
 {
     /* Quadrature states, forward: (A,B) = 00, 10, 11, 01. */
@@ -298,6 +301,14 @@ static void encoder_pins(struct encoder *e)
     static const uint8_t b_of[4] = {0, 0, 1, 1};
     int64_t phase = e->mirrored ? -e->pos : e->pos;
     int s = (int)(((phase % 4) + 4) % 4);
+    uint8_t mask = (uint8_t)((1u << e->pin_a) | (1u << e->pin_b));
+    port_d_driven = (uint8_t)((port_d_driven & ~mask) | (a_of[s] << e->pin_a) | (b_of[s] << e->pin_b));
+    /* The encoders drive D2..D5 push-pull: simavr must take their level, not the
+     * firmware's pull-ups, whenever it re-evaluates the port (on every write to PORTD,
+     * i.e. every motor update, it would otherwise pull a low encoder output high). */
+    avr_ioport_t *port_d = (avr_ioport_t *)avr->io[AVR_DATA_TO_IO(R_PORTD)].w.param;
+    port_d->external.pull_mask = 0x3C;
+    port_d->external.pull_value = port_d_driven;
     avr_raise_irq(e->irq_b, b_of[s]);
     avr_raise_irq(e->irq_a, a_of[s]);
 }
@@ -339,6 +350,11 @@ static void sleep_none(avr_t *a, avr_cycle_count_t how_long)
 
 static void restart_timers(void)
 {
+    /* simavr re-polls a low INT0/INT1 pin every cycle in the level-triggered mode it starts
+     * in after a reset, and keeps polling once the firmware has chosen edges; the firmware
+     * only uses edges, so turn the polling off (after every reset: simavr turns it on). */
+    avr_extint_set_strict_lvl_trig(avr, 0, 0);
+    avr_extint_set_strict_lvl_trig(avr, 1, 0);
     /* avr_reset() drops every cycle timer: re-arm the pending edges and bytes. */
     for (int i = 0; i < 2; i++) {
         encoder_pins(&enc[i]);
