@@ -152,7 +152,7 @@ class FaultConvoy:
     """The faults need a predecessor that has a follower."""
 
     def __init__(self, *, out_dir: Path | None = None, followers: int = 2,
-                 delay_s: float = 3.0) -> None:
+                 delay_s: float = 3.0, board: str = "python") -> None:
         if followers < self.MIN_FOLLOWERS:
             raise ValueError(f"this convoy needs at least {self.MIN_FOLLOWERS} followers")
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
@@ -162,6 +162,8 @@ class FaultConvoy:
         self.out_dir = out_dir
         self.followers = followers
         self.delay_s = delay_s
+        self.board = board
+        """The robots' boards: "python" or "firmware" (the test build, which can hang)."""
         self.robot_ids: list[str] = []
         self.radius_m = 0.0
         self.group: ProcessGroup | None = None
@@ -218,12 +220,20 @@ class FaultConvoy:
 
     def _write_configs(self) -> tuple[list[str], str, dict[str, Path]]:
         """Write every process's config; (robot ids leader first, router endpoint, files)."""
-        from convoy_runtime.demo import ROBOT_RADIUS_M, DemoOptions, plan_demo
+        from convoy_runtime.demo import ROBOT_RADIUS_M, DemoOptions
+        from convoy_runtime.launch import plan_fleet
 
         course = self.out_dir / "circle.toml"
         course.write_text(COURSE_TOML)
-        plan = plan_demo(DemoOptions(followers=self.followers, out_dir=self.out_dir,
-                                     fleet=FLEET, delay_s=self.delay_s, course=str(course)))
+        opts = DemoOptions(followers=self.followers, out_dir=self.out_dir, fleet=FLEET,
+                           delay_s=self.delay_s, course=str(course), board=self.board)
+        fleet = opts.fleet_options()
+        if self.board == "firmware":
+            from convoy_runtime.sim.firmware_board import build_firmware
+
+            elf, _ = build_firmware(test_hooks=True)
+            fleet.world_overrides["firmware"] = {"elf": str(elf)}
+        plan = plan_fleet(fleet, self.out_dir)
         self.radius_m = ROBOT_RADIUS_M
         return plan.robot_ids, plan.router_endpoint, plan.config_files
 
@@ -377,6 +387,18 @@ class FaultConvoy:
             parts.append(f"{rid}: {st.state.value} {now - t:.1f} s ago, faults "
                          f"{list(st.faults)}, v {st.v_mps:.2f} m/s, ages [{ages}]")
         return "; ".join(parts)
+
+    def hang_board(self, robot_id: str) -> None:
+        """The board's main loop hangs: a firmware board (test build) really hangs and its
+        hardware watchdog resets it; a Python board is reset with the watchdog cause."""
+        from convoy_runtime.sim.firmware_board import FirmwareBoard
+
+        assert self.runner is not None
+        board = self.runner.arduino(robot_id)
+        if isinstance(board, FirmwareBoard):
+            board.hang_main_loop()
+        else:
+            self.runner.reset_board(robot_id, "watchdog")
 
     def log_warnings(self, *, per_log: int = 6) -> str:
         """The last warnings and errors of every process log, for an error message (CI keeps
@@ -755,6 +777,9 @@ FAULTS: tuple[Fault, ...] = (
           "r1's Arduino unplugged for 2 s, then replugged"),
     Fault("board_reset", lambda c: c.sim_control(SimAction.RESET_BOARD, "r1"), _nothing, 1.5,
           (("r1", "command_loss"),), "r1's Arduino reset mid-run (new HELLO, re-armed)"),
+    Fault("board_watchdog", lambda c: c.hang_board("r1"), _nothing, 1.5,
+          (("r1", "command_loss"),),
+          "r1's board main loop hangs: the hardware watchdog resets it (HELLO: watchdog)"),
     Fault("process_restart", lambda c: c.signal_agent("r2", signal.SIGTERM),
           lambda c: c.restart_agent_in_place("r2"), 0.5, (("r2", "command_loss"),),
           "r2's agent stopped (SIGTERM) and started again while the others run"),
@@ -850,9 +875,16 @@ def _r(value: float | None) -> float | None:
     return None if value is None else round(value, 3)
 
 
+BOARD_FAULTS = ("serial_unplug", "board_reset", "board_watchdog")
+"""The faults of the board itself: what ``--firmware`` runs by default."""
+
+
 def run_faults_bench(*, only: Iterable[str] | None = None,
-                     out_dir: Path | None = None) -> dict[str, Any]:
+                     out_dir: Path | None = None, board: str = "python") -> dict[str, Any]:
     """Run the fault scenarios (all, or those named in ``only``) on one convoy.
+
+    ``board = "firmware"`` runs the course convoy's boards as the firmware in simavr (its test
+    build); only the board faults (:data:`BOARD_FAULTS`) unless ``only`` names others.
 
     Returns:
         ``{"faults": [per-fault dict], "targets": {...}, "setup": {...}, "ok": bool}``.
@@ -861,11 +893,13 @@ def run_faults_bench(*, only: Iterable[str] | None = None,
         KeyError: an unknown fault name in ``only``.
         RuntimeError: the convoy did not start.
     """
+    if board == "firmware" and only is None:
+        only = BOARD_FAULTS
     chosen = list(FAULTS) if only is None else [FAULTS_BY_NAME[n] for n in only]
     started = time.monotonic()
     results = []
     convoys: tuple[tuple[str, Callable[[Path | None], FaultConvoy]], ...] = (
-        ("course", lambda d: FaultConvoy(out_dir=d)),
+        ("course", lambda d: FaultConvoy(out_dir=d, board=board)),
         ("planner", lambda d: OffboardFaultConvoy(out_dir=d)),
     )
     for kind, make in convoys:
@@ -886,7 +920,7 @@ def run_faults_bench(*, only: Iterable[str] | None = None,
                     "planner_loss_stop_s": TARGET_PLANNER_LOSS_S,
                     "column_loss_stop_s": TARGET_COLUMN_LOSS_S,
                     "min_gap_m": TARGET_MIN_GAP_M},
-        "setup": {"robots": 3, "delay_s": 3.0, "course": "circle r = 1.5 m at 0.15 m/s",
+        "setup": {"robots": 3, "delay_s": 3.0, "board": board, "course": "circle r = 1.5 m at 0.15 m/s",
                   "proxied_robot": PROXIED_ROBOT, "clock_offset_robot": OFFSET_ROBOT,
                   "clock_offset_s": CLOCK_OFFSET_S, "cpus": os.cpu_count(),
                   "planner_convoy": {

@@ -24,6 +24,10 @@ def bench_faults(
     check: Annotated[
         bool, typer.Option("--check", help="Exit 1 when a fault misses a target.")
     ] = False,
+    firmware: Annotated[
+        bool, typer.Option("--firmware", help="The course convoy's boards run the firmware in "
+                           "simavr; default faults: the board's own (unplug, reset, watchdog).")
+    ] = False,
 ) -> None:
     """Inject each fault into a small convoy (router, world, leader + 2 followers on
     loopback) and print time to safe stop, min gap, recovery and rejected messages.
@@ -38,6 +42,8 @@ def bench_faults(
       convoy bench faults --fault offboard_killed --json
 
       convoy bench faults --fault router_restart --fault link_blackhole --out /tmp/faults
+
+      convoy bench faults --firmware --json
     """
     from convoy_runtime.bench.faults import FAULTS_BY_NAME, print_faults_bench, run_faults_bench
 
@@ -46,7 +52,8 @@ def bench_faults(
         fail(f"unknown fault(s) {', '.join(unknown)}; known: {', '.join(FAULTS_BY_NAME)}")
     setup_logging("WARNING")
     try:
-        result = run_faults_bench(only=fault or None, out_dir=out)
+        result = run_faults_bench(only=fault or None, out_dir=out,
+                                  board="firmware" if firmware else "python")
     except RuntimeError as exc:
         fail(str(exc), code=3)
     if as_json:

@@ -41,10 +41,13 @@ from protocols.arduino_link import (
     ResetCause,
     Telemetry,
     TelemetryFlags,
+    cobs_encode,
+    crc16_ccitt_false,
 )
 
 __all__ = [
     "FIRMWARE_DIR",
+    "TEST_HANG_TYPE",
     "FirmwareBoard",
     "FirmwareBoardStats",
     "FirmwareProfile",
@@ -68,6 +71,10 @@ _PROFILE = struct.Struct("<QQQddQ")
 _BOOT = struct.Struct("<QB")
 
 _MAX_PENDING = 65536
+
+TEST_HANG_TYPE = 0x7F
+"""Frame type the test build (``make test-elf``) hangs its main loop on; the release build
+rejects it as ``unknown_type``."""
 
 _build_lock = threading.Lock()
 
@@ -421,6 +428,14 @@ class FirmwareBoard:
                 self._sink(bytes(data))
             else:
                 self._out += data
+
+    def hang_main_loop(self) -> None:
+        """Send the test build's hang frame into the UART (a delimiter first ends any frame
+        the host is sending): its main loop stops feeding the hardware watchdog, which resets
+        the MCU about 128 ms later. The release firmware ignores the frame."""
+        raw = bytes([TEST_HANG_TYPE, 0])
+        wire = cobs_encode(raw + crc16_ccitt_false(raw).to_bytes(2, "little")) + b"\x00"
+        self._send("U", b"\x00" + wire)
 
     # -- what the world exchanges each step --------------------------------------------------
 

@@ -29,6 +29,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import TracebackType
+from typing import Protocol
 
 from convoy_runtime.sim.net import listen_tcp
 from protocols.arduino_link import (
@@ -51,7 +52,13 @@ from protocols.arduino_link import (
     encode_frame,
 )
 
-__all__ = ["FIRMWARE_VERSION", "VirtualArduino", "VirtualArduinoServer", "VirtualArduinoStats"]
+__all__ = [
+    "FIRMWARE_VERSION",
+    "ServedBoard",
+    "VirtualArduino",
+    "VirtualArduinoServer",
+    "VirtualArduinoStats",
+]
 
 FIRMWARE_VERSION = (0, 1, 0)
 """Version the virtual board reports in HELLO (the real firmware's version, see its README)."""
@@ -374,8 +381,21 @@ class VirtualArduino:
             )
 
 
+class ServedBoard(Protocol):
+    """What :class:`VirtualArduinoServer` needs of a board: a :class:`VirtualArduino`, or the
+    firmware in simavr (:class:`convoy_runtime.sim.firmware_board.FirmwareBoard`)."""
+
+    def receive(self, data: bytes, now_s: float) -> None: ...
+    def step(self, now_s: float) -> bytes: ...
+    def reset(self, cause: str = "external") -> None: ...
+    def set_output_sink(self, sink: Callable[[bytes], None] | None) -> None: ...
+    @property
+    def now_s(self) -> float | None: ...
+
+
 class VirtualArduinoServer:
-    """Serve one :class:`VirtualArduino` on TCP, one client at a time.
+    """Serve one :class:`VirtualArduino` (or another :class:`ServedBoard`) on TCP, one client
+    at a time.
 
     A new connection replaces the previous client and resets the board (the DTR reset of a
     real Uno), so the client sees a fresh HELLO. Bytes the board produces while no client is
@@ -395,7 +415,7 @@ class VirtualArduinoServer:
 
     def __init__(
         self,
-        arduino: VirtualArduino,
+        arduino: ServedBoard,
         *,
         host: str = "127.0.0.1",
         port: int = 0,

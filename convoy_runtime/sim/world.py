@@ -857,7 +857,7 @@ class WorldRunner:
         with self._lock:
             return self._truth_locked(robot_id)
 
-    def arduino(self, robot_id: str) -> VirtualArduino:
+    def arduino(self, robot_id: str) -> VirtualArduino | FirmwareBoard:
         """The virtual Arduino of ``robot_id`` (for tests and tools)."""
         return self._slot(robot_id).arduino
 

@@ -114,9 +114,10 @@ class FirmwareSimSettings(Section):
         "firmware starts; bytes sent meanwhile are lost, as on an Uno.",
     )
     max_lag_ms: float = Field(
-        100.0, gt=0,
+        250.0, gt=0, le=1000,
         description="A bridge whose AVR clock falls this far behind real time is a fault: the "
-        "world cuts the board's power (its port closes) and reports board_fault.",
+        "world cuts the board's power (its port closes) and reports board_fault. Below the "
+        "300 ms motor watchdog, so a board that lags less still keeps its TTL promise.",
     )
 
 
