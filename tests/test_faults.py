@@ -160,6 +160,15 @@ def test_board_reset_mid_run(convoy: FaultConvoy) -> None:
     assert convoy.runner.arduino("r1").armed  # re-armed by the driver and the resume
 
 
+@pytest.mark.timeout(40)
+def test_board_watchdog_reset_mid_run(convoy: FaultConvoy) -> None:
+    assert convoy.runner is not None
+    boots = convoy.runner.arduino("r1").stats.boots
+    _episode(convoy, "board_watchdog")
+    board = convoy.runner.arduino("r1")
+    assert board.stats.boots == boots + 1 and board.armed
+
+
 @pytest.mark.timeout(50)
 def test_process_restart_rejoins(convoy: FaultConvoy) -> None:
     _episode(convoy, "process_restart")

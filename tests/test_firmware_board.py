@@ -3,9 +3,12 @@ board's promises measured in AVR cycles (see robots/firmware/README.md, docs/wor
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -257,3 +260,22 @@ def test_a_board_that_falls_behind_real_time_is_a_fault() -> None:
         runner.replug("r1")  # a replug powers it up again, in real time
         time.sleep(0.3)
         assert runner.plugged("r1") and runner.stats.board_faults == 1
+
+
+@pytest.mark.timeout(90)
+def test_bench_firmware_prints_its_figures() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "convoy_runtime.cli", "bench", "firmware", "--hold", "1.5",
+         "--json"], capture_output=True, text=True, timeout=80, check=False)
+    assert result.returncode == 0, result.stdout + result.stderr
+    figures = json.loads(result.stdout)
+    assert 0 < figures["main_loop"]["mean_period_us"] <= figures["main_loop"]["max_period_us"]
+    assert figures["main_loop"]["max_period_us"] < 2000  # idles until the 1 kHz tick at most
+    assert 290 <= figures["ttl_stop_ms"] <= 300.5
+    for side in ("left", "right"):
+        step = figures["pid_step"][side]
+        assert step["rise_time_ms"] is not None and 0 < step["rise_time_ms"] < 500
+        assert abs(step["steady_error_pct"]) < 10
+    assert 50 < figures["uart"]["margin_pct"] < 100
+    assert 0 < figures["memory"]["flash_bytes"] <= 0.75 * 32768
+    assert 0 < figures["memory"]["ram_bytes"] <= 0.6 * 2048
