@@ -14,11 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.bus.memory import MemoryBus
-from convoy_runtime.sim.firmware_board import FirmwareBoard
-from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
-from convoy_runtime.sim.world import WorldRunner
-from convoy_runtime.sim.world_config import FirmwareSimSettings, SimRobot, WorldSettings
+from convoy_runtime.engine.bus.memory import MemoryBus
+from convoy_runtime.tools.sim.firmware_board import FirmwareBoard
+from convoy_runtime.tools.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
+from convoy_runtime.tools.sim.world import WorldRunner
+from convoy_runtime.tools.sim.world_config import FirmwareSimSettings, SimRobot, WorldSettings
 from protocols.arduino_link import (
     Ack,
     Arm,
@@ -47,7 +47,7 @@ pytestmark = [
 
 @pytest.fixture(scope="module")
 def built() -> tuple[Path, Path, Path]:
-    from convoy_runtime.sim.firmware_board import build_firmware
+    from convoy_runtime.tools.sim.firmware_board import build_firmware
 
     elf, bridge = build_firmware()
     test_elf, _ = build_firmware(test_hooks=True)

@@ -15,7 +15,7 @@ import pytest
 
 yaml = pytest.importorskip("yaml", reason="PyYAML (test extra) parses the compose file")
 
-from convoy_runtime.proc import ProcessGroup  # noqa: E402
+from convoy_runtime.engine.proc import ProcessGroup  # noqa: E402
 from tests.test_compose import COMPOSE, LocalFleet, load_compose  # noqa: E402
 from tests.test_dockerfiles import parse_dockerfile  # noqa: E402
 
@@ -75,7 +75,7 @@ def test_override_runs_the_world_from_the_firmware_image() -> None:
     reason="needs gcc-avr, avr-libc and libsimavr-dev",
 )
 def test_world_service_serves_firmware_boards(tmp_path: Path) -> None:
-    from convoy_runtime.sim.firmware_board import build_firmware
+    from convoy_runtime.tools.sim.firmware_board import build_firmware
     from protocols.arduino_link import FrameDecoder, Hello
 
     elf, bridge = build_firmware()

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.bench.faults import BOARD_FAULTS, FAULTS_BY_NAME, FaultConvoy, run_fault
-from convoy_runtime.sim.firmware_board import FirmwareBoard
+from convoy_runtime.tools.bench.faults import BOARD_FAULTS, FAULTS_BY_NAME, FaultConvoy, run_fault
+from convoy_runtime.tools.sim.firmware_board import FirmwareBoard
 from protocols.arduino_link import ResetCause
 
 pytestmark = [

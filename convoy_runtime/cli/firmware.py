@@ -7,8 +7,8 @@ from typing import Annotated
 
 import typer
 
-from convoy_runtime.cli.main import bench_app, fail, setup_logging
-from convoy_runtime.errors import ConvoyError
+from convoy_runtime.cli.app import bench_app, fail, setup_logging
+from convoy_runtime.engine.errors import ConvoyError
 
 
 @bench_app.command("firmware")
@@ -31,7 +31,7 @@ def bench_firmware(
 
       convoy bench firmware --step 3 --hold 4 --json
     """
-    from convoy_runtime.bench.firmware import print_firmware_bench, run_firmware_bench
+    from convoy_runtime.tools.bench.firmware import print_firmware_bench, run_firmware_bench
 
     setup_logging("WARNING")
     try:

@@ -24,7 +24,7 @@
  *     cannot keep up the bridge runs flat out to catch up and reports how far behind it is.
  *
  * The socket carries messages [type u8][length u16 LE][payload], both ways (see
- * convoy_runtime/sim/firmware_board.py, which is the other end).
+ * convoy_runtime/tools/sim/firmware_board.py, which is the other end).
  */
 #define _GNU_SOURCE
 #include <errno.h>
