@@ -80,7 +80,7 @@ def test_course_errors_name_the_problem(tmp_path: Path) -> None:
 
 
 def test_a_lockstep_scenario_file_is_a_course() -> None:
-    course = load_course(REPO / "convoy_runtime" / "sim" / "scenarios" / "corner.toml")
+    course = load_course(REPO / "convoy_runtime" / "tools" / "sim" / "scenarios" / "corner.toml")
     assert course.duration_s > 0
 
 

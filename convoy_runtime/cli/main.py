@@ -175,13 +175,14 @@ from convoy_runtime.cli import (  # noqa: E402
     commands,
     deploy,
     faults,
+    firmware,
     offboard,
     operate,
     security,
     topology,
 )
 
-_COMMAND_MODULES = (commands, security, deploy, operate, faults, offboard, topology)
+_COMMAND_MODULES = (commands, security, deploy, operate, faults, firmware, offboard, topology)
 
 
 def main() -> None:
