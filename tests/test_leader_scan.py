@@ -12,10 +12,11 @@ import pytest
 
 from convoy_runtime.engine.bus import MemoryBus, MemoryNetwork, Received
 from convoy_runtime.engine.config import AgentSettings
+from convoy_runtime.engine.control.pursuit import PathTracker
 from convoy_runtime.tools.sim.virtual_urg import VirtualUrg, VirtualUrgServer, square_room_ranges
 from protocols.keys import robot_key
 from protocols.messages import LaserScan, Pose2D, VelocityCommand
-from robots.leader import CorrectionBlender, LeaderRole, PathTracker, obstacle_ahead
+from robots.leader import CorrectionBlender, LeaderRole, obstacle_ahead
 from tests.conftest import wait_until
 
 pytestmark = pytest.mark.timeout(60)

@@ -7,7 +7,7 @@ its SCIP 2.0 bytes decoded by :mod:`protocols.scip`, range noise included) ray-c
 from the leader's true pose, odometry integrated from the encoder counts as the robot's
 Arduino driver does, and every scan sent through the wire codec as a :class:`LaserScan` with
 its odometry pose into :class:`offboard.service.MappingCore`, exactly as the service maps. The
-leader is driven by pure pursuit (:class:`robots.leader.PathTracker`) on its true pose through
+leader is driven by pure pursuit (:class:`convoy_runtime.engine.control.pursuit.PathTracker`) on its true pose through
 the room's goals A, B, C, D.
 
 Reported: the absolute trajectory error (RMS, after and without SE(2) alignment) of the
@@ -25,6 +25,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from convoy_runtime.engine.control.pursuit import PathTracker
 from convoy_runtime.tools.sim.raycast import cast_rays
 from convoy_runtime.tools.sim.virtual_urg import VirtualUrg
 from convoy_runtime.tools.sim.world import RobotParams, World
@@ -34,7 +35,6 @@ from offboard.service import MappingCore
 from protocols import scip
 from protocols.codec import decode, encode
 from protocols.messages import LaserScan, Pose2D, wrap_angle
-from robots.leader import PathTracker
 
 __all__ = ["ROOM_ROUTE", "run_mapper_bench_sim"]
 
