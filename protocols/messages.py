@@ -15,12 +15,13 @@ Conventions (see ``protocols/README.md``):
 
 from __future__ import annotations
 
-import math
 import time
 from enum import StrEnum
 from typing import Annotated, ClassVar, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from protocols.geometry import wrap_angle as wrap_angle  # re-exported for older imports
 
 SCHEMA_VERSION: Final = 1
 """The schema version every payload of this release carries."""
@@ -581,7 +582,3 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
 MESSAGE_BY_KIND: dict[str, type[Message]] = {m.KIND: m for m in MESSAGE_TYPES}
 
 
-def wrap_angle(angle_rad: float) -> float:
-    """Wrap an angle to (-pi, pi]."""
-    wrapped = math.remainder(angle_rad, math.tau)
-    return math.pi if wrapped == -math.pi else wrapped

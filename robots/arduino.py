@@ -47,6 +47,7 @@ from protocols.arduino_link import (
     Telemetry,
     encode_frame,
 )
+from protocols.geometry import wrap_angle
 
 __all__ = [
     "ArduinoLink",
@@ -73,8 +74,6 @@ def _wrap_int32(value: int) -> int:
     return value - _INT32_MOD if value >= 1 << 31 else value
 
 
-def _wrap_angle(angle_rad: float) -> float:
-    return math.atan2(math.sin(angle_rad), math.cos(angle_rad))
 
 
 class LinkState(enum.Enum):
@@ -711,7 +710,7 @@ class ArduinoLink:
             board_millis_ms=tel.millis_ms,
             x_m=odo.x_m + ds_m * math.cos(mid_yaw),
             y_m=odo.y_m + ds_m * math.sin(mid_yaw),
-            yaw_rad=_wrap_angle(odo.yaw_rad + dyaw_rad),
+            yaw_rad=wrap_angle(odo.yaw_rad + dyaw_rad),
             v_mps=(left_mps + right_mps) / 2.0,
             omega_radps=(right_mps - left_mps) / self._wheel_base_m,
             left_m=left_m,

@@ -41,17 +41,11 @@ from convoy_runtime.engine.bus import Bus, Received
 from convoy_runtime.engine.config import AgentSettings
 from convoy_runtime.engine.control.pursuit import PathTracker
 from convoy_runtime.engine.errors import ConvoyError
+from protocols.geometry import compose, wrap_angle
 from protocols.keys import fleet_key, robot_key
-from protocols.messages import LaserScan, MapCorrection, Path, Pose2D, VelocityCommand, wrap_angle
+from protocols.messages import LaserScan, MapCorrection, Path, Pose2D, VelocityCommand
 
 log = logging.getLogger("convoy.leader")
-
-
-def _compose(base: tuple[float, float, float],
-             rel: tuple[float, float, float]) -> tuple[float, float, float]:
-    c, s = math.cos(base[2]), math.sin(base[2])
-    return (base[0] + c * rel[0] - s * rel[1], base[1] + s * rel[0] + c * rel[1],
-            wrap_angle(base[2] + rel[2]))
 
 
 class CorrectionBlender:
@@ -246,7 +240,7 @@ class LeaderRole:
         mid = odo.yaw_rad - 0.5 * d_yaw
         back = (odo.x_m - odo.v_mps * dt_s * math.cos(mid),
                 odo.y_m - odo.v_mps * dt_s * math.sin(mid), wrap_angle(odo.yaw_rad - d_yaw))
-        return _compose(start, back)
+        return compose(start, back)
 
     def _on_scan(self, scan: Any) -> None:
         """URG reader thread: stream the scan; keep it for the obstacle check."""

@@ -16,14 +16,10 @@ from bisect import bisect_left, bisect_right
 from enum import IntEnum
 from typing import NamedTuple
 
+from protocols.geometry import wrap_angle
+
 __all__ = ["Coverage", "HistoryLookup", "PathLookup", "PoseHistory", "wrap_angle"]
 
-_TWO_PI = 2.0 * math.pi
-
-
-def wrap_angle(angle_rad: float) -> float:
-    """Wrap an angle to [-pi, pi) (rad)."""
-    return (angle_rad + math.pi) % _TWO_PI - math.pi
 
 
 class Coverage(IntEnum):
@@ -518,7 +514,7 @@ class PoseHistory:
         j = bisect_right(t, t_s, head, end)
         i = j - 1
         a = (t_s - t[i]) / (t[j] - t[i])
-        dyaw = (syaw[j] - syaw[i] + math.pi) % _TWO_PI - math.pi
+        dyaw = wrap_angle(syaw[j] - syaw[i])
         return PathLookup(
             Coverage.INSIDE,
             sx[i] + a * (sx[j] - sx[i]),
@@ -586,7 +582,7 @@ class PoseHistory:
     def _interp(self, i: int, a: float, t_s: float) -> HistoryLookup:
         j = i + 1
         x, y, yaw, v, w, s = self._x, self._y, self._yaw, self._v, self._w, self._s
-        dyaw = (yaw[j] - yaw[i] + math.pi) % _TWO_PI - math.pi
+        dyaw = wrap_angle(yaw[j] - yaw[i])
         return HistoryLookup(
             Coverage.INSIDE,
             t_s,
