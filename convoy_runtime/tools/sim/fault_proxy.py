@@ -30,7 +30,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-from convoy_runtime.tools.sim.net import listen_tcp
+from convoy_runtime.tools.sim.net import TcpServer
 
 __all__ = ["FaultProxy", "ProxyMode", "ProxyStats"]
 
@@ -83,7 +83,7 @@ class _Pair:
         return (self.client, self.upstream)
 
 
-class FaultProxy:
+class FaultProxy(TcpServer):
     """Forward ``listen_host:listen_port`` to ``upstream_host:upstream_port`` with faults.
 
     Args:
@@ -104,8 +104,8 @@ class FaultProxy:
         max_buffer_bytes: int = 4 << 20,
         connect_timeout_s: float = 1.0,
     ) -> None:
+        super().__init__(host=listen_host, port=listen_port)
         self._upstream = (upstream_host, upstream_port)
-        self._listen = (listen_host, listen_port)
         self._max_buffer = max_buffer_bytes
         self._connect_timeout_s = connect_timeout_s
         self._lock = threading.Lock()
@@ -114,68 +114,23 @@ class FaultProxy:
         self._reset_requested = False
         self._close_lossy = False
         self._pairs: list[_Pair] = []
-        self._listener: socket.socket | None = None
-        self._wake_r: socket.socket | None = None
-        self._wake_w: socket.socket | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
         self.stats = ProxyStats()
         """Counters (written by the proxy thread; read them as a snapshot)."""
 
     # -- lifecycle --------------------------------------------------------------------------
 
-    @property
-    def port(self) -> int:
-        """The port the proxy listens on (assigned by :meth:`start`)."""
-        return self._listen[1]
+    what = "fault proxy"
+    backlog = 16
 
     @property
     def endpoint(self) -> str:
         """The Zenoh endpoint an agent connects to: ``tcp/HOST:PORT``."""
-        return f"tcp/{self._listen[0]}:{self._listen[1]}"
+        return f"tcp/{self.host}:{self.port}"
 
-    def start(self) -> None:
-        """Listen and start the proxy thread.
-
-        Raises:
-            DeviceError: the listening port cannot be bound.
-        """
-        if self._thread is not None:
-            return
-        listener = listen_tcp(*self._listen, backlog=16, what="fault proxy")
-        self._listen = (self._listen[0], listener.getsockname()[1])
-        self._listener = listener
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name=f"fault-proxy-{self.port}",
-                                        daemon=True)
-        self._thread.start()
-
-    def close(self) -> None:
-        """Stop the thread and close every socket (idempotent)."""
-        thread = self._thread
-        if thread is None:
-            return
-        self._stop.set()
-        self._wake()
-        thread.join(timeout=5.0)
-        self._thread = None
+    def _on_close(self) -> None:
         for pair in self._pairs:
             self._close_pair_sockets(pair)
         self._pairs.clear()
-        for sock in (self._listener, self._wake_r, self._wake_w):
-            if sock is not None:
-                sock.close()
-        self._listener = self._wake_r = self._wake_w = None
-
-    def __enter__(self) -> FaultProxy:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # -- faults -----------------------------------------------------------------------------
 
@@ -192,7 +147,7 @@ class FaultProxy:
                 self._close_lossy = True
             self._mode = ProxyMode.NORMAL
             self._delay_s = 0.0
-        self._wake()
+        self.wake()
 
     def set_delay(self, delay_s: float) -> None:
         """Hold every chunk ``delay_s`` seconds (> 0) before forwarding it."""
@@ -203,19 +158,19 @@ class FaultProxy:
                 self._close_lossy = True
             self._mode = ProxyMode.DELAY
             self._delay_s = float(delay_s)
-        self._wake()
+        self.wake()
 
     def set_blackhole(self) -> None:
         """Accept and read, forward nothing."""
         with self._lock:
             self._mode = ProxyMode.BLACKHOLE
-        self._wake()
+        self.wake()
 
     def reset(self) -> None:
         """Close every current connection (the peers see the link drop and reconnect)."""
         with self._lock:
             self._reset_requested = True
-        self._wake()
+        self.wake()
 
     @property
     def connections(self) -> int:
@@ -224,12 +179,6 @@ class FaultProxy:
             return len(self._pairs)
 
     # -- proxy thread -----------------------------------------------------------------------
-
-    def _wake(self) -> None:
-        wake_w = self._wake_w
-        if wake_w is not None:
-            with contextlib.suppress(BlockingIOError, OSError):
-                wake_w.send(b"\x01")
 
     def _close_pair_sockets(self, pair: _Pair) -> None:
         for sock in pair.sockets():
@@ -246,10 +195,8 @@ class FaultProxy:
                 self._pairs.remove(pair)
 
     def _accept(self, selector: selectors.BaseSelector) -> None:
-        assert self._listener is not None
-        try:
-            client, _ = self._listener.accept()
-        except (BlockingIOError, OSError):
+        client = self._accept_client()
+        if client is None:
             return
         try:
             upstream = socket.create_connection(self._upstream, timeout=self._connect_timeout_s)
@@ -315,46 +262,38 @@ class FaultProxy:
             way.queue.popleft()
         return float("inf")
 
-    def _run(self) -> None:
-        assert self._listener is not None and self._wake_r is not None
-        selector = selectors.DefaultSelector()
-        selector.register(self._listener, selectors.EVENT_READ, "accept")
-        selector.register(self._wake_r, selectors.EVENT_READ, "wake")
+    def _serve(self, selector: selectors.BaseSelector) -> None:
         next_due_s = float("inf")
-        try:
-            while not self._stop.is_set():
-                timeout_s = min(0.05, max(0.0, next_due_s - time.monotonic()))
-                events = selector.select(timeout_s)
-                with self._lock:
-                    mode, delay_s = self._mode, self._delay_s
-                    reset, self._reset_requested = self._reset_requested, False
-                    close_lossy, self._close_lossy = self._close_lossy, False
-                    pairs = list(self._pairs)
-                if reset:
-                    self.stats.resets += 1
-                    for pair in pairs:
-                        self._drop(selector, pair)
-                elif close_lossy:
-                    for pair in pairs:
-                        if pair.lost_bytes:
-                            self._drop(selector, pair)
-                for key, _mask in events:
-                    if key.data == "accept":
-                        self._accept(selector)
-                    elif key.data == "wake":
-                        with contextlib.suppress(BlockingIOError, OSError):
-                            self._wake_r.recv(4096)
-                    else:
-                        pair, way = key.data
-                        with self._lock:
-                            alive = pair in self._pairs
-                        if alive:
-                            self._read(selector, pair, way, mode, delay_s)
-                next_due_s = float("inf")
-                with self._lock:
-                    pairs = list(self._pairs)
+        while not self._stop.is_set():
+            timeout_s = min(0.05, max(0.0, next_due_s - time.monotonic()))
+            events = selector.select(timeout_s)
+            with self._lock:
+                mode, delay_s = self._mode, self._delay_s
+                reset, self._reset_requested = self._reset_requested, False
+                close_lossy, self._close_lossy = self._close_lossy, False
+                pairs = list(self._pairs)
+            if reset:
+                self.stats.resets += 1
                 for pair in pairs:
-                    for way in (pair.up, pair.down):
-                        next_due_s = min(next_due_s, self._flush(selector, pair, way))
-        finally:
-            selector.close()
+                    self._drop(selector, pair)
+            elif close_lossy:
+                for pair in pairs:
+                    if pair.lost_bytes:
+                        self._drop(selector, pair)
+            for key, _mask in events:
+                if key.data == "accept":
+                    self._accept(selector)
+                elif key.data == "wake":
+                    self._drain_wake()
+                else:
+                    pair, way = key.data
+                    with self._lock:
+                        alive = pair in self._pairs
+                    if alive:
+                        self._read(selector, pair, way, mode, delay_s)
+            next_due_s = float("inf")
+            with self._lock:
+                pairs = list(self._pairs)
+            for pair in pairs:
+                for way in (pair.up, pair.down):
+                    next_due_s = min(next_due_s, self._flush(selector, pair, way))

@@ -32,6 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import robots
 from convoy_runtime.engine.errors import ConfigError, DeviceError
 from protocols.arduino_link import (
     Ack,
@@ -56,7 +57,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "robots" / "firmware"
+FIRMWARE_DIR = Path(robots.__file__).resolve().parent / "firmware"
 """The firmware's sources and Makefile."""
 
 _RESET_MCUSR = {

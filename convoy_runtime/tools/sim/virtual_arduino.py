@@ -28,10 +28,9 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from types import TracebackType
 from typing import Protocol
 
-from convoy_runtime.tools.sim.net import listen_tcp
+from convoy_runtime.tools.sim.net import TcpServer
 from protocols.arduino_link import (
     MAX_TTL_MS,
     PROTOCOL_VERSION,
@@ -393,7 +392,7 @@ class ServedBoard(Protocol):
     def now_s(self) -> float | None: ...
 
 
-class VirtualArduinoServer:
+class VirtualArduinoServer(TcpServer):
     """Serve one :class:`VirtualArduino` (or another :class:`ServedBoard`) on TCP, one client
     at a time.
 
@@ -422,34 +421,18 @@ class VirtualArduinoServer:
         self_step_hz: float | None = None,
         max_pending_bytes: int = 65536,
     ) -> None:
+        super().__init__(host=host, port=port)
         self._arduino = arduino
-        self._host = host
-        self._port = port
         self._step_period_s = 1.0 / self_step_hz if self_step_hz else None
         self._max_pending_bytes = max_pending_bytes
         self._out_lock = threading.Lock()
         self._read_lock = threading.Lock()
         self._pending = bytearray()
         self._client: socket.socket | None = None
-        self._listener: socket.socket | None = None
-        self._wake_r: socket.socket | None = None
-        self._wake_w: socket.socket | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
         self._drop_request = threading.Event()
         self._dropped = threading.Event()
         self.connections = 0
         """Clients accepted since construction."""
-
-    @property
-    def port(self) -> int:
-        """The TCP port served (assigned by ``start`` when constructed with 0)."""
-        return self._port
-
-    @property
-    def url(self) -> str:
-        """The pyserial URL a driver opens: ``socket://HOST:PORT``."""
-        return f"socket://{self._host}:{self._port}"
 
     @property
     def client_connected(self) -> bool:
@@ -457,40 +440,18 @@ class VirtualArduinoServer:
         with self._out_lock:
             return self._client is not None
 
-    def start(self) -> None:
-        """Bind, listen and start the server thread (idempotent while running)."""
-        if self._thread is not None:
-            return
-        listener = listen_tcp(self._host, self._port, backlog=2, what="virtual Arduino")
-        self._port = listener.getsockname()[1]
-        self._listener = listener
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
-        self._stop.clear()
-        self._arduino.set_output_sink(self._deliver)
-        self._thread = threading.Thread(
-            target=self._run, name=f"virtual-arduino-{self._port}", daemon=True
-        )
-        self._thread.start()
+    what = "virtual Arduino"
 
-    def close(self) -> None:
-        """Stop the thread, close the client and the listening socket (the device vanishes)."""
-        thread = self._thread
-        if thread is None:
-            return
-        self._stop.set()
-        self._wake()
-        thread.join(timeout=5.0)
-        self._thread = None
+    def _on_start(self) -> None:
+        self._arduino.set_output_sink(self._deliver)
+
+    def _on_close(self) -> None:
         self._arduino.set_output_sink(None)
         with self._out_lock:
             client, self._client = self._client, None
             self._pending.clear()
-        for sock in (client, self._listener, self._wake_r, self._wake_w):
-            if sock is not None:
-                sock.close()
-        self._listener = self._wake_r = self._wake_w = None
+        if client is not None:
+            client.close()
 
     def drop_client(self, *, timeout_s: float = 2.0) -> bool:
         """Close the current client's connection, as if the USB cable were pulled.
@@ -502,29 +463,10 @@ class VirtualArduinoServer:
             return False
         self._dropped.clear()
         self._drop_request.set()
-        self._wake()
+        self.wake()
         return self._dropped.wait(timeout_s)
 
-    def __enter__(self) -> VirtualArduinoServer:
-        self.start()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
     # -- server thread ----------------------------------------------------------------------
-
-    def _wake(self) -> None:
-        wake_w = self._wake_w
-        if wake_w is not None:
-            # A full wake pipe already guarantees a wake-up; a closed one means we are stopping.
-            with contextlib.suppress(BlockingIOError, OSError):
-                wake_w.send(b"\x01")
 
     def _deliver(self, data: bytes) -> None:
         """Output sink of the arduino: called with the arduino's lock held, must not block."""
@@ -535,20 +477,17 @@ class VirtualArduinoServer:
             excess = len(self._pending) - self._max_pending_bytes
             if excess > 0:
                 del self._pending[:excess]
-        self._wake()
+        self.wake()
 
     def _now_s(self) -> float:
         now = self._arduino.now_s
         return now if now is not None else time.monotonic()
 
     def _accept(self) -> None:
-        assert self._listener is not None
-        try:
-            client, _ = self._listener.accept()
-        except (BlockingIOError, OSError):
+        client = self._accept_client()
+        if client is None:
             return
         client.setblocking(False)
-        client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._close_client()
         with self._out_lock:
             self._client = client
@@ -579,50 +518,42 @@ class VirtualArduinoServer:
         if sent < 0:
             self._close_client()
 
-    def _run(self) -> None:
-        assert self._listener is not None and self._wake_r is not None
-        selector = selectors.DefaultSelector()
-        selector.register(self._listener, selectors.EVENT_READ, "accept")
-        selector.register(self._wake_r, selectors.EVENT_READ, "wake")
+    def _serve(self, selector: selectors.BaseSelector) -> None:
         registered: socket.socket | None = None
         next_step_s = time.monotonic()
-        try:
-            while not self._stop.is_set():
-                if self._drop_request.is_set():
-                    self._drop_request.clear()
-                    self._close_client()
-                    self._dropped.set()
-                with self._out_lock:
-                    client = self._client
-                    want_write = bool(self._pending)
-                if client is not registered:
-                    if registered is not None:
-                        with contextlib.suppress(KeyError, ValueError):
-                            selector.unregister(registered)
-                    if client is not None:
-                        selector.register(client, selectors.EVENT_READ, "client")
-                    registered = client
+        while not self._stop.is_set():
+            if self._drop_request.is_set():
+                self._drop_request.clear()
+                self._close_client()
+                self._dropped.set()
+            with self._out_lock:
+                client = self._client
+                want_write = bool(self._pending)
+            if client is not registered:
+                if registered is not None:
+                    with contextlib.suppress(KeyError, ValueError):
+                        selector.unregister(registered)
                 if client is not None:
-                    events = selectors.EVENT_READ | (selectors.EVENT_WRITE if want_write else 0)
-                    selector.modify(client, events, "client")
-                timeout_s = 0.05
-                if self._step_period_s is not None:
-                    timeout_s = max(0.0, min(timeout_s, next_step_s - time.monotonic()))
-                for key, mask in selector.select(timeout_s):
-                    if key.data == "accept":
-                        self._accept()
-                    elif key.data == "wake":
-                        with contextlib.suppress(BlockingIOError, OSError):
-                            self._wake_r.recv(4096)
-                    elif mask & selectors.EVENT_READ:
-                        self._read_client(key.fileobj)  # type: ignore[arg-type]
-                if self._step_period_s is not None and time.monotonic() >= next_step_s:
-                    self._arduino.step(time.monotonic())
-                    next_step_s += self._step_period_s
-                    next_step_s = max(next_step_s, time.monotonic() - self._step_period_s)
-                self._send_pending()
-        finally:
-            selector.close()
+                    selector.register(client, selectors.EVENT_READ, "client")
+                registered = client
+            if client is not None:
+                events = selectors.EVENT_READ | (selectors.EVENT_WRITE if want_write else 0)
+                selector.modify(client, events, "client")
+            timeout_s = 0.05
+            if self._step_period_s is not None:
+                timeout_s = max(0.0, min(timeout_s, next_step_s - time.monotonic()))
+            for key, mask in selector.select(timeout_s):
+                if key.data == "accept":
+                    self._accept()
+                elif key.data == "wake":
+                    self._drain_wake()
+                elif mask & selectors.EVENT_READ:
+                    self._read_client(key.fileobj)  # type: ignore[arg-type]
+            if self._step_period_s is not None and time.monotonic() >= next_step_s:
+                self._arduino.step(time.monotonic())
+                next_step_s += self._step_period_s
+                next_step_s = max(next_step_s, time.monotonic() - self._step_period_s)
+            self._send_pending()
 
     def poll_input(self) -> None:
         """Hand the board every byte already waiting from the client, at the board's current

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from convoy_runtime.engine.errors import DeviceError
-from convoy_runtime.tools.sim.net import listen_tcp
+from convoy_runtime.tools.sim.net import TcpServer
 from convoy_runtime.tools.sim.raycast import Circle, Segment, cast_rays
 from protocols import camera_link
 
@@ -197,7 +197,7 @@ class CameraServerStats:
     """CPU time spent rendering and encoding (thread time, s)."""
 
 
-class VirtualCameraServer:
+class VirtualCameraServer(TcpServer):
     """Serves a rendered camera on TCP: every connected client gets each frame.
 
     Args:
@@ -210,30 +210,14 @@ class VirtualCameraServer:
                  rate_hz: float = 2.0) -> None:
         if rate_hz <= 0:
             raise ValueError("rate_hz must be positive")
+        super().__init__(host=host, port=port)
         self._render = render
-        self._host = host
-        self._requested_port = port
         self.rate_hz = rate_hz
-        self._listener: socket.socket | None = None
         self._clients: list[socket.socket] = []
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
         self._lock = threading.Lock()
         self._counts = {"frames": 0, "sent": 0, "connections": 0, "dropped_clients": 0,
                         "render_errors": 0}
         self._render_cpu_s = 0.0
-
-    @property
-    def port(self) -> int:
-        """The bound TCP port (valid after :meth:`start`)."""
-        if self._listener is None:
-            raise DeviceError("virtual camera server is not started")
-        return int(self._listener.getsockname()[1])
-
-    @property
-    def listening(self) -> bool:
-        """Whether the server is bound (between :meth:`start` and :meth:`close`)."""
-        return self._listener is not None
 
     @property
     def url(self) -> str:
@@ -246,72 +230,42 @@ class VirtualCameraServer:
         with self._lock:
             return CameraServerStats(**self._counts, render_cpu_s=self._render_cpu_s)
 
-    def start(self) -> None:
-        """Bind, listen and start the serving thread.
+    what = "virtual camera"
+    backlog = MAX_CLIENTS
 
-        Raises:
-            DeviceError: the port cannot be bound.
-        """
-        if self._thread is not None:
-            return
-        listener = listen_tcp(self._host, self._requested_port, backlog=MAX_CLIENTS,
-                              what="virtual camera")
-        self._listener = listener
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._serve, name="virtual-camera", daemon=True)
-        self._thread.start()
-
-    def close(self, *, timeout_s: float = 2.0) -> None:
-        """Stop the thread and close every socket (idempotent)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=timeout_s)
-            self._thread = None
+    def _on_close(self) -> None:
         for client in self._clients:
             client.close()
         self._clients.clear()
-        if self._listener is not None:
-            self._listener.close()
-            self._listener = None
-
-    def __enter__(self) -> VirtualCameraServer:
-        self.start()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
 
     def _count(self, name: str, n: int = 1) -> None:
         with self._lock:
             self._counts[name] += n
 
-    def _serve(self) -> None:
-        assert self._listener is not None
+    def _serve(self, selector: selectors.BaseSelector) -> None:
         period_s = 1.0 / self.rate_hz
         next_s = time.monotonic()
-        with selectors.DefaultSelector() as selector:
-            selector.register(self._listener, selectors.EVENT_READ)
-            while not self._stop.is_set():
-                wait_s = max(0.0, min(0.1, next_s - time.monotonic()))
-                for key, _ in selector.select(timeout=wait_s):
-                    if key.fileobj is self._listener:
-                        self._accept(selector)
-                    else:
-                        self._read(selector, key.fileobj)  # type: ignore[arg-type]
-                now_s = time.monotonic()
-                if now_s < next_s:
-                    continue
-                next_s = max(next_s + period_s, now_s)
-                if self._clients:
-                    self._broadcast(selector)
-            for client in self._clients:
-                selector.unregister(client)
+        while not self._stop.is_set():
+            wait_s = max(0.0, min(0.1, next_s - time.monotonic()))
+            for key, _ in selector.select(timeout=wait_s):
+                if key.data == "accept":
+                    self._accept(selector)
+                elif key.data == "wake":
+                    self._drain_wake()
+                else:
+                    self._read(selector, key.fileobj)  # type: ignore[arg-type]
+            now_s = time.monotonic()
+            if now_s < next_s:
+                continue
+            next_s = max(next_s + period_s, now_s)
+            if self._clients:
+                self._broadcast(selector)
+        for client in self._clients:
+            selector.unregister(client)
 
     def _accept(self, selector: selectors.BaseSelector) -> None:
-        assert self._listener is not None
-        try:
-            client, _ = self._listener.accept()
-        except OSError:
+        client = self._accept_client()
+        if client is None:
             return
         if len(self._clients) >= MAX_CLIENTS:
             client.close()
@@ -319,7 +273,7 @@ class VirtualCameraServer:
         client.setblocking(True)
         client.settimeout(SEND_TIMEOUT_S)
         self._clients.append(client)
-        selector.register(client, selectors.EVENT_READ)
+        selector.register(client, selectors.EVENT_READ, "client")
         self._count("connections")
 
     def _read(self, selector: selectors.BaseSelector, client: socket.socket) -> None:

@@ -23,8 +23,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from convoy_runtime.engine.errors import DeviceError
-from convoy_runtime.tools.sim.net import listen_tcp
+from convoy_runtime.tools.sim.net import TcpServer
 from protocols import scip
 
 __all__ = ["RangeFn", "VirtualUrg", "VirtualUrgServer", "VirtualUrgStats", "square_room_ranges"]
@@ -645,37 +644,23 @@ class VirtualUrg:
         return readings
 
 
-class VirtualUrgServer:
+class VirtualUrgServer(TcpServer):
     """Serves a :class:`VirtualUrg` on a TCP port, one client at a time.
 
     A new connection replaces the current one and power-cycles the device, as plugging the
     scanner's USB cable in again would. Open it from the driver as ``socket://HOST:PORT``.
     """
 
+    what = "virtual URG"
+
     def __init__(self, urg: VirtualUrg, *, host: str = "127.0.0.1", port: int = 0) -> None:
         """Prepare the server; nothing is bound until :meth:`start`. ``port=0`` picks a free port."""
+        super().__init__(host=host, port=port)
         self._urg = urg
-        self._host = host
-        self._requested_port = port
-        self._listener: socket.socket | None = None
         self._client: socket.socket | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
         self._drop = threading.Event()
         self._connections = 0
         self._lock = threading.Lock()
-
-    @property
-    def port(self) -> int:
-        """The bound TCP port (valid after :meth:`start`)."""
-        if self._listener is None:
-            raise DeviceError("virtual URG server is not started")
-        return int(self._listener.getsockname()[1])
-
-    @property
-    def url(self) -> str:
-        """The pyserial URL of this server, ``socket://HOST:PORT``."""
-        return f"socket://{self._host}:{self.port}"
 
     @property
     def connections(self) -> int:
@@ -683,37 +668,13 @@ class VirtualUrgServer:
         with self._lock:
             return self._connections
 
-    def start(self) -> None:
-        """Bind, listen and start the serving thread."""
-        if self._thread is not None:
-            return
-        listener = listen_tcp(self._host, self._requested_port, backlog=2, what="virtual URG")
-        self._listener = listener
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._serve, name="virtual-urg", daemon=True)
-        self._thread.start()
-
     def drop_client(self) -> None:
         """Close the current client's connection (an unplugged cable); the next one may connect."""
         self._drop.set()
+        self.wake()
 
-    def close(self, *, timeout_s: float = 2.0) -> None:
-        """Stop the thread and close every socket."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=timeout_s)
-            self._thread = None
+    def _on_close(self) -> None:
         self._close_client()
-        if self._listener is not None:
-            self._listener.close()
-            self._listener = None
-
-    def __enter__(self) -> VirtualUrgServer:
-        self.start()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
 
     def _close_client(self) -> None:
         if self._client is not None:
@@ -722,46 +683,42 @@ class VirtualUrgServer:
             finally:
                 self._client = None
 
-    def _serve(self) -> None:
-        assert self._listener is not None
-        with selectors.DefaultSelector() as selector:
-            selector.register(self._listener, selectors.EVENT_READ)
-            while not self._stop.is_set():
-                if self._drop.is_set():
-                    self._drop.clear()
-                    if self._client is not None:
-                        selector.unregister(self._client)
-                        self._close_client()
-                now_s = time.monotonic()
-                due_s = self._urg.next_event_s()
-                wait_s = 0.02 if due_s is None else min(0.02, max(0.0, due_s - now_s))
-                for key, _ in selector.select(timeout=wait_s):
-                    if key.fileobj is self._listener:
-                        self._accept(selector)
-                    else:
-                        self._read_client(selector)
+    def _serve(self, selector: selectors.BaseSelector) -> None:
+        while not self._stop.is_set():
+            if self._drop.is_set():
+                self._drop.clear()
                 if self._client is not None:
-                    self._send(selector, self._urg.poll(time.monotonic()))
+                    selector.unregister(self._client)
+                    self._close_client()
+            now_s = time.monotonic()
+            due_s = self._urg.next_event_s()
+            wait_s = 0.02 if due_s is None else min(0.02, max(0.0, due_s - now_s))
+            for key, _ in selector.select(timeout=wait_s):
+                if key.data == "accept":
+                    self._accept(selector)
+                elif key.data == "wake":
+                    self._drain_wake()
+                else:
+                    self._read_client(selector)
             if self._client is not None:
-                selector.unregister(self._client)
+                self._send(selector, self._urg.poll(time.monotonic()))
+        if self._client is not None:
+            selector.unregister(self._client)
 
     def _accept(self, selector: selectors.BaseSelector) -> None:
-        assert self._listener is not None
-        try:
-            client, _ = self._listener.accept()
-        except OSError:
+        client = self._accept_client()
+        if client is None:
             return
         if self._client is not None:
             selector.unregister(self._client)
             self._close_client()
         client.setblocking(True)
         client.settimeout(1.0)
-        client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._client = client
         with self._lock:
             self._connections += 1
         self._urg.power_cycle(time.monotonic())
-        selector.register(client, selectors.EVENT_READ)
+        selector.register(client, selectors.EVENT_READ, "client")
 
     def _read_client(self, selector: selectors.BaseSelector) -> None:
         assert self._client is not None
