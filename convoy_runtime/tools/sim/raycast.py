@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 __all__ = ["Circle", "Segment", "cast_rays", "numpy_available"]
 
@@ -62,24 +62,26 @@ def cast_rays(
     """
     if use_numpy is None:
         use_numpy = _np is not None
-    if use_numpy:
-        if _np is None:
-            raise ImportError("cast_rays(use_numpy=True) needs numpy: install the 'sim' extra")
-        return _cast_numpy(
-            origin_x_m, origin_y_m, yaw_rad, angles_rad, segments, circles, max_range_m
-        )
-    return _cast_python(origin_x_m, origin_y_m, yaw_rad, angles_rad, segments, circles, max_range_m)
+    if use_numpy and _np is None:
+        raise ImportError("cast_rays(use_numpy=True) needs numpy: install the 'sim' extra")
+    cast = _Cast(origin_x_m, origin_y_m, yaw_rad, angles_rad, segments, circles, max_range_m)
+    return _cast_numpy(cast) if use_numpy else _cast_python(cast)
 
 
-def _cast_python(
-    px: float,
-    py: float,
-    yaw_rad: float,
-    angles_rad: Sequence[float],
-    segments: Sequence[Segment],
-    circles: Sequence[Circle],
-    max_range_m: float,
-) -> list[float]:
+class _Cast(NamedTuple):
+    """One call's rays and scene, as both implementations take it."""
+
+    px: float
+    py: float
+    yaw_rad: float
+    angles_rad: Sequence[float]
+    segments: Sequence[Segment]
+    circles: Sequence[Circle]
+    max_range_m: float
+
+
+def _cast_python(cast: _Cast) -> list[float]:
+    px, py, yaw_rad, angles_rad, segments, circles, max_range_m = cast
     # Per segment: offset of its start from the origin, and its direction vector.
     walls = [(x0 - px, y0 - py, x1 - x0, y1 - y0) for x0, y0, x1, y1 in segments]
     discs = []
@@ -115,15 +117,8 @@ def _cast_python(
     return ranges
 
 
-def _cast_numpy(
-    px: float,
-    py: float,
-    yaw_rad: float,
-    angles_rad: Sequence[float],
-    segments: Sequence[Segment],
-    circles: Sequence[Circle],
-    max_range_m: float,
-) -> list[float]:
+def _cast_numpy(cast: _Cast) -> list[float]:
+    px, py, yaw_rad, angles_rad, segments, circles, max_range_m = cast
     np = _np
     theta = yaw_rad + np.asarray(angles_rad, dtype=np.float64)
     dx = np.cos(theta)[:, None]
