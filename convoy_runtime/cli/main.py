@@ -243,6 +243,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "convoy_runtime.cli.faults",
     "convoy_runtime.cli.offboard",
     "convoy_runtime.cli.topology",
+    "convoy_runtime.cli.ros2",
 )
 """Modules whose import registers more commands on :data:`app` (one per topic)."""
 

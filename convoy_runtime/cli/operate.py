@@ -136,29 +136,45 @@ def status(
 
 @app.command(rich_help_panel=OPERATE)
 def record(
-    path: Annotated[Path, typer.Argument(help="The MCAP file to write (overwritten).")],
+    path: Annotated[Path | None, typer.Argument(
+        help="The MCAP file to write (overwritten); optional with --ros2.")] = None,
     duration: Annotated[
         float | None, typer.Option("--duration", help="Stop after this many seconds.")
     ] = None,
+    ros2: Annotated[Path | None, typer.Option(
+        "--ros2", help="Also write a ROS 2 bag folder here when the recording stops.")] = None,
     fleet: FleetOpt = None,
     connect: ConnectOpt = None,
     config: ConfigOpt = None,
 ) -> None:
     """Record every key of the fleet into MCAP (one channel per key, exact payload bytes).
 
-    Ctrl-C stops and closes the file properly.
+    Ctrl-C stops and closes the file properly. With --ros2 the recording is then written as
+    a rosbag2 folder too (as `convoy export ros2`; docs/ros2.md).
 
     Examples:
 
       convoy record run.mcap
 
       convoy record run.mcap --duration 60 --fleet lab --connect tcp/192.168.1.10:7447
+
+      convoy record --ros2 run_bag --duration 60
     """
+    import tempfile
+
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from convoy_runtime.operator.record import format_bytes
     from convoy_runtime.operator.record import record as run_record
 
+    if path is None and ros2 is None:
+        fail("give the MCAP file to write, or --ros2 FOLDER for a ROS 2 bag")
+    if ros2 is not None and ros2.exists():
+        fail(f"{ros2} exists already: a bag is written into a new folder")
+    scratch = None
+    if path is None:
+        scratch = tempfile.TemporaryDirectory(prefix="convoy-record-")
+        path = Path(scratch.name) / "run.mcap"
     settings, bus = _connect(config, connect, fleet, "operator-record")
     stop = _stop_on_signals()
     console = _console()
@@ -183,10 +199,19 @@ def record(
         bus.close()
     console.print(f"recorded {stats.messages:,} messages on {stats.channels} channels "
                   f"({format_bytes(stats.bytes)}, {stats.duration_s:.1f} s of data, "
-                  f"{stats.presence_events} presence events) to {path}")
+                  f"{stats.presence_events} presence events)"
+                  + (f" to {path}" if scratch is None else ""))
     if stats.messages == 0:
         fail(f"nothing was published on fleet {settings.fleet!r}: is the fleet running, and "
              "is --fleet right?", code=1)
+    if ros2 is not None:
+        from convoy_runtime.cli.ros2 import export_bag, print_bag
+
+        try:
+            print_bag(console, export_bag(path, ros2, "jazzy", "mapped"))
+        finally:
+            if scratch is not None:
+                scratch.cleanup()
 
 
 @app.command(rich_help_panel=OPERATE)

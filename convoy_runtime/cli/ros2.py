@@ -1,0 +1,148 @@
+"""ROS 2 commands: ``convoy export ros2`` (a recording as a rosbag2 folder) and
+``convoy ros2-bridge`` (the live fleet on rmw_zenoh's key space). ``convoy record --ros2`` is
+in :mod:`convoy_runtime.cli.operate`. Implementations: :mod:`convoy_runtime.operator.ros2`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from convoy_runtime.cli.main import OPERATE, app, fail
+from convoy_runtime.errors import ConvoyError
+
+export_app = typer.Typer(help="Convert a recording for other tools.", no_args_is_help=True)
+app.add_typer(export_app, name="export", rich_help_panel=OPERATE)
+
+ROS2_MISSING = "the ROS 2 tools need the ros2 extra: pip install 'convoy-runtime[ros2]'"
+
+DistroOpt = Annotated[str, typer.Option(
+    "--distro", help="ROS 2 distribution of the message definitions: humble or jazzy.")]
+StampsOpt = Annotated[str, typer.Option(
+    "--stamps", help="mapped: each robot's stamps on this machine's clock; robot: as sent.")]
+
+
+def print_bag(console: Any, stats: Any, source: Path | None = None) -> None:
+    """The topics of a written bag, then one summary line."""
+    for topic, count in sorted(stats.per_topic.items()):
+        console.print(f"  {topic:<40} {count:>7,}")
+    origin = f" from {source}" if source is not None else ""
+    console.print(f"wrote {stats.messages:,} ROS 2 messages on {len(stats.per_topic)} topics"
+                  f"{origin} to {stats.path}/ (metadata.yaml + MCAP, cdr)"
+                  + (f"; {stats.skipped} undecodable payload(s) left out" if stats.skipped
+                     else ""))
+
+
+def export_bag(recording: Path, out: Path, distro: str, stamps: str) -> Any:
+    """Run the export with the CLI's error handling (exit 2 on bad input)."""
+    try:
+        from convoy_runtime.operator.ros2.bag import export_ros2
+    except ImportError:
+        fail(ROS2_MISSING)
+    if stamps not in ("mapped", "robot"):
+        fail(f"--stamps must be mapped or robot, not {stamps!r}")
+    try:
+        return export_ros2(recording, out, distro=distro, stamps=stamps)  # type: ignore[arg-type]
+    except ImportError:
+        fail(ROS2_MISSING)
+    except (ConvoyError, ValueError) as exc:
+        fail(str(exc))
+
+
+@export_app.command("ros2")
+def export_ros2_command(
+    recording: Annotated[Path, typer.Argument(help="An MCAP file written by convoy record.")],
+    out: Annotated[Path, typer.Argument(help="The rosbag2 folder to create (must not exist).")],
+    distro: DistroOpt = "jazzy",
+    stamps: StampsOpt = "mapped",
+) -> None:
+    """Write a recording as a ROS 2 bag: tf, odometry, poses, scans, map, plan, camera and
+    diagnostics per robot (docs/ros2.md).
+
+    Examples:
+
+      convoy export ros2 run.mcap run_bag
+
+      convoy export ros2 run.mcap run_bag --distro humble --stamps robot
+
+      ros2 bag info run_bag    (on a ROS 2 machine)
+    """
+    from rich.console import Console
+
+    console = Console(highlight=False, soft_wrap=True)
+    stats = export_bag(recording, out, distro, stamps)
+    print_bag(console, stats, recording)
+
+
+@app.command("ros2-bridge", rich_help_panel=OPERATE)
+def ros2_bridge(
+    domain: Annotated[int, typer.Option(
+        "--domain", help="ROS_DOMAIN_ID of the ROS 2 side (0..232).")] = 0,
+    ros_connect: Annotated[str | None, typer.Option(
+        "--ros-connect", help="The rmw_zenoh router (default: the fleet's router).")] = None,
+    node: Annotated[str, typer.Option("--node", help="ROS 2 node name of the bridge.")] = (
+        "convoy_bridge"),
+    fleet: Annotated[str | None, typer.Option(
+        "--fleet", help="Fleet id (default: the config's, else 'demo').")] = None,
+    connect: Annotated[str | None, typer.Option(
+        "--connect", help="Router endpoint (default tcp/127.0.0.1:7447).")] = None,
+    config: Annotated[Path | None, typer.Option(
+        "--config", help="A ProcessSettings TOML (fleet, [zenoh]).")] = None,
+) -> None:
+    """Publish the live fleet to ROS 2 over rmw_zenoh: the topics of `convoy export ros2`,
+    with rmw_zenoh's key expressions, liveliness tokens and attachments (docs/ros2.md says
+    what is verified without a ROS 2 install).
+
+    Examples:
+
+      convoy ros2-bridge
+
+      convoy ros2-bridge --domain 3 --ros-connect tcp/127.0.0.1:7448 --fleet lab
+
+      ros2 topic echo /r1/odom    (on the ROS 2 machine, RMW_IMPLEMENTATION=rmw_zenoh_cpp)
+    """
+    from rich.console import Console
+
+    from convoy_runtime.cli.operate import _connect, _stop_on_signals
+
+    try:
+        from convoy_runtime.operator.ros2.bridge import Ros2Bridge
+    except ImportError:
+        fail(ROS2_MISSING)
+    console = Console(highlight=False, soft_wrap=True)
+    settings, bus = _connect(config, connect, fleet, "operator-ros2-bridge")
+    ros_session = None
+    try:
+        if ros_connect is not None:
+            import zenoh
+
+            zconf = zenoh.Config()
+            zconf.insert_json5("mode", '"peer"')
+            zconf.insert_json5("connect/endpoints", f'["{ros_connect}"]')
+            zconf.insert_json5("scouting/multicast/enabled", "false")
+            ros_session = zenoh.open(zconf)
+        bridge = Ros2Bridge(bus, settings.fleet, session=ros_session or bus.session,
+                            domain=domain, node=node)
+    except (ConvoyError, ValueError) as exc:
+        bus.close()
+        fail(str(exc), code=3 if isinstance(exc, ConvoyError) else 2)
+    except Exception as exc:  # zenoh.ZError from --ros-connect
+        bus.close()
+        fail(f"cannot reach the ROS 2 router at {ros_connect}: {exc}".splitlines()[0], code=3)
+    stop = _stop_on_signals()
+    console.print(f"bridging fleet {settings.fleet!r} to ROS 2 domain {domain} as node /{node} "
+                  f"(rmw_zenoh keys, zid {bridge.zid}); Ctrl-C to stop")
+    try:
+        bridge.start()
+        with console.status("waiting for the fleet") as spinner:
+            while not stop.wait(0.5):
+                spinner.update(f"{len(bridge.publishers)} topic(s), "
+                               f"{sum(bridge.sent.values()):,} messages published")
+    finally:
+        bridge.close()
+        if ros_session is not None:
+            ros_session.close()
+        bus.close()
+    console.print(f"bridge stopped: {sum(bridge.sent.values()):,} messages on "
+                  f"{len(bridge.sent)} topic(s)")

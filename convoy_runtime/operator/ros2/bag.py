@@ -1,0 +1,161 @@
+"""A recording (``convoy record``'s MCAP) as a rosbag2 folder that ROS 2 tools open.
+
+The folder holds ``metadata.yaml`` (rosbag2 format version 9, Jazzy's) and one MCAP file whose
+channels have message encoding ``cdr`` and ``ros2msg`` schemas (the message definitions of the
+chosen distribution's ``common_interfaces``), with each topic's RIHS01 type hash in the
+metadata. Topics, frames and stamps: :mod:`convoy_runtime.operator.ros2.convert`. Each
+message's bag timestamp is the time the recorder received the payload.
+
+The writer is the ``rosbags`` library's (pure Python): it writes the metadata file, the MCAP
+storage and CDR from the same type store that gives the message definitions, so the schemas,
+the hashes and the bytes cannot disagree.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final, Literal
+
+from convoy_runtime.operator import RecordingError
+from convoy_runtime.operator.record import read_recording, sender_header
+from convoy_runtime.operator.ros2.convert import KINDS, Ros2Converter, RosMessage, Stamps
+from convoy_runtime.operator.ros2.convert import typestore_for as typestore_for
+from convoy_runtime.operator.ros2.typehash import rihs01
+from protocols.errors import KeySpaceError
+from protocols.keys import parse_key
+
+BAG_VERSION: Final[Literal[9]] = 9
+"""rosbag2 metadata format version written (ROS 2 Jazzy's)."""
+
+
+@dataclass
+class BagStats:
+    """What a bag export wrote."""
+
+    path: Path
+    messages: int = 0
+    per_topic: dict[str, int] = field(default_factory=dict)
+    skipped: int = 0
+    """Source payloads that could not be decoded."""
+    offsets_ns: dict[str, int] = field(default_factory=dict)
+    """Per source (robot id, or the fleet subject): receive − sender stamp, as mapped."""
+
+
+def source_of(key: str) -> tuple[str, str] | None:
+    """``(source, kind)`` of a protocol key the bag uses: source is the robot, else the kind."""
+    try:
+        parsed = parse_key(key)
+        kind = parsed.spec.payload
+    except (KeySpaceError, KeyError):
+        return None
+    if kind not in KINDS:
+        return None
+    return parsed.robot or kind, kind
+
+
+def clock_offsets(recording: Path) -> dict[str, int]:
+    """Each source's smallest ``receive − stamp`` over the whole recording (ns).
+
+    The same estimate as :class:`~convoy_runtime.clock.ClockMap`, over every message instead of
+    a sliding window: the sender's clock offset plus the smallest transport latency.
+    """
+    offsets: dict[str, int] = {}
+    for msg in read_recording(recording):
+        found = source_of(msg.key)
+        if found is None:
+            continue
+        stamp_ns, _ = sender_header(msg.payload, found[1])
+        if stamp_ns is None:
+            continue
+        delta = msg.log_time_ns - stamp_ns
+        if found[0] not in offsets or delta < offsets[found[0]]:
+            offsets[found[0]] = delta
+    return offsets
+
+
+class BagWriter:
+    """Writes :class:`RosMessage` s into a new rosbag2 folder (MCAP storage, CDR).
+
+    Args:
+        out: the folder to create; it must not exist yet.
+        typestore: the ``rosbags`` type store the messages come from.
+    """
+
+    def __init__(self, out: Path, typestore: Any) -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        if out.exists():
+            raise RecordingError(f"{out} exists already: a bag is written into a new folder")
+        if not out.parent.is_dir():
+            raise RecordingError(f"cannot create {out}: {out.parent} is not a folder")
+        self._ts = typestore
+        self._writer: Writer | None = Writer(out, version=BAG_VERSION,
+                                             storage_plugin=StoragePlugin.MCAP)
+        self._writer.open()
+        self._connections: dict[str, Any] = {}
+        self.path = out
+        self.per_topic: dict[str, int] = {}
+
+    def write(self, message: RosMessage) -> None:
+        """Serialize ``message`` to CDR and add it to its topic."""
+        if self._writer is None:
+            raise RecordingError(f"the bag {self.path} is closed")
+        conn = self._connections.get(message.topic)
+        if conn is None:
+            conn = self._writer.add_connection(
+                message.topic, message.msgtype, typestore=self._ts,
+                rihs01=rihs01(self._ts.fielddefs, message.msgtype))
+            self._connections[message.topic] = conn
+        data = self._ts.serialize_cdr(message.msg, message.msgtype)
+        self._writer.write(conn, message.log_time_ns, data)
+        self.per_topic[message.topic] = self.per_topic.get(message.topic, 0) + 1
+
+    def close(self) -> None:
+        """Write the summary and ``metadata.yaml`` (idempotent)."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+
+def write_messages(out: Path, typestore: Any, messages: Iterable[RosMessage]) -> dict[str, int]:
+    """Write ``messages`` into a new bag at ``out``; returns the count per topic."""
+    writer = BagWriter(out, typestore)
+    try:
+        for message in messages:
+            writer.write(message)
+    finally:
+        writer.close()
+    return writer.per_topic
+
+
+def export_ros2(recording: Path, out: Path, *, distro: str = "jazzy",
+                stamps: Stamps = "mapped") -> BagStats:
+    """Convert the recording at ``recording`` into a new rosbag2 folder ``out``.
+
+    Raises:
+        RecordingError: the recording is missing or unreadable, holds nothing a ROS 2 topic
+            carries, or ``out`` exists.
+        ValueError: an unknown ``distro`` or ``stamps``.
+    """
+    typestore = typestore_for(distro)
+    offsets = clock_offsets(recording) if stamps == "mapped" else {}
+    if stamps == "mapped" and not offsets:
+        raise RecordingError(f"{recording} holds no pose, odometry, scan, camera, map, plan "
+                             "or status message: nothing to write into a ROS 2 bag")
+    converter = Ros2Converter(typestore, stamps=stamps, offsets_ns=offsets)
+
+    def messages() -> Iterable[RosMessage]:
+        for msg in read_recording(recording):
+            if msg.kind in KINDS:
+                yield from converter.convert(msg.key, msg.payload, msg.log_time_ns)
+
+    per_topic = write_messages(out, typestore, messages())
+    if not per_topic:
+        import shutil
+
+        shutil.rmtree(out, ignore_errors=True)
+        raise RecordingError(f"{recording} holds no message a ROS 2 topic carries")
+    return BagStats(path=out, messages=sum(per_topic.values()), per_topic=per_topic,
+                    skipped=converter.skipped, offsets_ns=offsets)
