@@ -40,6 +40,7 @@ from protocols.messages import (
     Twist2D,
 )
 from protocols.messages import Path as PlannedPath
+from tests.conftest import RouterProcess
 
 FLEET = "lab"
 T0 = 1_700_000_000_000_000_000
@@ -86,8 +87,8 @@ def _synthetic_recording(path: Path) -> None:
                 msgs.append((robot_key(FLEET, robot, "camera"), CameraFrame(
                     width=64, height=48, data=JPEG + bytes([i]), stamp_ns=stamp + 4, seq=i,
                     sender=robot)))
-            for key, msg in msgs:
-                rec.add(key, encode(msg), recv + j * 1000)
+            for k, (key, msg) in enumerate(msgs):
+                rec.add(key, encode(msg), recv + j * 1000 + k * 10)
         if i % 10 == 0:
             cells = bytes((-1 if (x + y) % 5 == 0 else (x * 7 + y) % 101) & 0xFF
                           for y in range(12) for x in range(16))
@@ -150,81 +151,89 @@ def _f32(x: float) -> float:
     return struct.unpack("<f", struct.pack("<f", x))[0]
 
 
-def _check_all(decoded: list[tuple[str, int, Any]], recording: Path) -> None:
-    """Every decoded bag message against the source recording, field by field."""
+def _pose_of(ros_pose: Any) -> Pose2D:
+    p = _get(ros_pose, "position")
+    return Pose2D(x_m=_get(p, "x"), y_m=_get(p, "y"), yaw_rad=_yaw(_get(ros_pose, "orientation")))
+
+
+def _same_pose(a: Pose2D, b: Pose2D, tol: float = 1e-9) -> bool:
+    return (abs(a.x_m - b.x_m) <= tol and abs(a.y_m - b.y_m) <= tol
+            and abs(math.remainder(a.yaw_rad - b.yaw_rad, math.tau)) <= tol)
+
+
+def _check_all(decoded: list[tuple[str, int, Any]], recording: Path,
+               fleet: str = FLEET) -> dict[str, int]:
+    """Every decoded bag message against the source recording, field by field.
+
+    Works on any recording: the robots and kinds are those of the source. Returns how many
+    poses were checked through the tf tree, per robot.
+    """
     src = _source(recording)
     offsets = _offsets(src)
     by_topic: dict[str, list[tuple[int, Any]]] = {}
     for topic, t, msg in decoded:
         by_topic.setdefault(topic, []).append((t, msg))
-    tf_seen: dict[tuple[str, str], int] = {}
-    for robot in ("r1", "r2"):
-        odoms = [m for _, m in src[robot_key(FLEET, robot, "odom")]]
-        got = by_topic[f"/{robot}/odom"]
-        assert len(got) == len(odoms) == 20
-        for (t, ros), (recv, ours) in zip(got, src[robot_key(FLEET, robot, "odom")],
-                                          strict=True):
-            assert t == recv
-            header = _get(ros, "header")
-            assert _get(header, "frame_id") == f"{robot}/odom"
+    robots = sorted({k.split("/")[3] for k in src if len(k.split("/")) == 5
+                     and k.split("/")[4] in ("odom", "pose", "status")})
+    assert robots, "the recording has no robot"
+
+    def pairs(key: str, topic: str) -> list[tuple[tuple[int, Any], tuple[int, Any]]]:
+        ours = src.get(key, [])
+        got = by_topic.get(topic, [])
+        assert len(got) == len(ours), (topic, len(got), len(ours))
+        for (t, ros), (recv, msg) in zip(got, ours, strict=True):
+            assert t == recv, topic
+            source = key.split("/")[3]
+            assert _ns(_get(_get(ros, "header"), "stamp")) == msg.stamp_ns + offsets[source]
+        return list(zip(got, ours, strict=True))
+
+    for robot in robots:
+        for (_t, ros), (_recv, ours) in pairs(robot_key(fleet, robot, "odom"),
+                                             f"/{robot}/odom"):
+            assert _get(_get(ros, "header"), "frame_id") == f"{robot}/odom"
             assert _get(ros, "child_frame_id") == f"{robot}/base_link"
-            # The robot's own stamp, moved onto the recorder's clock by its measured offset.
-            assert _ns(_get(header, "stamp")) == ours.stamp_ns + offsets[robot]
-            pose = _get(_get(ros, "pose"), "pose")
-            assert _get(_get(pose, "position"), "x") == pytest.approx(ours.pose.x_m, abs=1e-12)
-            assert _get(_get(pose, "position"), "y") == pytest.approx(ours.pose.y_m, abs=1e-12)
-            assert math.remainder(_yaw(_get(pose, "orientation")) - ours.pose.yaw_rad,
-                                  math.tau) == pytest.approx(0.0, abs=1e-12)
+            assert _same_pose(_pose_of(_get(_get(ros, "pose"), "pose")), ours.pose)
             twist = _get(_get(ros, "twist"), "twist")
             assert _get(_get(twist, "linear"), "x") == ours.twist.v_mps
             assert _get(_get(twist, "angular"), "z") == ours.twist.omega_radps
-        poses = src[robot_key(FLEET, robot, "pose")]
-        got = by_topic[f"/{robot}/pose"]
-        assert len(got) == len(poses)
-        for (t, ros), (recv, ours) in zip(got, poses, strict=True):
-            assert t == recv
-            assert _get(_get(ros, "header"), "frame_id") == "map"
-            assert _ns(_get(_get(ros, "header"), "stamp")) == ours.stamp_ns + offsets[robot]
-            p = _get(_get(ros, "pose"), "position")
-            assert (_get(p, "x"), _get(p, "y")) == pytest.approx((ours.pose.x_m, ours.pose.y_m))
-        statuses = src[robot_key(FLEET, robot, "status")]
-        got = [(t, m) for t, m in by_topic["/diagnostics"]
+        for (_t, ros), (_recv, ours) in pairs(robot_key(fleet, robot, "pose"),
+                                             f"/{robot}/pose"):
+            frame = "map" if ours.frame == "map" else f"{robot}/odom"
+            assert _get(_get(ros, "header"), "frame_id") == frame
+            assert _same_pose(_pose_of(_get(ros, "pose")), ours.pose)
+        for (_t, ros), (_recv, ours) in pairs(robot_key(fleet, robot, "scan"),
+                                             f"/{robot}/scan"):
+            assert _get(_get(ros, "header"), "frame_id") == f"{robot}/base_link"
+            assert _get(ros, "angle_min") == _f32(ours.angle_min_rad)
+            assert _get(ros, "angle_increment") == _f32(ours.angle_increment_rad)
+            assert _get(ros, "scan_time") == _f32(ours.scan_time_s)
+            ranges = list(_get(ros, "ranges"))
+            assert len(ranges) == len(ours.ranges_m)
+            for r, o in zip(ranges, ours.ranges_m, strict=True):
+                assert (r == math.inf) if o == 0.0 else r == pytest.approx(o, abs=1e-6)
+        for (_t, ros), (_recv, ours) in pairs(robot_key(fleet, robot, "camera"),
+                                             f"/{robot}/camera/image_raw/compressed"):
+            assert _get(_get(ros, "header"), "frame_id") == f"{robot}/camera"
+            assert _get(ros, "format") == "jpeg"
+            assert bytes(_get(ros, "data")) == ours.data
+        statuses = src.get(robot_key(fleet, robot, "status"), [])
+        got = [(t, m) for t, m in by_topic.get("/diagnostics", [])
                if _get(_get(m, "status")[0], "hardware_id") == robot]
         assert len(got) == len(statuses)
         for (t, ros), (recv, ours) in zip(got, statuses, strict=True):
             assert t == recv
+            assert _ns(_get(_get(ros, "header"), "stamp")) == ours.stamp_ns + offsets[robot]
             status = _get(ros, "status")[0]
             assert _get(status, "name") == f"convoy/{robot}"
-            assert _get(status, "level") == (0 if ours.state is RobotState.RUNNING else 1)
+            level = {"READY": 0, "RUNNING": 0, "BOOT": 1, "DEGRADED": 1, "HOLD": 1,
+                     "ESTOP": 2, "FAULT": 2}[ours.state.value]
+            assert _get(status, "level") == level
             assert _get(status, "message").startswith(ours.state.value)
             values = [(_get(kv, "key"), _get(kv, "value")) for kv in _get(status, "values")]
             assert values == status_values(ours)
             assert float(dict(values)["x_m"]) == ours.pose.x_m
-    scans = src[robot_key(FLEET, "r1", "scan")]
-    got = by_topic["/r1/scan"]
-    assert len(got) == len(scans) == 20 and "/r2/scan" not in by_topic
-    for (t, ros), (recv, ours) in zip(got, scans, strict=True):
-        assert t == recv
-        assert _get(_get(ros, "header"), "frame_id") == "r1/base_link"
-        assert _get(ros, "angle_min") == _f32(ours.angle_min_rad)
-        assert _get(ros, "angle_increment") == _f32(ours.angle_increment_rad)
-        ranges = list(_get(ros, "ranges"))
-        assert len(ranges) == len(ours.ranges_m)
-        for r, o in zip(ranges, ours.ranges_m, strict=True):
-            assert (r == math.inf) if o == 0.0 else r == pytest.approx(o, abs=1e-6)
-    frames = src[robot_key(FLEET, "r2", "camera")]
-    got = by_topic["/r2/camera/image_raw/compressed"]
-    assert len(got) == len(frames) == 4
-    for (t, ros), (recv, ours) in zip(got, frames, strict=True):
-        assert t == recv
-        assert _get(_get(ros, "header"), "frame_id") == "r2/camera"
-        assert _get(ros, "format") == "jpeg"
-        assert bytes(_get(ros, "data")) == ours.data
-    grids = src[fleet_key(FLEET, "map")]
-    got = by_topic["/map"]
-    assert len(got) == len(grids) == 2
-    for (t, ros), (recv, ours) in zip(got, grids, strict=True):
-        assert t == recv
+    for (_t, ros), (_recv, ours) in pairs(fleet_key(fleet, "map"), "/map"):
+        assert _get(_get(ros, "header"), "frame_id") == "map"
         info = _get(ros, "info")
         assert (_get(info, "width"), _get(info, "height")) == (ours.width, ours.height)
         assert _get(info, "resolution") == _f32(ours.resolution_m)
@@ -232,35 +241,49 @@ def _check_all(decoded: list[tuple[str, int, Any]], recording: Path) -> None:
         assert (_get(origin, "x"), _get(origin, "y")) == (ours.origin_x_m, ours.origin_y_m)
         assert [int(v) for v in _get(ros, "data")] == list(struct.unpack(f"{len(ours.cells)}b",
                                                                          ours.cells))
-        assert _ns(_get(_get(ros, "header"), "stamp")) == ours.stamp_ns + offsets["map"]
-    plans = src[fleet_key(FLEET, "plan")]
-    got = by_topic["/plan"]
-    assert len(got) == len(plans)
-    for (_t, ros), (_recv, ours) in zip(got, plans, strict=True):
+    for (_t, ros), (_recv, ours) in pairs(fleet_key(fleet, "plan"), "/plan"):
         ros_poses = _get(ros, "poses")
         assert len(ros_poses) == len(ours.poses)
         for rp, op in zip(ros_poses, ours.poses, strict=True):
-            p = _get(_get(rp, "pose"), "position")
-            assert (_get(p, "x"), _get(p, "y")) == (op.x_m, op.y_m)
-            assert _yaw(_get(_get(rp, "pose"), "orientation")) == pytest.approx(op.yaw_rad)
-    # tf: map → rN/odom → rN/base_link, and through the tree the robot's own pose estimate.
-    latest: dict[str, Any] = {}
-    for _t, tf in by_topic["/tf"]:
-        for tr in _get(tf, "transforms"):
-            parent, child = _get(_get(tr, "header"), "frame_id"), _get(tr, "child_frame_id")
-            tf_seen[(parent, child)] = tf_seen.get((parent, child), 0) + 1
-            x = _get(_get(tr, "transform"), "translation")
-            pose = Pose2D(x_m=_get(x, "x"), y_m=_get(x, "y"),
-                          yaw_rad=_yaw(_get(_get(tr, "transform"), "rotation")))
-            latest[child] = pose
-            if parent == "map":
+            assert _get(_get(rp, "header"), "frame_id") == "map"
+            assert _same_pose(_pose_of(_get(rp, "pose")), op)
+    # tf: map → rN/odom → rN/base_link; through the tree, exactly the robot's pose estimate.
+    odom_to_base: dict[str, Pose2D] = {}
+    pending: dict[tuple[str, int], Pose2D] = {}
+    through_tree = dict.fromkeys(robots, 0)
+    for topic, _t, msg in decoded:
+        if topic == "/tf":
+            for tr in _get(msg, "transforms"):
+                parent, child = _get(_get(tr, "header"), "frame_id"), _get(tr, "child_frame_id")
                 robot = child.split("/")[0]
-                through = compose(pose, latest[f"{robot}/base_link"])
-                est = [m for _, m in src[robot_key(FLEET, robot, "pose")]]
-                assert any(math.hypot(through.x_m - e.pose.x_m, through.y_m - e.pose.y_m) < 1e-9
-                           for e in est)
-    assert set(tf_seen) == {("map", "r1/odom"), ("r1/odom", "r1/base_link"),
-                            ("map", "r2/odom"), ("r2/odom", "r2/base_link")}
+                x = _get(_get(tr, "transform"), "translation")
+                pose = Pose2D(x_m=_get(x, "x"), y_m=_get(x, "y"),
+                              yaw_rad=_yaw(_get(_get(tr, "transform"), "rotation")))
+                if (parent, child) == (f"{robot}/odom", f"{robot}/base_link"):
+                    odom_to_base[robot] = pose
+                else:
+                    assert (parent, child) == ("map", f"{robot}/odom"), (parent, child)
+                    stamp = _ns(_get(_get(tr, "header"), "stamp"))
+                    pending[(robot, stamp)] = compose(pose, odom_to_base[robot])
+        elif topic.endswith("/pose"):
+            robot = topic.split("/")[1]
+            key = (robot, _ns(_get(_get(msg, "header"), "stamp")))
+            if key in pending:
+                assert _same_pose(pending.pop(key), _pose_of(_get(msg, "pose")), tol=1e-6)
+                through_tree[robot] += 1
+    return through_tree
+
+
+def _check_synthetic(decoded: list[tuple[str, int, Any]], recording: Path) -> None:
+    through_tree = _check_all(decoded, recording)
+    # Every pose goes through the tree (each has an odometry 1 ns before it).
+    assert through_tree == {"r1": 20, "r2": 20}
+    counts: dict[str, int] = {}
+    for topic, _t, _msg in decoded:
+        counts[topic] = counts.get(topic, 0) + 1
+    assert counts == {"/tf": 80, "/r1/odom": 20, "/r2/odom": 20, "/r1/pose": 20, "/r2/pose": 20,
+                      "/diagnostics": 40, "/r1/scan": 20, "/r2/camera/image_raw/compressed": 4,
+                      "/map": 2, "/plan": 2}
 
 
 def test_metadata_and_schemas(exported: tuple[Path, Path, Any]) -> None:
@@ -301,7 +324,7 @@ def test_rosbags_anyreader_reads_every_message(exported: tuple[Path, Path, Any],
         for conn, t, raw in reader.messages():
             decoded.append((conn.topic, t, reader.deserialize(raw, conn.msgtype)))
     assert len(decoded) == stats.messages
-    _check_all(decoded, recording)
+    _check_synthetic(decoded, recording)
 
 
 def test_mcap_ros2_decoder_reads_every_message(exported: tuple[Path, Path, Any]) -> None:
@@ -316,7 +339,7 @@ def test_mcap_ros2_decoder_reads_every_message(exported: tuple[Path, Path, Any])
         for _schema, channel, message, ros in reader.iter_decoded_messages(log_time_order=True):
             decoded.append((channel.topic, message.log_time, ros))
     assert len(decoded) == stats.messages
-    _check_all(decoded, recording)
+    _check_synthetic(decoded, recording)
 
 
 def test_robot_stamps_are_kept_raw_on_request(tmp_path: Path) -> None:
@@ -375,3 +398,85 @@ def test_inverse_and_compose_are_consistent() -> None:
     b = Pose2D(x_m=0.3, y_m=0.4, yaw_rad=-2.9)
     back = compose(compose(a, b), invert(b))
     assert (back.x_m, back.y_m, back.yaw_rad) == pytest.approx((a.x_m, a.y_m, a.yaw_rad))
+
+
+def _read_both(bag: Path) -> tuple[list[tuple[str, int, Any]], list[tuple[str, int, Any]]]:
+    """Every message of ``bag`` decoded by rosbags (Jazzy type store) and by mcap-ros2."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        by_rosbags = [(c.topic, t, reader.deserialize(raw, c.msgtype))
+                      for c, t, raw in reader.messages()]
+    [mcap_file] = list(bag.glob("*.mcap"))
+    with mcap_file.open("rb") as f:
+        by_mcap = [(ch.topic, m.log_time, ros) for _s, ch, m, ros in make_reader(
+            f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(log_time_order=True)]
+    return by_rosbags, by_mcap
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(150)
+def test_a_recorded_demo_run_exports_and_reads_back(tmp_path_factory: pytest.TempPathFactory,
+                                                    tmp_path: Path) -> None:
+    """The shared demo run (3 robots, recorded by ``convoy record``) through both readers."""
+    from tests.operator_run import ROBOTS, shared_live_run
+
+    run = shared_live_run(Path(tmp_path_factory.getbasetemp()) / "operator-run")
+    assert run.record_rc == 0, run.record_stdout
+    stats = export_ros2(run.mcap, tmp_path / "bag")
+    assert {f"/{r}/{t}" for r in ROBOTS for t in ("odom", "pose")} <= set(stats.per_topic)
+    for decoded in _read_both(tmp_path / "bag"):
+        assert len(decoded) == stats.messages
+        through_tree = _check_all(decoded, run.mcap, fleet="demo")
+        assert all(through_tree[r] > 50 for r in ROBOTS), through_tree
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_cli_record_ros2_writes_a_bag_of_a_live_fleet(tmp_path: Path,
+                                                      router: RouterProcess) -> None:
+    """``convoy record --ros2 OUT`` against a router with a publishing robot."""
+    import subprocess
+    import sys
+    import threading
+    from time import time_ns
+
+    from convoy_runtime.bus.zenoh_bus import ZenohBus
+    from tests.conftest import REPO_ROOT, subprocess_env, zenoh_settings
+
+    bus = ZenohBus(zenoh_settings(router), node_id="r1")
+    stop = threading.Event()
+
+    def publish() -> None:
+        i = 0
+        while not stop.wait(0.05):
+            odom = Odometry(pose=Pose2D(x_m=0.01 * i), stamp_ns=time_ns() - 10**9, seq=i,
+                            sender="r1")
+            bus.publish(robot_key("demo", "r1", "odom"), odom)
+            i += 1
+
+    thread = threading.Thread(target=publish, daemon=True)
+    thread.start()
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", "convoy_runtime.cli", "record", "--ros2",
+             str(tmp_path / "bag"), "--duration", "2", "--connect", router.endpoint],
+            capture_output=True, text=True, timeout=60, env=subprocess_env(), cwd=REPO_ROOT,
+            stdin=subprocess.DEVNULL, check=False)
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        bus.close()
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "/r1/odom" in done.stdout and "metadata.yaml" in done.stdout
+    by_rosbags, by_mcap = _read_both(tmp_path / "bag")
+    for decoded in (by_rosbags, by_mcap):
+        odoms = [m for topic, _t, m in decoded if topic == "/r1/odom"]
+        assert len(odoms) >= 10
+        xs = [_get(_get(_get(_get(m, "pose"), "pose"), "position"), "x") for m in odoms]
+        assert xs == sorted(xs) and xs[0] >= 0.0
+    # No MCAP file was asked for: none is left behind next to the bag.
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix == ".mcap") == []

@@ -110,6 +110,14 @@ def ros2_bridge(
         from convoy_runtime.operator.ros2.bridge import Ros2Bridge
     except ImportError:
         fail(ROS2_MISSING)
+    from convoy_runtime.operator.ros2.bridge import check_node_name
+    from convoy_runtime.operator.ros2.rmw_zenoh import check_domain
+
+    try:
+        check_domain(domain)
+        check_node_name(node)
+    except ValueError as exc:
+        fail(str(exc))
     console = Console(highlight=False, soft_wrap=True)
     settings, bus = _connect(config, connect, fleet, "operator-ros2-bridge")
     ros_session = None
