@@ -400,6 +400,26 @@ def test_inverse_and_compose_are_consistent() -> None:
     assert (back.x_m, back.y_m, back.yaw_rad) == pytest.approx((a.x_m, a.y_m, a.yaw_rad))
 
 
+def _poses_with_odometry(recording: Path, robots: list[str]) -> dict[str, int]:
+    """Per robot, the map-frame poses received while its latest odometry was within 200 ms of
+    the pose's stamp (and no map correction came): the poses that map → odom is derived from."""
+    latest: dict[str, int] = {}
+    corrected: set[str] = set()
+    counts = dict.fromkeys(robots, 0)
+    for m in read_recording(recording):
+        robot = m.key.split("/")[3]
+        if m.kind == "odom":
+            latest[robot] = decode(m.payload, Odometry).stamp_ns
+        elif m.kind == "correction":
+            corrected.add(robot)
+        elif m.kind == "pose" and robot in counts:
+            pose = decode(m.payload, PoseEstimate)
+            if (pose.frame == "map" and robot in latest and robot not in corrected
+                    and abs(pose.stamp_ns - latest[robot]) <= 200_000_000):
+                counts[robot] += 1
+    return counts
+
+
 def _read_both(bag: Path) -> tuple[list[tuple[str, int, Any]], list[tuple[str, int, Any]]]:
     """Every message of ``bag`` decoded by rosbags (Jazzy type store) and by mcap-ros2."""
     from mcap.reader import make_reader
@@ -431,7 +451,8 @@ def test_a_recorded_demo_run_exports_and_reads_back(tmp_path_factory: pytest.Tem
     for decoded in _read_both(tmp_path / "bag"):
         assert len(decoded) == stats.messages
         through_tree = _check_all(decoded, run.mcap, fleet="demo")
-        assert all(through_tree[r] > 50 for r in ROBOTS), through_tree
+        assert through_tree == _poses_with_odometry(run.mcap, ROBOTS)
+        assert all(through_tree[r] > 0 for r in ROBOTS), through_tree
 
 
 @pytest.mark.integration

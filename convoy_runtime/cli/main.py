@@ -27,7 +27,9 @@ app = typer.Typer(
         "  convoy demo                      # router + world + leader + 4 followers, live\n\n"
         "  convoy router --listen tcp/0.0.0.0:7447\n\n"
         "  convoy agent --config r1.toml    # on a robot\n\n"
-        "  convoy config dump --role follower > r1.toml"
+        "  convoy config dump --role follower > r1.toml\n\n"
+        "  convoy export ros2 run.mcap run_bag   # a recording as a ROS 2 bag\n\n"
+        "  convoy ros2-bridge               # the live fleet as ROS 2 (rmw_zenoh) topics"
     ),
     no_args_is_help=True,
     rich_markup_mode="rich",

@@ -169,8 +169,18 @@ def record(
 
     if path is None and ros2 is None:
         fail("give the MCAP file to write, or --ros2 FOLDER for a ROS 2 bag")
-    if ros2 is not None and ros2.exists():
-        fail(f"{ros2} exists already: a bag is written into a new folder")
+    if ros2 is not None:
+        from convoy_runtime.cli.ros2 import ROS2_MISSING
+
+        if ros2.exists():
+            fail(f"{ros2} exists already: a bag is written into a new folder")
+        try:  # before recording, not after it
+            import numpy  # noqa: F401
+            import rosbags  # noqa: F401
+
+            import convoy_runtime.operator.ros2.bag  # noqa: F401
+        except ImportError:
+            fail(ROS2_MISSING)
     scratch = None
     if path is None:
         scratch = tempfile.TemporaryDirectory(prefix="convoy-record-")
