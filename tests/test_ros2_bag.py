@@ -161,6 +161,34 @@ def _same_pose(a: Pose2D, b: Pose2D, tol: float = 1e-9) -> bool:
             and abs(math.remainder(a.yaw_rad - b.yaw_rad, math.tau)) <= tol)
 
 
+def _check_trail(got: list[tuple[int, Any]], poses: list[tuple[int, Any]],
+                 offset_ns: int) -> None:
+    """A robot's ``/rN/path``: its map-frame estimates, a point per 5 cm of travel, sent once
+    per second of its (mapped) stamps, each message holding every point so far."""
+    expected: list[tuple[int, list[tuple[int, Pose2D]]]] = []
+    trail: list[tuple[int, Pose2D]] = []
+    sent: int | None = None
+    for recv, msg in poses:
+        if msg.frame != "map":
+            continue
+        ns = msg.stamp_ns + offset_ns
+        if not trail or math.hypot(msg.pose.x_m - trail[-1][1].x_m,
+                                   msg.pose.y_m - trail[-1][1].y_m) >= 0.05:
+            trail.append((ns, msg.pose))
+        if sent is None or ns - sent >= 1_000_000_000:
+            sent = ns
+            expected.append((recv, list(trail[-5000:])))
+    assert len(got) == len(expected)
+    for (t, ros), (recv, points) in zip(got, expected, strict=True):
+        assert t == recv
+        assert _get(_get(ros, "header"), "frame_id") == "map"
+        ros_poses = _get(ros, "poses")
+        assert len(ros_poses) == len(points)
+        for rp, (ns, pose) in zip(ros_poses, points, strict=True):
+            assert _ns(_get(_get(rp, "header"), "stamp")) == ns
+            assert _same_pose(_pose_of(_get(rp, "pose")), pose)
+
+
 def _check_all(decoded: list[tuple[str, int, Any]], recording: Path,
                fleet: str = FLEET) -> dict[str, int]:
     """Every decoded bag message against the source recording, field by field.
@@ -201,6 +229,8 @@ def _check_all(decoded: list[tuple[str, int, Any]], recording: Path,
             frame = "map" if ours.frame == "map" else f"{robot}/odom"
             assert _get(_get(ros, "header"), "frame_id") == frame
             assert _same_pose(_pose_of(_get(ros, "pose")), ours.pose)
+        _check_trail(by_topic.get(f"/{robot}/path", []),
+                     src.get(robot_key(fleet, robot, "pose"), []), offsets[robot])
         for (_t, ros), (_recv, ours) in pairs(robot_key(fleet, robot, "scan"),
                                              f"/{robot}/scan"):
             assert _get(_get(ros, "header"), "frame_id") == f"{robot}/base_link"
@@ -283,7 +313,11 @@ def _check_synthetic(decoded: list[tuple[str, int, Any]], recording: Path) -> No
         counts[topic] = counts.get(topic, 0) + 1
     assert counts == {"/tf": 80, "/r1/odom": 20, "/r2/odom": 20, "/r1/pose": 20, "/r2/pose": 20,
                       "/diagnostics": 40, "/r1/scan": 20, "/r2/camera/image_raw/compressed": 4,
-                      "/map": 2, "/plan": 2}
+                      "/map": 2, "/plan": 2, "/r1/path": 2, "/r2/path": 2}
+    # Sent at the first pose and at the first one 1 s later (the 12th: the robot's stamps jitter
+    # by -1 ms at the 11th); the robot moves 0.1 m per pose, so each pose is a point.
+    paths = [m for topic, _t, m in decoded if topic == "/r1/path"]
+    assert [len(_get(m, "poses")) for m in paths] == [1, 12]
 
 
 def test_metadata_and_schemas(exported: tuple[Path, Path, Any]) -> None:
@@ -293,7 +327,8 @@ def test_metadata_and_schemas(exported: tuple[Path, Path, Any]) -> None:
     assert meta["version"] == 9
     topics = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
     assert set(topics) == {"/tf", "/r1/odom", "/r2/odom", "/r1/pose", "/r2/pose", "/r1/scan",
-                           "/r2/camera/image_raw/compressed", "/map", "/plan", "/diagnostics"}
+                           "/r2/camera/image_raw/compressed", "/map", "/plan", "/diagnostics",
+                           "/r1/path", "/r2/path"}
     for topic in topics.values():
         assert topic["topic_metadata"]["serialization_format"] == "cdr"
         assert topic["topic_metadata"]["type_description_hash"].startswith("RIHS01_")

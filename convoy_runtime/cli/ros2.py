@@ -57,8 +57,8 @@ def export_ros2_command(
     distro: DistroOpt = "jazzy",
     stamps: StampsOpt = "mapped",
 ) -> None:
-    """Write a recording as a ROS 2 bag: tf, odometry, poses, scans, map, plan, camera and
-    diagnostics per robot (docs/ros2.md).
+    """Write a recording as a ROS 2 bag: tf, odometry, pose, path, scans, camera and
+    diagnostics per robot, the map and the plan (docs/ros2.md).
 
     Examples:
 

@@ -12,6 +12,7 @@ ROS 2 topic                                type                                 
 ``/<robot>/pose``                          ``geometry_msgs/msg/PoseStamped``       pose
 ``/<robot>/scan``                          ``sensor_msgs/msg/LaserScan``           scan
 ``/<robot>/camera/image_raw/compressed``   ``sensor_msgs/msg/CompressedImage``     camera
+``/<robot>/path``                          ``nav_msgs/msg/Path``                   pose
 ``/map``                                   ``nav_msgs/msg/OccupancyGrid``          map
 ``/plan``                                  ``nav_msgs/msg/Path``                   plan
 ``/diagnostics``                           ``diagnostic_msgs/msg/DiagnosticArray`` status
@@ -31,12 +32,17 @@ estimates: the smallest ``receive − stamp`` seen from that sender. A robot's o
 spacing of its stamps) is kept exactly; the stamps of different robots become comparable, which
 tf lookups across robots need. ``stamps="robot"`` keeps the raw sender stamps.
 
+**Paths.** ``/<robot>/path`` is the robot's own travelled path in the map frame: its pose
+estimates, one point every :data:`PATH_STEP_M` of travel (the latest :data:`PATH_MAX_POINTS`),
+published once a second of the robot's stamps.
+
 **Values.** Lengths in metres, angles in radians, yaw as a quaternion about +z. A scan's
 ``0.0`` (no return) is ``+inf`` in ROS (REP-117: no return within range).
 """
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -47,6 +53,7 @@ from protocols.codec import decode
 from protocols.errors import DecodeError, KeySpaceError
 from protocols.keys import parse_key
 from protocols.messages import (
+    MESSAGE_BY_KIND,
     CameraFrame,
     LaserScan,
     MapCorrection,
@@ -82,6 +89,13 @@ ROS2_TYPES: tuple[str, ...] = (TF_TYPE, ODOMETRY_TYPE, POSE_TYPE, SCAN_TYPE, IMA
 
 KINDS = frozenset({"pose", "odom", "scan", "camera", "map", "plan", "status", "correction"})
 """The payload kinds that become ROS 2 messages (the others have no ROS counterpart here)."""
+
+PATH_STEP_M = 0.05
+"""A robot's travelled path gets a point every this many metres."""
+PATH_MAX_POINTS = 5000
+"""At most this many (the latest) points in a robot's travelled path."""
+PATH_PERIOD_NS = 1_000_000_000
+"""A robot's travelled path is published once per this much of its stamps."""
 
 DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTIC_ERROR = 0, 1, 2
 STATE_LEVEL: dict[RobotState, int] = {
@@ -171,6 +185,8 @@ class Ros2Converter:
         self._clocks: dict[str, ClockMap] = {}
         self._odom: dict[str, Odometry] = {}
         self._corrected: set[str] = set()
+        self._trails: dict[str, collections.deque[Any]] = {}
+        self._trail_sent_ns: dict[str, int] = {}
         self._pose_tf_max_age_ns = pose_tf_max_age_ns
         self.skipped = 0
         """Payloads that could not be decoded (counted, never raised)."""
@@ -218,6 +234,23 @@ class Ros2Converter:
                 rotation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(half),
                                                            w=math.cos(half))))
 
+    def _trail(self, robot: str, pose: Pose2D, ns: int, recv_ns: int) -> list[RosMessage]:
+        trail = self._trails.get(robot)
+        if trail is None:
+            trail = self._trails[robot] = collections.deque(maxlen=PATH_MAX_POINTS)
+        if not trail or math.hypot(pose.x_m - trail[-1][1].x_m,
+                                   pose.y_m - trail[-1][1].y_m) >= PATH_STEP_M:
+            trail.append((ns, pose))
+        sent = self._trail_sent_ns.get(robot)
+        if sent is not None and ns - sent < PATH_PERIOD_NS:
+            return []
+        self._trail_sent_ns[robot] = ns
+        t = self._t
+        poses = [t[POSE_TYPE](header=self._header(at, MAP_FRAME), pose=self._pose3(p))
+                 for at, p in trail]
+        path = t[PATH_TYPE](header=self._header(ns, MAP_FRAME), poses=poses)
+        return [RosMessage(robot_topic(robot, "path"), PATH_TYPE, path, recv_ns)]
+
     def _tf(self, transforms: list[Any], recv_ns: int) -> RosMessage:
         return RosMessage(TF_TOPIC, TF_TYPE, self._t[TF_TYPE](transforms=transforms), recv_ns)
 
@@ -232,8 +265,6 @@ class Ros2Converter:
             return []
         if kind not in KINDS:
             return []
-        from protocols.messages import MESSAGE_BY_KIND
-
         try:
             msg = decode(payload, MESSAGE_BY_KIND[kind])
         except DecodeError:
@@ -287,6 +318,8 @@ class Ros2Converter:
                 map_from_odom = compose(msg.pose, invert(odom_msg.pose))
                 out.insert(0, self._tf([self._transform(ns, MAP_FRAME, odom_frame(robot),
                                                         map_from_odom)], recv_ns))
+            if msg.frame == "map":
+                out.extend(self._trail(robot, msg.pose, ns, recv_ns))
             return out
         if isinstance(msg, MapCorrection):
             self._corrected.add(robot)
