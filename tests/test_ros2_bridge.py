@@ -13,11 +13,15 @@ Where the expected values come from (found with a code search of public reposito
   Jazzy's ``demo_nodes_cpp`` talker on domain 87): the talker's publisher token and the
   attachment of its third sample, whose GID is the XXH3-128 of that token.
 - Type hashes of the other types as printed by ROS 2 Jazzy systems and published in public
-  captures (``ros2 topic info --verbose`` output of ``/scan``, liveliness tokens of ``/tf`` and
-  ``/tf_static`` publishers, a TurtleBot3 + Nav2 capture holding ``/odom`` and ``/map``), and
-  the same values as ROS 2 Jazzy's generated ``share/<package>/msg/<Name>.json`` files list,
-  as quoted in public client libraries (geometry_msgs/msg/PoseStamped, Twist,
-  sensor_msgs/msg/CompressedImage, diagnostic_msgs/msg/DiagnosticArray, nav_msgs/msg/Path).
+  captures: geometry_msgs/msg/Twist in the ``ros2 topic info --verbose`` output of the ROS 2
+  turtlesim tutorial ("Understanding topics", a published copy), sensor_msgs/msg/LaserScan in
+  the same command's output for a ``/scan`` topic, tf2_msgs/msg/TFMessage in captured
+  liveliness tokens of ``/tf_static`` publishers, nav_msgs/msg/Odometry and OccupancyGrid in a
+  capture of a TurtleBot3 + Nav2 simulation on rmw_zenoh; and geometry_msgs/msg/PoseStamped,
+  sensor_msgs/msg/CompressedImage, diagnostic_msgs/msg/DiagnosticArray, nav_msgs/msg/Path and
+  builtin_interfaces/msg/Time as listed from ROS 2 Jazzy's generated
+  ``share/<package>/msg/<Name>.json`` files in public client libraries. These are not in a
+  ``ros2/*`` repository; ``rosbags``' independent implementation is checked against them too.
 """
 
 from __future__ import annotations

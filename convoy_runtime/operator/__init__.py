@@ -7,6 +7,8 @@ Modules (each imported by its ``convoy`` command only, so the CLI starts fast):
 - :mod:`.replay`  — ``convoy replay``: a recording back onto the bus, paced by its log times.
 - :mod:`.viz`     — ``convoy viz``: a Foxglove WebSocket server (and MCAP) of the convoy.
 - :mod:`.commands` — ``convoy estop / resume / hold / goal``: operator orders to the fleet.
+- :mod:`.ros2`     — ``convoy export ros2``, ``convoy record --ros2``, ``convoy ros2-bridge``:
+  rosbag2 folders and rmw_zenoh topics for ROS 2 tools (``docs/ros2.md``).
 
 This module holds what they share: how an operator tool joins the bus, and its error.
 """
