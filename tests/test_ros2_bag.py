@@ -175,7 +175,7 @@ def _check_trail(got: list[tuple[int, Any]], poses: list[tuple[int, Any]],
         if not trail or math.hypot(msg.pose.x_m - trail[-1][1].x_m,
                                    msg.pose.y_m - trail[-1][1].y_m) >= 0.05:
             trail.append((ns, msg.pose))
-        if sent is None or ns - sent >= 1_000_000_000:
+        if sent is None or not 0 <= ns - sent < 1_000_000_000:
             sent = ns
             expected.append((recv, list(trail[-5000:])))
     assert len(got) == len(expected)

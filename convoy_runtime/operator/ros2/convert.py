@@ -242,8 +242,8 @@ class Ros2Converter:
                                    pose.y_m - trail[-1][1].y_m) >= PATH_STEP_M:
             trail.append((ns, pose))
         sent = self._trail_sent_ns.get(robot)
-        if sent is not None and ns - sent < PATH_PERIOD_NS:
-            return []
+        if sent is not None and 0 <= ns - sent < PATH_PERIOD_NS:
+            return []  # (a stamp before the last one: the robot restarted; send at once)
         self._trail_sent_ns[robot] = ns
         t = self._t
         poses = [t[POSE_TYPE](header=self._header(at, MAP_FRAME), pose=self._pose3(p))
