@@ -536,3 +536,44 @@ def test_cli_record_ros2_writes_a_bag_of_a_live_fleet(tmp_path: Path,
         assert xs == sorted(xs) and xs[0] >= 0.0
     # No MCAP file was asked for: none is left behind next to the bag.
     assert sorted(p.name for p in tmp_path.iterdir() if p.suffix == ".mcap") == []
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_cli_record_ros2_keeps_the_recording_when_no_bag_can_be_written(
+        tmp_path: Path, router: RouterProcess) -> None:
+    """Only keys without a ROS 2 counterpart were published: the bag fails, the data stays."""
+    import subprocess
+    import sys
+    import threading
+
+    from convoy_runtime.bus.zenoh_bus import ZenohBus
+    from protocols.keys import sim_truth_key
+    from protocols.messages import GroundTruth
+    from tests.conftest import REPO_ROOT, subprocess_env, zenoh_settings
+
+    bus = ZenohBus(zenoh_settings(router), node_id="world")
+    stop = threading.Event()
+
+    def publish() -> None:
+        while not stop.wait(0.05):
+            bus.publish(sim_truth_key("demo", "r1"), GroundTruth(robot_id="r1", pose=Pose2D()))
+
+    thread = threading.Thread(target=publish, daemon=True)
+    thread.start()
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", "convoy_runtime.cli", "record", "--ros2",
+             str(tmp_path / "bag"), "--duration", "1.5", "--connect", router.endpoint],
+            capture_output=True, text=True, timeout=60, env=subprocess_env(), cwd=REPO_ROOT,
+            stdin=subprocess.DEVNULL, check=False)
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        bus.close()
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "nothing to write into a ROS 2 bag" in done.stderr.replace("\n", " ")
+    kept = tmp_path / "bag.mcap"
+    assert f"kept in {kept}" in done.stdout.replace("\n", "")
+    assert not (tmp_path / "bag").exists()
+    assert {m.kind for m in read_recording(kept)} >= {"truth"}

@@ -219,6 +219,15 @@ def record(
 
         try:
             print_bag(console, export_bag(path, ros2, "jazzy", "mapped"))
+        except typer.Exit:
+            if scratch is not None:  # keep what was recorded: the bag could not be written
+                import shutil
+
+                kept = ros2.with_name(ros2.name + ".mcap")
+                if not kept.exists():
+                    shutil.move(path, kept)
+                    console.print(f"the recording is kept in {kept}")
+            raise
         finally:
             if scratch is not None:
                 scratch.cleanup()
