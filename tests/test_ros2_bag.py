@@ -4,6 +4,7 @@ with two third-party readers (``rosbags``' AnyReader with the Humble and Jazzy t
 
 from __future__ import annotations
 
+import json
 import math
 import struct
 from pathlib import Path
@@ -325,6 +326,12 @@ def test_metadata_and_schemas(exported: tuple[Path, Path, Any]) -> None:
     meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert meta["storage_identifier"] == "mcap"
     assert meta["version"] == 9
+    # rosbag2 reads custom_data as a map of strings (a null does not convert).
+    custom = meta["custom_data"]
+    assert custom["convoy.format"] == "convoy-ros2-bag-v1"
+    assert custom["convoy.source"] == "run.mcap" and custom["convoy.stamps"] == "mapped"
+    assert json.loads(custom["convoy.clock_offsets_ns"]) == stats.offsets_ns
+    assert all(isinstance(v, str) for v in custom.values())
     topics = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
     assert set(topics) == {"/tf", "/r1/odom", "/r2/odom", "/r1/pose", "/r2/pose", "/r1/scan",
                            "/r2/camera/image_raw/compressed", "/map", "/plan", "/diagnostics",

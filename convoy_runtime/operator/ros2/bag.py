@@ -4,7 +4,10 @@ The folder holds ``metadata.yaml`` (rosbag2 format version 9, Jazzy's) and one M
 channels have message encoding ``cdr`` and ``ros2msg`` schemas (the message definitions of the
 chosen distribution's ``common_interfaces``), with each topic's RIHS01 type hash in the
 metadata. Topics, frames and stamps: :mod:`convoy_runtime.operator.ros2.convert`. Each
-message's bag timestamp is the time the recorder received the payload.
+message's bag timestamp is the time the recorder received the payload. The export's provenance
+is in the metadata's ``custom_data``: ``convoy.format``, ``convoy.source`` (the recording's file
+name), ``convoy.stamps`` and ``convoy.clock_offsets_ns`` (JSON: the offset each source's stamps
+were mapped by).
 
 The writer is the ``rosbags`` library's (pure Python): it writes the metadata file, the MCAP
 storage and CDR from the same type store that gives the message definitions, so the schemas,
@@ -13,6 +16,7 @@ the hashes and the bytes cannot disagree.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,7 +87,8 @@ class BagWriter:
         typestore: the ``rosbags`` type store the messages come from.
     """
 
-    def __init__(self, out: Path, typestore: Any) -> None:
+    def __init__(self, out: Path, typestore: Any, *,
+                 custom_data: dict[str, str] | None = None) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         if out.exists():
@@ -93,6 +98,10 @@ class BagWriter:
         self._ts = typestore
         self._writer: Writer | None = Writer(out, version=BAG_VERSION,
                                              storage_plugin=StoragePlugin.MCAP)
+        # rosbag2 reads custom_data as a map: rosbags writes null for an empty one, which
+        # `ros2 bag` cannot convert, so there is always at least the format entry.
+        for key, value in {"convoy.format": "convoy-ros2-bag-v1", **(custom_data or {})}.items():
+            self._writer.set_custom_data(key, value)
         self._writer.open()
         self._connections: dict[str, Any] = {}
         self.path = out
@@ -119,9 +128,10 @@ class BagWriter:
             self._writer = None
 
 
-def write_messages(out: Path, typestore: Any, messages: Iterable[RosMessage]) -> dict[str, int]:
+def write_messages(out: Path, typestore: Any, messages: Iterable[RosMessage], *,
+                   custom_data: dict[str, str] | None = None) -> dict[str, int]:
     """Write ``messages`` into a new bag at ``out``; returns the count per topic."""
-    writer = BagWriter(out, typestore)
+    writer = BagWriter(out, typestore, custom_data=custom_data)
     try:
         for message in messages:
             writer.write(message)
@@ -151,7 +161,9 @@ def export_ros2(recording: Path, out: Path, *, distro: str = "jazzy",
             if msg.kind in KINDS:
                 yield from converter.convert(msg.key, msg.payload, msg.log_time_ns)
 
-    per_topic = write_messages(out, typestore, messages())
+    custom = {"convoy.source": recording.name, "convoy.stamps": stamps,
+              "convoy.clock_offsets_ns": json.dumps(offsets, sort_keys=True)}
+    per_topic = write_messages(out, typestore, messages(), custom_data=custom)
     if not per_topic:
         import shutil
 
