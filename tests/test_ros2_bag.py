@@ -340,6 +340,14 @@ def test_metadata_and_schemas(exported: tuple[Path, Path, Any]) -> None:
         assert topic["topic_metadata"]["serialization_format"] == "cdr"
         assert topic["topic_metadata"]["type_description_hash"].startswith("RIHS01_")
     assert topics["/r1/odom"]["topic_metadata"]["type"] == "nav_msgs/msg/Odometry"
+    # Offered QoS (ros2 bag play republishes with it): the map transient local as map_server's,
+    # so a transient-local map subscriber (RViz, Nav2) matches; scans best effort.
+    [map_qos] = topics["/map"]["topic_metadata"]["offered_qos_profiles"]
+    assert (map_qos["durability"], map_qos["reliability"], map_qos["depth"]) == (
+        "transient_local", "reliable", 1)
+    [scan_qos] = topics["/r1/scan"]["topic_metadata"]["offered_qos_profiles"]
+    assert (scan_qos["durability"], scan_qos["reliability"], scan_qos["depth"]) == (
+        "volatile", "best_effort", 5)
     assert sum(t["message_count"] for t in topics.values()) == stats.messages
     from mcap.reader import make_reader
 

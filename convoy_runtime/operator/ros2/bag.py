@@ -24,7 +24,16 @@ from typing import Any, Final, Literal
 
 from convoy_runtime.operator import RecordingError
 from convoy_runtime.operator.record import read_recording, sender_header
-from convoy_runtime.operator.ros2.convert import KINDS, Ros2Converter, RosMessage, Stamps
+from convoy_runtime.operator.ros2.convert import (
+    IMAGE_TYPE,
+    KINDS,
+    MAP_TOPIC,
+    SCAN_TYPE,
+    TF_TOPIC,
+    Ros2Converter,
+    RosMessage,
+    Stamps,
+)
 from convoy_runtime.operator.ros2.convert import typestore_for as typestore_for
 from convoy_runtime.operator.ros2.typehash import rihs01
 from protocols.errors import KeySpaceError
@@ -79,6 +88,31 @@ def clock_offsets(recording: Path) -> dict[str, int]:
     return offsets
 
 
+def offered_qos(topic: str, msgtype: str) -> Any:
+    """The QoS ``ros2 bag play`` republishes ``topic`` with: ``/map`` transient local (depth 1,
+    as map_server offers it, so RViz's and Nav2's map subscribers get it), scans and images
+    best effort (sensor data), ``/tf`` depth 100, the rest reliable depth 10."""
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+
+    reliability, durability, depth = QosReliability.RELIABLE, QosDurability.VOLATILE, 10
+    if topic == MAP_TOPIC:
+        durability, depth = QosDurability.TRANSIENT_LOCAL, 1
+    elif msgtype in (SCAN_TYPE, IMAGE_TYPE):
+        reliability, depth = QosReliability.BEST_EFFORT, 5
+    elif topic == TF_TOPIC:
+        depth = 100
+    default = QosTime(0, 0)
+    return Qos(QosHistory.KEEP_LAST, depth, reliability, durability, default, default,
+               QosLiveliness.AUTOMATIC, default, False)
+
+
 class BagWriter:
     """Writes :class:`RosMessage` s into a new rosbag2 folder (MCAP storage, CDR).
 
@@ -115,7 +149,8 @@ class BagWriter:
         if conn is None:
             conn = self._writer.add_connection(
                 message.topic, message.msgtype, typestore=self._ts,
-                rihs01=rihs01(self._ts.fielddefs, message.msgtype))
+                rihs01=rihs01(self._ts.fielddefs, message.msgtype),
+                offered_qos_profiles=[offered_qos(message.topic, message.msgtype)])
             self._connections[message.topic] = conn
         data = self._ts.serialize_cdr(message.msg, message.msgtype)
         self._writer.write(conn, message.log_time_ns, data)
