@@ -443,6 +443,16 @@ def test_cli_export_ros2(tmp_path: Path) -> None:
     assert bad.exit_code == 2 and "noetic" in bad.output
 
 
+def test_cli_record_checks_its_arguments_before_connecting(tmp_path: Path) -> None:
+    runner = CliRunner()
+    none = runner.invoke(app, ["record", "--connect", "tcp/127.0.0.1:1"])
+    assert none.exit_code == 2 and "--ros2 FOLDER" in none.output
+    (tmp_path / "taken").mkdir()
+    taken = runner.invoke(app, ["record", "--ros2", str(tmp_path / "taken"),
+                                "--connect", "tcp/127.0.0.1:1"])
+    assert taken.exit_code == 2 and "exists already" in taken.output
+
+
 def test_inverse_and_compose_are_consistent() -> None:
     a = Pose2D(x_m=1.0, y_m=-2.0, yaw_rad=0.7)
     b = Pose2D(x_m=0.3, y_m=0.4, yaw_rad=-2.9)

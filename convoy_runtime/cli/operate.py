@@ -160,31 +160,14 @@ def record(
 
       convoy record --ros2 run_bag --duration 60
     """
-    import tempfile
-
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from convoy_runtime.cli.ros2 import RecordBag
     from convoy_runtime.operator.record import format_bytes
     from convoy_runtime.operator.record import record as run_record
 
-    if path is None and ros2 is None:
-        fail("give the MCAP file to write, or --ros2 FOLDER for a ROS 2 bag")
-    if ros2 is not None:
-        from convoy_runtime.cli.ros2 import ROS2_MISSING
-
-        if ros2.exists():
-            fail(f"{ros2} exists already: a bag is written into a new folder")
-        try:  # before recording, not after it
-            import numpy  # noqa: F401
-            import rosbags  # noqa: F401
-
-            import convoy_runtime.operator.ros2.bag  # noqa: F401
-        except ImportError:
-            fail(ROS2_MISSING)
-    scratch = None
-    if path is None:
-        scratch = tempfile.TemporaryDirectory(prefix="convoy-record-")
-        path = Path(scratch.name) / "run.mcap"
+    bag = RecordBag(path, ros2)
+    path = bag.mcap
     settings, bus = _connect(config, connect, fleet, "operator-record")
     stop = _stop_on_signals()
     console = _console()
@@ -209,28 +192,11 @@ def record(
         bus.close()
     console.print(f"recorded {stats.messages:,} messages on {stats.channels} channels "
                   f"({format_bytes(stats.bytes)}, {stats.duration_s:.1f} s of data, "
-                  f"{stats.presence_events} presence events)"
-                  + (f" to {path}" if scratch is None else ""))
+                  f"{stats.presence_events} presence events)" + bag.to_mcap)
     if stats.messages == 0:
         fail(f"nothing was published on fleet {settings.fleet!r}: is the fleet running, and "
              "is --fleet right?", code=1)
-    if ros2 is not None:
-        from convoy_runtime.cli.ros2 import export_bag, print_bag
-
-        try:
-            print_bag(console, export_bag(path, ros2, "jazzy", "mapped"))
-        except typer.Exit:
-            if scratch is not None:  # keep what was recorded: the bag could not be written
-                import shutil
-
-                kept = ros2.with_name(ros2.name + ".mcap")
-                if not kept.exists():
-                    shutil.move(path, kept)
-                    console.print(f"the recording is kept in {kept}")
-            raise
-        finally:
-            if scratch is not None:
-                scratch.cleanup()
+    bag.finish(console)
 
 
 @app.command(rich_help_panel=OPERATE)

@@ -4,6 +4,8 @@ in :mod:`convoy_runtime.cli.operate`. Implementations: :mod:`convoy_runtime.oper
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -48,6 +50,56 @@ def export_bag(recording: Path, out: Path, distro: str, stamps: str) -> Any:
         fail(ROS2_MISSING)
     except (ConvoyError, ValueError) as exc:
         fail(str(exc))
+
+
+class RecordBag:
+    """``convoy record``'s ``--ros2``: checked before recording, the bag written after it.
+
+    Without an MCAP path the recording goes to a temporary file, removed once the bag is
+    written (kept next to the bag, as ``<bag>.mcap``, when the bag cannot be written).
+    """
+
+    def __init__(self, mcap: Path | None, bag: Path | None) -> None:
+        if mcap is None and bag is None:
+            fail("give the MCAP file to write, or --ros2 FOLDER for a ROS 2 bag")
+        self.bag = bag
+        if bag is not None:
+            if bag.exists():
+                fail(f"{bag} exists already: a bag is written into a new folder")
+            try:  # before recording, not after it
+                import numpy  # noqa: F401
+                import rosbags  # noqa: F401
+
+                import convoy_runtime.operator.ros2.bag  # noqa: F401
+            except ImportError:
+                fail(ROS2_MISSING)
+        self._scratch: tempfile.TemporaryDirectory[str] | None = None
+        if mcap is None:
+            self._scratch = tempfile.TemporaryDirectory(prefix="convoy-record-")
+            mcap = Path(self._scratch.name) / "run.mcap"
+        self.mcap: Path = mcap
+
+    @property
+    def to_mcap(self) -> str:
+        """`` to <mcap>`` for the summary line, empty for a temporary file."""
+        return "" if self._scratch is not None else f" to {self.mcap}"
+
+    def finish(self, console: Any) -> None:
+        """Write the bag (if asked for) from the finished recording."""
+        if self.bag is None:
+            return
+        try:
+            print_bag(console, export_bag(self.mcap, self.bag, "jazzy", "mapped"))
+        except typer.Exit:
+            if self._scratch is not None:  # keep what was recorded
+                kept = self.bag.with_name(self.bag.name + ".mcap")
+                if not kept.exists():
+                    shutil.move(self.mcap, kept)
+                    console.print(f"the recording is kept in {kept}")
+            raise
+        finally:
+            if self._scratch is not None:
+                self._scratch.cleanup()
 
 
 @export_app.command("ros2")
