@@ -31,6 +31,7 @@ from protocols.messages import (
     MESSAGE_BY_KIND,
     CameraFrame,
     LaserScan,
+    MapCorrection,
     OccupancyGrid,
     Odometry,
     Pose2D,
@@ -48,6 +49,7 @@ T0 = 1_700_000_000_000_000_000
 #: Each robot's clock runs this far from the recorder's (r2's by -3.5 s: NTP-less Pis).
 CLOCK_OFFSET_NS = {"r1": 200_000_000, "r2": -3_500_000_000}
 LATENCY_NS = 2_000_000
+MAPPER_CLOCK_NS = 5_000_000_000
 JPEG = b"\xff\xd8\xff\xe0" + bytes(range(256)) * 3 + b"\xff\xd9"
 
 
@@ -90,6 +92,12 @@ def _synthetic_recording(path: Path) -> None:
                     sender=robot)))
             for k, (key, msg) in enumerate(msgs):
                 rec.add(key, encode(msg), recv + j * 1000 + k * 10)
+        if i == 19:
+            # The mapper's first correction of r1, on the mapper's clock (5 s ahead), after
+            # r1's last pose: from then on it is r1's map → odom.
+            rec.add(robot_key(FLEET, "r1", "correction"), encode(MapCorrection(
+                map_from_odom=Pose2D(x_m=0.25, y_m=0.5, yaw_rad=0.31),
+                stamp_ns=recv + MAPPER_CLOCK_NS, seq=1, sender="offboard")), recv + 50_000)
         if i % 10 == 0:
             cells = bytes((-1 if (x + y) % 5 == 0 else (x * 7 + y) % 101) & 0xFF
                           for y in range(12) for x in range(16))
@@ -129,8 +137,10 @@ def _offsets(src: dict[str, list[tuple[int, Any]]]) -> dict[str, int]:
     """Per source, the smallest receive − stamp (what the export maps each clock by)."""
     offsets: dict[str, int] = {}
     for key, items in src.items():
-        # convoy/@v1/<fleet>/<robot>/<subject> → the robot; convoy/@v1/<fleet>/map → "map".
-        source = key.split("/")[3]
+        # convoy/@v1/<fleet>/<robot>/<subject> → the robot; convoy/@v1/<fleet>/map → "map";
+        # a robot's correction is stamped by the mapper's clock: "correction".
+        parts = key.split("/")
+        source = "correction" if parts[-1] == "correction" else parts[3]
         for recv, msg in items:
             offsets[source] = min(offsets.get(source, recv - msg.stamp_ns), recv - msg.stamp_ns)
     return offsets
@@ -278,6 +288,19 @@ def _check_all(decoded: list[tuple[str, int, Any]], recording: Path,
         for rp, op in zip(ros_poses, ours.poses, strict=True):
             assert _get(_get(rp, "header"), "frame_id") == "map"
             assert _same_pose(_pose_of(_get(rp, "pose")), op)
+    corrections = {(k.split("/")[3], m.stamp_ns + offsets["correction"]): m
+                   for k, items in src.items() if k.endswith("/correction") for _r, m in items}
+    corrected = set()
+    for _t, tf in by_topic.get("/tf", []):
+        for tr in _get(tf, "transforms"):
+            robot = _get(tr, "child_frame_id").split("/")[0]
+            found = corrections.get((robot, _ns(_get(_get(tr, "header"), "stamp"))))
+            if found is not None and _get(_get(tr, "header"), "frame_id") == "map":
+                x = _get(_get(tr, "transform"), "translation")
+                assert _same_pose(Pose2D(x_m=_get(x, "x"), y_m=_get(x, "y"), yaw_rad=_yaw(
+                    _get(_get(tr, "transform"), "rotation"))), found.map_from_odom)
+                corrected.add((robot, _ns(_get(_get(tr, "header"), "stamp"))))
+    assert corrected == set(corrections)
     # tf: map → rN/odom → rN/base_link; through the tree, exactly the robot's pose estimate.
     odom_to_base: dict[str, Pose2D] = {}
     pending: dict[tuple[str, int], Pose2D] = {}
@@ -295,7 +318,8 @@ def _check_all(decoded: list[tuple[str, int, Any]], recording: Path,
                 else:
                     assert (parent, child) == ("map", f"{robot}/odom"), (parent, child)
                     stamp = _ns(_get(_get(tr, "header"), "stamp"))
-                    pending[(robot, stamp)] = compose(pose, odom_to_base[robot])
+                    if robot in odom_to_base:  # (a correction may come before any odometry)
+                        pending[(robot, stamp)] = compose(pose, odom_to_base[robot])
         elif topic.endswith("/pose"):
             robot = topic.split("/")[1]
             key = (robot, _ns(_get(_get(msg, "header"), "stamp")))
@@ -312,7 +336,7 @@ def _check_synthetic(decoded: list[tuple[str, int, Any]], recording: Path) -> No
     counts: dict[str, int] = {}
     for topic, _t, _msg in decoded:
         counts[topic] = counts.get(topic, 0) + 1
-    assert counts == {"/tf": 80, "/r1/odom": 20, "/r2/odom": 20, "/r1/pose": 20, "/r2/pose": 20,
+    assert counts == {"/tf": 81, "/r1/odom": 20, "/r2/odom": 20, "/r1/pose": 20, "/r2/pose": 20,
                       "/diagnostics": 40, "/r1/scan": 20, "/r2/camera/image_raw/compressed": 4,
                       "/map": 2, "/plan": 2, "/r1/path": 2, "/r2/path": 2}
     # Sent at the first pose and at the first one 1 s later (the 12th: the robot's stamps jitter
@@ -360,6 +384,8 @@ def test_metadata_and_schemas(exported: tuple[Path, Path, Any]) -> None:
     # The clock offset plus the smallest latency (each robot's payloads arrive a few µs apart).
     for robot, offset in CLOCK_OFFSET_NS.items():
         assert abs(stats.offsets_ns[robot] - (offset + LATENCY_NS)) < 10_000
+    # The mapper's clock is mapped on its own, not as r1's.
+    assert stats.offsets_ns["correction"] == 50_000 - MAPPER_CLOCK_NS
 
 
 @pytest.mark.parametrize("store", ["ros2_humble", "ros2_jazzy"])
@@ -451,6 +477,37 @@ def test_cli_record_checks_its_arguments_before_connecting(tmp_path: Path) -> No
     taken = runner.invoke(app, ["record", "--ros2", str(tmp_path / "taken"),
                                 "--connect", "tcp/127.0.0.1:1"])
     assert taken.exit_code == 2 and "exists already" in taken.output
+
+
+def test_a_mapper_correction_replaces_the_pose_derived_map_to_odom() -> None:
+    from convoy_runtime.operator.ros2.convert import Ros2Converter, typestore_for
+    from protocols.messages import MapCorrection
+
+    conv = Ros2Converter(typestore_for("jazzy"), stamps="robot")
+    odom = Odometry(pose=Pose2D(x_m=1.0), stamp_ns=T0, sender="r0")
+    pose = PoseEstimate(pose=Pose2D(x_m=3.0, y_m=1.0), stamp_ns=T0 + 1, sender="r0")
+
+    def map_to_odom(msgs: list[Any]) -> list[Pose2D]:
+        out = []
+        for m in msgs:
+            if m.topic == "/tf":
+                for tr in m.msg.transforms:
+                    if tr.header.frame_id == "map":
+                        assert tr.child_frame_id == "r0/odom"
+                        x = tr.transform.translation
+                        out.append(Pose2D(x_m=x.x, y_m=x.y,
+                                          yaw_rad=_yaw(tr.transform.rotation)))
+        return out
+
+    conv.convert_message(odom, "r0", T0, source="r0")
+    [derived] = map_to_odom(conv.convert_message(pose, "r0", T0, source="r0"))
+    assert _same_pose(derived, Pose2D(x_m=2.0, y_m=1.0))
+    correction = MapCorrection(map_from_odom=Pose2D(x_m=0.5, yaw_rad=0.2), stamp_ns=T0 + 2,
+                               sender="offboard")
+    [corrected] = map_to_odom(conv.convert_message(correction, "r0", T0, source="r0"))
+    assert _same_pose(corrected, correction.map_from_odom)
+    # From now on the mapper's transform is the only map → odom of r0.
+    assert map_to_odom(conv.convert_message(pose, "r0", T0, source="r0")) == []
 
 
 def test_inverse_and_compose_are_consistent() -> None:

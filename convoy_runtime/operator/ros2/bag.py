@@ -33,6 +33,7 @@ from convoy_runtime.operator.ros2.convert import (
     Ros2Converter,
     RosMessage,
     Stamps,
+    clock_source,
 )
 from convoy_runtime.operator.ros2.convert import typestore_for as typestore_for
 from convoy_runtime.operator.ros2.typehash import rihs01
@@ -53,11 +54,12 @@ class BagStats:
     skipped: int = 0
     """Source payloads that could not be decoded."""
     offsets_ns: dict[str, int] = field(default_factory=dict)
-    """Per source (robot id, or the fleet subject): receive − sender stamp, as mapped."""
+    """Per clock source (robot id, else the payload kind): receive − sender stamp, as mapped."""
 
 
 def source_of(key: str) -> tuple[str, str] | None:
-    """``(source, kind)`` of a protocol key the bag uses: source is the robot, else the kind."""
+    """``(source, kind)`` of a protocol key the bag uses; the source is whose clock stamps it
+    (:func:`~convoy_runtime.operator.ros2.convert.clock_source`)."""
     try:
         parsed = parse_key(key)
         kind = parsed.spec.payload
@@ -65,7 +67,7 @@ def source_of(key: str) -> tuple[str, str] | None:
         return None
     if kind not in KINDS:
         return None
-    return parsed.robot or kind, kind
+    return clock_source(parsed.robot, kind), kind
 
 
 def clock_offsets(recording: Path) -> dict[str, int]:

@@ -109,6 +109,17 @@ STATE_LEVEL: dict[RobotState, int] = {
 Stamps = Literal["mapped", "robot"]
 
 
+def clock_source(robot: str | None, kind: str) -> str:
+    """Whose clock stamps a payload: the robot for its own keys, else the publishing service.
+
+    A robot's ``correction`` is stamped by the offboard mapper, the fleet's ``map`` and
+    ``plan`` by the mapper and the planner: each clock is mapped on its own.
+    """
+    if robot is None or kind == "correction":
+        return kind
+    return robot
+
+
 def odom_frame(robot: str) -> str:
     """The odometry frame of ``robot``."""
     return f"{robot}/odom"
@@ -270,7 +281,8 @@ class Ros2Converter:
         except DecodeError:
             self.skipped += 1
             return []
-        return self.convert_message(msg, parsed.robot, recv_ns, source=parsed.robot or kind)
+        return self.convert_message(msg, parsed.robot, recv_ns,
+                                    source=clock_source(parsed.robot, kind))
 
     def convert_message(self, msg: Message, robot: str | None, recv_ns: int, *,
                         source: str) -> list[RosMessage]:
