@@ -351,3 +351,22 @@ def test_cli_ros2_bridge_help_and_bad_arguments() -> None:
     assert bad.exit_code == 2 and "ROS_DOMAIN_ID" in bad.output
     bad = runner.invoke(app, ["ros2-bridge", "--node", "my-node"])
     assert bad.exit_code == 2 and "node name" in bad.output
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(90)
+def test_cli_ros2_bridge_names_an_absent_ros_router(router: RouterProcess) -> None:
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO_ROOT, free_port, subprocess_env
+
+    absent = f"tcp/127.0.0.1:{free_port()}"
+    done = subprocess.run(
+        [sys.executable, "-m", "convoy_runtime.cli", "ros2-bridge", "--connect",
+         router.endpoint, "--ros-connect", absent],
+        capture_output=True, text=True, timeout=60, env=subprocess_env(), cwd=REPO_ROOT,
+        stdin=subprocess.DEVNULL, check=False)
+    assert done.returncode == 3, done.stdout + done.stderr
+    assert f"no ROS 2 router at {absent}" in done.stderr.replace("\n", " ")
+    assert "--ros-connect" in done.stderr

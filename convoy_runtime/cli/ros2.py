@@ -172,24 +172,27 @@ def ros2_bridge(
         fail(str(exc))
     console = Console(highlight=False, soft_wrap=True)
     settings, bus = _connect(config, connect, fleet, "operator-ros2-bridge")
-    ros_session = None
+    ros_bus = None
     try:
         if ros_connect is not None:
-            import zenoh
+            # A second client session, on the ROS side's router (same settings otherwise).
+            from convoy_runtime.operator import open_operator_bus
 
-            zconf = zenoh.Config()
-            zconf.insert_json5("mode", '"peer"')
-            zconf.insert_json5("connect/endpoints", f'["{ros_connect}"]')
-            zconf.insert_json5("scouting/multicast/enabled", "false")
-            ros_session = zenoh.open(zconf)
-        bridge = Ros2Bridge(bus, settings.fleet, session=ros_session or bus.session,
-                            domain=domain, node=node)
+            ros_zenoh = settings.zenoh.model_copy(update={"connect": [ros_connect]})
+            try:
+                ros_bus = open_operator_bus(settings.model_copy(update={"zenoh": ros_zenoh}),
+                                            node_id="operator-ros2-bridge-ros")
+            except ConvoyError:
+                raise ConvoyError(
+                    f"no ROS 2 router at {ros_connect}: start one there (`ros2 run "
+                    "rmw_zenoh_cpp rmw_zenohd`) or correct --ros-connect") from None
+        bridge = Ros2Bridge(bus, settings.fleet,
+                            session=(ros_bus or bus).session, domain=domain, node=node)
     except (ConvoyError, ValueError) as exc:
+        if ros_bus is not None:
+            ros_bus.close()
         bus.close()
         fail(str(exc), code=3 if isinstance(exc, ConvoyError) else 2)
-    except Exception as exc:  # zenoh.ZError from --ros-connect
-        bus.close()
-        fail(f"cannot reach the ROS 2 router at {ros_connect}: {exc}".splitlines()[0], code=3)
     stop = _stop_on_signals()
     console.print(f"bridging fleet {settings.fleet!r} to ROS 2 domain {domain} as node /{node} "
                   f"(rmw_zenoh keys, zid {bridge.zid}); Ctrl-C to stop")
@@ -201,8 +204,8 @@ def ros2_bridge(
                                f"{sum(bridge.sent.values()):,} messages published")
     finally:
         bridge.close()
-        if ros_session is not None:
-            ros_session.close()
+        if ros_bus is not None:
+            ros_bus.close()
         bus.close()
     console.print(f"bridge stopped: {sum(bridge.sent.values()):,} messages on "
                   f"{len(bridge.sent)} topic(s)")
