@@ -381,6 +381,8 @@ def test_metadata_and_schemas(exported: tuple[Path, Path, Any]) -> None:
     assert summary is not None
     assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
     assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
+    assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+    assert (meta["compression_format"], meta["compression_mode"]) == ("", "")
     # The clock offset plus the smallest latency (each robot's payloads arrive a few µs apart).
     for robot, offset in CLOCK_OFFSET_NS.items():
         assert abs(stats.offsets_ns[robot] - (offset + LATENCY_NS)) < 10_000

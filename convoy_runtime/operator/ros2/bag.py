@@ -125,7 +125,7 @@ class BagWriter:
 
     def __init__(self, out: Path, typestore: Any, *,
                  custom_data: dict[str, str] | None = None) -> None:
-        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
         if out.exists():
             raise RecordingError(f"{out} exists already: a bag is written into a new folder")
@@ -138,6 +138,9 @@ class BagWriter:
         # `ros2 bag` cannot convert, so there is always at least the format entry.
         for key, value in {"convoy.format": "convoy-ros2-bag-v1", **(custom_data or {})}.items():
             self._writer.set_custom_data(key, value)
+        # zstd-compressed MCAP chunks (the MCAP storage's own compression, which every MCAP
+        # reader undoes; the bag's files keep their .mcap name).
+        self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._writer.open()
         self._connections: dict[str, Any] = {}
         self.path = out
