@@ -1,6 +1,7 @@
 """ROS 2 commands: ``convoy export ros2`` (a recording as a rosbag2 folder) and
-``convoy ros2-bridge`` (the live fleet on rmw_zenoh's key space). ``convoy record --ros2`` is
-in :mod:`convoy_runtime.cli.operate`. Implementations: :mod:`convoy_runtime.operator.ros2`."""
+``convoy ros2-bridge`` (the live fleet on rmw_zenoh's key space); ``convoy record --ros2``
+(:mod:`convoy_runtime.cli.operate`) uses :class:`RecordBag` from here. Implementations:
+:mod:`convoy_runtime.operator.ros2`; the user's guide is ``docs/ros2.md``."""
 
 from __future__ import annotations
 
