@@ -5,8 +5,10 @@ each payload into ROS 2 messages with the same converter as the bag export (topi
 stamps: :mod:`.convert`; stamps mapped onto this machine's clock as they arrive), serializes
 them to CDR and puts them on the keys rmw_zenoh uses (:mod:`.rmw_zenoh`), each with its
 33-byte attachment. It declares one ROS 2 node (``/convoy_bridge`` by default) and a publisher
-liveliness token per topic, so ``ros2 node list`` / ``ros2 topic list`` on a machine running
-``rmw_zenoh_cpp`` (Jazzy) connected to the same Zenoh router see them.
+liveliness token per topic, the tokens from which rmw_zenoh builds its ROS graph (what
+``ros2 node list`` / ``ros2 topic list`` show on a machine running ``rmw_zenoh_cpp``, Jazzy,
+on the same Zenoh network; that last step needs a ROS 2 install and is not verified here:
+``docs/ros2.md``).
 
 Publishers are plain Zenoh publishers: late-joining ROS subscribers get no history (a
 transient-local ``/map`` subscriber such as Nav2's waits for the next map, about 1 s).
