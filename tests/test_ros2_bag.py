@@ -565,6 +565,10 @@ def test_a_recorded_demo_run_exports_and_reads_back(tmp_path_factory: pytest.Tem
 
     run = shared_live_run(Path(tmp_path_factory.getbasetemp()) / "operator-run")
     assert run.record_rc == 0, run.record_stdout
+    recorded = {m.key for m in read_recording(run.mcap)}
+    assert {robot_key("demo", r, "pose") for r in ROBOTS} <= recorded, (
+        "the shared demo run recorded no pose of some robot (its agents did not start within "
+        f"the demo's duration?): {sorted(recorded)}")
     stats = export_ros2(run.mcap, tmp_path / "bag")
     assert {f"/{r}/{t}" for r in ROBOTS for t in ("odom", "pose")} <= set(stats.per_topic)
     for decoded in _read_both(tmp_path / "bag"):
