@@ -21,10 +21,10 @@ from typer.testing import CliRunner
 import convoy_runtime.cli.operate
 import convoy_runtime.cli.ros2  # noqa: F401  (registers `convoy export`)
 from convoy_runtime.cli.main import app
-from convoy_runtime.operator import RecordingError
-from convoy_runtime.operator.record import McapRecorder, read_recording
-from convoy_runtime.operator.ros2.bag import export_ros2
-from convoy_runtime.operator.ros2.convert import compose, invert, status_values
+from convoy_runtime.tools.operator import RecordingError
+from convoy_runtime.tools.operator.record import McapRecorder, read_recording
+from convoy_runtime.tools.operator.ros2.bag import export_ros2
+from convoy_runtime.tools.operator.ros2.convert import compose, invert, status_values
 from protocols.codec import decode, encode
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
@@ -482,7 +482,7 @@ def test_cli_record_checks_its_arguments_before_connecting(tmp_path: Path) -> No
 
 
 def test_a_mapper_correction_replaces_the_pose_derived_map_to_odom() -> None:
-    from convoy_runtime.operator.ros2.convert import Ros2Converter, typestore_for
+    from convoy_runtime.tools.operator.ros2.convert import Ros2Converter, typestore_for
     from protocols.messages import MapCorrection
 
     conv = Ros2Converter(typestore_for("jazzy"), stamps="robot")
@@ -588,7 +588,7 @@ def test_cli_record_ros2_writes_a_bag_of_a_live_fleet(tmp_path: Path,
     import threading
     from time import time_ns
 
-    from convoy_runtime.bus.zenoh_bus import ZenohBus
+    from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
     from tests.conftest import REPO_ROOT, subprocess_env, zenoh_settings
 
     bus = ZenohBus(zenoh_settings(router), node_id="r1")
@@ -635,7 +635,7 @@ def test_cli_record_ros2_keeps_the_recording_when_no_bag_can_be_written(
     import sys
     import threading
 
-    from convoy_runtime.bus.zenoh_bus import ZenohBus
+    from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
     from protocols.keys import sim_truth_key
     from protocols.messages import GroundTruth
     from tests.conftest import REPO_ROOT, subprocess_env, zenoh_settings

@@ -36,9 +36,9 @@ import pytest
 pytest.importorskip("rosbags")
 pytest.importorskip("xxhash")
 
-from convoy_runtime.operator.ros2 import rmw_zenoh
-from convoy_runtime.operator.ros2.convert import ROS2_TYPES, typestore_for
-from convoy_runtime.operator.ros2.typehash import canonical_json, rihs01, type_description
+from convoy_runtime.tools.operator.ros2 import rmw_zenoh
+from convoy_runtime.tools.operator.ros2.convert import ROS2_TYPES, typestore_for
+from convoy_runtime.tools.operator.ros2.typehash import canonical_json, rihs01, type_description
 from tests.conftest import RouterProcess
 
 STRING_HASH = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
@@ -202,8 +202,8 @@ def test_live_bridge_publishes_rmw_zenoh_samples(router: RouterProcess, jazzy: A
     same router would see it: keys, tokens, attachments and CDR payloads."""
     import zenoh
 
-    from convoy_runtime.bus.zenoh_bus import ZenohBus
-    from convoy_runtime.operator.ros2.bridge import Ros2Bridge
+    from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+    from convoy_runtime.tools.operator.ros2.bridge import Ros2Bridge
     from tests.conftest import zenoh_settings
 
     robot = ZenohBus(zenoh_settings(router), node_id="r1")
@@ -320,8 +320,8 @@ def _check_live(bridge: Any, robot: Any, samples: list[tuple[str, bytes, bytes |
 
 
 def test_bridge_refuses_bad_arguments() -> None:
-    from convoy_runtime.bus import MemoryBus
-    from convoy_runtime.operator.ros2.bridge import Ros2Bridge
+    from convoy_runtime.engine.bus import MemoryBus
+    from convoy_runtime.tools.operator.ros2.bridge import Ros2Bridge
 
     class _Session:
         class info:

@@ -1,7 +1,7 @@
 """ROS 2 commands: ``convoy export ros2`` (a recording as a rosbag2 folder) and
 ``convoy ros2-bridge`` (the live fleet on rmw_zenoh's key space); ``convoy record --ros2``
 (:mod:`convoy_runtime.cli.operate`) uses :class:`RecordBag` from here. Implementations:
-:mod:`convoy_runtime.operator.ros2`; the user's guide is ``docs/ros2.md``."""
+:mod:`convoy_runtime.tools.operator.ros2`; the user's guide is ``docs/ros2.md``."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ from typing import Annotated, Any
 
 import typer
 
-from convoy_runtime.cli.main import OPERATE, app, fail
-from convoy_runtime.errors import ConvoyError
+from convoy_runtime.cli.app import OPERATE, app, fail
+from convoy_runtime.engine.errors import ConvoyError
 
 export_app = typer.Typer(help="Convert a recording for other tools.", no_args_is_help=True)
 app.add_typer(export_app, name="export", rich_help_panel=OPERATE)
@@ -40,7 +40,7 @@ def print_bag(console: Any, stats: Any, source: Path | None = None) -> None:
 def export_bag(recording: Path, out: Path, distro: str, stamps: str) -> Any:
     """Run the export with the CLI's error handling (exit 2 on bad input)."""
     try:
-        from convoy_runtime.operator.ros2.bag import export_ros2
+        from convoy_runtime.tools.operator.ros2.bag import export_ros2
     except ImportError:
         fail(ROS2_MISSING)
     if stamps not in ("mapped", "robot"):
@@ -71,7 +71,7 @@ class RecordBag:
                 import numpy  # noqa: F401
                 import rosbags  # noqa: F401
 
-                import convoy_runtime.operator.ros2.bag  # noqa: F401
+                import convoy_runtime.tools.operator.ros2.bag  # noqa: F401
             except ImportError:
                 fail(ROS2_MISSING)
         self._scratch: tempfile.TemporaryDirectory[str] | None = None
@@ -160,11 +160,11 @@ def ros2_bridge(
     from convoy_runtime.cli.operate import _connect, _stop_on_signals
 
     try:
-        from convoy_runtime.operator.ros2.bridge import Ros2Bridge
+        from convoy_runtime.tools.operator.ros2.bridge import Ros2Bridge
     except ImportError:
         fail(ROS2_MISSING)
-    from convoy_runtime.operator.ros2.bridge import check_node_name
-    from convoy_runtime.operator.ros2.rmw_zenoh import check_domain
+    from convoy_runtime.tools.operator.ros2.bridge import check_node_name
+    from convoy_runtime.tools.operator.ros2.rmw_zenoh import check_domain
 
     try:
         check_domain(domain)
@@ -177,7 +177,7 @@ def ros2_bridge(
     try:
         if ros_connect is not None:
             # A second client session, on the ROS side's router (same settings otherwise).
-            from convoy_runtime.operator import open_operator_bus
+            from convoy_runtime.tools.operator import open_operator_bus
 
             ros_zenoh = settings.zenoh.model_copy(update={"connect": [ros_connect]})
             try:
