@@ -9,11 +9,18 @@ from __future__ import annotations
 
 import logging
 import sys
-from typing import Annotated, NoReturn
+import threading
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
 
 from convoy_runtime import __version__
+from convoy_runtime.engine.errors import ConvoyError
+
+if TYPE_CHECKING:
+    from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+    from convoy_runtime.engine.config import ProcessSettings
 
 app = typer.Typer(
     name="convoy",
@@ -24,7 +31,9 @@ app = typer.Typer(
         "  convoy demo                      # router + world + leader + 4 followers, live\n\n"
         "  convoy router --listen tcp/0.0.0.0:7447\n\n"
         "  convoy agent --config r1.toml    # on a robot\n\n"
-        "  convoy config dump --role follower > r1.toml"
+        "  convoy config dump --role follower > r1.toml\n\n"
+        "  convoy export ros2 run.mcap run_bag   # a recording as a ROS 2 bag\n\n"
+        "  convoy ros2-bridge               # the live fleet as ROS 2 (rmw_zenoh) topics"
     ),
     no_args_is_help=True,
     rich_markup_mode="rich",
@@ -74,3 +83,45 @@ def _root(
     """Root options."""
 
 
+
+
+# -- what the operator commands share ---------------------------------------------------------
+
+ConnectOpt = Annotated[
+    str | None, typer.Option("--connect", help="Router endpoint (default tcp/127.0.0.1:7447).")
+]
+ConfigOpt = Annotated[
+    Path | None, typer.Option("--config", help="A ProcessSettings TOML (fleet, [zenoh]).")
+]
+FleetOpt = Annotated[
+    str | None, typer.Option("--fleet", help="Fleet id (default: the config's, else 'demo').")
+]
+
+
+def connect_operator(config: Path | None, connect: str | None, fleet: str | None,
+                     node_id: str) -> tuple[ProcessSettings, ZenohBus]:
+    """An operator tool's settings and bus session; a one-line error and exit 3 if it fails."""
+    from convoy_runtime.tools.operator import load_operator_settings, open_operator_bus
+
+    setup_logging("WARNING")
+    try:
+        settings = load_operator_settings(config, connect, fleet)
+        return settings, open_operator_bus(settings, node_id=node_id)
+    except ConvoyError as exc:
+        fail(str(exc), code=3)
+
+
+def console(stderr: bool = False) -> Any:
+    """A rich console whose summary lines stay whole (scripts grep them)."""
+    from rich.console import Console
+
+    return Console(stderr=stderr, highlight=False, soft_wrap=True)
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM."""
+    from convoy_runtime.engine.proc import install_stop_signals
+
+    stop = threading.Event()
+    install_stop_signals(stop)
+    return stop

@@ -178,11 +178,14 @@ from convoy_runtime.cli import (  # noqa: E402
     firmware,
     offboard,
     operate,
+    ros2,
     security,
     topology,
 )
 
-_COMMAND_MODULES = (commands, security, deploy, operate, faults, firmware, offboard, topology)
+_COMMAND_MODULES = (
+    commands, security, deploy, operate, faults, firmware, offboard, topology, ros2,
+)
 
 
 def main() -> None:

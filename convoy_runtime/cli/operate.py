@@ -10,55 +10,32 @@ inside each command.
 from __future__ import annotations
 
 import json
-import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from convoy_runtime.cli.app import OPERATE, app, fail, setup_logging
+from convoy_runtime.cli.app import (
+    OPERATE,
+    ConfigOpt,
+    ConnectOpt,
+    FleetOpt,
+    app,
+    connect_operator,
+    console,
+    fail,
+    stop_on_signals,
+)
 from convoy_runtime.engine.errors import ConvoyError
 
 if TYPE_CHECKING:
-    from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
-    from convoy_runtime.engine.config import ProcessSettings
+    pass
 
-ConnectOpt = Annotated[
-    str | None, typer.Option("--connect", help="Router endpoint (default tcp/127.0.0.1:7447).")
-]
-ConfigOpt = Annotated[
-    Path | None, typer.Option("--config", help="A ProcessSettings TOML (fleet, [zenoh]).")
-]
-FleetOpt = Annotated[
-    str | None, typer.Option("--fleet", help="Fleet id (default: the config's, else 'demo').")
-]
-
-
-def _connect(config: Path | None, connect: str | None, fleet: str | None,
-             node_id: str) -> tuple[ProcessSettings, ZenohBus]:
-    from convoy_runtime.tools.operator import load_operator_settings, open_operator_bus
-
-    setup_logging("WARNING")
-    try:
-        settings = load_operator_settings(config, connect, fleet)
-        return settings, open_operator_bus(settings, node_id=node_id)
-    except ConvoyError as exc:
-        fail(str(exc), code=3)
-
-
-def _console(stderr: bool = False) -> Any:
-    from rich.console import Console
-
-    # Summary lines stay whole (scripts grep them); tables still fit the terminal.
-    return Console(stderr=stderr, highlight=False, soft_wrap=True)
-
-
-def _stop_on_signals() -> threading.Event:
-    from convoy_runtime.engine.proc import install_stop_signals
-
-    stop = threading.Event()
-    install_stop_signals(stop)
-    return stop
+# The operator commands' shared options and helpers live in cli.app (cli.topology and
+# cli.ros2 use them too).
+_connect = connect_operator
+_console = console
+_stop_on_signals = stop_on_signals
 
 
 # -- status ------------------------------------------------------------------------------------
@@ -136,29 +113,38 @@ def status(
 
 @app.command(rich_help_panel=OPERATE)
 def record(
-    path: Annotated[Path, typer.Argument(help="The MCAP file to write (overwritten).")],
+    path: Annotated[Path | None, typer.Argument(
+        help="The MCAP file to write (overwritten); optional with --ros2.")] = None,
     duration: Annotated[
         float | None, typer.Option("--duration", help="Stop after this many seconds.")
     ] = None,
+    ros2: Annotated[Path | None, typer.Option(
+        "--ros2", help="Also write a ROS 2 bag folder here when the recording stops.")] = None,
     fleet: FleetOpt = None,
     connect: ConnectOpt = None,
     config: ConfigOpt = None,
 ) -> None:
     """Record every key of the fleet into MCAP (one channel per key, exact payload bytes).
 
-    Ctrl-C stops and closes the file properly.
+    Ctrl-C stops and closes the file properly. With --ros2 the recording is then written as
+    a rosbag2 folder too (as `convoy export ros2`; docs/ros2.md).
 
     Examples:
 
       convoy record run.mcap
 
       convoy record run.mcap --duration 60 --fleet lab --connect tcp/192.168.1.10:7447
+
+      convoy record --ros2 run_bag --duration 60
     """
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from convoy_runtime.cli.ros2 import RecordBag
     from convoy_runtime.tools.operator.record import format_bytes
     from convoy_runtime.tools.operator.record import record as run_record
 
+    bag = RecordBag(path, ros2)
+    path = bag.mcap
     settings, bus = _connect(config, connect, fleet, "operator-record")
     stop = _stop_on_signals()
     console = _console()
@@ -183,10 +169,11 @@ def record(
         bus.close()
     console.print(f"recorded {stats.messages:,} messages on {stats.channels} channels "
                   f"({format_bytes(stats.bytes)}, {stats.duration_s:.1f} s of data, "
-                  f"{stats.presence_events} presence events) to {path}")
+                  f"{stats.presence_events} presence events)" + bag.to_mcap)
     if stats.messages == 0:
         fail(f"nothing was published on fleet {settings.fleet!r}: is the fleet running, and "
              "is --fleet right?", code=1)
+    bag.finish(console)
 
 
 @app.command(rich_help_panel=OPERATE)

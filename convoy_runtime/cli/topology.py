@@ -17,7 +17,17 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from convoy_runtime.cli.app import OPERATE, RUN, app, bench_app, fail, setup_logging
+from convoy_runtime.cli.app import (
+    OPERATE,
+    RUN,
+    ConfigOpt,
+    ConnectOpt,
+    FleetOpt,
+    app,
+    bench_app,
+    fail,
+    setup_logging,
+)
 from convoy_runtime.engine.errors import ConvoyError
 
 if TYPE_CHECKING:
@@ -27,15 +37,6 @@ topology_app = typer.Typer(help="Show the convoy topology, or serve as its autho
                            no_args_is_help=True)
 app.add_typer(topology_app, name="topology", rich_help_panel=OPERATE)
 
-ConnectOpt = Annotated[
-    str | None, typer.Option("--connect", help="Router endpoint (default tcp/127.0.0.1:7447).")
-]
-ConfigOpt = Annotated[
-    Path | None, typer.Option("--config", help="A ProcessSettings TOML (fleet, [zenoh]).")
-]
-FleetOpt = Annotated[
-    str | None, typer.Option("--fleet", help="Fleet id (default: the config's, else 'demo').")
-]
 TimeoutOpt = Annotated[
     float, typer.Option("--timeout", help="Seconds to wait for the authority's new topology.")
 ]
