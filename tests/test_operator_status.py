@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
+from typing import Any
 
 import pytest
 from rich.console import Console
@@ -150,3 +152,60 @@ def test_status_without_router_names_the_cause() -> None:
                           env=subprocess_env(), cwd=REPO_ROOT, check=False)
     assert done.returncode == 3
     assert f"no router at {endpoint}" in done.stderr and "convoy router" in done.stderr
+
+
+def _wide_snapshot(fleet: tuple[MemoryBus, MemoryBus]) -> Any:
+    robots, op = fleet
+    with StatusBoard(op, FLEET) as board:
+        for i, rid in enumerate(("r0", "r1", "r10")):
+            robots.declare_token(robot_key(FLEET, rid, "alive"))
+            faults = ("predecessor:stale", "control:loop_stall") if i == 1 else ()
+            robots.publish(robot_key(FLEET, rid, "status"), _status(
+                rid, i, RobotState.DEGRADED if i == 1 else RobotState.RUNNING,
+                gap_m=None if i == 0 else 0.31 + i, faults=faults, recoveries=3 * i,
+                predecessor=None if i == 0 else "r0",
+                link_ages_s={} if i == 0 else {"predecessor": 0.07}))
+            robots.publish(robot_key(FLEET, rid, "pose"), PoseEstimate(
+                pose=Pose2D(x_m=12.25 + i, y_m=-20.5, yaw_rad=-3.14), twist=Twist2D(v_mps=0.18)))
+        return board.snapshot()
+
+
+@pytest.mark.parametrize("width", [80, 120])
+def test_the_key_columns_stay_whole_in_a_narrow_terminal(
+        fleet: tuple[MemoryBus, MemoryBus], width: int) -> None:
+    snap = _wide_snapshot(fleet)
+    console = Console(width=width, record=True)
+    console.print(render_table(snap, width=width))
+    text = console.export_text()
+    lines = text.splitlines()
+    assert max(len(line) for line in lines) <= width
+    assert "…" not in text
+    rows = {line.split("│")[1].strip(): line for line in lines
+            if line.startswith("│") and line.split("│")[1].strip()}
+    assert sorted(rows) == ["r0", "r1", "r10"]
+    # Robot, role, state, speed, gap, the two data ages and each fault, whole.
+    r1 = [cell.strip() for cell in rows["r1"].split("│")]
+    for cell in ("r1", "follower", "DEGRADED", "0.18", "1.31"):
+        assert cell in r1, (cell, rows["r1"])
+    assert any(re.fullmatch(r"0\.\d\d/0\.07", c) for c in r1), rows["r1"]
+    assert "leader" in rows["r0"] and "RUNNING" in rows["r0"]
+    assert "predecessor:stale" in text and "control:loop_stall" in text
+    caption = " ".join(text.split())
+    if width == 80:
+        assert "x (m)" not in text and "not shown at 80 columns" in caption
+        assert "x, y" in caption
+    else:
+        # The extra width brings index, position and the robot ahead back.
+        assert "13.25" in rows["r1"] and "-20.50" in rows["r1"]
+        assert "r0" in [cell.strip() for cell in rows["r1"].split("│")]  # the robot ahead
+        assert " 1 " in rows["r1"]  # index
+        assert "not shown at 120 columns: yaw, recoveries" in caption
+
+
+def test_without_a_width_every_column_shows(fleet: tuple[MemoryBus, MemoryBus]) -> None:
+    console = Console(width=250, record=True)
+    console.print(render_table(_wide_snapshot(fleet)))
+    text = console.export_text()
+    for header in ("index", "yaw", "ahead", "recoveries", "faults"):
+        assert header in text
+    assert "not shown" not in text

@@ -108,10 +108,10 @@ def status(
             if watch and not as_json:
                 from rich.live import Live
 
-                with Live(render_table(board.snapshot()), console=console,
-                          refresh_per_second=4) as live:
+                with Live(render_table(board.snapshot(), width=console.width),
+                          console=console, refresh_per_second=4) as live:
                     while not stop.wait(0.25):
-                        live.update(render_table(board.snapshot(),
+                        live.update(render_table(board.snapshot(), width=console.width,
                                                  title_suffix=" (Ctrl-C to quit)"))
             snap = board.snapshot(include_absent=bool(wanted))
     finally:
@@ -123,7 +123,7 @@ def status(
         typer.echo(json.dumps(out, indent=2))
     else:
         if not watch:
-            console.print(render_table(snap))
+            console.print(render_table(snap, width=console.width))
         console.print(summary_line(snap))
     if absent:
         fail(f"robot(s) {', '.join(absent)} not present in fleet {settings.fleet!r} "

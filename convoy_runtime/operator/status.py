@@ -208,35 +208,115 @@ def _age(value: float | None) -> str:
     return f"[red]{text}[/]" if value > STALE_AFTER_S else text
 
 
-def render_table(snap: BoardSnapshot, *, title_suffix: str = "") -> Any:
-    """A rich ``Table`` of ``snap``: one row per robot, the offboard health in the caption."""
+@dataclass(frozen=True)
+class _Column:
+    header: str
+    justify: str
+    cells: Any
+    """RobotRow → cell markup."""
+    rank: int | None = None
+    """None: always shown; else the order in which optional columns get room (0 first)."""
+
+
+def _state_cell(r: RobotRow) -> str:
+    if not r.present:
+        return "[red]absent[/]"
+    if r.state is None:
+        return "[dim]no status yet[/]"
+    return f"[{_STATE_STYLE.get(r.state, 'white')}]{r.state}[/]"
+
+
+def _faults_cell(r: RobotRow) -> str:
+    from rich.markup import escape
+
+    return escape(", ".join(r.faults)) or "-"
+
+
+_COLUMNS: tuple[_Column, ...] = (
+    _Column("robot", "left", lambda r: r.robot_id),
+    _Column("role", "left", lambda r: r.role or "-"),
+    _Column("index", "right",
+            lambda r: "-" if r.index is None or r.index < 0 else str(r.index), rank=0),
+    _Column("state", "left", _state_cell),
+    _Column("x\n(m)", "right", lambda r: _num(r.x_m), rank=1),
+    _Column("y\n(m)", "right", lambda r: _num(r.y_m), rank=1),
+    _Column("yaw\n(rad)", "right", lambda r: _num(r.yaw_rad), rank=4),
+    _Column("v\n(m/s)", "right", lambda r: _num(r.v_mps)),
+    _Column("gap\n(m)", "right", lambda r: _num(r.gap_m)),
+    _Column("ages (s)\npose/pred", "right",
+            lambda r: f"{_age(r.pose_age_s)}/{_age(r.predecessor_age_s)}"),
+    _Column("ahead", "left", lambda r: r.predecessor or "-", rank=2),
+    _Column("recoveries", "right", lambda r: str(r.recoveries) if r.recoveries else "-",
+            rank=3),
+    _Column("faults", "left", _faults_cell),
+)
+"""The table's columns in display order. Robot, role, state, speed, gap, the two data ages
+and the faults always show; the others join by rank (index; x and y; the robot ahead;
+recoveries; yaw) until the next one does not fit."""
+
+_FAULTS_MIN = 18
+"""The faults column is never narrower than this (the longest fault name, so one wraps
+between faults, not inside one)."""
+
+
+def _cell_len(markup: str) -> int:
+    from rich.text import Text
+
+    return max((Text.from_markup(line).cell_len for line in markup.split("\n")), default=0)
+
+
+def render_table(snap: BoardSnapshot, *, width: int | None = None,
+                 title_suffix: str = "") -> Any:
+    """A rich ``Table`` of ``snap``: one row per robot, the offboard health in the caption.
+
+    ``width``: the terminal's columns. The always-shown columns keep their full width (robot,
+    role, state, speed, gap, pose / predecessor data age, faults; faults wrap between fault
+    names); index, x and y, the robot ahead, recoveries and yaw are added in that order while
+    they fit, and the caption names those left out. ``None``: every column.
+    """
     from rich.table import Table
 
+    rows = [[c.cells(r) for c in _COLUMNS] for r in snap.robots]
+    natural = [max([_cell_len(c.header)] + [_cell_len(row[i]) for row in rows])
+               for i, c in enumerate(_COLUMNS)]
+    faults_i = len(_COLUMNS) - 1
+    longest_fault = max((len(f) for r in snap.robots for f in r.faults), default=1)
+    natural[faults_i] = max(_cell_len(_COLUMNS[faults_i].header), min(longest_fault,
+                                                                       _FAULTS_MIN))
+    shown = [c.rank is None for c in _COLUMNS]
+    if width is None:
+        shown = [True] * len(_COLUMNS)
+    else:
+        # A heavy-headed table costs 3 columns per column (padding, separator) plus one.
+        used = 1 + sum(natural[i] + 3 for i, keep in enumerate(shown) if keep)
+        for rank in sorted({c.rank for c in _COLUMNS if c.rank is not None}):
+            group = [i for i, c in enumerate(_COLUMNS) if c.rank == rank]
+            extra = sum(natural[i] + 3 for i in group)
+            if used + extra > width:
+                break
+            used += extra
+            for i in group:
+                shown[i] = True
     title = f"convoy status — fleet {snap.fleet!r}"
     if snap.topology_version is not None:
         title += f", topology v{snap.topology_version}"
     table = Table(title=title + title_suffix, expand=False)
-    for col in ("robot", "role", "index", "state", "x (m)", "y (m)", "yaw (rad)", "v (m/s)",
-                "gap (m)", "pose age (s)", "pred age (s)", "recoveries", "faults"):
-        table.add_column(col, justify="right" if "(" in col or col in ("index", "recoveries")
-                         else "left")
-    for r in snap.robots:
-        if not r.present:
-            state = "[red]absent[/]"
-        elif r.state is None:
-            state = "[dim]no status yet[/]"
+    for i, c in enumerate(_COLUMNS):
+        if not shown[i]:
+            continue
+        if i == faults_i:
+            table.add_column(c.header, justify="left", min_width=natural[i], overflow="fold")
         else:
-            state = f"[{_STATE_STYLE.get(r.state, 'white')}]{r.state}[/]"
-        table.add_row(
-            r.robot_id, r.role or "-", "-" if r.index is None or r.index < 0 else str(r.index),
-            state, _num(r.x_m), _num(r.y_m), _num(r.yaw_rad), _num(r.v_mps), _num(r.gap_m),
-            _age(r.pose_age_s),
-            "-" if r.predecessor is None else f"{_age(r.predecessor_age_s)} ({r.predecessor})",
-            str(r.recoveries) if r.recoveries else "-",
-            ", ".join(r.faults)[:60] or "-",
-        )
+            table.add_column(c.header, justify=c.justify,  # type: ignore[arg-type]
+                             min_width=natural[i], no_wrap=True)
+    for row in rows:
+        table.add_row(*(cell for i, cell in enumerate(row) if shown[i]))
     offboard = "[green]present[/]" if snap.offboard_present else "[yellow]absent[/]"
     table.caption = f"{len(snap.robots)} robot(s) present; offboard service: {offboard}"
+    hidden = [c.header.split("\n")[0]
+              for i, c in enumerate(_COLUMNS) if not shown[i]]
+    if hidden:
+        table.caption += f"; not shown at {width} columns: {', '.join(hidden)} (--json has all)"
     return table
 
 
