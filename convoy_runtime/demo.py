@@ -26,9 +26,64 @@ from convoy_runtime.launch import (
     FleetView,
     plan_fleet,
 )
+from convoy_runtime.operator import DEFAULT_ENDPOINT
 from convoy_runtime.report import build_report, plot_speed, plot_trajectories, write_report
 
 log = logging.getLogger(__name__)
+
+DEMO_ROUTER_PORT = int(DEFAULT_ENDPOINT.rsplit(":", 1)[1])
+"""7447: the port ``convoy status``, ``record`` and ``viz`` connect to by default: a demo's router
+takes it when it is free, so those work from a second terminal without ``--connect``."""
+
+
+def endpoint_line(plan: FleetPlan, what: str = "convoy demo") -> str:
+    """The first line a demo prints: its router's endpoint and how to watch it.
+
+    Printed unwrapped (a script can take the endpoint from it); names ``--connect`` when the
+    router is not on the operator tools' default port.
+    """
+    fleet = plan.options.fleet
+    if plan.router_endpoint == DEFAULT_ENDPOINT:
+        watch = "convoy status / convoy record run.mcap / convoy viz"
+    else:
+        watch = (f"convoy status --connect {plan.router_endpoint} "
+                 f"({DEFAULT_ENDPOINT} is taken)")
+    fleet_opt = "" if fleet == "demo" else f" --fleet {fleet}"
+    scheme = " (mTLS: the operator's certificate is in certs/)" if plan.certs_dir else ""
+    return (f"{what}: router on {plan.router_endpoint}, fleet '{fleet}'{scheme}; "
+            f"watch it from another terminal: {watch}{fleet_opt}")
+
+
+class DemoRecording:
+    """``convoy demo --record``: the whole run's traffic into ``<out>/run.mcap``.
+
+    :meth:`attach` is given to :class:`~convoy_runtime.launch.Fleet` as ``on_bus``, so the
+    recording starts before the world does; :meth:`close` runs after the fleet has stopped
+    and returns what was written. Every file a run is recorded into is made here (another
+    format's writer attaches beside the MCAP recorder and adds its output to :meth:`close`).
+    """
+
+    def __init__(self, out_dir: Path, fleet: str) -> None:
+        from convoy_runtime.operator.record import McapRecorder
+
+        self.mcap_path = out_dir / "run.mcap"
+        self.fleet = fleet
+        self.recorder = McapRecorder(self.mcap_path, fleet=fleet)
+
+    def attach(self, bus: Any) -> None:
+        """Feed the recorder from ``bus`` (every key and presence change of the fleet)."""
+        from convoy_runtime.operator.record import attach
+
+        attach(bus, self.recorder, self.fleet)
+
+    def close(self) -> dict[str, Path]:
+        """Finish every file; returns label → path of what was written."""
+        from convoy_runtime.operator.record import format_bytes
+
+        stats = self.recorder.close()
+        log.info("recorded %d messages (%s) to %s", stats.messages, format_bytes(stats.bytes),
+                 self.mcap_path)
+        return {"recording (MCAP)": self.mcap_path}
 
 
 @dataclass
@@ -50,12 +105,17 @@ class DemoOptions:
     secure: bool = False
     topology: bool = False
     """Run the topology script: index 2 leaves and re-joins at the tail, split, merge."""
+    router_port: int | None = DEMO_ROUTER_PORT
+    """The router's port when free, else a free one (see :func:`endpoint_line`)."""
+    record: bool = False
+    """Record the whole run into ``<out>/run.mcap`` (:class:`DemoRecording`)."""
 
     def fleet_options(self) -> FleetOptions:
         """The fleet this demo starts."""
         return FleetOptions(followers=self.followers, controller=self.controller,
                             delay_s=self.delay_s, course=self.course, fleet=self.fleet,
-                            k1=self.k1, k2=self.k2, seed=self.seed, secure=self.secure)
+                            k1=self.k1, k2=self.k2, seed=self.seed, secure=self.secure,
+                            router_port=self.router_port)
 
 
 def plan_demo(opts: DemoOptions) -> FleetPlan:
@@ -100,11 +160,13 @@ def run_demo(opts: DemoOptions, *, stop: threading.Event) -> dict[str, Any]:
     console = Console()
     plan = plan_demo(opts)
     ids = plan.robot_ids
+    console.print(endpoint_line(plan), highlight=False, markup=False, soft_wrap=True)
     console.print(f"[bold]convoy demo[/]: leader + {opts.followers} followers, controller "
                   f"'{opts.controller}', T = {opts.delay_s} s, course '{opts.course}' "
                   f"({plan.course_duration_s:.0f} s)"
                   f"{', secure mode (mTLS + ACL)' if opts.secure else ''}; output in {plan.out_dir}")
-    fleet = Fleet(plan)
+    recording = DemoRecording(plan.out_dir, opts.fleet) if opts.record else None
+    fleet = Fleet(plan, on_bus=recording.attach if recording is not None else None)
     live = fleet.view
     started = time.monotonic()
     script = None
@@ -157,8 +219,9 @@ def run_demo(opts: DemoOptions, *, stop: threading.Event) -> dict[str, Any]:
     finally:
         events = script.close() if script is not None else []
         fleet.close()
+        recorded = recording.close() if recording is not None else {}
     duration = time.monotonic() - started
-    return _finish(opts, plan, live, duration, console, events=events)
+    return _finish(opts, plan, live, duration, console, events=events, recorded=recorded)
 
 
 class _TopologyScript:
@@ -242,7 +305,8 @@ def _progress_line(live: FleetView, ids: list[str], elapsed: float, phase: str) 
 
 
 def _finish(opts: DemoOptions, plan: FleetPlan, live: FleetView, duration_s: float,
-            console: Any, *, events: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+            console: Any, *, events: list[dict[str, Any]] | None = None,
+            recorded: dict[str, Path] | None = None) -> dict[str, Any]:
     from rich.table import Table
 
     tracks = live.snapshot()
@@ -255,18 +319,24 @@ def _finish(opts: DemoOptions, plan: FleetPlan, live: FleetView, duration_s: flo
                "fleet": opts.fleet, **({"topology_events": events} if opts.topology else {})},
     )
     write_report(report, plan.out_dir)
+    figures: list[Path] = []
     try:
         markers = [(e["x_m"], e["y_m"], f"{e['event']} {e['robot']}") for e in events or []
                    if e["x_m"] is not None]
-        plot_trajectories(tracks, plan.robot_ids, plan.out_dir / "trajectories.png",
-                          title=f"Convoy paths — controller '{opts.controller}', "
-                                f"T = {opts.delay_s} s", events=markers)
+        figures.append(plot_trajectories(
+            tracks, plan.robot_ids, plan.out_dir / "trajectories.png",
+            title=f"Convoy paths — controller '{opts.controller}', T = {opts.delay_s} s",
+            events=markers))
         last = tracks.get(plan.robot_ids[-1])
         if last is not None and last.t_s:
-            plot_speed(last, plan.out_dir / "last_robot_speed.png")
+            figures.append(plot_speed(last, plan.out_dir / "last_robot_speed.png"))
     except ImportError:
         console.print("[yellow]matplotlib is not installed: no plots "
                       "(pip install 'convoy-runtime[report]')[/]")
+    page = write_demo_page(report, plan, figures, recorded or {},
+                           title=f"convoy demo{' --topology' if opts.topology else ''} — "
+                                 f"{plan.out_dir.name}",
+                           settings=_settings(opts))
     table = Table(title=f"convoy demo result ({duration_s:.0f} s, collisions: {collisions})")
     for col in ("robot", "role", "index", "cross-track RMS (m)", "cross-track max (m)",
                 "min gap (m)", "distance (m)"):
@@ -279,8 +349,29 @@ def _finish(opts: DemoOptions, plan: FleetPlan, live: FleetView, duration_s: flo
         table.add_row(r["id"], r["role"], str(r["index"]), fmt(r["cross_track_rms_m"]),
                       fmt(r["cross_track_max_m"]), fmt(r["min_gap_m"]), fmt(r["distance_m"]))
     console.print(table)
-    console.print(f"report: {plan.out_dir / 'report.json'}")
+    console.print(f"report: {page} ({plan.out_dir / 'report.json'})", soft_wrap=True)
     return report
+
+
+def _settings(opts: Any) -> dict[str, Any]:
+    """A demo's options as the report page lists them."""
+    from dataclasses import asdict
+
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(opts).items()
+            if k not in ("headless", "out_dir")}
+
+
+def write_demo_page(report: dict[str, Any], plan: FleetPlan, figures: list[Path],
+                    recorded: dict[str, Path], *, title: str,
+                    settings: dict[str, Any]) -> Path:
+    """``<out>/report.html`` of a demo run: the report, its figures, the options, every
+    process's config file and links to the run's recordings."""
+    from convoy_runtime.report import write_report_html
+
+    return write_report_html(
+        report, plan.out_dir / "report.html", title=title, figures=figures, settings=settings,
+        config_files=sorted(plan.config_files.values()),
+        links={**recorded, "report (JSON)": plan.out_dir / "report.json"})
 
 
 def demo_ok(report: dict[str, Any], *, max_cross_track_m: float = 0.15,

@@ -25,9 +25,18 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from convoy_runtime.demo import _progress_line, _table
+from convoy_runtime.demo import (
+    DEMO_ROUTER_PORT,
+    DemoRecording,
+    _progress_line,
+    _settings,
+    _table,
+    endpoint_line,
+    write_demo_page,
+)
 from convoy_runtime.launch import ROBOT_RADIUS_M, Fleet, FleetOptions, FleetView, plan_fleet
 from convoy_runtime.report import Track, build_report, write_report
+from convoy_runtime.report import plot_map as report_plot_map
 from convoy_runtime.sim.world_map import WorldMap, load_map, shipped_maps
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
@@ -65,6 +74,10 @@ class ExploreOptions:
     max_duration_s: float = 170.0
     headless: bool = True
     """No live table; a progress line every 5 s."""
+    router_port: int | None = DEMO_ROUTER_PORT
+    """The router's port when free, else a free one."""
+    record: bool = False
+    """Record the whole run into ``<out>/run.mcap``."""
 
     def fleet_options(self) -> FleetOptions:
         """The fleet this demo starts: the leader with a scanner tracking the planner, the
@@ -75,7 +88,8 @@ class ExploreOptions:
             start_x_m=self.start_xy_m[0], start_y_m=self.start_xy_m[1],
             spacing_m=self.spacing_m, lidar=True, offboard=True,
             robot_overrides={"r0": {"leader": {"source": "planner",
-                                               "cruise_mps": self.cruise_mps}}})
+                                               "cruise_mps": self.cruise_mps}}},
+            router_port=self.router_port)
 
 
 @dataclass
@@ -155,47 +169,15 @@ def map_distance_errors(grid: OccupancyGrid, world_map: WorldMap) -> dict[str, d
 
 
 def plot_map(grid: OccupancyGrid | None, tracks: dict[str, Track], order: list[str],
-             world_map: WorldMap, goals: list[str], reached: list[str], path: Path) -> Path:
-    """The grid (grey unknown, white free, black occupied), every robot's path and the goals."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    fig, ax = plt.subplots(figsize=(7.5, 6.5), dpi=110)
-    if grid is not None and grid.width and grid.height:
-        data = _grid_arrays(grid).astype(np.float32)
-        shade = np.where(data < 0, 0.75, 1.0 - data / 100.0)
-        extent = (grid.origin_x_m, grid.origin_x_m + grid.width * grid.resolution_m,
-                  grid.origin_y_m, grid.origin_y_m + grid.height * grid.resolution_m)
-        ax.imshow(shade, origin="lower", extent=extent, cmap="gray", vmin=0.0, vmax=1.0,
-                  interpolation="nearest")
-    for i, rid in enumerate(order):
-        track = tracks.get(rid)
-        if track is None or not track.t_s:
-            continue
-        ax.plot(track.x_m, track.y_m, lw=2.0 if i == 0 else 1.0,
-                label=f"{rid} ({'leader' if i == 0 else 'follower'})")
-    for name in goals:
-        g = world_map.goal(name)
-        ok = name in reached
-        ax.plot(g.x_m, g.y_m, marker="*", ms=14, color="tab:green" if ok else "tab:red")
-        ax.annotate(name, (g.x_m, g.y_m), xytext=(6, 6), textcoords="offset points",
-                    fontsize=12, weight="bold")
-    bounds = world_map.bounds_m()
-    if bounds is not None:
-        ax.set_xlim(bounds[0] - 0.5, bounds[2] + 0.5)
-        ax.set_ylim(bounds[1] - 0.5, bounds[3] + 0.5)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title("Explore: map built by the leader, paths of the convoy, goals")
-    ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+             world_map: WorldMap, goals: list[str], goal_states: dict[str, str],
+             path: Path) -> Path:
+    """The grid (grey unknown, white free, black occupied), every robot's path, the goals by
+    their last state and the followers' cross-track error (:func:`convoy_runtime.report.plot_map`
+    framed on the map's bounds)."""
+    return report_plot_map(grid, tracks, order, path,
+                           goals=[world_map.goal(name) for name in goals],
+                           goal_states=goal_states, bounds_m=world_map.bounds_m(),
+                           title="Explore: map built by the leader, paths of the convoy, goals")
 
 
 def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any]:
@@ -214,9 +196,12 @@ def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any
     goal_list = GoalList(goals=tuple(world_map.goal(n) for n in opts.goals), sender="operator")
     plan = plan_fleet(opts.fleet_options(), out_dir)
     ids = plan.robot_ids
+    console.print(endpoint_line(plan, "convoy demo --explore"), highlight=False, markup=False,
+                  soft_wrap=True)
     console.print(f"[bold]convoy demo --explore[/]: leader + {opts.followers} followers in the "
                   f"unknown '{world_map.name}', goals {' '.join(opts.goals)}; output in {out_dir}")
-    fleet = Fleet(plan)
+    recording = DemoRecording(out_dir, opts.fleet) if opts.record else None
+    fleet = Fleet(plan, on_bus=recording.attach if recording is not None else None)
     seen = _GoalView(fleet.view, ids[0])
     started = time.monotonic()
     display = None
@@ -234,8 +219,15 @@ def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any
         if display is not None:
             display.stop()
         fleet.close()
-    return _finish(opts, ids, fleet.view, seen, world_map, out_dir, plan.offboard_stats_file,
-                   time.monotonic() - started)
+        recorded = recording.close() if recording is not None else {}
+    report = _finish(opts, ids, fleet.view, seen, world_map, out_dir, plan.offboard_stats_file,
+                     time.monotonic() - started)
+    figures = [out_dir / "map.png"] if (out_dir / "map.png").exists() else []
+    page = write_demo_page(report, plan, figures, recorded,
+                           title=f"convoy demo --explore — {out_dir.name}",
+                           settings=_settings(opts))
+    console.print(f"report: {page} ({out_dir / 'report.json'})", soft_wrap=True)
+    return report
 
 
 def _drive(opts: ExploreOptions, fleet: Fleet, seen: _GoalView, goal_list: GoalList,
@@ -315,7 +307,9 @@ def _finish(opts: ExploreOptions, ids: list[str], view: FleetView, seen: _GoalVi
     )
     write_report(report, out_dir)
     try:
-        plot_map(grid, tracks, ids, world_map, list(opts.goals), reached, out_dir / "map.png")
+        last_state = {name: state for name, state, _ in events}
+        plot_map(grid, tracks, ids, world_map, list(opts.goals), last_state,
+                 out_dir / "map.png")
     except ImportError:
         log.warning("matplotlib is not installed: no map.png")
     return report

@@ -20,12 +20,20 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from convoy_runtime.config import to_toml
-from convoy_runtime.proc import Child, ProcessGroup, free_tcp_port, python_command, wait_for_port
+from convoy_runtime.proc import (
+    Child,
+    ProcessGroup,
+    free_tcp_port,
+    python_command,
+    tcp_port_or_free,
+    wait_for_port,
+)
 from convoy_runtime.report import Track
 from protocols.keys import fleet_key, robot_wildcard, sim_events_key
 from protocols.messages import (
@@ -82,6 +90,9 @@ class FleetOptions:
     """Run the offboard service (``convoy offboard``) for the leader, after the world."""
     offboard_overrides: dict[str, Any] = field(default_factory=dict)
     """Extra offboard service config, section → {key: value}."""
+    router_port: int | None = None
+    """The router's port on 127.0.0.1 if it is free when the fleet is planned, else a free
+    one (None: always a free one). ``convoy demo`` asks for 7447, the operator tools' default."""
 
 
 @dataclass
@@ -132,7 +143,9 @@ def plan_fleet(opts: FleetOptions, out_dir: Path) -> FleetPlan:
     v0 = next((s.v_mps for s in course.segments if s.v_mps > 0), 0.15)
     spacing_m = (opts.spacing_m if opts.spacing_m is not None
                  else max(v0 * opts.delay_s, 0.15 + 2 * ROBOT_RADIUS_M + 0.1))
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router_port = (free_tcp_port() if opts.router_port is None
+                   else tcp_port_or_free(opts.router_port))
+    endpoint = f"tcp/127.0.0.1:{router_port}"
     ids = [f"r{i}" for i in range(opts.followers + 1)]
     geometry = {"radius_m": ROBOT_RADIUS_M}
     robots: list[dict[str, Any]] = []
@@ -287,11 +300,14 @@ class Fleet:
             :meth:`start_agent`.
         agent_env: extra environment for agent processes, robot id → {name: value}.
         agent_args: extra command-line arguments for agent processes, robot id → [args].
+        on_bus: called with the launcher's bus client as soon as it is connected, before the
+            world starts (a recorder that must see the whole run attaches here).
     """
 
     def __init__(self, plan: FleetPlan, *, agents: list[str] | None = None,
                  agent_env: dict[str, dict[str, str]] | None = None,
-                 agent_args: dict[str, list[str]] | None = None) -> None:
+                 agent_args: dict[str, list[str]] | None = None,
+                 on_bus: Callable[[Any], object] | None = None) -> None:
         self.plan = plan
         self.group = ProcessGroup(log_dir=plan.out_dir / "logs")
         self.view = FleetView()
@@ -300,6 +316,7 @@ class Fleet:
         self._agents = list(plan.robot_ids if agents is None else agents)
         self._agent_env = agent_env or {}
         self._agent_args = agent_args or {}
+        self._on_bus = on_bus
         self.children: dict[str, Child] = {}
 
     def start(self, *, timeout_s: float = 30.0, stop: threading.Event | None = None) -> None:
@@ -317,10 +334,15 @@ class Fleet:
             router_args = ["router", "--config", str(plan.config_files["router"])]
         else:
             router_args = ["router", "--listen", plan.router_endpoint]
+        # On a preferred port the router's "listening" log line tells it from another
+        # process that took the port meanwhile (see _wait_router_listening).
         self.children["router"] = self.group.start(
-            "router", python_command("convoy_runtime.cli", *router_args))
+            "router", python_command("convoy_runtime.cli", *router_args),
+            env={"CONVOY_LOG_LEVEL": "INFO"} if plan.options.router_port is not None else None)
         if not wait_for_port("127.0.0.1", plan.router_port, timeout_s=timeout_s):
             raise RuntimeError(f"the router did not come up; see {self.group.log_dir}/router.log")
+        if plan.options.router_port is not None:
+            self._wait_router_listening(timeout_s=timeout_s)
         fleet = plan.options.fleet
         client = ZenohSettings(connect=[plan.router_endpoint])
         if plan.certs_dir is not None:
@@ -332,6 +354,8 @@ class Fleet:
         self.bus.subscribe(f"convoy/@v1/{fleet}/sim/truth/*", GroundTruth, self.view.on_truth)
         self.bus.subscribe(robot_wildcard(fleet, "status"), RobotStatus, self.view.on_status)
         self.bus.subscribe(sim_events_key(fleet), SimEvent, self.view.on_event)
+        if self._on_bus is not None:
+            self._on_bus(self.bus)
         self.children["world"] = self.group.start(
             "world", python_command("convoy_runtime.cli", "world", "--config",
                                     str(plan.config_files["world"])))
@@ -345,6 +369,24 @@ class Fleet:
             self._wait_alive("offboard", timeout_s=timeout_s, stop=stop)
         for rid in reversed(self._agents):
             self.start_agent(rid)
+
+    def _wait_router_listening(self, *, timeout_s: float) -> None:
+        """Make sure the router answering on a preferred port is ours: it says so in its log
+        once it listens, and exits if another process took the port since it was checked (the
+        port then answers too, for that other process)."""
+        router = self.children["router"]
+        deadline = time.monotonic() + timeout_s
+        while True:
+            text = router.log_path.read_text() if router.log_path is not None else ""
+            if "router listening on" in text or router.log_path is None:
+                return
+            if not router.alive:
+                raise RuntimeError(
+                    f"the router could not listen on {self.plan.router_endpoint}: another "
+                    f"process took the port; see {router.log_path}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the router did not come up; see {router.log_path}")
+            time.sleep(0.1)
 
     def _wait_alive(self, name: str, *, timeout_s: float, stop: threading.Event | None) -> None:
         """Wait for the ``<name>/alive`` token of a process just started."""

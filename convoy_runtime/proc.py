@@ -158,6 +158,23 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
         return int(sock.getsockname()[1])
 
 
+def tcp_port_or_free(preferred: int, host: str = "127.0.0.1") -> int:
+    """``preferred`` if nothing listens on it on ``host`` now, else a free port.
+
+    A socket in TIME_WAIT (a router that just stopped) does not count as taken: the check binds
+    with ``SO_REUSEADDR``, as a listening server does.
+    """
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, preferred))
+        except OSError:
+            return free_tcp_port(host)
+        return preferred
+
+
 def wait_for_port(host: str, port: int, *, timeout_s: float) -> bool:
     """Whether a TCP connect to (host, port) succeeds within ``timeout_s``."""
     import socket

@@ -144,41 +144,140 @@ def write_report(report: Mapping[str, Any], out_dir: Path) -> Path:
     return path
 
 
-def plot_trajectories(tracks: Mapping[str, Track], order: Sequence[str], path: Path, *,
+LEADER_COLOUR = "black"
+LEADER_LW = 0.8
+"""The leader's path is a thin black line drawn over the followers' (it is the reference)."""
+
+
+def robot_colour(index: int) -> str:
+    """The colour of the robot at convoy ``index`` in every figure (leader black)."""
+    return LEADER_COLOUR if index == 0 else f"C{(index - 1) % 10}"
+
+
+def _follower_lw(index: int, count: int) -> float:
+    """Line width of follower ``index`` of ``count``: the first follower widest, drawn first,
+    each next one narrower on top, so paths that coincide still show every colour as a band."""
+    step = min(1.8, 12.0 / max(1, count))
+    return 2.4 + step * (count - index)
+
+
+def draw_paths(ax: Any, tracks: Mapping[str, Track], order: Sequence[str]) -> None:
+    """Every robot's path on ``ax``: followers as nested bands (widest first), the leader as a
+    thin black line on top; a hollow circle at each start, a filled square at each end."""
+    from matplotlib.lines import Line2D
+
+    followers = len(order) - 1
+    drawn = [(i, rid, tracks[rid]) for i, rid in enumerate(order)
+             if rid in tracks and tracks[rid].t_s]
+    for index, rid, track in sorted(drawn, key=lambda d: (d[0] == 0, d[0])):
+        colour = robot_colour(index)
+        style: dict[str, Any]
+        if index == 0:
+            style = {"lw": LEADER_LW, "zorder": 4}
+            label = f"{rid} (leader)"
+        else:
+            style = {"lw": _follower_lw(index, followers), "zorder": 3,
+                     "solid_capstyle": "round"}
+            label = f"{rid} (follower {index})"
+        ax.plot(track.x_m, track.y_m, color=colour, label=label, **style)
+    for index, _rid, track in drawn:
+        colour = robot_colour(index)
+        ax.plot(track.x_m[0], track.y_m[0], "o", ms=6, mfc="white", mec=colour, mew=1.5,
+                zorder=6)
+        ax.plot(track.x_m[-1], track.y_m[-1], "s", ms=5, color=colour, mec="white", mew=0.6,
+                zorder=6)
+    handles, _ = ax.get_legend_handles_labels()
+    handles = handles[-1:] + handles[:-1] if drawn and drawn[0][0] == 0 else handles
+    handles += [Line2D([], [], ls="", marker="o", ms=6, mfc="white", mec="0.3", mew=1.5,
+                       label="start"),
+                Line2D([], [], ls="", marker="s", ms=5, color="0.3", label="end")]
+    ax.legend(handles=handles, loc="best", fontsize=8, framealpha=0.85)
+
+
+def cross_track_series(tracks: Mapping[str, Track],
+                       order: Sequence[str]) -> dict[str, tuple[Any, Any]]:
+    """Each follower's signed cross-track error against the leader's path (with its straight
+    pre-history), over the distance the follower has travelled: robot id →
+    (distance_m, error_m), + = left of the leader's direction of travel."""
+    import numpy as np
+
+    leader = tracks.get(order[0]) if order else None
+    if leader is None or len(leader.t_s) < 2:
+        return {}
+    ref = _leader_reference(leader)
+    out: dict[str, tuple[Any, Any]] = {}
+    for rid in order[1:]:
+        track = tracks.get(rid)
+        if track is None or len(track.t_s) < 2:
+            continue
+        x, y = np.asarray(track.x_m), np.asarray(track.y_m)
+        distance = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+        out[rid] = (distance, ref.cross_track(x, y).signed_m)
+    return out
+
+
+def draw_cross_track(ax: Any, tracks: Mapping[str, Track], order: Sequence[str]) -> None:
+    """Each follower's cross-track error (cm) over its distance travelled, on ``ax``."""
+    series = cross_track_series(tracks, order)
+    for index, rid in enumerate(order):
+        if rid not in series:
+            continue
+        distance, error = series[rid]
+        ax.plot(distance, error * 100.0, color=robot_colour(index), lw=1.1,
+                label=f"{rid} (follower {index})")
+    ax.axhline(0.0, color=LEADER_COLOUR, lw=LEADER_LW)
+    ax.set_xlabel("distance travelled (m)")
+    ax.set_ylabel("cross-track error (cm)")
+    ax.set_title("Cross-track error against the leader's path (+ = left of it)", fontsize=10)
+    ax.grid(True, alpha=0.3)
+    if series:
+        ax.legend(loc="best", fontsize=7, ncol=min(5, len(series)))
+
+
+def trajectory_figure(tracks: Mapping[str, Track], order: Sequence[str], *,
                       title: str = "Convoy paths (ground truth)",
                       walls: Sequence[tuple[float, float, float, float]] = (),
-                      events: Sequence[tuple[float, float, str]] = ()) -> Path:
-    """All robots' paths over the leader's, like the paper's Fig. 9; returns ``path``.
-
-    ``events``: (x_m, y_m, label) markers drawn on the paths (topology changes).
-    """
+                      events: Sequence[tuple[float, float, str]] = ()) -> Any:
+    """The figure of :func:`plot_trajectories` (a matplotlib ``Figure``: paths above, the
+    followers' cross-track error below)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 6), dpi=110)
+    fig, (ax, ax_ct) = plt.subplots(2, 1, figsize=(7.5, 9), dpi=110,
+                                    gridspec_kw={"height_ratios": [3, 1.25]})
     for x1, y1, x2, y2 in walls:
         ax.plot([x1, x2], [y1, y2], color="0.3", lw=2)
-    for index, robot_id in enumerate(order):
-        track = tracks.get(robot_id)
-        if track is None or not track.t_s:
-            continue
-        style = {"lw": 2.5, "color": "black", "zorder": 3} if index == 0 else {"lw": 1.2}
-        label = f"{robot_id} ({'leader' if index == 0 else f'follower {index}'})"
-        ax.plot(track.x_m, track.y_m, label=label, **style)
-        ax.plot(track.x_m[0], track.y_m[0], "o", ms=4, color=ax.lines[-1].get_color())
+    draw_paths(ax, tracks, order)
     for number, (x, y, text) in enumerate(events, start=1):
-        ax.plot(x, y, marker="D", ms=7, color="tab:red", zorder=5)
+        ax.plot(x, y, marker="D", ms=7, color="tab:red", zorder=7)
         ax.annotate(f"{number}: {text}", (x, y), xytext=(6, 4), textcoords="offset points",
-                    fontsize=7, color="tab:red", zorder=6)
+                    fontsize=7, color="tab:red", zorder=8)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    draw_cross_track(ax_ct, tracks, order)
     fig.tight_layout()
+    return fig
+
+
+def plot_trajectories(tracks: Mapping[str, Track], order: Sequence[str], path: Path, *,
+                      title: str = "Convoy paths (ground truth)",
+                      walls: Sequence[tuple[float, float, float, float]] = (),
+                      events: Sequence[tuple[float, float, str]] = ()) -> Path:
+    """All robots' paths and the followers' cross-track error, like the paper's Fig. 9;
+    returns ``path``.
+
+    The leader's path is thin and on top, the followers' nested bands below it (see
+    :func:`draw_paths`), so on a good run, where every path coincides, each one still shows.
+    ``events``: (x_m, y_m, label) markers drawn on the paths (topology changes).
+    """
+    import matplotlib.pyplot as plt
+
+    fig = trajectory_figure(tracks, order, title=title, walls=walls, events=events)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
@@ -362,12 +461,16 @@ def plot_localization_error(errors: Mapping[str, tuple[list[float], list[float]]
 
 
 def plot_map(grid: Any, tracks: Mapping[str, Track], order: Sequence[str], path: Path, *,
-             goals: Sequence[Any] = (), goal_states: Mapping[str, str] | None = None) -> Path:
-    """The occupancy grid with every robot's path and the goals (the paper's Fig. 8).
+             goals: Sequence[Any] = (), goal_states: Mapping[str, str] | None = None,
+             bounds_m: tuple[float, float, float, float] | None = None,
+             title: str = "") -> Path:
+    """The occupancy grid with every robot's path and the goals (the paper's Fig. 8), and the
+    followers' cross-track error below it.
 
-    ``grid`` is an ``OccupancyGrid``; unknown cells are drawn light grey, occupancy from white
-    (free) to black (occupied). Goals are marked by state: reached green, unreachable red,
-    others orange. Returns ``path``.
+    ``grid`` is an ``OccupancyGrid`` (or ``None``: paths only); unknown cells are drawn light
+    grey, occupancy from white (free) to black (occupied). Paths are drawn as in
+    :func:`draw_paths`. Goals are marked by state: reached green, unreachable red, others
+    orange. ``bounds_m`` (x_min, y_min, x_max, y_max) frames the map. Returns ``path``.
     """
     import matplotlib
 
@@ -375,30 +478,33 @@ def plot_map(grid: Any, tracks: Mapping[str, Track], order: Sequence[str], path:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    cells = np.frombuffer(grid.cells, dtype=np.int8).reshape(grid.height, grid.width)
-    shade = np.where(cells < 0, 0.8, 1.0 - np.clip(cells, 0, 100) / 100.0)
-    extent = (grid.origin_x_m, grid.origin_x_m + grid.width * grid.resolution_m,
-              grid.origin_y_m, grid.origin_y_m + grid.height * grid.resolution_m)
-    fig, ax = plt.subplots(figsize=(7, 6), dpi=110)
-    ax.imshow(shade, cmap="gray", vmin=0.0, vmax=1.0, origin="lower", extent=extent,
-              interpolation="nearest")
-    for index, rid in enumerate(order):
-        track = tracks.get(rid)
-        if track is None or not track.t_s:
-            continue
-        style = {"lw": 2.0, "color": "tab:red", "zorder": 3} if index == 0 else {"lw": 1.0}
-        ax.plot(track.x_m, track.y_m, label=rid, **style)
+    fig, (ax, ax_ct) = plt.subplots(2, 1, figsize=(7.5, 9), dpi=110,
+                                    gridspec_kw={"height_ratios": [3, 1.25]})
+    if grid is not None and grid.width and grid.height:
+        cells = np.frombuffer(grid.cells, dtype=np.int8).reshape(grid.height, grid.width)
+        shade = np.where(cells < 0, 0.8, 1.0 - np.clip(cells, 0, 100) / 100.0)
+        extent = (grid.origin_x_m, grid.origin_x_m + grid.width * grid.resolution_m,
+                  grid.origin_y_m, grid.origin_y_m + grid.height * grid.resolution_m)
+        ax.imshow(shade, cmap="gray", vmin=0.0, vmax=1.0, origin="lower", extent=extent,
+                  interpolation="nearest")
+        title = title or (f"Map ({grid.width}×{grid.height} cells of "
+                          f"{grid.resolution_m:.2f} m), paths and goals")
+    draw_paths(ax, tracks, order)
     colours = {"reached": "tab:green", "unreachable": "tab:red"}
     for g in goals:
         state = (goal_states or {}).get(g.name, "")
         ax.plot(g.x_m, g.y_m, marker="*", ms=14, color=colours.get(state, "tab:orange"),
-                markeredgecolor="black", zorder=4)
-        ax.annotate(g.name, (g.x_m, g.y_m), textcoords="offset points", xytext=(6, 6))
+                markeredgecolor="black", zorder=5)
+        ax.annotate(g.name, (g.x_m, g.y_m), textcoords="offset points", xytext=(6, 6),
+                    fontsize=12, weight="bold")
+    if bounds_m is not None:
+        ax.set_xlim(bounds_m[0] - 0.5, bounds_m[2] + 0.5)
+        ax.set_ylim(bounds_m[1] - 0.5, bounds_m[3] + 0.5)
+    ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title(f"Map ({grid.width}×{grid.height} cells of {grid.resolution_m:.2f} m), "
-                 "paths and goals")
-    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title or "Paths and goals")
+    draw_cross_track(ax_ct, tracks, order)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -440,6 +546,160 @@ def write_summary_md(report: Mapping[str, Any], path: Path, *,
     return path
 
 
+# -- the report page (``report.html``) -----------------------------------------------------------
+
+_HTML_STYLE = """
+body { font: 15px/1.45 system-ui, -apple-system, "Segoe UI", sans-serif; color: #1b1b1b;
+       max-width: 1100px; margin: 1.5em auto; padding: 0 1em; }
+h1 { font-size: 1.5em; margin-bottom: 0.2em; } h2 { font-size: 1.15em; margin-top: 1.6em; }
+.lead { color: #444; margin-top: 0; }
+table { border-collapse: collapse; margin: 0.5em 0; font-variant-numeric: tabular-nums; }
+th, td { border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: left; vertical-align: top; }
+th { background: #f2f2f2; } td.num { text-align: right; }
+figure { margin: 1em 0; } figure img { max-width: 100%; height: auto; border: 1px solid #ddd; }
+figcaption { color: #555; font-size: 0.9em; }
+pre { background: #f7f7f7; border: 1px solid #e2e2e2; padding: 0.6em; overflow-x: auto;
+      font-size: 0.85em; }
+details { margin: 0.3em 0; } summary { cursor: pointer; }
+"""
+
+_COLUMNS = (
+    ("id", "robot"), ("role", "role"), ("index", "index"),
+    ("cross_track_rms_m", "cross-track RMS (m)"), ("cross_track_max_m", "cross-track max (m)"),
+    ("signed_mean_m", "cross-track mean (m, + left)"), ("min_gap_m", "min gap (m)"),
+    ("distance_m", "distance (m)"), ("samples", "samples"),
+)
+
+
+def _cell(value: Any) -> str:
+    import html
+
+    if value is None:
+        return '<td class="num">–</td>'
+    if isinstance(value, bool):
+        return f"<td>{'yes' if value else 'no'}</td>"
+    if isinstance(value, int | float):
+        text = f"{value:.4g}" if isinstance(value, float) else str(value)
+        return f'<td class="num">{text}</td>'
+    if isinstance(value, list | tuple):
+        return f"<td>{html.escape(', '.join(str(v) for v in value))}</td>"
+    return f"<td>{html.escape(str(value))}</td>"
+
+
+def _html_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    import html
+
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(_cell(v) for v in row) + "</tr>" for row in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _extra_sections(report: Mapping[str, Any], skip: set[str]) -> list[str]:
+    """Every other field of a report as a table: scalars together, then each list of records
+    and each mapping on its own."""
+    import html
+
+    scalars: list[tuple[str, Any]] = []
+    parts: list[str] = []
+    for key, value in report.items():
+        if key in skip:
+            continue
+        title = html.escape(key.replace("_", " "))
+        if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+            header = list(dict.fromkeys(k for v in value for k in v))
+            parts.append(f"<h2>{title}</h2>" + _html_table(
+                header, [[v.get(k) for k in header] for v in value]))
+        elif isinstance(value, dict) and value and all(isinstance(v, dict)
+                                                       for v in value.values()):
+            header = list(dict.fromkeys(k for v in value.values() for k in v))
+            parts.append(f"<h2>{title}</h2>" + _html_table(
+                ["", *header], [[name, *(v.get(k) for k in header)]
+                                for name, v in value.items()]))
+        elif isinstance(value, dict):
+            if value:
+                parts.append(f"<h2>{title}</h2>" + _html_table(
+                    ["", "value"], list(value.items())))
+        else:
+            scalars.append((key.replace("_", " "), value))
+    if scalars:
+        parts.insert(0, "<h2>Run</h2>" + _html_table(["", "value"], scalars))
+    return parts
+
+
+def _href(target: Path, base: Path) -> str:
+    """A link from a page in ``base`` to ``target``: relative when it lies below ``base`` (the
+    folder can be moved), else an absolute ``file:`` URI."""
+    from urllib.parse import quote
+
+    try:
+        return quote(target.resolve().relative_to(base.resolve()).as_posix())
+    except ValueError:
+        return target.resolve().as_uri()
+
+
+def write_report_html(report: Mapping[str, Any], path: Path, *, title: str,
+                      figures: Sequence[Path] = (), settings: Mapping[str, Any] | None = None,
+                      config_files: Sequence[Path] = (),
+                      links: Mapping[str, Path] | None = None) -> Path:
+    """One self-contained page of a run: the per-robot table, every other report field as a
+    table, the figures embedded as ``data:`` URIs, the run's settings and config files, and
+    links to its recordings (``links``: label → file; missing files are left out).
+
+    Nothing is fetched when it is opened (no script, no external style or font), so the file
+    reads the same offline and anywhere it is copied. Returns ``path``.
+    """
+    import base64
+    import html
+
+    base = path.parent
+    parts = [f"<h1>{html.escape(title)}</h1>",
+             f'<p class="lead">Duration {float(report.get("duration_s", 0.0)):.1f} s, '
+             f'collisions {int(report.get("collisions", 0))}, '
+             f'{len(report.get("robots", []))} robot(s).</p>']
+    files = [(label, target) for label, target in (links or {}).items() if target.exists()]
+    if files:
+        items = "".join(
+            f'<li>{html.escape(label)}: <a href="{html.escape(_href(target, base))}">'
+            f"{html.escape(target.name)}</a> ({_size(target)})</li>" for label, target in files)
+        parts.append(f"<h2>Files</h2><ul>{items}</ul>")
+    robots = list(report.get("robots", []))
+    columns = [(key, name) for key, name in _COLUMNS if any(key in r for r in robots)]
+    loc = report.get("localization_rms_m") or {}
+    rows = [[r.get(key) for key, _ in columns] + ([loc.get(r["id"])] if loc else [])
+            for r in robots]
+    parts.append("<h2>Robots</h2>" + _html_table(
+        [name for _, name in columns] + (["loc. error RMS (m)"] if loc else []), rows))
+    for fig in figures:
+        data = base64.b64encode(fig.read_bytes()).decode("ascii")
+        parts.append(f'<figure><img src="data:image/png;base64,{data}" '
+                     f'alt="{html.escape(fig.stem)}"><figcaption>{html.escape(fig.name)}'
+                     f"</figcaption></figure>")
+    parts += _extra_sections(report, skip={"robots", "duration_s", "collisions",
+                                           "localization_rms_m"})
+    if settings:
+        parts.append("<h2>Settings</h2>" + _html_table(["", "value"], list(settings.items())))
+    if config_files:
+        parts.append("<h2>Config files</h2>" + "".join(
+            f"<details><summary>{html.escape(f.name)}</summary>"
+            f"<pre>{html.escape(f.read_text())}</pre></details>"
+            for f in config_files if f.exists()))
+    page = ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
+            f"<title>{html.escape(title)}</title><style>{_HTML_STYLE}</style></head>"
+            "<body>\n" + "\n".join(parts) + "\n</body></html>\n")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(page, encoding="utf-8")
+    return path
+
+
+def _size(path: Path) -> str:
+    from convoy_runtime.operator.record import format_bytes
+
+    if path.is_dir():
+        return format_bytes(sum(f.stat().st_size for f in path.rglob("*") if f.is_file()))
+    return format_bytes(path.stat().st_size)
+
+
 @dataclass
 class RecordingReport:
     """What :func:`report_recording` wrote."""
@@ -448,15 +708,20 @@ class RecordingReport:
     figures: list[Path]
     summary_path: Path
     report: dict[str, Any]
+    html_path: Path
 
 
-def report_recording(path: Path, out_dir: Path, *, radius_m: float = 0.08) -> RecordingReport:
-    """The report of a recording: ``report.json``, ``summary.md`` and the figures in ``out_dir``.
+def report_recording(path: Path, out_dir: Path, *, radius_m: float = 0.08,
+                     links: Mapping[str, Path] | None = None) -> RecordingReport:
+    """The report of a recording: ``report.json``, ``summary.md``, ``report.html`` and the
+    figures in ``out_dir``.
 
     Figures: ``paths.png`` (every robot's path, ground truth if recorded, else the estimates;
     Fig. 9 / 4a), ``last_robot_speed.png`` (Fig. 4b), ``localization_error.png`` when both
     ground truth and estimates are present (Fig. 4), ``map.png`` when a map was recorded
     (Fig. 8). ``radius_m`` is the robots' body radius for the body-to-body gap.
+    ``report.html`` (:func:`write_report_html`) embeds the figures and links to the recording
+    and to ``links`` (label → file, e.g. a bag of the same run).
 
     Raises:
         RecordingError: the file is missing, unreadable or holds nothing to report.
@@ -487,4 +752,8 @@ def report_recording(path: Path, out_dir: Path, *, radius_m: float = 0.08) -> Re
     write_report(rep, out_dir)
     summary = write_summary_md(rep, out_dir / "summary.md", errors=errors, figures=figures,
                                source=path.name)
-    return RecordingReport(data.order, figures, summary, rep)
+    page = write_report_html(rep, out_dir / "report.html", title=f"Convoy run — {path.name}",
+                             figures=figures,
+                             links={"recording (MCAP)": path, **(links or {}),
+                                    "report (JSON)": out_dir / "report.json"})
+    return RecordingReport(data.order, figures, summary, rep, page)

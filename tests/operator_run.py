@@ -1,8 +1,9 @@
 """One short recorded demo run shared by the operator tests (status, record/replay, report).
 
-Not a test module: :func:`shared_live_run` starts ``convoy demo`` (leader + 2 followers) in a
-subprocess, records it with ``convoy record`` against the demo's router (stopped with SIGINT,
-as Ctrl-C would), and asks ``convoy status`` about it while it runs. The result is cached for
+Not a test module: :func:`shared_live_run` starts ``convoy demo --record`` (leader + 2
+followers) in a subprocess, takes the router's endpoint from the first line the demo prints,
+records it with ``convoy record`` against that endpoint (stopped with SIGINT, as Ctrl-C would),
+and asks ``convoy status`` about it while it runs. The result is cached for
 the whole test session, so every operator test module reuses the same run.
 """
 
@@ -33,6 +34,10 @@ class LiveRun:
     out_dir: Path
     mcap: Path
     endpoint: str
+    """The endpoint named by the demo's first line."""
+    first_line: str
+    config_endpoint: str
+    """The endpoint in the world's config file (what the processes were given)."""
     status: dict[str, Any]
     """``convoy status --json --robot r0 ...`` while the convoy ran."""
     status_rc: int
@@ -73,18 +78,26 @@ def shared_live_run(root: Path) -> LiveRun:
     out_dir = root / "demo"
     mcap = root / "run.mcap"
     env = subprocess_env()
+    root.mkdir(parents=True, exist_ok=True)
+    demo_out = (root / "demo.stdout").open("w")
     demo = subprocess.Popen(
-        _cli("demo", "--headless", "--followers", str(FOLLOWERS), "--duration",
+        _cli("demo", "--headless", "--record", "--followers", str(FOLLOWERS), "--duration",
              str(DEMO_DURATION_S), "--out", str(out_dir)),
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
+        stdout=demo_out, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
         env=env, cwd=REPO_ROOT)
+    demo_out.close()
     recorder = None
     try:
-        world_toml = out_dir / "config" / "world.toml"
-        assert wait_until(world_toml.exists, timeout_s=30), "the demo wrote no config"
-        found = re.search(r"tcp/127\.0\.0\.1:\d+", world_toml.read_text())
-        assert found is not None, world_toml.read_text()
+        printed = root / "demo.stdout"
+        assert wait_until(lambda: "\n" in printed.read_text(), timeout_s=30), \
+            "the demo printed nothing"
+        first_line = printed.read_text().splitlines()[0]
+        found = re.search(r"tcp/127\.0\.0\.1:\d+", first_line)
+        assert found is not None, first_line
         endpoint = found.group(0)
+        world_toml = out_dir / "config" / "world.toml"
+        configured = re.search(r"tcp/127\.0\.0\.1:\d+", world_toml.read_text())
+        assert configured is not None, world_toml.read_text()
         port = int(endpoint.rsplit(":", 1)[1])
         from convoy_runtime.proc import wait_for_port
 
@@ -111,8 +124,9 @@ def shared_live_run(root: Path) -> LiveRun:
         demo.wait(timeout=DEMO_DURATION_S + 60)
         _stop(recorder, signal.SIGINT)
         record_stdout = recorder.stdout.read() if recorder.stdout else ""
-        run = LiveRun(out_dir, mcap, endpoint, status, status_rc, absent.returncode,
-                      absent.stderr, recorder.returncode, record_stdout)
+        run = LiveRun(out_dir, mcap, endpoint, first_line, configured.group(0), status,
+                      status_rc, absent.returncode, absent.stderr, recorder.returncode,
+                      record_stdout)
     finally:
         if recorder is not None:
             _stop(recorder, signal.SIGINT)

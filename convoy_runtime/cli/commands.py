@@ -89,8 +89,15 @@ def demo(
         bool, typer.Option(help="The unknown room: the leader maps it and passes goals A-D "
                            "through the offboard service.")
     ] = False,
+    record: Annotated[
+        bool, typer.Option(help="Record the whole run into OUT/run.mcap (as convoy record).")
+    ] = False,
 ) -> None:
     """Run a whole convoy on this machine: router, world, leader and followers as processes.
+
+    The first line names the router's endpoint: tcp/127.0.0.1:7447 when that port is free, so
+    convoy status, record and viz work from another terminal as they are; OUT/report.html is
+    the run's report page.
 
     Examples:
 
@@ -105,6 +112,8 @@ def demo(
       convoy demo --topology       # leave, join, split, merge while driving
 
       convoy demo --explore        # map the unknown room, pass goals A-D
+
+      convoy demo --record --out /tmp/run1    # also /tmp/run1/run.mcap
     """
     from convoy_runtime.demo import DemoOptions, demo_ok, run_demo
     from convoy_runtime.proc import install_stop_signals
@@ -119,14 +128,14 @@ def demo(
     opts = DemoOptions(followers=followers, duration_s=duration, headless=headless, out_dir=out,
                        controller=controller, delay_s=delay, k1=k1, k2=k2, seed=seed,
                        secure=secure, topology=topology,
-                       course="lab-loop" if topology else "lab")
+                       course="lab-loop" if topology else "lab", record=record)
     try:
         if explore:
             from convoy_runtime.explore import ExploreOptions, run_explore
 
             report = run_explore(ExploreOptions(
                 followers=followers, out_dir=out, seed=seed, controller=controller,
-                headless=headless), stop=stop)
+                headless=headless, record=record), stop=stop)
         else:
             report = run_demo(opts, stop=stop)
     except (ConvoyError, RuntimeError) as exc:
