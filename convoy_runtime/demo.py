@@ -338,9 +338,9 @@ def _finish(opts: DemoOptions, plan: FleetPlan, live: FleetView, duration_s: flo
                                  f"{plan.out_dir.name}",
                            settings=_settings(opts))
     table = Table(title=f"convoy demo result ({duration_s:.0f} s, collisions: {collisions})")
-    for col in ("robot", "role", "index", "cross-track RMS (m)", "cross-track max (m)",
-                "min gap (m)", "distance (m)"):
-        table.add_column(col)
+    for col in ("robot", "role", "index", "cross-track\nRMS (m)", "cross-track\nmax (m)",
+                "min gap\n(m)", "distance\n(m)"):
+        table.add_column(col, no_wrap=True)
 
     def fmt(v: Any) -> str:
         return "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))

@@ -292,9 +292,10 @@ def viz(
 @app.command(rich_help_panel=OPERATE)
 def report(
     path: Annotated[Path, typer.Argument(help="An MCAP file written by convoy record.")],
-    out: Annotated[Path, typer.Option("--out", help="Folder for the figures and summary.md.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for the figures, summary.md and report.html.")],
 ) -> None:
-    """Draw the paper's figures from a recording and write summary.md with per-robot metrics.
+    """Draw the paper's figures from a recording; write summary.md with per-robot metrics and
+    report.html (one self-contained page of figures, tables and links, readable offline).
 
     Example: convoy report run.mcap --out report/
     """
@@ -311,7 +312,8 @@ def report(
     for fig in result.figures:
         console.print(f"  {fig}")
     console.print(f"report of {len(result.order)} robot(s) from {path}: "
-                  f"{len(result.figures)} figure(s) and {result.summary_path} in {out}")
+                  f"{len(result.figures)} figure(s), {result.summary_path} and "
+                  f"{result.html_path} in {out}")
 
 
 # -- orders ------------------------------------------------------------------------------------
