@@ -43,14 +43,18 @@ def endpoint_line(plan: FleetPlan, what: str = "convoy demo") -> str:
     router is not on the operator tools' default port.
     """
     fleet = plan.options.fleet
+    fleet_opt = "" if fleet == "demo" else f" --fleet {fleet}"
+    if plan.certs_dir is not None:
+        endpoint = plan.router_endpoint.replace("tcp/", "tls/", 1)
+        return (f"{what}: router on {endpoint} (mutual TLS), fleet '{fleet}'; watch it from "
+                f"another terminal with the operator's certificate in {plan.certs_dir} "
+                "(docs/security.md)")
     if plan.router_endpoint == DEFAULT_ENDPOINT:
         watch = "convoy status / convoy record run.mcap / convoy viz"
     else:
         watch = (f"convoy status --connect {plan.router_endpoint} "
                  f"({DEFAULT_ENDPOINT} is taken)")
-    fleet_opt = "" if fleet == "demo" else f" --fleet {fleet}"
-    scheme = " (mTLS: the operator's certificate is in certs/)" if plan.certs_dir else ""
-    return (f"{what}: router on {plan.router_endpoint}, fleet '{fleet}'{scheme}; "
+    return (f"{what}: router on {plan.router_endpoint}, fleet '{fleet}'; "
             f"watch it from another terminal: {watch}{fleet_opt}")
 
 

@@ -116,3 +116,12 @@ def test_a_port_taken_after_the_check_is_an_error_not_someone_elses_router(
             assert "world" not in fleet.children
         finally:
             fleet.close()
+
+
+def test_a_secure_demo_names_its_tls_endpoint(tmp_path: Path) -> None:
+    pytest.importorskip("cryptography")
+    plan = plan_fleet(FleetOptions(followers=1, secure=True), tmp_path)
+    line = endpoint_line(plan)
+    assert line.startswith(f"convoy demo: router on tls/127.0.0.1:{plan.router_port} "
+                           "(mutual TLS)")
+    assert str(tmp_path / "certs") in line
