@@ -128,20 +128,29 @@ def plan_demo(opts: DemoOptions) -> FleetPlan:
     return plan_fleet(opts.fleet_options(), out_dir)
 
 
-def _table(live: FleetView, ids: list[str], elapsed_s: float, phase: str) -> Any:
+_POSITION_MIN_WIDTH = 96
+"""Below this many terminal columns the live table leaves out x and y, so that robot, role,
+state, speed, gap, the predecessor's data age and the faults stay whole."""
+
+
+def _table(live: FleetView, ids: list[str], elapsed_s: float, phase: str,
+           width: int | None = None) -> Any:
     from rich.table import Table
 
+    position = width is None or width >= _POSITION_MIN_WIDTH
     table = Table(title=f"convoy demo — {phase} — {elapsed_s:5.1f} s", expand=False)
-    for col in ("robot", "role", "state", "x (m)", "y (m)", "v (m/s)", "gap (m)",
-                "pred age (s)", "faults"):
-        table.add_column(col)
+    columns = ["robot", "role", "state", *(("x\n(m)", "y\n(m)") if position else ()),
+               "v\n(m/s)", "gap\n(m)", "pred age\n(s)"]
+    for col in columns:
+        table.add_column(col, no_wrap=True)
+    table.add_column("faults", overflow="fold", min_width=6)
     now = time.monotonic()
     with live.lock:
         for rid in ids:
             st = live.status.get(rid)
             tr = live.tracks.get(rid)
             if st is None:
-                table.add_row(rid, "", "[dim]starting[/]", "", "", "", "", "", "")
+                table.add_row(rid, "", "[dim]starting[/]", *[""] * (len(columns) - 2))
                 continue
             age = now - live.status_mono_s.get(rid, now)
             state = st.state.value if age < 2.0 else f"[red]silent {age:.0f}s[/]"
@@ -150,9 +159,9 @@ def _table(live: FleetView, ids: list[str], elapsed_s: float, phase: str) -> Any
             v = f"{tr.v_mps[-1]:.2f}" if tr and tr.v_mps else ""
             gap = "" if st.gap_m is None else f"{st.gap_m:.2f}"
             pred = st.link_ages_s.get("predecessor")
-            table.add_row(rid, st.role.value, state, x, y, v, gap,
+            table.add_row(rid, st.role.value, state, *((x, y) if position else ()), v, gap,
                           "" if pred is None else f"{pred:.2f}",
-                          ", ".join(f for f in st.faults if not f.startswith("latched"))[:40])
+                          ", ".join(f for f in st.faults if not f.startswith("latched")))
     return table
 
 
@@ -211,14 +220,15 @@ def run_demo(opts: DemoOptions, *, stop: threading.Event) -> dict[str, Any]:
                 if elapsed >= hard_cap_s:
                     break
                 if display is not None:
-                    display.update(_table(live, ids, elapsed, phase))
+                    display.update(_table(live, ids, elapsed, phase, console.width))
                 elif now - last_print >= 5.0:
                     console.print(_progress_line(live, ids, elapsed, phase), highlight=False)
                     last_print = now
                 stop.wait(0.25)
         finally:
             if display is not None:
-                display.update(_table(live, ids, time.monotonic() - started, "stopping"))
+                display.update(_table(live, ids, time.monotonic() - started, "stopping",
+                                      console.width))
                 display.stop()
     finally:
         events = script.close() if script is not None else []

@@ -263,7 +263,7 @@ def _drive(opts: ExploreOptions, fleet: Fleet, seen: _GoalView, goal_list: GoalL
         phase = (f"exploring (settled: {' '.join(sorted(done)) or 'none'})" if goals_sent
                  else "waiting for the convoy")
         if display is not None:
-            display.update(_table(fleet.view, ids, now - started, phase))
+            display.update(_table(fleet.view, ids, now - started, phase, console.width))
         elif now - last_print >= 5.0:
             console.print(_progress_line(fleet.view, ids, now - started, phase),
                           highlight=False, soft_wrap=True)
