@@ -185,6 +185,9 @@ def run_demo(opts: DemoOptions, *, stop: threading.Event) -> dict[str, Any]:
     script = None
     try:
         fleet.start(stop=stop)
+        # The time limits count from here, the world up and the agents launched: starting the
+        # processes takes seconds more on a loaded machine, and that is no time on the course.
+        up_at = time.monotonic()
         if opts.topology:
             script = _TopologyScript(fleet, stop)
         hard_cap_s = (opts.duration_s if opts.duration_s is not None
@@ -217,7 +220,7 @@ def run_demo(opts: DemoOptions, *, stop: threading.Event) -> dict[str, Any]:
                         break
                 else:
                     still_since = None
-                if elapsed >= hard_cap_s:
+                if now - up_at >= hard_cap_s:
                     break
                 if display is not None:
                     display.update(_table(live, ids, elapsed, phase, console.width))

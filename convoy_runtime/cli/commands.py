@@ -62,7 +62,8 @@ def world(
 def demo(
     followers: Annotated[int, typer.Option(min=1, max=10, help="Followers behind the leader.")] = 4,
     duration: Annotated[
-        float | None, typer.Option(help="Stop after this many seconds (default: course end).")
+        float | None, typer.Option(help="Stop this many seconds after the fleet is up "
+                                   "(default: course end).")
     ] = None,
     headless: Annotated[bool, typer.Option(help="No live table; progress lines only.")] = False,
     out: Annotated[
