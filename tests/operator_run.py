@@ -99,7 +99,7 @@ def shared_live_run(root: Path) -> LiveRun:
         configured = re.search(r"tcp/127\.0\.0\.1:\d+", world_toml.read_text())
         assert configured is not None, world_toml.read_text()
         port = int(endpoint.rsplit(":", 1)[1])
-        from convoy_runtime.proc import wait_for_port
+        from convoy_runtime.engine.proc import wait_for_port
 
         assert wait_for_port("127.0.0.1", port, timeout_s=20), "the demo's router is not up"
         recorder = subprocess.Popen(_cli("record", str(mcap), "--connect", endpoint),

@@ -12,12 +12,12 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.demo import DemoOptions, endpoint_line
-from convoy_runtime.explore import ExploreOptions
-from convoy_runtime.launch import Fleet, FleetOptions, plan_fleet
-from convoy_runtime.operator import DEFAULT_ENDPOINT
-from convoy_runtime.operator.record import read_recording, recording_info
-from convoy_runtime.proc import free_tcp_port, tcp_port_or_free
+from convoy_runtime.engine.proc import free_tcp_port, tcp_port_or_free
+from convoy_runtime.tools.demo import DemoOptions, endpoint_line
+from convoy_runtime.tools.explore import ExploreOptions
+from convoy_runtime.tools.launch import Fleet, FleetOptions, plan_fleet
+from convoy_runtime.tools.operator import DEFAULT_ENDPOINT
+from convoy_runtime.tools.operator.record import read_recording, recording_info
 from protocols.keys import robot_key
 from tests.operator_run import ROBOTS, shared_live_run
 

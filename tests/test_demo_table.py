@@ -7,9 +7,9 @@ import time
 import pytest
 from rich.console import Console
 
-from convoy_runtime.demo import _table
-from convoy_runtime.launch import FleetView
-from convoy_runtime.report import Track
+from convoy_runtime.tools.demo import _table
+from convoy_runtime.tools.launch import FleetView
+from convoy_runtime.tools.report import Track
 from protocols.messages import RobotState, RobotStatus, Role
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from convoy_runtime.report import (
+from convoy_runtime.tools.report import (
     Track,
     cross_track_series,
     plot_map,

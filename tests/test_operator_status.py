@@ -9,8 +9,8 @@ from typing import Any
 import pytest
 from rich.console import Console
 
-from convoy_runtime.bus import MemoryBus, MemoryNetwork
-from convoy_runtime.operator.status import (
+from convoy_runtime.engine.bus import MemoryBus, MemoryNetwork
+from convoy_runtime.tools.operator.status import (
     StatusBoard,
     render_table,
     snapshot_json,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.report import report_recording, write_report_html
+from convoy_runtime.tools.report import report_recording, write_report_html
 from tests.browser import Browser, chromium_path, looks_blank
 from tests.operator_run import shared_live_run
 from tests.test_report import _synthetic
