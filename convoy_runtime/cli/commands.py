@@ -62,7 +62,8 @@ def world(
 def demo(
     followers: Annotated[int, typer.Option(min=1, max=10, help="Followers behind the leader.")] = 4,
     duration: Annotated[
-        float | None, typer.Option(help="Stop after this many seconds (default: course end).")
+        float | None, typer.Option(help="Stop this many seconds after the fleet is up "
+                                   "(default: course end).")
     ] = None,
     headless: Annotated[bool, typer.Option(help="No live table; progress lines only.")] = False,
     out: Annotated[
@@ -93,8 +94,15 @@ def demo(
         bool, typer.Option(help="Every robot's board runs the Uno firmware in simavr "
                            "(needs gcc-avr, libsimavr-dev) instead of its Python model.")
     ] = False,
+    record: Annotated[
+        bool, typer.Option(help="Record the whole run into OUT/run.mcap (as convoy record).")
+    ] = False,
 ) -> None:
     """Run a whole convoy on this machine: router, world, leader and followers as processes.
+
+    The first line names the router's endpoint: tcp/127.0.0.1:7447 when that port is free, so
+    convoy status, record and viz work from another terminal as they are; OUT/report.html is
+    the run's report page.
 
     Examples:
 
@@ -111,6 +119,7 @@ def demo(
       convoy demo --explore        # map the unknown room, pass goals A-D
 
       convoy demo --firmware --headless   # the boards run the real firmware in simavr
+      convoy demo --record --out /tmp/run1    # also /tmp/run1/run.mcap
     """
     from convoy_runtime.engine.proc import install_stop_signals
     from convoy_runtime.tools.demo import DemoOptions, demo_ok, run_demo
@@ -128,14 +137,14 @@ def demo(
                        controller=controller, delay_s=delay, k1=k1, k2=k2, seed=seed,
                        secure=secure, topology=topology,
                        course="lab-loop" if topology else "lab",
-                       board="firmware" if firmware else "python")
+                       board="firmware" if firmware else "python", record=record)
     try:
         if explore:
             from convoy_runtime.tools.explore import ExploreOptions, run_explore
 
             report = run_explore(ExploreOptions(
                 followers=followers, out_dir=out, seed=seed, controller=controller,
-                headless=headless), stop=stop)
+                headless=headless, record=record), stop=stop)
         else:
             report = run_demo(opts, stop=stop)
     except (ConvoyError, RuntimeError) as exc:

@@ -85,10 +85,10 @@ def status(
             if watch and not as_json:
                 from rich.live import Live
 
-                with Live(render_table(board.snapshot()), console=console,
-                          refresh_per_second=4) as live:
+                with Live(render_table(board.snapshot(), width=console.width),
+                          console=console, refresh_per_second=4) as live:
                     while not stop.wait(0.25):
-                        live.update(render_table(board.snapshot(),
+                        live.update(render_table(board.snapshot(), width=console.width,
                                                  title_suffix=" (Ctrl-C to quit)"))
             snap = board.snapshot(include_absent=bool(wanted))
     finally:
@@ -100,7 +100,7 @@ def status(
         typer.echo(json.dumps(out, indent=2))
     else:
         if not watch:
-            console.print(render_table(snap))
+            console.print(render_table(snap, width=console.width))
         console.print(summary_line(snap))
     if absent:
         fail(f"robot(s) {', '.join(absent)} not present in fleet {settings.fleet!r} "
@@ -279,9 +279,10 @@ def viz(
 @app.command(rich_help_panel=OPERATE)
 def report(
     path: Annotated[Path, typer.Argument(help="An MCAP file written by convoy record.")],
-    out: Annotated[Path, typer.Option("--out", help="Folder for the figures and summary.md.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for the figures, summary.md and report.html.")],
 ) -> None:
-    """Draw the paper's figures from a recording and write summary.md with per-robot metrics.
+    """Draw the paper's figures from a recording; write summary.md with per-robot metrics and
+    report.html (one self-contained page of figures, tables and links, readable offline).
 
     Example: convoy report run.mcap --out report/
     """
@@ -298,7 +299,8 @@ def report(
     for fig in result.figures:
         console.print(f"  {fig}")
     console.print(f"report of {len(result.order)} robot(s) from {path}: "
-                  f"{len(result.figures)} figure(s) and {result.summary_path} in {out}")
+                  f"{len(result.figures)} figure(s), {result.summary_path} and "
+                  f"{result.html_path} in {out}")
 
 
 # -- orders ------------------------------------------------------------------------------------
