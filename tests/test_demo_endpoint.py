@@ -99,6 +99,16 @@ def test_demo_record_writes_the_whole_run(tmp_path_factory: pytest.TempPathFacto
         assert truth[robot["id"]] >= robot["samples"] > 0, (robot, truth)
     page = (run.out_dir / "report.html").read_text()
     assert 'href="run.mcap"' in page and 'href="report.json"' in page
+    # The same run as a ROS 2 bag, read back by a third-party reader, and linked from the page.
+    bag = run.out_dir / "run_bag"
+    assert (bag / "metadata.yaml").is_file()
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        topics = {c.topic for c in reader.connections}
+        assert {f"/{rid}/odom" for rid in ROBOTS} <= topics, topics
+        assert sum(1 for _ in reader.messages()) > 0
+    assert 'href="run_bag"' in page
 
 
 @pytest.mark.timeout(60)

@@ -18,6 +18,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from convoy_runtime.engine.errors import ConvoyError
 from convoy_runtime.tools.launch import (
     ROBOT_RADIUS_M,
     Fleet,
@@ -59,7 +60,8 @@ def endpoint_line(plan: FleetPlan, what: str = "convoy demo") -> str:
 
 
 class DemoRecording:
-    """``convoy demo --record``: the whole run's traffic into ``<out>/run.mcap``.
+    """``convoy demo --record``: the whole run's traffic into ``<out>/run.mcap``, and the same
+    run as a ROS 2 bag in ``<out>/run_bag`` (when the ``ros2`` extra is installed).
 
     :meth:`attach` is given to :class:`~convoy_runtime.tools.launch.Fleet` as ``on_bus``, so the
     recording starts before the world does; :meth:`close` runs after the fleet has stopped
@@ -87,7 +89,21 @@ class DemoRecording:
         stats = self.recorder.close()
         log.info("recorded %d messages (%s) to %s", stats.messages, format_bytes(stats.bytes),
                  self.mcap_path)
-        return {"recording (MCAP)": self.mcap_path}
+        written = {"recording (MCAP)": self.mcap_path}
+        bag = self.mcap_path.with_name("run_bag")
+        try:
+            from convoy_runtime.tools.operator.ros2.bag import export_ros2
+        except ImportError as exc:  # the ros2 extra is not installed: the MCAP is still there
+            log.warning("no ROS 2 bag written (%s); install convoy-runtime[ros2]", exc)
+            return written
+        try:
+            bag_stats = export_ros2(self.mcap_path, bag)
+        except ConvoyError as exc:
+            log.warning("no ROS 2 bag written: %s", exc)
+            return written
+        log.info("wrote the ROS 2 bag %s (%d messages)", bag, bag_stats.messages)
+        written["ROS 2 bag (rosbag2)"] = bag
+        return written
 
 
 @dataclass
