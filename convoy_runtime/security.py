@@ -33,6 +33,7 @@ import datetime as dt
 import ipaddress
 import json
 import os
+import re
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -471,8 +472,10 @@ def publishers_of(spec: KeySpec) -> frozenset[Role]:
         SecurityError: the column names no known role (extend :data:`_PUBLISHER_WORDS` when
             adding a kind of publisher, so that the ACL is decided on purpose).
     """
-    text = spec.publisher.lower()
-    roles = frozenset(role for word, role in _PUBLISHER_WORDS if word in text)
+    # Whole words only: a substring test would read "agents" (or "management") as "agent"
+    # and hand a robot a key it was never meant to publish.
+    words = set(re.findall(r"[a-z]+", spec.publisher.lower()))
+    roles = frozenset(role for word, role in _PUBLISHER_WORDS if word in words)
     if not roles:
         raise SecurityError(f"key {spec.subject!r}: publisher {spec.publisher!r} names no "
                             f"known role ({', '.join(w for w, _ in _PUBLISHER_WORDS)})")
@@ -529,8 +532,11 @@ def _grants(fleet: str, name: str, role: Role, *, sim: bool) -> list[_Grant]:
     grants = _publish_grants(base, role, name, sim=sim)
     if role is Role.ROBOT:
         grants += _read_grants(base, [r.format(self=name) for r in ROBOT_READS])
-        # Queries for its own history reach the robot's queryable.
-        grants.append(_Grant((QUERY,), "egress", (f"{base}/{name}/history",)))
+        # Queries for history reach the robot's queryable, also a query of every robot's
+        # (``*/history``): zenoh checks the query's key expression, which a rule naming only
+        # ``<self>/history`` does not include. The robot answers for its own history only (its
+        # reply rule names its own key).
+        grants.append(_Grant((QUERY,), "egress", (f"{base}/*/history",)))
     elif role is Role.WORLD:
         grants += _read_grants(base, WORLD_READS)
     else:
@@ -604,6 +610,66 @@ def build_acl(
         "subjects": subjects,
         "policies": policies,
     }
+
+
+def _acl_allows(acl: Mapping[str, Any], name: str, flow: str, message: str, key: str) -> bool:
+    """Whether ``acl`` lets ``name`` send (ingress) or receive (egress) ``message`` on ``key``:
+    some allow rule of its policy includes ``key`` (zenoh's own inclusion test)."""
+    import zenoh
+
+    target = zenoh.KeyExpr(key)
+    policy = next((p for p in acl["policies"] if p["id"].endswith(f":{name}")), None)
+    if policy is None:
+        return False
+    return any(
+        rule["permission"] == "allow" and flow in rule["flows"] and message in rule["messages"]
+        and any(zenoh.KeyExpr(k).includes(target) for k in rule["key_exprs"])
+        for rule in acl["rules"] if rule["id"] in policy["rules"])
+
+
+def access_table(fleet: str = "lab") -> list[tuple[str, str, str, str]]:
+    """Who may put, subscribe to and query every key, read back from :func:`build_acl`.
+
+    One row per key of :data:`protocols.keys.KEYS` (relative to ``convoy/@v1/<fleet>/``):
+    ``(key, put, subscribe, query)``, each cell the identities allowed, ``nobody`` if none.
+    "Put" is what the key carries: a sample, a liveliness token, or (a queryable) receiving
+    queries and replying. Built from an ACL with two robots, the offboard service, the operator
+    and a world simulator; ``docs/security.md`` holds this table (a test compares them).
+    """
+    acl = build_acl(fleet, ["r0", "r1"], world=["world"])
+    base = f"{ROOT}/{fleet}"
+    rows = []
+    for spec in KEYS:
+        per_robot = spec.scope == "robot" or "<robot>" in spec.subject
+        if spec.scope == "robot":
+            label, key = f"<robot>/{spec.subject}", f"{base}/r0/{spec.subject}"
+        else:
+            label, key = spec.subject, f"{base}/{spec.subject.replace('<robot>', 'r0')}"
+        put: tuple[tuple[str, str], ...]
+        if spec.payload == "liveliness":
+            put = ((LIVELINESS_TOKEN, "ingress"),)
+            sub = ((DECLARE_LIVELINESS_SUBSCRIBER, "ingress"), (LIVELINESS_TOKEN, "egress"))
+            query = ((LIVELINESS_QUERY, "ingress"), (LIVELINESS_TOKEN, "egress"))
+        elif spec.payload == "queryable":
+            put = ((DECLARE_QUERYABLE, "ingress"), (QUERY, "egress"), (REPLY, "ingress"))
+            sub = ((DECLARE_SUBSCRIBER, "ingress"), (PUT, "egress"))
+            query = ((QUERY, "ingress"), (REPLY, "egress"))
+        else:
+            put = ((PUT, "ingress"),)
+            sub = ((DECLARE_SUBSCRIBER, "ingress"), (PUT, "egress"))
+            query = ((QUERY, "ingress"), (REPLY, "egress"))
+        who = (("r0", "the robot" if per_robot else "robots"),
+               ("r1", "other robots" if per_robot else ""),
+               ("offboard", "offboard"), ("operator", "operator"), ("world", "world"))
+
+        def cell(needs: tuple[tuple[str, str], ...], key: str = key,
+                 who: tuple[tuple[str, str], ...] = who) -> str:
+            names = [label for name, label in who if label and all(
+                _acl_allows(acl, name, flow, message, key) for message, flow in needs)]
+            return ", ".join(names) or "nobody"
+
+        rows.append((label, cell(put), cell(sub), cell(query)))
+    return rows
 
 
 def write_acl(path: Path, acl: Mapping[str, Any]) -> Path:

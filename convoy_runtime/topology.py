@@ -11,7 +11,10 @@ Three layers, the same code in the lockstep benchmark and on the bus:
   by one, and :meth:`TopologyCore.snapshot` giving the :class:`ConvoyTopology` to publish.
 - :class:`TopologyManager` is the bus shell: it publishes the topology at 1 Hz and on change,
   takes :class:`TopologyRequest` s from ``topology/request``, watches liveliness (a lost robot
-  is an unplanned leave), and resumes the robots an operation restarts.
+  is an unplanned leave), and resumes the robots an operation restarts. It takes requests
+  only from operator tools (a robot's request is refused and counted) and SETTLED reports
+  only from each robot's own ``<robot>/settled`` key, and it never lifts an operator's hold,
+  an emergency stop or a fault latch.
 
 :class:`Manoeuvre` and :func:`measure_on_path` are the follower's side of a change (pure, no
 numpy, used by :mod:`robots.follower` and :mod:`convoy_runtime.sim.topology_lockstep`): the
@@ -657,6 +660,8 @@ class TopologyManager:
             self._stop.wait(0.05)
         self._subs.append(bus.subscribe(self._key("topology/request"), TopologyRequest,
                                         self._on_request))
+        self._subs.append(bus.subscribe(robot_wildcard(self.fleet, "settled"), TopologyRequest,
+                                        self._on_settled))
         self._subs.append(bus.subscribe(robot_wildcard(self.fleet, "status"), RobotStatus,
                                         self._on_status))
         self._subs.append(bus.watch_presence(robot_wildcard(self.fleet, "alive"),
@@ -703,15 +708,51 @@ class TopologyManager:
             self.core.present = present
             self._published_version = topo.version
 
+    def _is_robot(self, name: str) -> bool:
+        """Whether ``name`` is a robot of the fleet as far as the authority has seen."""
+        with self._lock:
+            core = self.core
+            return (name in core.state or name in core.present or name in self._status
+                    or any(name in robots for robots in core.columns.values()))
+
     def _on_request(self, rec: Any) -> None:
+        req: TopologyRequest = rec.msg
+        # Only operator tools change the topology. With TLS the router's ACL already keeps
+        # robots off this key; without it this check is what stops a robot (or a robot's
+        # bug) from splitting the column it drives in. Robots report SETTLED on their own key.
+        refusal = None
+        if not req.sender:
+            refusal = "the request names no sender"
+        elif req.sender == req.robot or self._is_robot(req.sender):
+            refusal = f"{req.sender!r} is a robot; only an operator changes the topology"
+        elif req.op is TopologyOp.SETTLED:
+            refusal = "SETTLED is reported by the robot on its own 'settled' key"
+        if refusal is not None:
+            self.rejected += 1
+            log.warning("topology request %s %s from %r refused: %s", req.op.value, req.robot,
+                        req.sender, refusal)
+            return
         try:
-            self.request(rec.msg)
+            self.request(req)
+        except TopologyError as exc:
+            self.rejected += 1
+            log.warning("request from %r refused: %s", req.sender, exc)
+
+    def _on_settled(self, rec: Any) -> None:
+        req: TopologyRequest = rec.msg
+        robot = rec.key.split("/")[3]
+        if req.op is not TopologyOp.SETTLED or req.robot != robot:
+            self.rejected += 1
+            log.warning("%s's settled key carried %s %s: refused (a robot reports only its "
+                        "own SETTLED)", robot, req.op.value, req.robot)
+            return
+        try:
+            self.request(req)
         except TopologyError as exc:
             self.rejected += 1
             # A robot repeats its SETTLED report until its mode changes: a late repeat is
-            # expected, anything else is worth a warning.
-            level = logging.DEBUG if rec.msg.op is TopologyOp.SETTLED else logging.WARNING
-            log.log(level, "request from %r refused: %s", rec.msg.sender, exc)
+            # expected.
+            log.debug("settled report of %s refused: %s", robot, exc)
 
     def _on_status(self, rec: Any) -> None:
         with self._lock:
@@ -826,15 +867,14 @@ class TopologyManager:
                 due = [p for p in self._pending if p.due_mono_s <= now]
                 self._pending = [p for p in self._pending if p.due_mono_s > now]
                 held = {r for p in due for r in p.robots
-                        if ((st := self._status.get(r)) is None and not p.stale_only)
-                        or (st is not None and st.state is RobotState.HOLD and (
-                            not p.stale_only or _held_on_stale_data(st)))}
+                        if _held_by_the_change(self._status.get(r), stale_only=p.stale_only)}
             if topo is not None:
                 self.bus.publish(self._key("topology"), topo)
                 self._published_version = topo.version
                 next_s = now + period_s
             if held:
-                # Only robots that are held: an operator's emergency stop is never cleared here.
+                # Only robots a change left held: an operator's hold or emergency stop, a fault
+                # latch, or a robot whose status is unknown is the operator's to clear.
                 self.bus.publish(self._key("operator"), OperatorCommand(
                     action=OperatorAction.RESUME, targets=tuple(sorted(held)),
                     reason="topology change", sender=self.node_id))
@@ -855,9 +895,23 @@ class TopologyManager:
                 self._after_change()
 
 
-def _held_on_stale_data(status: RobotStatus) -> bool:
-    """The robot's HOLD latched on stale predecessor data (not a fault or an operator)."""
-    return any(f.startswith("latched:predecessor") for f in status.faults)
+_STALE_LATCH = "latched:predecessor data older than"
+"""The HOLD latch of a robot whose predecessor's stream went stale (safety rule 6)."""
+_CHANGE_LATCHES = (_STALE_LATCH, "latched:planner silent", "latched:no robot of the column")
+"""HOLD latches a topology change causes: a re-targeted or joining robot loses its stream, a
+split-off leader has no plan and no column. Any other latch (an operator's hold, a fault, the
+board's watchdog) stays for the operator."""
+
+
+def _held_by_the_change(status: RobotStatus | None, *, stale_only: bool) -> bool:
+    """Whether the authority may resume a robot after a change: it is in HOLD, latched on
+    stale predecessor data (``stale_only``, a re-targeted robot) or on any input a change
+    interrupts (a joiner, a merged leader). Never an ESTOP, an operator's hold, a fault latch
+    or a robot whose status it has not seen."""
+    if status is None or status.state is not RobotState.HOLD:
+        return False
+    latches = (_STALE_LATCH,) if stale_only else _CHANGE_LATCHES
+    return any(f.startswith(latches) for f in status.faults)
 
 
 # ------------------------------------------------------------------------------------------

@@ -10,7 +10,8 @@ Binary payloads (``LaserScan``, ``OccupancyGrid``, ``CameraFrame``) are little-e
     3      1     schema_version (1)
     4      8     stamp_ns   u64
     12     4     seq        u32
-    16     1     sender length n (0..64), then n bytes UTF-8
+    16     8     session    u64
+    24     1     sender length n (0..64), then n bytes UTF-8
 
     LaserScan body (after the sender):
            4×5   angle_min_rad, angle_increment_rad, range_min_m, range_max_m, scan_time_s  f32
@@ -68,7 +69,7 @@ _MAGIC = b"CV"
 _KIND_SCAN = 1
 _KIND_GRID = 2
 _KIND_CAMERA = 3
-_HEAD = struct.Struct("<2sBBQIB")
+_HEAD = struct.Struct("<2sBBQIQB")
 _SCAN = struct.Struct("<8fH")
 _GRID = struct.Struct("<fHHdd")
 _CAMERA = struct.Struct("<BHHI")
@@ -177,13 +178,14 @@ def _summarise(exc: ValidationError) -> str:
 
 def _head(msg: Message, kind: int) -> bytes:
     sender = msg.sender.encode()
-    return _HEAD.pack(_MAGIC, kind, SCHEMA_VERSION, msg.stamp_ns, msg.seq, len(sender)) + sender
+    return _HEAD.pack(_MAGIC, kind, SCHEMA_VERSION, msg.stamp_ns, msg.seq, msg.session,
+                      len(sender)) + sender
 
 
 def _read_head(raw: bytes, kind: int) -> tuple[dict[str, object], int]:
     if len(raw) < _HEAD.size:
         raise DecodeError(f"{len(raw)} bytes is shorter than the header", reason="truncated")
-    magic, got_kind, version, stamp_ns, seq, n = _HEAD.unpack_from(raw)
+    magic, got_kind, version, stamp_ns, seq, session, n = _HEAD.unpack_from(raw)
     if magic != _MAGIC:
         raise DecodeError("bad magic: not a convoy binary payload", reason="malformed")
     if got_kind != kind:
@@ -194,7 +196,7 @@ def _read_head(raw: bytes, kind: int) -> tuple[dict[str, object], int]:
     if len(raw) < end:
         raise DecodeError("truncated sender id", reason="truncated")
     sender = raw[_HEAD.size:end].decode()
-    return {"stamp_ns": stamp_ns, "seq": seq, "sender": sender}, end
+    return {"stamp_ns": stamp_ns, "seq": seq, "sender": sender, "session": session}, end
 
 
 def _encode_scan(msg: LaserScan) -> bytes:

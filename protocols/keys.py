@@ -117,8 +117,17 @@ ROBOT_SUBJECTS: dict[str, KeySpec] = {
                 "status, demo, topology manager"),
         KeySpec("history", "robot", "queryable", "on request", QOS_TELEMETRY, "every agent",
                 "a late-joining follower"),
+        KeySpec("settled", "robot", "topology_request", "every 2 s once a manoeuvre is done",
+                QOS_CONTROL, "every agent (a joining or leaving follower)",
+                "topology authority"),
     )
 }
+
+OWN_SUBJECTS: frozenset[str] = frozenset(
+    {"pose", "odom", "scan", "camera", "status", "history", "settled"})
+"""Per-robot subjects that only the robot itself publishes: a message on one of them names that
+robot as its ``sender`` (the bus rejects any other, see ``protocols/README.md``). The others
+(``cmd``, ``correction``) are addressed *to* the robot; ``alive`` is a token without payload."""
 
 FLEET_SUBJECTS: dict[str, KeySpec] = {
     spec.subject: spec
@@ -126,10 +135,10 @@ FLEET_SUBJECTS: dict[str, KeySpec] = {
         KeySpec("topology", "fleet", "topology", "on change and 1 Hz", QOS_CONTROL,
                 "topology authority (offboard, demo, operator)", "every agent, status"),
         KeySpec("topology/request", "fleet", "topology_request", "on demand", QOS_CONTROL,
-                "operator (convoy join / leave / split / merge), agents (settled)",
-                "topology authority"),
+                "operator (convoy join / leave / split / merge)", "topology authority"),
         KeySpec("operator", "fleet", "operator", "on demand", QOS_CONTROL,
-                "operator (convoy estop / resume)", "every agent"),
+                "operator (convoy estop / resume), topology authority (offboard: resume)",
+                "every agent"),
         KeySpec("goals", "fleet", "goals", "on change", QOS_CONTROL, "operator (convoy goal)",
                 "offboard planner"),
         KeySpec("goal_status", "fleet", "goal_status", "on change", QOS_TELEMETRY,
@@ -279,6 +288,18 @@ def parse_key(key: str) -> ParsedKey:
     if len(rest) == 2 and rest[1] in ROBOT_SUBJECTS:
         return ParsedKey(fleet, rest[1], validate_id(rest[0], what="robot id"))
     raise KeySpaceError(f"{key!r}: unknown subject {joined!r}")
+
+
+def owner_of(key: str) -> str | None:
+    """The robot that alone publishes on ``key`` (a robot key of :data:`OWN_SUBJECTS`), or
+    None: a fleet key, a key addressed to a robot, or a key outside the key space."""
+    try:
+        parsed = parse_key(key)
+    except KeySpaceError:
+        return None
+    if parsed.robot is None or parsed.subject not in OWN_SUBJECTS:
+        return None
+    return parsed.robot
 
 
 def qos_for(key: str) -> QoS:

@@ -8,7 +8,8 @@ Conventions (see ``protocols/README.md``):
 - Every payload starts with the same header: ``schema_version`` (the payload's schema; a
   receiver rejects versions it does not know), ``stamp_ns`` (integer nanoseconds of the
   *sender's* clock, ``time.time_ns()``; clocks of different robots are not assumed to agree),
-  ``seq`` (per publisher, wraps at 2**32) and ``sender`` (node id of the publisher).
+  ``seq`` (per publisher, wraps at 2**32), ``sender`` (node id of the publisher) and
+  ``session`` (the publisher's boot); the bus stamps ``seq`` and ``session``.
 - Models are immutable (``frozen``) and reject unknown fields, so a typo on the wire is an
   error rather than a silently dropped value.
 """
@@ -55,6 +56,9 @@ class Message(BaseModel):
     stamp_ns: int = Field(default_factory=now_ns, ge=0, lt=2**63)
     seq: int = Field(default=0, ge=0, lt=_U32)
     sender: NodeId = ""
+    session: int = Field(default=0, ge=0, lt=2**64)
+    """The publisher's boot: its wall clock (ns) when its bus opened; 0 = not stamped. The bus
+    fills it and ``seq`` on publishing; receivers order samples by (``session``, ``seq``)."""
 
 
 # --------------------------------------------------------------------------------------------

@@ -505,8 +505,7 @@ class CameraStreamer:
             stamp_ns, image = item
             try:
                 frame = CameraFrame(width=image.width, height=image.height, data=image.data,
-                                    stamp_ns=stamp_ns, seq=self._publisher.next_seq(),
-                                    sender=self.sender)
+                                    stamp_ns=stamp_ns, sender=self.sender)
             except ValidationError as exc:
                 self._count("errors", f"bad image: {exc.errors()[0].get('msg', exc)}")
                 continue

@@ -35,7 +35,7 @@ from convoy_runtime.topology import (
     pull_out_wait_s,
     shifted_pose,
 )
-from protocols.keys import fleet_key, robot_key
+from protocols.keys import robot_key
 from protocols.messages import (
     ConvoyTopology,
     PathReference,
@@ -376,7 +376,7 @@ class FollowerRole:
         if not done or (sent is not None and now_mono_ns - sent < SETTLED_REPEAT_S * 1e9):
             return
         self._settled_sent_mono_ns = now_mono_ns
-        self._bus.publish(fleet_key(self.s.fleet, "topology/request"), TopologyRequest(
+        self._bus.publish(robot_key(self.s.fleet, self.s.robot_id, "settled"), TopologyRequest(
             op=TopologyOp.SETTLED, robot=self.s.robot_id, version=self._topology_version,
             sender=self.s.robot_id))
         log.info("%s settled (topology v%d)", self.mode.value, self._topology_version)

@@ -23,7 +23,7 @@ def pose_key(robot: str) -> str:
     return keys.robot_key(FLEET, robot, "pose")
 
 
-def pose(x_m: float, *, seq: int = 0, sender: str = "r1") -> PoseEstimate:
+def pose(x_m: float, *, seq: int = 0, sender: str = "") -> PoseEstimate:
     return PoseEstimate(pose=Pose2D(x_m=x_m), seq=seq, sender=sender)
 
 
@@ -39,11 +39,14 @@ def test_typed_pub_sub_between_nodes(memory_network: MemoryNetwork) -> None:
     b = MemoryBus("b", memory_network)
     got: list[Received[PoseEstimate]] = []
     b.subscribe(pose_key("r1"), PoseEstimate, got.append)
-    sent = pose(1.0, seq=4)
+    sent = pose(1.0, seq=4, sender="r1")
     a.publish(pose_key("r1"), sent)
     assert len(got) == 1
-    assert got[0].msg == sent and got[0].key == pose_key("r1")
-    assert got[0].size == len(encode(sent))
+    # The bus stamps the envelope: its boot's session and the publisher's own sequence.
+    assert got[0].msg.session == a.session_id and got[0].msg.seq == 0
+    assert got[0].msg.model_copy(update={"seq": 4, "session": 0}) == sent
+    assert got[0].key == pose_key("r1")
+    assert got[0].size == len(encode(got[0].msg))
     assert got[0].recv_mono_ns <= time.monotonic_ns()
     assert (a.stats.published, b.stats.received) == (1, 1)
 

@@ -83,7 +83,7 @@ def test_codec_round_trip_keeps_the_jpeg_bytes() -> None:
     assert wire[:3] == b"CV\x03"
     assert decode(wire, CameraFrame) == FRAME
     assert wire.endswith(FRAME.data)
-    assert len(wire) == len(FRAME.data) + 28  # header with a 2-character sender + 9-byte body
+    assert len(wire) == len(FRAME.data) + 36  # header with a 2-character sender + 9-byte body
 
 
 def _reason(wire: bytes) -> str:

@@ -206,7 +206,7 @@ def test_camera_round_trip_is_exact(msg: m.CameraFrame) -> None:
     wire = encode(msg)
     assert decode(wire, m.CameraFrame) == msg
     assert wire.endswith(msg.data)
-    assert len(wire) == 17 + len(msg.sender.encode()) + 9 + len(msg.data)
+    assert len(wire) == 25 + len(msg.sender.encode()) + 9 + len(msg.data)
 
 
 @given(msg=grids())

@@ -72,10 +72,13 @@ def test_recorder_writes_schemas_channels_and_times(tmp_path: Path) -> None:
     rec = McapRecorder(path, fleet="lab")
     subs = attach(net_bus, rec, "lab")
     token = net_bus.declare_token(robot_key("lab", "r0", "alive"))
-    pose = PoseEstimate(pose=Pose2D(x_m=2.0), stamp_ns=1_000, seq=3, sender="r0")
-    net_bus.publish(robot_key("lab", "r0", "pose"), pose)
-    scan = LaserScan(angle_min_rad=0.0, angle_increment_rad=0.1, ranges_m=(0.5,), stamp_ns=2_000)
-    net_bus.publish(robot_key("lab", "r0", "scan"), scan)
+    # The bytes a robot sent (the bus stamps seq 3 on its fourth pose): the recording keeps
+    # the envelope as it was on the wire.
+    pose = PoseEstimate(pose=Pose2D(x_m=2.0), stamp_ns=1_000, seq=3, sender="r0", session=7)
+    net_bus.put_raw(robot_key("lab", "r0", "pose"), encode(pose))
+    scan = LaserScan(angle_min_rad=0.0, angle_increment_rad=0.1, ranges_m=(0.5,), stamp_ns=2_000,
+                     sender="r0", session=7)
+    net_bus.put_raw(robot_key("lab", "r0", "scan"), encode(scan))
     net_bus.put_raw("convoy/@v1/lab/r0/pose", b"{not json")
     token.close()
     for sub in subs:

@@ -32,6 +32,7 @@ from convoy_runtime.security import (
     CA_CERT_FILE,
     Role,
     SecurityError,
+    access_table,
     build_acl,
     init_ca,
     issue_cert,
@@ -44,7 +45,7 @@ from convoy_runtime.security import (
     write_router_config,
     zenoh_table,
 )
-from protocols.keys import KEYS, ROBOT_SUBJECTS, ROOT, robot_key, robot_wildcard
+from protocols.keys import KEYS, OWN_SUBJECTS, ROBOT_SUBJECTS, ROOT, robot_key, robot_wildcard
 from protocols.messages import Pose2D, PoseEstimate
 from tests.conftest import (
     REPO_ROOT,
@@ -120,7 +121,9 @@ def test_acl_is_default_deny_with_allow_rules_only(acl: dict) -> None:
 
 def test_a_robot_may_publish_exactly_its_own_keys(acl: dict) -> None:
     own = {s for s, spec in ROBOT_SUBJECTS.items() if Role.ROBOT in publishers_of(spec)}
-    assert own == {"pose", "odom", "scan", "camera", "status", "alive", "history"}
+    assert own == {"pose", "odom", "scan", "camera", "status", "alive", "history", "settled"}
+    # The subjects whose sender the bus binds to the key are exactly the robot's own payloads.
+    assert own - {"alive"} == OWN_SUBJECTS
     for subject in ("pose", "odom", "scan", "camera", "status"):
         assert _allowed(acl, "r0", f"{B}/r0/{subject}")
         assert not _allowed(acl, "r0", f"{B}/r1/{subject}")
@@ -138,6 +141,28 @@ def test_a_robot_may_publish_exactly_its_own_keys(acl: dict) -> None:
 ])
 def test_a_robot_may_not_publish_commands_or_through_wildcards(acl: dict, key: str) -> None:
     assert not _allowed(acl, "r0", key)
+
+
+@pytest.mark.parametrize("subject", ["topology/request", "operator", "goals", "topology"])
+def test_no_robot_may_put_topology_requests_resume_estop_or_goals(acl: dict,
+                                                                   subject: str) -> None:
+    for robot in ("r0", "r1", "r2"):
+        assert not _allowed(acl, robot, f"{B}/{subject}"), (robot, subject)
+    assert _allowed(acl, "operator", f"{B}/{subject}")
+
+
+def test_publisher_roles_are_read_as_whole_words() -> None:
+    spec = replace(KEYS[0], publisher="operator, agents (settled)")
+    assert publishers_of(spec) == {Role.OPERATOR}
+    assert publishers_of(replace(KEYS[0], publisher="leader agent")) == {Role.ROBOT}
+
+
+def test_history_queries_of_every_robot_reach_each_robot(acl: dict) -> None:
+    # A query of "*/history" is delivered to r0 only if a rule includes "*/history".
+    assert _allowed(acl, "r0", f"{B}/*/history", flow="egress", message="query")
+    assert _allowed(acl, "r1", f"{B}/*/history", message="query")
+    assert _allowed(acl, "r1", f"{B}/r0/history", flow="egress", message="reply")
+    assert not _allowed(acl, "r0", f"{B}/r1/history", message="reply")
 
 
 def test_only_trusted_identities_publish_control_keys(acl: dict) -> None:
@@ -163,6 +188,19 @@ def test_a_robot_reads_what_it_needs_and_not_others_commands(acl: dict) -> None:
     for key in (f"{B}/r1/cmd", f"{B}/*/cmd", f"{B}/**", "**", f"{B}/goals"):
         assert not _allowed(acl, "r0", key, message="declare_subscriber"), key
         assert not _allowed(acl, "r0", key, flow="egress", message="put"), key
+
+
+def test_the_docs_access_table_is_the_generated_acl() -> None:
+    doc = (REPO_ROOT / "docs" / "security.md").read_text(encoding="utf-8")
+    block = doc.split("<!-- acl-table")[1].split("<!-- /acl-table -->")[0]
+    rows = [tuple(c.strip().strip("`") for c in line.strip("|").split("|"))
+            for line in block.splitlines()[3:] if line.startswith("|")]
+    assert rows == access_table()
+    assert len(rows) == len(KEYS)
+    # The table is read back from the ACL, so it shows the fix of issue 14 finding 1.
+    table = {key: put for key, put, _sub, _query in rows}
+    for key in ("topology/request", "operator", "goals"):
+        assert "robot" not in table[key], (key, table[key])
 
 
 def test_every_key_of_the_table_has_a_publisher_role() -> None:
@@ -485,6 +523,24 @@ def test_presence_and_history_work_under_the_acl(r0: ZenohBus, r1: ZenohBus) -> 
                       timeout_s=DELIVERY_S)
     assert wait_until(lambda: history() == [b"h"], timeout_s=DELIVERY_S)
     queryable.undeclare()
+
+
+@pytest.mark.integration
+def test_a_history_query_of_every_robot_gets_the_owners_reply(r0: ZenohBus, r1: ZenohBus) -> None:
+    # ``*/history`` as ``convoy`` tools and a joiner looking for any predecessor ask it.
+    sample = PoseEstimate(pose=Pose2D(x_m=1.0), sender="r0")
+    server = r0.serve(robot_key(FLEET, "r0", "history"),
+                      lambda _key, _params: [(robot_key(FLEET, "r0", "history"), sample)])
+    try:
+        def replies() -> list[PoseEstimate]:
+            return r1.query(robot_wildcard(FLEET, "history") + "?seconds=5", PoseEstimate,
+                            timeout_s=0.5)
+
+        assert wait_until(lambda: [m.pose.x_m for m in replies()] == [1.0],
+                          timeout_s=DELIVERY_S)
+        assert r1.stats.rejected_total == 0
+    finally:
+        server.close()
 
 
 def _refused(settings: ZenohSettings) -> bool:

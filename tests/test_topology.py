@@ -30,6 +30,7 @@ from convoy_runtime.topology import (
     measure_on_path,
     nearest_on_path,
 )
+from protocols.codec import encode
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
     Column,
@@ -401,7 +402,8 @@ def test_lost_robot_holds_until_confirm_then_resumes_only_held_robots() -> None:
     try:
         for r, st in (("r2", RobotState.HOLD), ("r3", RobotState.ESTOP)):
             robots[r].publish(robot_key("lab", r, "status"), RobotStatus(
-                robot_id=r, role=Role.FOLLOWER, state=st))
+                robot_id=r, role=Role.FOLLOWER, state=st,
+                faults=("latched:predecessor data older than 1.5 s",)))
         tokens["r1"].close()
         assert mgr.state_of("r1") == "HOLD"
         assert mgr.core.proposals["r1"] == ("r2", "r3")
@@ -449,3 +451,116 @@ def test_topology_scenarios_meet_the_targets(name: str) -> None:
     failed = [c for c in out["checks"] if not c["pass"]]
     assert not failed, failed
     assert out["events"]
+
+
+# -- who may change the topology (issue 14, finding 1) --------------------------------------
+
+
+def _status(bus: MemoryBus, robot: str, state: RobotState, *faults: str) -> None:
+    bus.publish(robot_key("lab", robot, "status"), RobotStatus(
+        robot_id=robot, role=Role.FOLLOWER, state=state, faults=faults))
+
+
+def test_a_robot_cannot_change_the_topology_over_the_bus() -> None:
+    net = MemoryNetwork()
+    r1 = MemoryBus("r1", net)
+    operator = MemoryBus("convoy-topology", net)
+    mgr = TopologyManager(MemoryBus("mgr", net), "lab", columns={"main": IDS[:4]}, adopt_s=0.0)
+    mgr.start()
+    try:
+        key = fleet_key("lab", "topology/request")
+        v = mgr.topology().version
+        # r1 (a robot in the column) asks, naming itself, another node, or no one.
+        for sender in ("r1", "", "r3"):
+            r1.publish(key, TopologyRequest(op=TopologyOp.SPLIT, robot="r2", sender=sender))
+        r1.put_raw(key, encode(TopologyRequest(op=TopologyOp.SPLIT, robot="r2", sender="")))
+        # A SETTLED on the fleet key is refused too: robots report on their own key.
+        operator.publish(key, TopologyRequest(op=TopologyOp.SETTLED, robot="r2"))
+        assert mgr.rejected == 5
+        assert mgr.topology().version == v and mgr.state_of("r2") == "FOLLOWING"
+        # Positive control: the operator's tool may.
+        operator.publish(key, TopologyRequest(op=TopologyOp.SPLIT, robot="r2"))
+        assert mgr.state_of("r2") == "LEADING" and mgr.rejected == 5
+    finally:
+        mgr.close()
+
+
+def test_settled_comes_only_from_the_robots_own_key() -> None:
+    net = MemoryNetwork()
+    buses = {r: MemoryBus(r, net) for r in IDS[:4]}
+    for r, b in buses.items():
+        b.declare_token(robot_key("lab", r, "alive"))
+    mgr = TopologyManager(MemoryBus("mgr", net), "lab", columns={"main": IDS[:3]}, adopt_s=0.0)
+    mgr.start()
+    try:
+        mgr.join("r3")
+        v = mgr.topology().version
+        # r2 reports for r3, on its own key and forged on r3's: both refused.
+        buses["r2"].publish(robot_key("lab", "r2", "settled"), TopologyRequest(
+            op=TopologyOp.SETTLED, robot="r3", version=v))
+        buses["r2"].publish(robot_key("lab", "r3", "settled"), TopologyRequest(
+            op=TopologyOp.SETTLED, robot="r3", version=v, sender="r2"))
+        # A split on a robot's settled key is not a settled report.
+        buses["r3"].publish(robot_key("lab", "r3", "settled"), TopologyRequest(
+            op=TopologyOp.SPLIT, robot="r1"))
+        assert mgr.state_of("r3") == "JOINING" and mgr.state_of("r1") == "FOLLOWING"
+        assert mgr.rejected == 2
+        assert mgr.bus.stats.snapshot() == {"settled:sender": 1}
+        buses["r3"].publish(robot_key("lab", "r3", "settled"), TopologyRequest(
+            op=TopologyOp.SETTLED, robot="r3", version=v))
+        assert mgr.state_of("r3") == "FOLLOWING"
+    finally:
+        mgr.close()
+
+
+def test_a_change_never_lifts_an_operator_hold_or_an_estop() -> None:
+    # The finding: r2 held by the operator; a split in front of it and a merge back made the
+    # authority resume it.
+    net = MemoryNetwork()
+    buses = {r: MemoryBus(r, net) for r in IDS}
+    for r, b in buses.items():
+        b.declare_token(robot_key("lab", r, "alive"))
+    ops: list[OperatorCommand] = []
+    buses["r0"].subscribe(fleet_key("lab", "operator"), OperatorCommand,
+                          lambda rec: ops.append(rec.msg))
+    mgr = TopologyManager(MemoryBus("mgr", net), "lab", columns={"main": IDS[:4]}, adopt_s=0.0,
+                          resume_after_s=0.05)
+    mgr.start()
+    try:
+        _status(buses["r2"], "r2", RobotState.HOLD, "latched:operator hold")
+        _status(buses["r3"], "r3", RobotState.ESTOP, "latched:operator estop")
+        time.sleep(0.05)
+        convoy_b = mgr.split("r2")
+        mgr.merge(convoy_b, behind="main")
+        # r4 joins with no status seen yet: it is not resumed blindly either.
+        mgr.join("r4")
+        time.sleep(0.4)
+        assert ops == []
+        # Positive control: a merged leader held only because its plan stopped is resumed.
+        _status(buses["r2"], "r2", RobotState.HOLD, "latched:planner silent for more than 2 s")
+        buses["r2"].publish(robot_key("lab", "r2", "settled"), TopologyRequest(
+            op=TopologyOp.SETTLED, robot="r2", version=mgr.topology().version))
+        assert mgr.state_of("r2") == "FOLLOWING"
+        time.sleep(0.05)
+        convoy_b = mgr.split("r2")
+        mgr.merge(convoy_b, behind="main")
+        assert _wait(lambda: bool(ops))
+        assert [(o.action, o.targets) for o in ops] == [(OperatorAction.RESUME, ("r2",))]
+    finally:
+        mgr.close()
+
+
+def test_the_latches_a_change_lifts_are_those_the_supervisor_sets() -> None:
+    from convoy_runtime.safety import SafetyInputs, SafetySupervisor
+    from convoy_runtime.topology import _CHANGE_LATCHES
+
+    seen = []
+    for stale in ({"predecessor_age_s": 9.0}, {"planner_age_s": 9.0},
+                  {"column_age_s": 9.0, "predecessor_age_s": None}):
+        sup = SafetySupervisor()
+        sup.step(SafetyInputs(arduino_ok=True))  # BOOT -> READY
+        sup.step(SafetyInputs(arduino_ok=True))  # READY -> RUNNING
+        out = sup.step(SafetyInputs(arduino_ok=True, **stale))  # type: ignore[arg-type]
+        assert out.state is RobotState.HOLD
+        seen.append(next(f for f in out.faults if f.startswith("latched:")))
+    assert [any(f.startswith(p) for p in _CHANGE_LATCHES) for f in seen] == [True] * 3

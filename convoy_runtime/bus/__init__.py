@@ -19,6 +19,7 @@ from convoy_runtime.bus.base import (
     Publisher,
     Received,
     RingChannel,
+    SampleGate,
     Subscription,
 )
 from convoy_runtime.bus.memory import MemoryBus, MemoryNetwork
@@ -35,6 +36,7 @@ __all__ = [
     "Publisher",
     "Received",
     "RingChannel",
+    "SampleGate",
     "Subscription",
     "ZenohBus",
     "build_zenoh_config",

@@ -12,11 +12,19 @@ Rules every implementation keeps:
 - A payload that does not decode is *counted* in :attr:`Bus.stats` (by subject and reason) and
   dropped; an exception raised by a user callback is logged and counted. Neither ever reaches
   the transport's thread.
+- Every message published goes out with the envelope stamped: ``session`` (this bus's boot,
+  :attr:`Bus.session_id`), ``seq`` (the publisher's own counter) and, when the message names
+  none, ``sender`` (the key's robot on a robot's own key, else :attr:`Bus.node_id`).
+- Every subscription admits a decoded message only if it passes :class:`SampleGate`: on a
+  robot's own key (``protocols.keys.OWN_SUBJECTS``) the claimed ``sender`` must be that robot
+  (else counted as ``<subject>:sender``), and a sample older than one already delivered from
+  that publisher is dropped (counted as ``<subject>:replay``).
 """
 
 from __future__ import annotations
 
 import collections
+import functools
 import logging
 import threading
 import time
@@ -27,7 +35,7 @@ from typing import Generic, TypeVar
 
 from protocols.codec import decode, decoder_for, encode
 from protocols.errors import DecodeError, KeySpaceError
-from protocols.keys import QoS, qos_for
+from protocols.keys import QoS, owner_of, qos_for
 from protocols.keys import parse_key as _parse_key
 from protocols.messages import Message
 
@@ -144,6 +152,64 @@ class BusStats:
         """A copy of the rejection counters."""
         with self._lock:
             return dict(self.rejected)
+
+
+_KEY_CACHE = 4096
+"""Keys whose owner is remembered, and publishers whose last sample a gate remembers."""
+
+_owner = functools.lru_cache(maxsize=_KEY_CACHE)(owner_of)
+_SEQ_HALF = 2**31
+
+
+def _seq_newer(seq: int, last: int) -> bool:
+    """Whether ``seq`` comes after ``last`` on a 32-bit counter that wraps (RFC 1982)."""
+    return 0 < (seq - last) % 2**32 < _SEQ_HALF
+
+
+class SampleGate:
+    """What a subscriber admits: sender binding and replay protection, per subscription.
+
+    - **Sender binding.** On a robot's own key (``convoy/@v1/<fleet>/<robot>/pose``, ...) the
+      message's ``sender`` must be ``<robot>``: with TLS the router's ACL lets only that robot
+      put there, so the key is the authenticated identity and a different claim is a forgery
+      (another robot's captured bytes re-put on its own key). Reason ``sender``.
+    - **Replay.** Per publisher (key and sender), the newest (``session``, ``seq``) admitted.
+      The same session with a ``seq`` not after the last one is old or repeated; a smaller
+      session is an earlier boot of the publisher (its session is its wall clock at boot); a
+      larger session is a restart and is admitted, starting over. Reason ``replay``.
+      Messages with session 0 are not stamped (raw bytes from a tool) and are not ordered.
+
+    Thread-safe; at most :data:`_KEY_CACHE` publishers are remembered (the oldest is
+    forgotten first).
+    """
+
+    def __init__(self) -> None:
+        self._last: dict[tuple[str, str], tuple[int, int]] = {}
+        self._lock = threading.Lock()
+
+    def admit(self, key: str, msg: Message) -> str | None:
+        """None if ``msg`` on ``key`` is admitted, else the reason it is rejected."""
+        owner = _owner(key)
+        if owner is not None and msg.sender != owner:
+            return "sender"
+        session = msg.session
+        if session == 0:
+            return None
+        seq = msg.seq
+        # One publisher is one (key, sender): a fleet key has several (the topology authority
+        # and the tools that adopt from it), each with its own boot and counter.
+        publisher = (key, msg.sender)
+        with self._lock:
+            last = self._last.get(publisher)
+            if last is not None:
+                last_session, last_seq = last
+                if session < last_session or (
+                        session == last_session and not _seq_newer(seq, last_seq)):
+                    return "replay"
+            elif len(self._last) >= _KEY_CACHE:
+                del self._last[next(iter(self._last))]
+            self._last[publisher] = (session, seq)
+        return None
 
 
 class LatestChannel(Generic[M]):
@@ -276,9 +342,22 @@ class Publisher:
             self._seq = (self._seq + 1) % (2**32)
             return seq
 
+    def stamp(self, msg: Message) -> Message:
+        """``msg`` with the envelope this publisher sends: the bus's ``session``, the next
+        ``seq`` and, when ``msg`` names none, the ``sender`` (see the module docstring)."""
+        return msg.model_copy(update={
+            "session": self._bus.session_id,
+            "seq": self.next_seq(),
+            "sender": msg.sender or self._default_sender,
+        })
+
+    @functools.cached_property
+    def _default_sender(self) -> str:
+        return _owner(self.key) or self._bus.node_id
+
     def put(self, msg: Message) -> None:
-        """Encode and send ``msg``."""
-        self._send(encode(msg))
+        """Stamp, encode and send ``msg``."""
+        self._send(encode(self.stamp(msg)))
         self._bus.stats.count_published()
 
     def _send(self, payload: bytes) -> None:
@@ -294,6 +373,9 @@ class Bus(ABC):
 
     def __init__(self, node_id: str) -> None:
         self.node_id = node_id
+        self.session_id = time.time_ns()
+        """This bus's boot, stamped on every message it publishes (its wall clock at start,
+        so a later boot of the same node has a larger one)."""
         self.stats = BusStats()
         self._publishers: dict[str, Publisher] = {}
         self._pub_lock = threading.Lock()
@@ -373,7 +455,9 @@ class Bus(ABC):
         """Call ``callback`` with every message of type ``msg_type`` matching ``key_expr``.
 
         Payloads that fail to decode are counted in :attr:`stats` (and passed to
-        ``on_reject``); they never raise into the transport.
+        ``on_reject``); they never raise into the transport. Messages the subscription's
+        :class:`SampleGate` refuses (a forged sender, a replayed sample) are counted and
+        dropped the same way (reasons ``sender`` and ``replay``).
         """
 
         # Everything the happy path touches is bound once here: this closure runs for every
@@ -383,6 +467,7 @@ class Bus(ABC):
         decode_payload = decoder_for(msg_type)
         time_ns = time.time_ns
         monotonic_ns = time.monotonic_ns
+        admit = SampleGate().admit
 
         def reject(key: str, size: int, exc: DecodeError) -> None:
             stats.reject(key, exc.reason)
@@ -400,6 +485,12 @@ class Bus(ABC):
                 msg = decode_payload(payload)
             except DecodeError as exc:
                 reject(key, len(payload), exc)
+                return
+            refused = admit(key, msg)
+            if refused is not None:
+                reject(key, len(payload), DecodeError(
+                    f"{msg.KIND} from {msg.sender!r} (session {msg.session}, seq {msg.seq}) "
+                    f"refused: {refused}", reason=refused))
                 return
             with count_lock:
                 stats.received += 1
@@ -434,7 +525,9 @@ class Bus(ABC):
 
         def raw(query_key: str, params: dict[str, str]) -> list[tuple[str, bytes]]:
             try:
-                return [(k, encode(m)) for k, m in handler(query_key, params)]
+                return [(k, encode(m if m.sender else m.model_copy(
+                    update={"sender": _owner(k) or self.node_id})))
+                        for k, m in handler(query_key, params)]
             except Exception:
                 log.exception("query handler failed for %s", query_key)
                 return []
@@ -444,14 +537,21 @@ class Bus(ABC):
     def query(self, selector: str, msg_type: type[M], *, timeout_s: float = 1.0) -> list[M]:
         """Ask the queryables matching ``selector`` (``key?param=value;...``) and decode replies.
 
-        Replies that do not decode are counted and skipped.
+        Replies that do not decode, or whose ``sender`` is not the robot owning the reply's
+        key (a robot's own key, see :class:`SampleGate`), are counted and skipped.
         """
         out: list[M] = []
         for key, payload in self._query_raw(selector, timeout_s):
             try:
-                out.append(decode(payload, msg_type))
+                msg = decode(payload, msg_type)
             except DecodeError as exc:
                 self.stats.reject(key, exc.reason)
+                continue
+            owner = _owner(key)
+            if owner is not None and msg.sender != owner:
+                self.stats.reject(key, "sender")
+                continue
+            out.append(msg)
         return out
 
     def __enter__(self) -> Bus:

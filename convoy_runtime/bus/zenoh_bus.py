@@ -117,7 +117,7 @@ class _ZenohPublisher(Publisher):
     def put(self, msg: Message) -> None:
         # Straight from the codec to the declared publisher: this runs for every sample, and
         # the counter is bumped after the bytes are on their way.
-        self._zpub.put(encode(msg))
+        self._zpub.put(encode(self.stamp(msg)))
         self._bus.stats.count_published()
 
     def undeclare(self) -> None:
