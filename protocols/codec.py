@@ -32,7 +32,7 @@ Binary payloads (``LaserScan``, ``OccupancyGrid``, ``CameraFrame``) are little-e
            4     image length N u32 (≤ 512 KiB, MAX_IMAGE_BYTES)
            N     the JPEG stream, unchanged (starts with the SOI marker ff d8)
 
-A 682-beam scan is 1,408 bytes plus the sender id. Every decoding failure — malformed,
+A 682-beam scan is 1,423 bytes plus the sender id. Every decoding failure — malformed,
 truncated, oversized, wrong magic or wrong schema version — raises
 :class:`protocols.errors.DecodeError` with a ``reason``; nothing else escapes.
 """

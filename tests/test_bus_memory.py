@@ -7,7 +7,14 @@ import time
 
 import pytest
 
-from convoy_runtime.bus import LatestChannel, MemoryBus, MemoryNetwork, Received, RingChannel
+from convoy_runtime.bus import (
+    LatestChannel,
+    MemoryBus,
+    MemoryNetwork,
+    Received,
+    RingChannel,
+    SampleGate,
+)
 from convoy_runtime.bus.base import parse_parameters
 from protocols import keys
 from protocols.codec import encode
@@ -357,3 +364,71 @@ def test_parse_parameters() -> None:
     assert parse_parameters("a=1;b=two;;c") == {"a": "1", "b": "two", "c": ""}
     assert parse_parameters("a=1;a=2") == {"a": "2"}
     assert parse_parameters("expr=x=y") == {"expr": "x=y"}
+
+
+# -- sender binding and replay (protocols/README.md) ------------------------------------------
+
+
+def test_a_sender_that_is_not_the_robot_of_its_own_key_is_rejected(
+        memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    got: list[Received[PoseEstimate]] = []
+    a.subscribe(keys.robot_wildcard(FLEET, "pose"), PoseEstimate, got.append)
+    a.publish(pose_key("r1"), pose(1.0, sender="r0"))  # r0's pose re-put on r1's key
+    a.put_raw(pose_key("r1"), encode(pose(2.0, sender="")))  # a claim of no one
+    a.publish(pose_key("r1"), pose(3.0))  # the bus names the key's robot
+    assert [(r.key, r.msg.sender, r.msg.pose.x_m) for r in got] == [(pose_key("r1"), "r1", 3.0)]
+    assert a.stats.snapshot() == {"pose:sender": 2}
+    # Keys addressed to a robot carry their publisher's name.
+    cmds: list[Received[VelocityCommand]] = []
+    a.subscribe(keys.robot_key(FLEET, "r1", "cmd"), VelocityCommand, cmds.append)
+    a.publish(keys.robot_key(FLEET, "r1", "cmd"), VelocityCommand(v_mps=0.1, omega_radps=0.0))
+    assert [r.msg.sender for r in cmds] == ["a"]
+
+
+def test_old_samples_are_dropped_and_a_restart_is_accepted(memory_network: MemoryNetwork) -> None:
+    sub = MemoryBus("sub", memory_network)
+    got: list[Received[PoseEstimate]] = []
+    sub.subscribe(pose_key("r1"), PoseEstimate, got.append)
+
+    def put(x_m: float, *, session: int, seq: int, sender: str = "r1") -> None:
+        sub.put_raw(pose_key("r1"), encode(PoseEstimate(
+            pose=Pose2D(x_m=x_m), session=session, seq=seq, sender=sender)))
+
+    put(0.0, session=100, seq=5)
+    put(1.0, session=100, seq=5)  # repeated
+    put(2.0, session=100, seq=4)  # older
+    put(3.0, session=100, seq=6)
+    put(4.0, session=99, seq=50)  # an earlier boot
+    put(5.0, session=200, seq=0)  # restarted: a later boot starts over
+    put(6.0, session=100, seq=7)  # the boot before it is now a replay
+    put(7.0, session=200, seq=1)
+    assert [r.msg.pose.x_m for r in got] == [0.0, 3.0, 5.0, 7.0]
+    assert sub.stats.snapshot() == {"pose:replay": 4}
+
+
+def test_the_sequence_wraps_without_a_replay() -> None:
+    gate = SampleGate()
+    key = pose_key("r1")
+    for seq in (2**32 - 2, 2**32 - 1, 0, 1):
+        assert gate.admit(key, PoseEstimate(pose=Pose2D(), session=1, seq=seq, sender="r1")
+                          ) is None, seq
+    assert gate.admit(key, PoseEstimate(pose=Pose2D(), session=1, seq=2**32 - 1,
+                                        sender="r1")) == "replay"
+    # Unstamped messages (session 0) are not ordered; two publishers of a fleet key are two.
+    for _ in range(2):
+        assert gate.admit(key, PoseEstimate(pose=Pose2D(), sender="r1")) is None
+    topo = keys.fleet_key(FLEET, "topology")
+    assert gate.admit(topo, PoseEstimate(pose=Pose2D(), session=5, seq=9, sender="a")) is None
+    assert gate.admit(topo, PoseEstimate(pose=Pose2D(), session=3, seq=0, sender="b")) is None
+
+
+def test_every_published_message_is_stamped_with_the_bus_session(
+        memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    got: list[Received[PoseEstimate]] = []
+    a.subscribe(pose_key("r1"), PoseEstimate, got.append)
+    for _ in range(3):
+        a.publish(pose_key("r1"), pose(1.0, seq=77))
+    assert [(r.msg.session, r.msg.seq) for r in got] == [(a.session_id, i) for i in range(3)]
+    assert MemoryBus("later", memory_network).session_id > a.session_id

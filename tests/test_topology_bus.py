@@ -7,6 +7,7 @@ robots must report SETTLED over the bus.
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from pathlib import Path
@@ -18,6 +19,7 @@ from convoy_runtime.cli.topology import request_and_wait
 from convoy_runtime.config import ZenohSettings
 from convoy_runtime.demo import DemoOptions, plan_demo
 from convoy_runtime.proc import ProcessGroup, python_command, wait_for_port
+from convoy_runtime.security import secure_settings
 from convoy_runtime.topology import OUT, TopologyManager
 from protocols.keys import fleet_key, robot_wildcard
 from protocols.messages import RobotStatus, Role, TopologyOp, TopologyRequest
@@ -134,3 +136,56 @@ def test_join_leave_split_merge_over_the_bus(tmp_path: Path) -> None:
         for b in (cli, bus):
             if b is not None:
                 b.close()
+
+
+def test_a_leave_and_join_in_secure_mode_backfill_from_history(tmp_path: Path) -> None:
+    """Mutual TLS and the ACL on: the leaver's and joiner's SETTLED reports pass on their own
+    keys, and the joiner fills its predecessor's history with the ``history`` query."""
+    plan = plan_demo(DemoOptions(followers=2, out_dir=tmp_path, fleet=FLEET, delay_s=2.5,
+                                 secure=True))
+    assert plan.certs_dir is not None
+    ids = plan.robot_ids
+    group = ProcessGroup(log_dir=tmp_path / "logs")
+    bus = None
+    manager = None
+    statuses = _Statuses()
+    try:
+        port = int(plan.router_endpoint.rsplit(":", 1)[1])
+        group.start("router", python_command("convoy_runtime.cli", "router", "--config",
+                                             str(plan.config_files["router"])))
+        assert wait_for_port("127.0.0.1", port, timeout_s=15.0)
+        bus = ZenohBus(secure_settings(plan.certs_dir, "operator",
+                                       ZenohSettings(connect=[plan.router_endpoint])),
+                       node_id="topology")
+        bus.subscribe(robot_wildcard(FLEET, "status"), RobotStatus, statuses.on_status)
+        group.start("world", python_command("convoy_runtime.cli", "world", "--config",
+                                            str(plan.config_files["world"])))
+        assert _wait(lambda: bool(bus.present(fleet_key(FLEET, "world/alive"), timeout_s=0.5)),
+                     30.0), "the world did not come up"
+        for rid in reversed(ids):
+            group.start(rid, python_command("robots.agent", "--config",
+                                            str(plan.config_files[rid])))
+        manager = TopologyManager(bus, FLEET, columns={"main": list(ids)}, adopt_s=0.5)
+        manager.start()
+        assert _wait(lambda: all((st := statuses.get(r)) is not None and st.predecessor == p
+                                 for r, p in zip(ids, [None, *ids[:-1]], strict=True)), 40.0), (
+            f"robots did not take the topology: {_brief(statuses, tuple(ids))}")
+        tail = ids[-1]
+        manager.leave(tail, "clear")
+        assert manager.wait_state(tail, {OUT}, timeout_s=25.0), manager.state_of(tail)
+        log_path = tmp_path / "logs" / f"{tail}.log"
+        before = len(log_path.read_text(errors="replace"))
+        manager.join(tail)
+        assert manager.wait_state(tail, {"FOLLOWING"}, timeout_s=40.0), (
+            f"{manager.state_of(tail)}; {_brief(statuses, tuple(ids))}")
+        log_text = log_path.read_text(errors="replace")[before:]
+        filled = [int(n) for n in re.findall(rf"history of {ids[-2]}: (\d+) samples", log_text)]
+        assert filled and max(filled) > 0, f"no history backfill in {tail}'s log after the join"
+        assert manager.rejected == 0
+        assert not [c.name for c in group.children if not c.alive]
+    finally:
+        if manager is not None:
+            manager.close()
+        group.stop_all(grace_s=5.0)
+        if bus is not None:
+            bus.close()
