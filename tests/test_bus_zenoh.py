@@ -78,7 +78,9 @@ def test_typed_pub_sub_between_two_clients(pair: tuple[ZenohBus, ZenohBus]) -> N
     assert _publish_until(a, key, sent, arrived)
     first = got[0]
     assert first.key == key
-    assert first.msg == sent
+    # The publishing bus stamps the envelope (its session, the publisher's own seq).
+    assert first.msg.session == a.session_id
+    assert first.msg.model_copy(update={"seq": 7, "session": 0}) == sent
     assert first.size > 0
     assert b.stats.received >= 1
     assert a.stats.published >= 1
