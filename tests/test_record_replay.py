@@ -56,6 +56,41 @@ class _BlockingPlayer:
         return self._bus.declare_token(key)
 
 
+def test_a_looped_replay_is_delivered_in_every_pass(tmp_path: Path) -> None:
+    # Subscribers drop a publisher's samples older than those they have seen; each later pass
+    # is sent as a later boot, so a viewer that stays up sees every pass.
+    robots = MemoryBus("r0")
+    path = tmp_path / "loop.mcap"
+    rec = McapRecorder(path, fleet="lab")
+    subs = attach(robots, rec, "lab")
+    for i in range(3):
+        robots.publish(robot_key("lab", "r0", "pose"), PoseEstimate(pose=Pose2D(x_m=float(i))))
+        robots.publish(robot_key("lab", "r0", "scan"), LaserScan(
+            angle_min_rad=0.0, angle_increment_rad=0.1, ranges_m=(float(i + 1),)))
+    for sub in subs:
+        sub.close()
+    rec.close()
+    viewer = MemoryBus("viz")
+    poses: list[float] = []
+    scans: list[float] = []
+    viewer.subscribe(robot_key("lab", "r0", "pose"), PoseEstimate,
+                     lambda r: poses.append(r.msg.pose.x_m))
+    viewer.subscribe(robot_key("lab", "r0", "scan"), LaserScan,
+                     lambda r: scans.append(r.msg.ranges_m[0]))
+    stop = threading.Event()
+    stats = replay(viewer, path, stop=stop, rate=50.0, loop=True,
+                   on_progress=lambda _t, st: stop.set() if st.passes >= 2 else None)
+    assert stats.messages == 12  # two passes of 6 (a third was stopped before its first)
+    assert poses == [0.0, 1.0, 2.0] * 2
+    assert scans == [1.0, 2.0, 3.0] * 2
+    assert viewer.stats.snapshot() == {}
+    # The bytes themselves are a replay for a subscriber that saw them: dropped and counted.
+    for msg in read_recording(path):
+        if msg.key.endswith("/pose"):
+            viewer.put_raw(msg.key, msg.payload)
+    assert len(poses) == 6 and viewer.stats.snapshot() == {"pose:replay": 3}
+
+
 def test_sender_header_reads_json_and_binary_stamps() -> None:
     pose = PoseEstimate(pose=Pose2D(x_m=1.0), stamp_ns=123_456_789_012, seq=42, sender="r1")
     assert sender_header(encode(pose), "pose") == (123_456_789_012, 42)

@@ -4,7 +4,12 @@ Every recorded payload is put on its own key with its exact bytes, at
 ``start + (log_time − first log_time) / rate``; presence channels re-declare (and undeclare)
 the liveliness tokens, so the status table, the Foxglove view or a follower work on a replay as
 on a live fleet. With ``loop`` the recording starts over when it ends (tokens are released at
-the end of each pass, as the fleet left at the end of the recording).
+the end of each pass, as the fleet left at the end of the recording). Every pass after the
+first is sent as a later boot of each recorded publisher (its ``session`` plus the pass
+number): subscribers drop samples older than what they have seen from a publisher
+(``protocols/README.md``), so a second pass of the same bytes would otherwise be dropped as a
+replay. A recording's sessions are older than those of robots running now, so a replay onto a
+live fleet still loses to the live robots.
 """
 
 from __future__ import annotations
@@ -19,6 +24,10 @@ from typing import Protocol
 from convoy_runtime.bus import Subscription
 from convoy_runtime.operator import OperatorError
 from convoy_runtime.operator.record import PRESENCE_ENCODING, read_recording, recording_info
+from protocols.codec import decode, encode
+from protocols.errors import DecodeError, KeySpaceError
+from protocols.keys import parse_key
+from protocols.messages import MESSAGE_BY_KIND
 
 
 class RawBus(Protocol):
@@ -73,7 +82,8 @@ def replay(
     tokens: dict[str, Subscription] = {}
     try:
         while not stop.is_set():
-            _one_pass(bus, path, info.start_ns, rate, stop, stats, tokens, on_progress)
+            _one_pass(bus, path, info.start_ns, rate, stop, stats, tokens, on_progress,
+                      pass_no=stats.passes)
             stats.passes += 1
             for token in tokens.values():
                 token.close()
@@ -89,7 +99,8 @@ def replay(
 
 def _one_pass(bus: RawBus, path: Path, start_ns: int, rate: float, stop: threading.Event,
               stats: ReplayStats, tokens: dict[str, Subscription],
-              on_progress: Callable[[float, ReplayStats], None] | None) -> None:
+              on_progress: Callable[[float, ReplayStats], None] | None, *,
+              pass_no: int = 0) -> None:
     t0 = time.monotonic()
     last_progress = 0.0
     for msg in read_recording(path):
@@ -114,8 +125,23 @@ def _one_pass(bus: RawBus, path: Path, start_ns: int, rate: float, stop: threadi
             elif msg.payload == b"-" and msg.key in tokens:
                 tokens.pop(msg.key).close()
             continue
-        bus.put_raw(msg.key, msg.payload)
+        bus.put_raw(msg.key, _in_pass(msg.key, msg.payload, pass_no))
         stats.messages += 1
         stats.bytes += len(msg.payload)
     if on_progress is not None:
         on_progress((time.monotonic() - t0) * rate, stats)
+
+
+def _in_pass(key: str, payload: bytes, pass_no: int) -> bytes:
+    """``payload`` as pass ``pass_no`` (from 0) sends it: unchanged in the first pass, later
+    with its ``session`` raised by ``pass_no`` (a payload that does not decode, or carries no
+    session, is sent as recorded)."""
+    if pass_no == 0:
+        return payload
+    try:
+        msg = decode(payload, MESSAGE_BY_KIND[parse_key(key).spec.payload])
+    except (KeySpaceError, KeyError, DecodeError):
+        return payload
+    if msg.session == 0:
+        return payload
+    return encode(msg.model_copy(update={"session": msg.session + pass_no}))
