@@ -967,8 +967,7 @@ class WorldRunner:
                 self._stats.controls_applied += 1
 
     def _publish_event(self, event: SimEvent) -> None:
-        pub = self._events_pub
-        pub.put(event.model_copy(update={"seq": pub.next_seq()}))
+        self._events_pub.put(event)  # the publisher stamps seq and session
 
     def _truth_locked(self, robot_id: str) -> GroundTruth:
         return GroundTruth(
@@ -1123,8 +1122,7 @@ class WorldRunner:
             truths = [self._truth_locked(rid) for rid in self._slots]
             self._stats.truth_published += len(truths)
         for truth in truths:
-            pub = self._truth_pubs[truth.robot_id]
-            pub.put(truth.model_copy(update={"seq": pub.next_seq()}))
+            self._truth_pubs[truth.robot_id].put(truth)
 
 
 def run_world(settings: WorldSettings, *, stop: threading.Event, bus: Bus | None = None) -> None:
