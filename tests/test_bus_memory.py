@@ -415,12 +415,36 @@ def test_the_sequence_wraps_without_a_replay() -> None:
                           ) is None, seq
     assert gate.admit(key, PoseEstimate(pose=Pose2D(), session=1, seq=2**32 - 1,
                                         sender="r1")) == "replay"
-    # Unstamped messages (session 0) are not ordered; two publishers of a fleet key are two.
+    # Unstamped messages (session 0) are not ordered.
     for _ in range(2):
         assert gate.admit(key, PoseEstimate(pose=Pose2D(), sender="r1")) is None
-    topo = keys.fleet_key(FLEET, "topology")
-    assert gate.admit(topo, PoseEstimate(pose=Pose2D(), session=5, seq=9, sender="a")) is None
-    assert gate.admit(topo, PoseEstimate(pose=Pose2D(), session=3, seq=0, sender="b")) is None
+    # Fleet keys and keys addressed to a robot have several publishers on several clocks (two
+    # operator laptops): they are not ordered, so no estop is ever dropped as a replay.
+    for other in (keys.fleet_key(FLEET, "operator"), keys.robot_key(FLEET, "r1", "cmd")):
+        for session in (5, 3, 3):
+            assert gate.admit(other, VelocityCommand(v_mps=0.0, omega_radps=0.0,
+                                                     session=session, sender="operator")) is None
+
+
+def test_a_robot_rebooting_with_its_clock_behind_is_accepted_after_its_silence() -> None:
+    now = [0.0]
+    gate = SampleGate(restart_silence_s=2.0, clock=lambda: now[0])
+    key = pose_key("r1")
+
+    def admit(session: int, seq: int) -> str | None:
+        return gate.admit(key, PoseEstimate(pose=Pose2D(), session=session, seq=seq,
+                                            sender="r1"))
+
+    assert admit(1000, 0) is None
+    now[0] = 1.0
+    assert admit(500, 0) == "replay"  # an old boot's sample while r1 runs
+    assert admit(1000, 1) is None
+    now[0] = 2.5
+    assert admit(500, 0) == "replay"  # 1.5 s of silence: still too short for a reboot
+    now[0] = 6.0
+    assert admit(700, 0) is None  # silent 5 s, back with its clock behind: a restart
+    assert admit(1000, 2) == "replay"  # the boot it left is over
+    assert admit(700, 1) is None
 
 
 def test_every_published_message_is_stamped_with_the_bus_session(

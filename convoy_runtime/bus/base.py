@@ -18,7 +18,7 @@ Rules every implementation keeps:
 - Every subscription admits a decoded message only if it passes :class:`SampleGate`: on a
   robot's own key (``protocols.keys.OWN_SUBJECTS``) the claimed ``sender`` must be that robot
   (else counted as ``<subject>:sender``), and a sample older than one already delivered from
-  that publisher is dropped (counted as ``<subject>:replay``).
+  that robot is dropped (counted as ``<subject>:replay``).
 """
 
 from __future__ import annotations
@@ -166,49 +166,88 @@ def _seq_newer(seq: int, last: int) -> bool:
     return 0 < (seq - last) % 2**32 < _SEQ_HALF
 
 
+RESTART_SILENCE_S = 2.0
+"""How long a robot's session must have been silent before a *smaller* session of that robot is
+taken as a restart: a reboot whose clock came up behind (no RTC, no NTP) rather than an old
+boot's samples put again while the robot runs. A robot restarting takes longer than this."""
+_RETIRED = 4
+"""Earlier sessions remembered per robot key (their samples are replays from then on)."""
+
+
+@dataclass(slots=True)
+class _Seen:
+    session: int
+    seq: int
+    seen_s: float
+    retired: tuple[int, ...] = ()
+
+
 class SampleGate:
-    """What a subscriber admits: sender binding and replay protection, per subscription.
+    """What a subscriber admits on a robot's own keys: sender binding and replay protection.
 
-    - **Sender binding.** On a robot's own key (``convoy/@v1/<fleet>/<robot>/pose``, ...) the
-      message's ``sender`` must be ``<robot>``: with TLS the router's ACL lets only that robot
-      put there, so the key is the authenticated identity and a different claim is a forgery
-      (another robot's captured bytes re-put on its own key). Reason ``sender``.
-    - **Replay.** Per publisher (key and sender), the newest (``session``, ``seq``) admitted.
-      The same session with a ``seq`` not after the last one is old or repeated; a smaller
-      session is an earlier boot of the publisher (its session is its wall clock at boot); a
-      larger session is a restart and is admitted, starting over. Reason ``replay``.
-      Messages with session 0 are not stamped (raw bytes from a tool) and are not ordered.
+    Only a robot's own keys (``protocols.keys.OWN_SUBJECTS``: ``<robot>/pose``, ``status``,
+    ...) are checked, where the key names the one publisher; fleet keys and keys addressed to
+    a robot pass (their publishers are several nodes on several clocks; the ACL decides who may
+    put there).
 
-    Thread-safe; at most :data:`_KEY_CACHE` publishers are remembered (the oldest is
-    forgotten first).
+    - **Sender binding.** The message's ``sender`` must be the key's ``<robot>``: with TLS the
+      router's ACL lets only that robot put there, so the key is the authenticated identity and
+      a different claim is a forgery (another robot's captured bytes re-put on its own key).
+      Reason ``sender``.
+    - **Replay.** Per key, the newest (``session``, ``seq``) admitted. The same session with a
+      ``seq`` not after the last one is old or repeated; a session the robot already left (it
+      restarted since) is an old boot. A new session is a restart and is admitted, starting
+      over, if it is larger (a later boot: the session is the robot's wall clock at boot) or if
+      the current one has been silent for :data:`RESTART_SILENCE_S` (a boot whose clock came up
+      behind). Otherwise it is an old boot's sample put again. Reason ``replay``. Messages with
+      session 0 are not stamped (raw bytes from a tool) and are not ordered.
+
+    Thread-safe; at most :data:`_KEY_CACHE` keys are remembered (the oldest is forgotten
+    first).
+
+    Args:
+        restart_silence_s: see :data:`RESTART_SILENCE_S`.
+        clock: monotonic seconds (tests pass their own).
     """
 
-    def __init__(self) -> None:
-        self._last: dict[tuple[str, str], tuple[int, int]] = {}
+    def __init__(self, *, restart_silence_s: float = RESTART_SILENCE_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.restart_silence_s = restart_silence_s
+        self._clock = clock
+        self._seen: dict[str, _Seen] = {}
         self._lock = threading.Lock()
 
     def admit(self, key: str, msg: Message) -> str | None:
         """None if ``msg`` on ``key`` is admitted, else the reason it is rejected."""
         owner = _owner(key)
-        if owner is not None and msg.sender != owner:
+        if owner is None:
+            return None
+        if msg.sender != owner:
             return "sender"
         session = msg.session
         if session == 0:
             return None
         seq = msg.seq
-        # One publisher is one (key, sender): a fleet key has several (the topology authority
-        # and the tools that adopt from it), each with its own boot and counter.
-        publisher = (key, msg.sender)
+        now_s = self._clock()
         with self._lock:
-            last = self._last.get(publisher)
-            if last is not None:
-                last_session, last_seq = last
-                if session < last_session or (
-                        session == last_session and not _seq_newer(seq, last_seq)):
+            seen = self._seen.get(key)
+            if seen is None:
+                if len(self._seen) >= _KEY_CACHE:
+                    del self._seen[next(iter(self._seen))]
+                self._seen[key] = _Seen(session, seq, now_s)
+                return None
+            if session == seen.session:
+                if not _seq_newer(seq, seen.seq):
                     return "replay"
-            elif len(self._last) >= _KEY_CACHE:
-                del self._last[next(iter(self._last))]
-            self._last[publisher] = (session, seq)
+            elif session in seen.retired or (
+                    session < seen.session
+                    and now_s - seen.seen_s < self.restart_silence_s):
+                return "replay"
+            else:  # the robot restarted
+                seen.retired = (seen.session, *seen.retired)[:_RETIRED]
+                seen.session = session
+            seen.seq = seq
+            seen.seen_s = now_s
         return None
 
 
