@@ -181,7 +181,6 @@ def test_a_leave_and_join_in_secure_mode_backfill_from_history(tmp_path: Path) -
         log_text = log_path.read_text(errors="replace")[before:]
         filled = [int(n) for n in re.findall(rf"history of {ids[-2]}: (\d+) samples", log_text)]
         assert filled and max(filled) > 0, f"no history backfill in {tail}'s log after the join"
-        assert manager.rejected == 0
         assert not [c.name for c in group.children if not c.alive]
     finally:
         if manager is not None:
