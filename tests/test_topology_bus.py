@@ -175,12 +175,19 @@ def test_a_leave_and_join_in_secure_mode_backfill_from_history(tmp_path: Path) -
         assert manager.wait_state(tail, {OUT}, timeout_s=25.0), manager.state_of(tail)
         log_path = tmp_path / "logs" / f"{tail}.log"
         before = len(log_path.read_text(errors="replace"))
+        # Out of the column, the robot follows nobody; joining, it must fetch its predecessor's
+        # history (had it not seen the topology without it, it would keep the old stream).
+        out_version = manager.topology().version
+        assert _wait(lambda: (st := statuses.get(tail)) is not None and st.predecessor is None
+                     and st.topology_version >= out_version, 10.0), _brief(statuses, (tail,))
         manager.join(tail)
         assert manager.wait_state(tail, {"FOLLOWING"}, timeout_s=40.0), (
             f"{manager.state_of(tail)}; {_brief(statuses, tuple(ids))}")
         log_text = log_path.read_text(errors="replace")[before:]
         filled = [int(n) for n in re.findall(rf"history of {ids[-2]}: (\d+) samples", log_text)]
-        assert filled and max(filled) > 0, f"no history backfill in {tail}'s log after the join"
+        assert filled and max(filled) > 0, (
+            f"no history backfill in {tail}'s log after the join: "
+            f"{[line for line in log_text.splitlines() if 'history' in line]}")
         assert not [c.name for c in group.children if not c.alive]
     finally:
         if manager is not None:
