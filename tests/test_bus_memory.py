@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from convoy_runtime.bus import (
+from convoy_runtime.engine.bus import (
     LatestChannel,
     MemoryBus,
     MemoryNetwork,
@@ -15,7 +15,7 @@ from convoy_runtime.bus import (
     RingChannel,
     SampleGate,
 )
-from convoy_runtime.bus.base import parse_parameters
+from convoy_runtime.engine.bus.base import parse_parameters
 from protocols import keys
 from protocols.codec import encode
 from protocols.errors import DecodeError

@@ -9,16 +9,11 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.bus import Received
-from convoy_runtime.bus.memory import MemoryBus, MemoryNetwork
-from convoy_runtime.config import AgentSettings
-from convoy_runtime.control.history import PoseHistory
-from convoy_runtime.sim.topology_lockstep import (
-    TOPOLOGY_SCENARIOS,
-    evaluate_topology,
-    run_topology_lockstep,
-)
-from convoy_runtime.topology import (
+from convoy_runtime.engine.bus import Received
+from convoy_runtime.engine.bus.memory import MemoryBus, MemoryNetwork
+from convoy_runtime.engine.config import AgentSettings
+from convoy_runtime.engine.control.history import PoseHistory
+from convoy_runtime.engine.topology import (
     OUT,
     TRANSITIONS,
     Manoeuvre,
@@ -29,6 +24,11 @@ from convoy_runtime.topology import (
     join_ready,
     measure_on_path,
     nearest_on_path,
+)
+from convoy_runtime.tools.sim.topology_lockstep import (
+    TOPOLOGY_SCENARIOS,
+    evaluate_topology,
+    run_topology_lockstep,
 )
 from protocols.codec import encode
 from protocols.keys import fleet_key, robot_key
@@ -551,8 +551,8 @@ def test_a_change_never_lifts_an_operator_hold_or_an_estop() -> None:
 
 
 def test_the_latches_a_change_lifts_are_those_the_supervisor_sets() -> None:
-    from convoy_runtime.safety import SafetyInputs, SafetySupervisor
-    from convoy_runtime.topology import _CHANGE_LATCHES
+    from convoy_runtime.engine.safety import SafetyInputs, SafetySupervisor
+    from convoy_runtime.engine.topology import _CHANGE_LATCHES
 
     seen = []
     for stale in ({"predecessor_age_s": 9.0}, {"planner_age_s": 9.0},
