@@ -539,8 +539,12 @@ class Agent:
             self._open()
             self._declare()
         except ConvoyError as exc:
-            log.error("%s", exc)
             self._shutdown()
+            if stop.is_set():
+                # A signal while waiting for the router is a stop, not a failure.
+                log.info("stopped before the start completed: %s", exc)
+                return EXIT_OK
+            log.error("%s", exc)
             return EXIT_RUNTIME
         period_s = 1.0 / self.s.publish.pose_rate_hz
         status_period_s = 1.0 / self.s.publish.status_rate_hz

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import threading
+import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -48,6 +50,43 @@ _PRIORITY = {
 _ATTEMPT_MS = 2000
 """One attempt of a client waiting for its router (retried while ``connect_timeout_ms`` < 0)."""
 
+_RETRY_MIN_S = 0.25
+_RETRY_MAX_S = 2.0
+"""Least time between two attempts of a waiting client (doubling from min to max): an attempt
+that fails at once (refused, no route) must not turn the wait into a busy loop."""
+
+_STILL_WAITING_S = 60.0
+"""A waiting client says it is still waiting this often (the first miss is logged at once)."""
+
+_RUST_LOCATION = re.compile(r"\s*\bat\s+\S+\.rs:\d+\.?")
+_NO_ROUTER = re.compile(r"Unable to connect to any of \[(?P<endpoints>[^\]]*)\]"
+                        r"(?P<timeout>\. Timeout)?")
+
+
+def router_absent(exc: BaseException) -> bool:
+    """True if a failed ``zenoh.open`` means only that no router answered at the endpoints
+    (the one error worth waiting out); any other error (TLS files, shared memory, a bad
+    endpoint) is reported as it is."""
+    return _NO_ROUTER.search(str(exc)) is not None
+
+
+def describe_zenoh_error(exc: BaseException | str) -> str:
+    """One line for a person: the cause as Zenoh gives it, without Rust source locations.
+
+    ``Unable to connect to any of [Single(tcp/127.0.0.1:1)]. Timeout! at /…/orchestrator.rs:388.``
+    becomes ``no router answered at tcp/127.0.0.1:1 (timed out)``. The full text belongs in the
+    debug log.
+    """
+    text = str(exc)
+    match = _NO_ROUTER.search(text)
+    if match is not None:
+        endpoints = re.findall(r"\(([^()]*)\)", match["endpoints"]) or [match["endpoints"]]
+        how = "timed out" if match["timeout"] else "refused or unreachable"
+        return f"no router answered at {', '.join(endpoints)} ({how})"
+    text = _RUST_LOCATION.sub("", text)
+    text = " ".join(text.split()).replace("[", "").replace("]", "")
+    return text.rstrip(" .!") or "unknown Zenoh error"
+
 
 def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     """Turn the ``[zenoh]`` settings section into a ``zenoh.Config``.
@@ -62,7 +101,10 @@ def build_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         try:
             conf.insert_json5(path, json.dumps(value))
         except zenoh.ZError as exc:
-            raise BusError(f"zenoh config {path} = {value!r} rejected: {exc}") from None
+            log.debug("zenoh config %s = %r: %s", path, value, exc)
+            raise BusError(
+                f"zenoh config {path} = {value!r} rejected: {describe_zenoh_error(exc)}"
+            ) from None
 
     put("mode", settings.mode)
     put("connect/endpoints", list(settings.connect))
@@ -127,37 +169,76 @@ class _ZenohPublisher(Publisher):
             log.debug("publisher undeclare: %s", exc)
 
 
+class NoRouterError(BusError):
+    """No router answered at a client's endpoints (the session was not opened)."""
+
+
+def _open_error(mode: str, endpoints: str, exc: BaseException, *, stopped: bool) -> BusError:
+    cause = describe_zenoh_error(exc)
+    what = (f"stopped while waiting for a Zenoh {mode} session" if stopped
+            else f"cannot open a Zenoh {mode} session")
+    where = "" if endpoints in cause else f" (endpoints: {endpoints})"
+    kind = NoRouterError if router_absent(exc) else BusError
+    return kind(f"{what}{where}: {cause}")
+
+
 class ZenohBus(Bus):
     """A :class:`Bus` on a Zenoh session opened from ``settings``.
 
-    A client whose ``connect_timeout_ms`` is -1 waits for its router, retrying every 2 s
-    (logging each miss) until it answers or ``stop`` is set.
+    A client whose ``connect_timeout_ms`` is -1 waits for its router: while no router answers
+    at its endpoints it retries (each attempt up to 2 s, at least 0.25 s apart, doubling to
+    2 s), logs the first miss and then once a minute, and gives up when ``stop`` is set. Any
+    other error opening the session is raised at once.
 
     Raises:
         BusError: the session could not be opened (bad endpoint, TLS files missing, router
-            unreachable within ``connect_timeout_ms``, or ``stop`` set while waiting).
+            unreachable within ``connect_timeout_ms``, or ``stop`` set while waiting). The
+            message names the endpoints and the cause on one line; Zenoh's full text is in
+            the debug log.
     """
 
     def __init__(self, settings: ZenohSettings, *, node_id: str,
                  stop: threading.Event | None = None) -> None:
         super().__init__(node_id)
         self.settings = settings
-        endpoints = ", ".join(settings.connect or settings.listen) or "(none)"
+        named = {"router": settings.listen, "client": settings.connect}.get(
+            settings.mode, [*settings.connect, *settings.listen])
+        endpoints = ", ".join(named) or "(none)"
         wait = (settings.mode == "client" and settings.connect_timeout_ms < 0
                 and not settings.exit_on_connect_failure)
+        pause = stop if stop is not None else threading.Event()
+        backoff_s = _RETRY_MIN_S
+        attempts = 0
+        first_miss = next_note = 0.0
+        last_error: BaseException | None = None
         config = build_zenoh_config(settings)
         while True:
+            started = time.monotonic()
             try:
                 self.session = zenoh.open(config)
                 break
             except zenoh.ZError as exc:
-                if not wait or (stop is not None and stop.is_set()):
-                    raise BusError(
-                        f"cannot open a Zenoh {settings.mode} session (endpoints: {endpoints}): "
-                        f"{exc}"
-                    ) from None
-                log.warning("no Zenoh router at %s yet; retrying", endpoints)
-                config = build_zenoh_config(settings)
+                attempts += 1
+                log.debug("zenoh.open (%s, endpoints %s), attempt %d: %s", settings.mode,
+                          endpoints, attempts, exc)
+                if not (wait and router_absent(exc)) or pause.is_set():
+                    raise _open_error(settings.mode, endpoints, exc,
+                                      stopped=wait and pause.is_set()) from None
+                last_error = exc
+            now = time.monotonic()
+            if attempts == 1:
+                first_miss, next_note = now, now + _STILL_WAITING_S
+                log.warning("no Zenoh router answers at %s yet; waiting for it", endpoints)
+            elif now >= next_note:
+                next_note = now + _STILL_WAITING_S
+                log.info("still waiting for a Zenoh router at %s (%d attempts in %.0f s)",
+                         endpoints, attempts, now - first_miss)
+            # The attempt's own wait counts towards the pause; a stop ends the pause at once.
+            if pause.wait(max(0.0, backoff_s - (now - started))):
+                assert last_error is not None
+                raise _open_error(settings.mode, endpoints, last_error, stopped=True)
+            backoff_s = min(2 * backoff_s, _RETRY_MAX_S)
+            config = build_zenoh_config(settings)
         self._closed = False
         self._declared: list[Subscription] = []
 

@@ -80,13 +80,12 @@ def open_operator_bus(settings: ProcessSettings, *, node_id: str) -> ZenohBus:
         BusError: no router answers at the configured endpoints; the message says how to start
             one or which option points elsewhere.
     """
-    from convoy_runtime.bus.zenoh_bus import ZenohBus
+    from convoy_runtime.bus.zenoh_bus import NoRouterError, ZenohBus
 
-    endpoints = ", ".join(settings.zenoh.connect) or "(no endpoint)"
     try:
         return ZenohBus(settings.zenoh, node_id=node_id)
-    except BusError as exc:
+    except NoRouterError as exc:
+        # Other errors (TLS files, a bad endpoint) are not about a missing router: as they are.
         raise BusError(
-            f"no router at {endpoints}: start one with `convoy router` or pass --connect "
-            f"ENDPOINT ({exc})"
+            f"{exc}; start one with `convoy router` or pass --connect ENDPOINT"
         ) from None
