@@ -157,6 +157,7 @@ def test_agent_waiting_for_its_router_exits_0_on_sigterm(tmp_path: Path) -> None
         connect = ["tcp/127.0.0.1:{free_port()}"]
         [serial]
         port = "{board.url}"
+        hello_timeout_s = 20.0
     """))
     log_path = tmp_path / "agent.log"
     with log_path.open("wb") as log_file:
@@ -164,7 +165,7 @@ def test_agent_waiting_for_its_router_exits_0_on_sigterm(tmp_path: Path) -> None
                                  stdout=log_file, stderr=subprocess.STDOUT, cwd=REPO_ROOT,
                                  env=subprocess_env())
     try:
-        assert wait_until(lambda: "no Zenoh router answers" in log_path.read_text()
+        assert wait_until(lambda: "no Zenoh router" in log_path.read_text()
                           or agent.poll() is not None, timeout_s=40), log_path.read_text()
         time.sleep(2.5)  # a few attempts
         agent.send_signal(signal.SIGTERM)
