@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import configparser
+import fnmatch
 import os
 import re
 import shutil
@@ -79,7 +80,7 @@ def _rules() -> list[list[tuple[str, str, str]]]:
 
 def test_udev_rules_parse_and_name_the_devices() -> None:
     rules = _rules()
-    assert len(rules) == 3
+    assert len(rules) == 5
     links: dict[str, set[tuple[str, str]]] = {}
     for tokens in rules:
         d = {k: v for k, _op, v in tokens}
@@ -89,7 +90,8 @@ def test_udev_rules_parse_and_name_the_devices() -> None:
         assert ("SYMLINK", "+=") in {(k, op) for k, op, _v in tokens}
         assert d["GROUP"] == "dialout" and d["MODE"] == "0660"
         links.setdefault(d["SYMLINK"], set()).add((d["ATTRS{idVendor}"], d["ATTRS{idProduct}"]))
-    assert links == {"convoy-arduino": {("2341", "0043"), ("2341", "0001")},
+    assert links == {"convoy-arduino": {("2341", "0043"), ("2341", "0001"), ("1a86", "7523"),
+                                        ("0403", "6001")},
                      "convoy-lidar": {("15d1", "0000")}}
     lines = (DEPLOY / "99-convoy.rules").read_text().splitlines()
     for index, line in enumerate(lines):
@@ -102,6 +104,37 @@ def test_udev_rules_parse_and_name_the_devices() -> None:
             assert any("PLACE FOR THE SERIAL" in c for c in comments), \
                 f"rule on line {index + 1} has no documented place for the serial"
     assert any("ATTRS{serial}" in k for tokens in rules for k, _o, _v in tokens)
+
+
+def _links_for(attrs: dict[str, str]) -> set[str]:
+    """The SYMLINKs the rules give a tty whose USB parent has ``attrs`` (udev's glob match:
+    an attribute the device lacks matches no pattern, not even "?*")."""
+    links = set()
+    for tokens in _rules():
+        matched = True
+        for key, op, value in tokens:
+            if op not in ("==", "!=") or not key.startswith("ATTRS{"):
+                continue
+            name = key[len("ATTRS{"):-1]
+            hit = name in attrs and fnmatch.fnmatchcase(attrs[name], value)
+            matched = matched and (hit if op == "==" else not hit)
+        if matched:
+            links |= {v for k, op, v in tokens if k == "SYMLINK"}
+    return links
+
+
+@pytest.mark.parametrize(("board", "attrs", "link"), [
+    ("genuine Uno R3", {"idVendor": "2341", "idProduct": "0043", "serial": "85736323838351F0A1C1"},
+     "convoy-arduino"),
+    ("CH340 clone (no serial number)", {"idVendor": "1a86", "idProduct": "7523"},
+     "convoy-arduino"),
+    ("FTDI FT232R board", {"idVendor": "0403", "idProduct": "6001", "serial": "A9M9DV3R"},
+     "convoy-arduino"),
+    ("URG-04LX", {"idVendor": "15d1", "idProduct": "0000"}, "convoy-lidar"),
+    ("a CP2102 adapter", {"idVendor": "10c4", "idProduct": "ea60", "serial": "0001"}, None),
+])
+def test_udev_rules_name_each_board(board: str, attrs: dict[str, str], link: str | None) -> None:
+    assert _links_for(attrs) == ({link} if link else set()), board
 
 
 def test_udev_rules_pass_udevadm_verify_when_available() -> None:
@@ -166,7 +199,8 @@ def test_install_sh_dry_run_on_the_real_root_plans_the_system_steps(tmp_path: Pa
     assert proc.returncode == 0, proc.stdout + proc.stderr
     out = proc.stdout
     assert "would run: systemctl enable convoy-agent.service" in out
-    assert "would run: udevadm control --reload" in out
+    # udev is reloaded where it runs (tests/test_install_sh.py stands in for both cases).
+    assert ("would run: udevadm control --reload" in out) or ("udev is not running here" in out)
     assert ("would run: useradd" in out) or ("would run: usermod" in out)
     assert "dialout" in out
     assert "would run: systemctl restart" not in out  # only with --start
