@@ -13,7 +13,8 @@ the target fails the bundle with a message naming the package.
 Layout of ``--out DIR``::
 
     wheels/*.whl              the wheelhouse (project wheel + dependencies)
-    MANIFEST.json             what is in it: name, version, tags, size, sha256 of each wheel
+    MANIFEST.json             what is in it: name, version, tags, size, sha256 of each wheel,
+                              and the build's time and source revision (git describe)
     robot.toml                a robot config template (edit robot_id, role, router address)
     deploy/                   convoy-agent.service, 99-convoy.rules, install.sh
 """
@@ -27,6 +28,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -231,6 +233,16 @@ def _build_project_wheel(source: Path, dest: Path, timeout_s: float) -> Path:
     return built[-1]
 
 
+def _source_revision(source: Path) -> str:
+    """``git describe --always --dirty`` of the source tree, or "" outside a git checkout."""
+    try:
+        proc = subprocess.run(["git", "-C", str(source), "describe", "--always", "--dirty"],
+                              capture_output=True, text=True, timeout=10, check=False)
+    except (OSError, subprocess.TimeoutExpired):
+        return ""
+    return proc.stdout.strip() if proc.returncode == 0 else ""
+
+
 def _sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with path.open("rb") as fh:
@@ -331,8 +343,15 @@ def build_bundle(
             raise BundleError(f"deploy file {deploy_src / name} is missing from the source tree")
         shutil.copy2(deploy_src / name, deploy_out / name)
         result.copied.append(f"deploy/{name}")
+    project = next(w for w in result.wheels if w["name"] == "convoy-runtime")
     manifest = {
         "convoy_runtime": __version__,
+        # Which build this is (the version number alone does not change between rebuilds;
+        # install.sh reinstalls the project wheel whatever its version, and `convoy doctor`
+        # on the robot shows these two).
+        "built_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "source_revision": _source_revision(src),
+        "project_wheel_sha256": project["sha256"],
         "platform": target.name,
         "python": python,
         "requirements": requirements,

@@ -49,7 +49,8 @@ def fail(message: str, *, code: int = 2) -> NoReturn:
     """Print ``message`` as an error on stderr and exit with ``code``."""
     from rich.console import Console
 
-    Console(stderr=True).print(f"[bold red]error:[/] {message}", highlight=False)
+    # soft_wrap: one line however narrow the terminal (it wraps it, the text has no breaks).
+    Console(stderr=True).print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -127,7 +128,11 @@ def config_check(
 ) -> None:
     """Validate a config file (and the CONVOY_ environment) as the process would.
 
-    Example: convoy config check robots/examples/r1.toml
+    Examples:
+
+      convoy config dump --role follower > r1.toml && convoy config check r1.toml
+
+      convoy config check /etc/convoy/robot.toml   # on a robot, after install.sh
     """
     from convoy_runtime.config import load_settings
 
@@ -175,14 +180,21 @@ def doctor(
     ] = None,
     timeout_s: Annotated[float, typer.Option(help="How long to wait for the endpoint.")] = 3.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    config: Annotated[
+        Path | None, typer.Option(help="A robot config to check (default: /etc/convoy/robot.toml "
+                                       "if it exists).")
+    ] = None,
 ) -> None:
     """Check this machine: versions, Python, serial ports, and a router's reachability.
+
+    On a robot (/etc/convoy/robot.toml, or --config) the config must load and its serial
+    devices must exist; it exits 1 if something needed is missing.
 
     Example: convoy doctor --endpoint tcp/192.168.1.10:7447
     """
     from convoy_runtime.doctor import run_doctor
 
-    report = run_doctor(endpoint=endpoint, timeout_s=timeout_s)
+    report = run_doctor(endpoint=endpoint, timeout_s=timeout_s, config=config)
     if as_json:
         typer.echo(json.dumps(report, indent=2))
     else:
