@@ -261,10 +261,22 @@ def bench_camera(
 def bench_agent(
     duration: Annotated[float, typer.Option(help="Measurement window (s).")] = 30.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    role: Annotated[str, typer.Option(
+        help="Which agent to measure: follower, or leader (streaming the URG at 10 Hz).")
+    ] = "follower",
+    camera: Annotated[bool, typer.Option(
+        help="The follower also streams its camera (as the column's last robot does).")
+    ] = False,
 ) -> None:
-    """A follower agent's CPU, memory and pose → SET_WHEELS latency (leader + 1 follower).
+    """An agent's CPU, memory and pose → SET_WHEELS latency (leader + 1 follower).
 
-    Example: convoy bench agent --json
+    Examples:
+
+      convoy bench agent --json
+
+      convoy bench agent --role follower --camera
+
+      convoy bench agent --role leader --duration 20
     """
     from rich.progress import Progress
 
@@ -272,10 +284,12 @@ def bench_agent(
 
     try:
         with Progress(transient=True, disable=as_json) as progress:
-            task = progress.add_task("measuring the follower", total=duration)
+            task = progress.add_task(f"measuring the {role}", total=duration)
             result = run_agent_bench(
-                duration_s=duration,
+                duration_s=duration, role=role, camera=camera,
                 progress=lambda done, total: progress.update(task, completed=done))
+    except ValueError as exc:
+        fail(str(exc))
     except RuntimeError as exc:
         fail(str(exc), code=3)
     if as_json:
