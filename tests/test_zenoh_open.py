@@ -106,14 +106,14 @@ def test_a_tool_fails_after_one_attempt_naming_endpoint_and_cause() -> None:
     with pytest.raises(NoRouterError) as err:
         ZenohBus(settings, node_id="tool")
     text = str(err.value)
-    assert text == f"cannot open a Zenoh client session: no router answered at {endpoint} " \
+    assert text == f"cannot open a Zenoh client session: no router at {endpoint} " \
                    "(timed out)"
 
 
 @pytest.mark.parametrize(("raw", "shown"), [
-    (NO_ROUTER, "no router answered at tcp/127.0.0.1:9 (timed out)"),
+    (NO_ROUTER, "no router at tcp/127.0.0.1:9 (timed out)"),
     ("Unable to connect to any of [Single(tcp/a:1), Single(tcp/b:2)]!  at /x/orchestrator.rs:447.",
-     "no router answered at tcp/a:1, tcp/b:2 (refused or unreachable)"),
+     "no router at tcp/a:1, tcp/b:2 (refused or unreachable)"),
     (SHM, "Unable to create POSIX shm segment: OS error 13"),
     ("Can not create a new TCP listener bound to tcp/1.2.3.4:7000: [1.2.3.4:7000: Cannot assign "
      "requested address (os error 99) at /r/zenoh-link-commons/src/tcp.rs:61.] at "
@@ -138,7 +138,7 @@ def test_convoy_status_without_router_says_endpoint_and_cause_in_one_line() -> N
     assert proc.returncode != 0
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1, proc.stderr
-    assert endpoint in lines[0] and "no router answered" in lines[0]
+    assert endpoint in lines[0] and "no router at" in lines[0]
     assert ".rs:" not in proc.stderr and "cargo" not in proc.stderr
 
 

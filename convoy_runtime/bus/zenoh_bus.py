@@ -74,7 +74,7 @@ def describe_zenoh_error(exc: BaseException | str) -> str:
     """One line for a person: the cause as Zenoh gives it, without Rust source locations.
 
     ``Unable to connect to any of [Single(tcp/127.0.0.1:1)]. Timeout! at /…/orchestrator.rs:388.``
-    becomes ``no router answered at tcp/127.0.0.1:1 (timed out)``. The full text belongs in the
+    becomes ``no router at tcp/127.0.0.1:1 (timed out)``. The full text belongs in the
     debug log.
     """
     text = str(exc)
@@ -82,7 +82,7 @@ def describe_zenoh_error(exc: BaseException | str) -> str:
     if match is not None:
         endpoints = re.findall(r"\(([^()]*)\)", match["endpoints"]) or [match["endpoints"]]
         how = "timed out" if match["timeout"] else "refused or unreachable"
-        return f"no router answered at {', '.join(endpoints)} ({how})"
+        return f"no router at {', '.join(endpoints)} ({how})"
     text = _RUST_LOCATION.sub("", text)
     text = " ".join(text.split()).replace("[", "").replace("]", "")
     return text.rstrip(" .!") or "unknown Zenoh error"
