@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.bench.agent import TARGETS, run_agent_bench
+from convoy_runtime.tools.bench.agent import TARGETS, run_agent_bench
 from tests.conftest import REPO_ROOT, subprocess_env
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.launch import Fleet, FleetOptions, plan_fleet
+from convoy_runtime.tools.launch import Fleet, FleetOptions, plan_fleet
 from tests import armhf
 
 pytestmark = [pytest.mark.slow, pytest.mark.integration, pytest.mark.timeout(3000)]

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from convoy_runtime.bundle import _robot_config_template
 from convoy_runtime.cli.main import app
+from convoy_runtime.tools.bundle import _robot_config_template
 
 REPO = Path(__file__).resolve().parents[1]
 README = (REPO / "README.md").read_text()
@@ -113,7 +113,7 @@ def test_doctor_names_a_bad_robot_config(tmp_path: Path) -> None:
 
 def test_doctor_on_a_laptop_only_lists_devices(monkeypatch: pytest.MonkeyPatch,
                                                tmp_path: Path) -> None:
-    import convoy_runtime.doctor as doctor
+    import convoy_runtime.tools.doctor as doctor
 
     monkeypatch.setattr(doctor, "ROBOT_CONFIG", tmp_path / "none.toml")
     result = runner.invoke(app, ["doctor", "--json"])

@@ -15,15 +15,15 @@ from typing import Any
 import pytest
 import zenoh
 
-import convoy_runtime.bus.zenoh_bus as zb
-from convoy_runtime.bus.zenoh_bus import (
+import convoy_runtime.engine.bus.zenoh_bus as zb
+from convoy_runtime.engine.bus.zenoh_bus import (
     NoRouterError,
     ZenohBus,
     describe_zenoh_error,
     router_absent,
 )
-from convoy_runtime.config import ZenohSettings
-from convoy_runtime.errors import BusError
+from convoy_runtime.engine.config import ZenohSettings
+from convoy_runtime.engine.errors import BusError
 from tests.conftest import REPO_ROOT, free_port, subprocess_env, wait_until
 
 NO_ROUTER = ("Unable to connect to any of [Single(tcp/127.0.0.1:9)]. Timeout! at "
@@ -146,7 +146,7 @@ def test_convoy_status_without_router_says_endpoint_and_cause_in_one_line() -> N
 @pytest.mark.timeout(90)
 def test_agent_waiting_for_its_router_exits_0_on_sigterm(tmp_path: Path) -> None:
     """The robot's service stops cleanly (exit 0) while it still waits for the laptop."""
-    from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
+    from convoy_runtime.tools.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 
     board = VirtualArduinoServer(VirtualArduino(ticks_per_rev=1440), self_step_hz=100.0)
     board.start()
