@@ -55,7 +55,8 @@ def fail(message: str, *, code: int = 2) -> NoReturn:
     """Print ``message`` as an error on stderr and exit with ``code``."""
     from rich.console import Console
 
-    Console(stderr=True).print(f"[bold red]error:[/] {message}", highlight=False)
+    # soft_wrap: one line however narrow the terminal (it wraps it, the text has no breaks).
+    Console(stderr=True).print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
