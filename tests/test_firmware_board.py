@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from convoy_runtime.bus.memory import MemoryBus
+from convoy_runtime.errors import ConfigError
 from convoy_runtime.sim.firmware_board import FirmwareBoard
 from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from convoy_runtime.sim.world import WorldRunner
@@ -279,3 +280,43 @@ def test_bench_firmware_prints_its_figures() -> None:
     assert 50 < figures["uart"]["margin_pct"] < 100
     assert 0 < figures["memory"]["flash_bytes"] <= 0.75 * 32768
     assert 0 < figures["memory"]["ram_bytes"] <= 0.6 * 2048
+
+
+def test_board_settings_select_per_robot_and_refuse_bad_values(tmp_path: Path) -> None:
+    settings = WorldSettings(board="firmware", robots=[
+        SimRobot(id="r1", x_m=1.0, y_m=1.0), SimRobot(id="r2", x_m=2.0, y_m=1.0, board="python")])
+    assert [settings.board_of(r) for r in settings.robots] == ["firmware", "python"]
+    assert WorldSettings().board == "python"  # the fast default
+    with pytest.raises(ValueError, match="board"):
+        WorldSettings(board="arduino")
+    missing = tmp_path / "nope.elf"
+    with pytest.raises(ConfigError, match=str(missing)):
+        WorldRunner(WorldSettings(board="firmware", firmware=FirmwareSimSettings(
+            elf=str(missing)), robots=[SimRobot(id="r1", x_m=1.0, y_m=1.0)]), bus=MemoryBus())
+
+
+def test_a_misplaced_robot_leaves_no_bridge_running() -> None:
+    before = _bridges()
+    with pytest.raises(ConfigError, match="overlaps"):
+        WorldRunner(WorldSettings(board="firmware", robots=[
+            SimRobot(id="r1", x_m=1.0, y_m=1.0), SimRobot(id="r2", x_m=1.05, y_m=1.0)]),
+            bus=MemoryBus())
+    deadline = time.monotonic() + 3.0
+    while _bridges() - before and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _bridges() - before
+
+
+def _bridges() -> set[int]:
+    """Pids of this process's board bridges."""
+    pids = set()
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+                cmd = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"board_bridge" in cmd and int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid():
+                pids.add(int(entry.name))
+    return pids

@@ -35,7 +35,7 @@ from pathlib import Path
 from convoy_runtime.bus.base import Bus, Received, Subscription
 from convoy_runtime.config import GeometrySettings
 from convoy_runtime.errors import ConfigError, DeviceError
-from convoy_runtime.sim.firmware_board import FirmwareBoard
+from convoy_runtime.sim.firmware_board import FirmwareBoard, build_firmware
 from convoy_runtime.sim.raycast import cast_rays
 from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from convoy_runtime.sim.virtual_camera import CameraRenderer, VirtualCameraServer
@@ -647,14 +647,19 @@ class WorldRunner:
             world_map = load_map(path) if path is not None else open_floor()
         self.world = World(world_map, seed=settings.seed)
         self._boards: list[FirmwareBoard] = []
+        self._built: tuple[Path, Path] | None = None
         self._lock = threading.Lock()
         self._slots: dict[str, _Slot] = {}
         history_len = max(4, math.ceil(_HISTORY_S / settings.dt_s) + 2)
         for index, robot in enumerate(settings.robots):
             geometry = settings.geometry_of(robot)
             params = RobotParams.from_settings(geometry, settings.dynamics_of(robot))
-            self.world.add_robot(robot.id, x_m=robot.x_m, y_m=robot.y_m, yaw_rad=robot.yaw_rad,
-                                 params=params)
+            try:
+                self.world.add_robot(robot.id, x_m=robot.x_m, y_m=robot.y_m,
+                                     yaw_rad=robot.yaw_rad, params=params)
+            except ConfigError:
+                self._close_boards()  # the bridges of the robots placed before it
+                raise
             arduino: VirtualArduino | FirmwareBoard
             if settings.board_of(robot) == "firmware":
                 arduino = self._firmware_board(geometry.ticks_per_rev,
@@ -708,11 +713,15 @@ class WorldRunner:
     def _firmware_board(self, ticks_per_rev: int, full_duty_speed_radps: float) -> FirmwareBoard:
         fw = self.settings.firmware
         try:
+            if self._built is None and not (fw.elf and fw.bridge):
+                self._built = build_firmware()  # once for every board (make is incremental)
+            elf = Path(fw.elf) if fw.elf else self._built[0] if self._built else None
+            bridge = Path(fw.bridge) if fw.bridge else self._built[1] if self._built else None
             board = FirmwareBoard(
                 ticks_per_rev=ticks_per_rev,
                 boot_delay_s=fw.boot_delay_ms / 1000.0,
-                elf=Path(fw.elf) if fw.elf else None,
-                bridge=Path(fw.bridge) if fw.bridge else None,
+                elf=elf,
+                bridge=bridge,
                 full_duty_speed_radps=full_duty_speed_radps,
             )
         except BaseException:
@@ -1171,24 +1180,30 @@ class WorldRunner:
 
     def _check_board(self, slot: _Slot) -> None:
         """A firmware board whose AVR clock fell behind real time by more than ``max_lag_ms``
-        (or whose bridge died) is a fault, not slower physics: the world cuts its power
-        (the port closes, the motors stop, as if unplugged) and reports ``board_fault``."""
+        beyond the world's own lateness (or whose bridge died) is a fault, not slower physics:
+        the world cuts its power (the port closes, the motors stop, as if unplugged) and
+        reports ``board_fault``. A stall of the whole machine delays the world's own ticks as
+        much; that is the world's overrun (counted), not the board's fault."""
         board = slot.arduino
         assert isinstance(board, FirmwareBoard)
         lag_s = board.lag_s
+        now_s = time.monotonic()
         with self._lock:
             self._stats.board_max_lag_s = max(self._stats.board_max_lag_s, lag_s)
+            world_late_s = max((late for t, late in self._late_ticks if t >= now_s - 1.0),
+                               default=0.0)
         if slot.faulted or not slot.plugged:
             return
         limit_s = self.settings.firmware.max_lag_ms / 1000.0
-        if lag_s <= limit_s and board.alive:
+        if lag_s - world_late_s <= limit_s and board.alive:
             return
         slot.faulted = True
         with self._lock:
             self._stats.board_faults += 1
         why = ("its bridge exited" if not board.alive
-               else f"its AVR clock is {lag_s * 1000:.0f} ms behind real time (limit "
-                    f"{limit_s * 1000:.0f} ms): this machine cannot run it in real time")
+               else f"its AVR clock is {lag_s * 1000:.0f} ms behind real time, the world "
+                    f"{world_late_s * 1000:.0f} ms (limit {limit_s * 1000:.0f} ms beyond the "
+                    "world's): this machine cannot run it in real time")
         log.error("%s: firmware board fault, board powered off: %s", slot.id, why)
         self._publish_event(SimEvent(kind=SimEventKind.BOARD_FAULT, robots=(slot.id,),
                                      sim_time_s=self.world.sim_time_s, sender=self._bus.node_id))

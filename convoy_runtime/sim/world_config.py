@@ -115,9 +115,10 @@ class FirmwareSimSettings(Section):
     )
     max_lag_ms: float = Field(
         250.0, gt=0, le=1000,
-        description="A bridge whose AVR clock falls this far behind real time is a fault: the "
-        "world cuts the board's power (its port closes) and reports board_fault. Below the "
-        "300 ms motor watchdog, so a board that lags less still keeps its TTL promise.",
+        description="A bridge whose AVR clock falls this far further behind real time than the "
+        "world's own ticks (in the last second) is a fault: the world cuts the board's power "
+        "(its port closes) and reports board_fault. Below the 300 ms motor watchdog, so a "
+        "board that lags less still keeps its TTL promise.",
     )
 
 
