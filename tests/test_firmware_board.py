@@ -320,3 +320,11 @@ def _bridges() -> set[int]:
             if b"board_bridge" in cmd and int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid():
                 pids.add(int(entry.name))
     return pids
+
+
+def test_bridge_runs_at_the_priority_asked(built: tuple[Path, Path, Path]) -> None:
+    elf, _, bridge = built
+    # A positive nice needs no privilege; the world asks for -10 (CAP_SYS_NICE) by default.
+    with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge, nice=5) as board:
+        assert os.getpriority(os.PRIO_PROCESS, board.pid) == 5
+    assert FirmwareSimSettings().nice == -10

@@ -24,11 +24,15 @@ Figures:
     (11520 B/s), and the margin left on the busier direction.
 ``memory``
     flash (.text + .data) and static RAM (.data + .bss + .noinit) of the ELF.
+``bridge_cpu_pct``
+    the CPU the board bridge used during the drive, in percent of one core (what one firmware
+    board costs the machine that simulates it).
 """
 
 from __future__ import annotations
 
 import math
+import os
 import statistics
 import subprocess
 import threading
@@ -103,6 +107,15 @@ def _ack_cycle(board: FirmwareBoard, seq: int) -> int | None:
     return None
 
 
+def _cpu_s(pid: int) -> float:
+    """User + system CPU time of process ``pid`` (Linux /proc), seconds; 0 if unknown."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _memory(elf: Path) -> dict[str, int]:
     try:
         out = subprocess.run(["avr-size", "-A", str(elf)], capture_output=True, text=True,
@@ -157,6 +170,7 @@ def run_firmware_bench(*, step_radps: float = 6.0, hold_s: float = 2.0) -> dict[
         rig.send(Arm())
         time.sleep(0.1)
         stats0 = board.stats
+        cpu0, wall0 = _cpu_s(board.pid), time.monotonic()
         t_step = rig.world.sim_time_s
         last = 0
         end = time.monotonic() + hold_s
@@ -164,6 +178,7 @@ def run_firmware_bench(*, step_radps: float = 6.0, hold_s: float = 2.0) -> dict[
             last = rig.send(SetWheels(round(step_radps * 1000), round(step_radps * 1000), 300))
             time.sleep(0.05)
         stats1 = board.stats
+        cpu_pct = 100.0 * (_cpu_s(board.pid) - cpu0) / (time.monotonic() - wall0)
         profile = board.profile()
         time.sleep(0.5)  # silence: the motor watchdog stops the motors
         ack = _ack_cycle(board, last)
@@ -201,6 +216,7 @@ def run_firmware_bench(*, step_radps: float = 6.0, hold_s: float = 2.0) -> dict[
             },
             "memory": _memory(elf),
             "bridge_max_lag_ms": round(board.stats.max_lag_s * 1000, 1),
+            "bridge_cpu_pct": round(cpu_pct, 1),
         }
     finally:
         rig.close()
@@ -240,4 +256,6 @@ def print_firmware_bench(result: dict[str, Any]) -> None:
                   f"{mem['ram_bytes']} of {mem['ram_total']} B "
                   f"({100 * mem['ram_bytes'] / mem['ram_total']:.1f} %)")
     table.add_row("bridge's worst lag behind real time", f"{result['bridge_max_lag_ms']} ms")
+    table.add_row("bridge CPU while driving (main-loop profiling on)",
+                  f"{result['bridge_cpu_pct']} % of a core")
     Console().print(table)

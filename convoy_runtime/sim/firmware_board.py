@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import socket
 import struct
 import subprocess
@@ -195,6 +196,8 @@ class FirmwareBoard:
         record: keep :attr:`events` (frames, duty changes, boots with their AVR cycle).
         full_duty_speed_radps: the motor's no-load wheel speed at 100 % duty; scales
             :attr:`wheel_setpoints_radps`, what the world's motor model is driven towards.
+        nice: scheduling priority asked for the bridge (``setpriority``); a negative value
+            needs CAP_SYS_NICE and is skipped, with a log line, where it is refused.
     """
 
     def __init__(
@@ -208,6 +211,7 @@ class FirmwareBoard:
         profile: bool = False,
         record: bool = False,
         full_duty_speed_radps: float = 10.2,
+        nice: int = 0,
     ) -> None:
         if ticks_per_rev <= 0:
             raise ValueError(f"ticks_per_rev must be positive, got {ticks_per_rev}")
@@ -261,6 +265,12 @@ class FirmwareBoard:
             raise DeviceError(f"cannot start the board bridge {bridge}: {exc}") from None
         finally:
             child.close()
+        if nice:
+            try:
+                os.setpriority(os.PRIO_PROCESS, self._proc.pid, nice)
+            except OSError as exc:
+                log.info("board bridge keeps its priority (nice %d refused: %s)", nice,
+                         exc.strerror)
         self._ready = threading.Event()
         self._reader = threading.Thread(target=self._read_loop, name="firmware-board",
                                         daemon=True)

@@ -723,6 +723,7 @@ class WorldRunner:
                 elf=elf,
                 bridge=bridge,
                 full_duty_speed_radps=full_duty_speed_radps,
+                nice=fw.nice,
             )
         except BaseException:
             self._close_boards()

@@ -120,6 +120,12 @@ class FirmwareSimSettings(Section):
         "(its port closes) and reports board_fault. Below the 300 ms motor watchdog, so a "
         "board that lags less still keeps its TTL promise.",
     )
+    nice: int = Field(
+        -10, ge=-20, le=19,
+        description="Scheduling priority asked for each bridge: a simulated MCU must run when "
+        "its time comes, on a loaded machine too (negative needs CAP_SYS_NICE; where it is "
+        "refused the bridge keeps the default priority).",
+    )
 
 
 class LidarSimSettings(Section):
