@@ -16,7 +16,7 @@ import pytest
 
 from convoy_runtime.bus.memory import MemoryBus
 from convoy_runtime.errors import ConfigError
-from convoy_runtime.sim.firmware_board import FirmwareBoard
+from convoy_runtime.sim.firmware_board import FirmwareBoard, FirmwareServer
 from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from convoy_runtime.sim.world import WorldRunner
 from convoy_runtime.sim.world_config import FirmwareSimSettings, SimRobot, WorldSettings
@@ -61,7 +61,7 @@ def test_python_and_firmware_boards_answer_the_same_script(built: tuple[Path, Pa
     with VirtualArduinoServer(python_board, self_step_hz=500) as server:
         expected = run_conformance_script(server.port)
     with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge) as board, \
-            VirtualArduinoServer(board) as server:
+            FirmwareServer(board) as server:
         got = run_conformance_script(server.port)
     assert [s["step"] for s in got] == [s["step"] for s in expected]
     differences = [(e["step"], e, g) for e, g in zip(expected, got, strict=True) if e != g]
@@ -91,7 +91,7 @@ def test_firmware_stops_the_motors_within_the_ttl_and_latches_until_arm(
         built: tuple[Path, Path, Path]) -> None:
     elf, _, bridge = built
     with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge, record=True) as board, \
-            VirtualArduinoServer(board) as server:
+            FirmwareServer(board) as server:
         client = LinkClient(server.port)
         try:
             client.wait_for(Hello)
@@ -129,7 +129,7 @@ def test_firmware_stops_the_motors_within_the_ttl_and_latches_until_arm(
 def test_hardware_watchdog_resets_a_hung_main_loop(built: tuple[Path, Path, Path]) -> None:
     _, test_elf, bridge = built
     with FirmwareBoard(ticks_per_rev=1440, elf=test_elf, bridge=bridge, record=True) as board, \
-            VirtualArduinoServer(board) as server:
+            FirmwareServer(board) as server:
         client = LinkClient(server.port)
         try:
             client.wait_for(Hello)
@@ -145,7 +145,7 @@ def test_hardware_watchdog_resets_a_hung_main_loop(built: tuple[Path, Path, Path
             client.send_raw(raw_wire(0x7F, client.next_seq()))  # test build: hang the loop
             hello = client.wait_for(Hello, since=mark, timeout_s=2.0)
             assert hello.frame.reset_flags & ResetCause.WATCHDOG
-            time.sleep(0.05)  # the bridge reports its counters every 5 ms
+            time.sleep(0.05)  # the bridge reports its counters every 10 ms
             assert board.stats.watchdog_resets == 1
             boot = [e for e in board.events if e.kind == "boot"][boots]
             assert boot.value & ResetCause.WATCHDOG
@@ -169,7 +169,7 @@ def test_hardware_watchdog_resets_a_hung_main_loop(built: tuple[Path, Path, Path
 def test_malformed_frames_are_counted_and_never_acted_on(built: tuple[Path, Path, Path]) -> None:
     elf, _, bridge = built
     with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge) as board, \
-            VirtualArduinoServer(board) as server:
+            FirmwareServer(board) as server:
         client = LinkClient(server.port)
         try:
             client.wait_for(Hello)

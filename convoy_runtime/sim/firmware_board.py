@@ -52,6 +52,7 @@ __all__ = [
     "FirmwareBoard",
     "FirmwareBoardStats",
     "FirmwareProfile",
+    "FirmwareServer",
     "build_firmware",
 ]
 
@@ -246,7 +247,11 @@ class FirmwareBoard:
         self._flags = TelemetryFlags(0)
         self._reset_flags = int(ResetCause.POWER_ON)
         self._hello_seen = False
-        self._replies: dict[str, list[bytes]] = {"k": [], "g": []}
+        self._replies: dict[str, list[bytes]] = {"k": [], "g": [], "l": [], "x": [], "d": []}
+        self._served = False
+        self.connections = 0
+        """Clients the bridge's own TCP port accepted (see :class:`FirmwareServer`)."""
+        self._client_connected = False
         self._reply_cv = threading.Condition(self._lock)
         self._closed = False
         parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -350,7 +355,10 @@ class FirmwareBoard:
             elif kind == "Y":
                 (self._freq,) = struct.unpack("<I", payload)
                 self._ready.set()
-            elif kind in ("k", "g"):
+            elif kind == "c":
+                self.connections, connected = struct.unpack("<IB", payload)
+                self._client_connected = bool(connected)
+            elif kind in self._replies:
                 self._replies[kind].append(payload)
                 self._reply_cv.notify_all()
 
@@ -375,6 +383,8 @@ class FirmwareBoard:
             if self._record:
                 self.events.append(BoardEvent(cycle, "frame", received))
         self._stats.rejected = dict(self._decoder.rejected)
+        if self._served:
+            return  # the bridge wrote these bytes to its client itself
         if self._sink is not None:
             self._sink(data)
         else:
@@ -547,6 +557,41 @@ class FirmwareBoard:
                 self._reply_cv.wait(left)
             return self._replies[reply].pop(0)
 
+    def listen(self, host: str, port: int, *, timeout_s: float = 5.0) -> int:
+        """Have the bridge serve the board's TCP port itself (see :class:`FirmwareServer`).
+
+        Returns:
+            The port bound.
+
+        Raises:
+            DeviceError: the port cannot be bound (the message names it and why).
+        """
+        payload = struct.pack("<HI", port, round(self._boot_delay_s * 1000)) + host.encode()
+        reply = self._request("L", payload, "l", timeout_s)
+        (bound,) = struct.unpack("<i", reply)
+        if bound < 0:
+            raise DeviceError(f"the firmware board cannot listen on {host}:{port}: "
+                              f"{os.strerror(-bound)}")
+        with self._lock:
+            self._served = True
+        return bound
+
+    def unlisten(self, *, timeout_s: float = 5.0) -> None:
+        """Close the served port and its client (the device vanishes)."""
+        self._request("X", b"", "x", timeout_s)
+        with self._lock:
+            self._served = False
+            self._client_connected = False
+
+    def drop_client(self, *, timeout_s: float = 2.0) -> bool:
+        """Close the served client's connection; True if one was connected."""
+        return bool(self._request("D", b"", "d", timeout_s)[0])
+
+    @property
+    def client_connected(self) -> bool:
+        with self._lock:
+            return self._client_connected
+
     def peek(self, address: int, length: int, *, timeout_s: float = 2.0) -> bytes:
         """``length`` bytes of the AVR's data space from ``address`` (RAM or I/O registers)."""
         if not 0 < length <= 255:
@@ -591,3 +636,78 @@ class FirmwareBoard:
             if not self._closed and self._proc.poll() is None:
                 self._proc.kill()
 
+
+
+class FirmwareServer:
+    """The TCP port of a :class:`FirmwareBoard`, served by its bridge directly.
+
+    The same interface as :class:`~convoy_runtime.sim.virtual_arduino.VirtualArduinoServer`
+    (``start``, ``close``, ``port``, ``url``, ``drop_client``, ``poll_input``), but the bytes
+    do not pass through Python: the bridge, which runs the AVR in real time, accepts the
+    client, resets the MCU on each new connection (DTR) and moves the UART's bytes itself. On
+    a loaded machine a relay through the world's process would delay the host's commands on
+    their way to a board whose clock does not wait, and trip its motor watchdog.
+
+    Args:
+        board: the board whose bridge serves the port.
+        host: an IPv4 address to bind.
+        port: TCP port, 0 for a free one; kept across ``close``/``start`` (a replug).
+    """
+
+    def __init__(self, board: FirmwareBoard, *, host: str = "127.0.0.1", port: int = 0) -> None:
+        self._board = board
+        self._host = host
+        self._port = port
+        self._listening = False
+
+    @property
+    def port(self) -> int:
+        """The TCP port served (assigned by ``start`` when constructed with 0)."""
+        return self._port
+
+    @property
+    def url(self) -> str:
+        """The pyserial URL a driver opens: ``socket://HOST:PORT``."""
+        return f"socket://{self._host}:{self._port}"
+
+    @property
+    def connections(self) -> int:
+        """Clients accepted since the board started."""
+        return self._board.connections
+
+    @property
+    def client_connected(self) -> bool:
+        return self._board.client_connected
+
+    def start(self) -> None:
+        """Bind and listen (idempotent while running).
+
+        Raises:
+            DeviceError: the port cannot be bound.
+        """
+        if self._listening:
+            return
+        self._port = self._board.listen(self._host, self._port)
+        self._listening = True
+
+    def close(self) -> None:
+        """Close the port and its client (idempotent)."""
+        if not self._listening:
+            return
+        self._listening = False
+        if self._board.alive:
+            self._board.unlisten()
+
+    def drop_client(self, *, timeout_s: float = 2.0) -> bool:
+        """Close the current client's connection, as if the USB cable were pulled."""
+        return self._listening and self._board.drop_client(timeout_s=timeout_s)
+
+    def poll_input(self) -> None:
+        """Nothing to do: the bridge reads its client as the bytes arrive."""
+
+    def __enter__(self) -> FirmwareServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -35,7 +35,7 @@ from pathlib import Path
 from convoy_runtime.bus.base import Bus, Received, Subscription
 from convoy_runtime.config import GeometrySettings
 from convoy_runtime.errors import ConfigError, DeviceError
-from convoy_runtime.sim.firmware_board import FirmwareBoard, build_firmware
+from convoy_runtime.sim.firmware_board import FirmwareBoard, FirmwareServer, build_firmware
 from convoy_runtime.sim.raycast import cast_rays
 from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from convoy_runtime.sim.virtual_camera import CameraRenderer, VirtualCameraServer
@@ -584,7 +584,7 @@ class _Slot:
     """One robot's devices and bus publisher."""
 
     def __init__(self, robot: SimRobot, arduino: VirtualArduino | FirmwareBoard,
-                 server: VirtualArduinoServer, history_len: int) -> None:
+                 server: VirtualArduinoServer | FirmwareServer, history_len: int) -> None:
         self.robot = robot
         self.id = robot.id
         self.arduino = arduino
@@ -674,7 +674,13 @@ class WorldRunner:
                     # socket:// open flushes its input, which would swallow an instant HELLO).
                     boot_delay_s=0.3,
                 )
-            server = VirtualArduinoServer(arduino, host=settings.host, port=robot.arduino_port)
+            server: VirtualArduinoServer | FirmwareServer
+            if isinstance(arduino, FirmwareBoard):
+                # the bridge serves the port itself: the host's bytes never wait for Python
+                server = FirmwareServer(arduino, host=settings.host, port=robot.arduino_port)
+            else:
+                server = VirtualArduinoServer(arduino, host=settings.host,
+                                              port=robot.arduino_port)
             slot = _Slot(robot, arduino, server, history_len)
             slot.history.append((time.monotonic(), robot.x_m, robot.y_m, robot.yaw_rad))
             if robot.lidar:

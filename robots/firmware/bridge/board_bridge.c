@@ -29,7 +29,12 @@
 #define _GNU_SOURCE
 #include <errno.h>
 #include <math.h>
+#include <arpa/inet.h>
+#include <fcntl.h>
+#include <netinet/in.h>
+#include <netinet/tcp.h>
 #include <poll.h>
+#include <sys/socket.h>
 #include <signal.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -66,6 +71,9 @@
 #define M_PEEK 'K'      /* u16 data address, u8 length: answered by M_PEEKED */
 #define M_PROFILE 'G'   /* answered by M_PROFILED */
 #define M_QUIT 'Q'
+#define M_LISTEN 'L'    /* u16 port, u32 bootloader wait ms, host (IPv4 text): serve the port */
+#define M_UNLISTEN 'X'  /* close the port and its client (the device is gone) */
+#define M_DROP 'D'      /* close the client's connection (the cable pulled) */
 /* bridge -> world */
 #define M_READY 'Y'     /* u32 frequency Hz */
 #define M_UART_OUT 'u'  /* u64 cycle of the first byte, then the bytes */
@@ -73,10 +81,14 @@
 #define M_BOOT 'b'      /* u64 cycle, u8 MCUSR at the firmware's start */
 #define M_PEEKED 'k'    /* u16 address, bytes */
 #define M_PROFILED 'g'  /* see send_profile() */
+#define M_LISTENING 'l' /* i32 the port bound, or -errno */
+#define M_UNLISTENED 'x'
+#define M_DROPPED 'd'   /* u8 whether a client was connected */
+#define M_CLIENT 'c'    /* u32 connections so far, u8 connected now */
 
 #define MAX_MSG 4096
 #define SLICE_US 500u      /* AVR time run between two looks at the socket */
-#define STATE_PERIOD_US 5000u
+#define STATE_PERIOD_US 10000u
 
 static avr_t *avr;
 static int sock = -1;
@@ -147,33 +159,124 @@ static void die(const char *what)
     exit(2);
 }
 
-static void write_all(const uint8_t *p, size_t n)
+/* Output to the world never blocks the AVR: messages queue here and go out as the socket
+ * takes them. If the world stops reading (a starved process), state reports are skipped
+ * (a newer one follows) and, once the queue is full, anything else is dropped and counted:
+ * a UART's bytes are lost when nobody reads them, and the AVR's clock keeps running. */
+#define OUT_QUEUE (256u * 1024u)
+static uint8_t out_q[OUT_QUEUE];
+static size_t out_head, out_len;
+static uint32_t out_dropped;
+
+static void flush_out(void)
 {
-    while (n) {
-        ssize_t w = write(sock, p, n);
+    while (out_len) {
+        size_t chunk = out_len < OUT_QUEUE - out_head ? out_len : OUT_QUEUE - out_head;
+        ssize_t w = send(sock, out_q + out_head, chunk, MSG_DONTWAIT | MSG_NOSIGNAL);
         if (w < 0) {
             if (errno == EINTR) continue;
-            if (errno == EAGAIN) {
-                struct pollfd pfd = {sock, POLLOUT, 0};
-                poll(&pfd, 1, 100);
-                continue;
-            }
+            if (errno == EAGAIN || errno == EWOULDBLOCK) return;
             exit(0); /* the world went away */
         }
-        p += w;
-        n -= (size_t)w;
+        out_head = (out_head + (size_t)w) % OUT_QUEUE;
+        out_len -= (size_t)w;
     }
+    out_head = 0;
+}
+
+static void queue_bytes(const uint8_t *p, size_t n)
+{
+    for (size_t i = 0; i < n; i++) out_q[(out_head + out_len + i) % OUT_QUEUE] = p[i];
+    out_len += n;
 }
 
 static void send_msg(uint8_t type, const void *payload, size_t len)
 {
+    flush_out();
+    if (type == M_STATE && out_len) return; /* the world is behind: it gets the next one */
+    if (out_len + 3 + len > OUT_QUEUE) {
+        out_dropped++;
+        return;
+    }
     uint8_t head[3] = {type, (uint8_t)len, (uint8_t)(len >> 8)};
-    write_all(head, 3);
-    if (len) write_all(payload, len);
+    queue_bytes(head, 3);
+    queue_bytes(payload, len);
+    flush_out();
 }
 
 static void put_u64(uint8_t *p, uint64_t v) { memcpy(p, &v, 8); }
 static void put_u32(uint8_t *p, uint32_t v) { memcpy(p, &v, 4); }
+
+/* -- the board's TCP port: the robot's host connects here as to /dev/ttyACM0 ------------- */
+
+static int listen_fd = -1, client_fd = -1;
+static uint32_t connections, dtr_boot_ms = 300;
+#define CLIENT_OUT (64u * 1024u)
+static uint8_t client_out[CLIENT_OUT];
+static size_t client_out_len;
+
+static void send_client_state(void)
+{
+    uint8_t p[5];
+    put_u32(p, connections);
+    p[4] = client_fd >= 0;
+    send_msg(M_CLIENT, p, sizeof p);
+}
+
+static void close_client(void)
+{
+    if (client_fd >= 0) {
+        close(client_fd);
+        client_fd = -1;
+        client_out_len = 0;
+        send_client_state();
+    }
+}
+
+static void flush_client(void)
+{
+    while (client_fd >= 0 && client_out_len) {
+        ssize_t w = send(client_fd, client_out, client_out_len, MSG_DONTWAIT | MSG_NOSIGNAL);
+        if (w < 0) {
+            if (errno == EINTR) continue;
+            if (errno != EAGAIN && errno != EWOULDBLOCK) close_client();
+            return;
+        }
+        memmove(client_out, client_out + w, client_out_len - (size_t)w);
+        client_out_len -= (size_t)w;
+    }
+}
+
+static void to_client(uint8_t byte)
+{
+    /* A UART never waits for its reader: bytes beyond the buffer are lost. */
+    if (client_fd >= 0 && client_out_len < CLIENT_OUT) client_out[client_out_len++] = byte;
+}
+
+static int start_listening(const char *host, uint16_t port)
+{
+    int fd = socket(AF_INET, SOCK_STREAM | SOCK_NONBLOCK | SOCK_CLOEXEC, 0);
+    if (fd < 0) return -errno;
+    int one = 1;
+    setsockopt(fd, SOL_SOCKET, SO_REUSEADDR, &one, sizeof one);
+    struct sockaddr_in addr;
+    memset(&addr, 0, sizeof addr);
+    addr.sin_family = AF_INET;
+    addr.sin_port = htons(port);
+    if (inet_pton(AF_INET, host, &addr.sin_addr) != 1) {
+        close(fd);
+        return -EINVAL;
+    }
+    if (bind(fd, (struct sockaddr *)&addr, sizeof addr) < 0 || listen(fd, 2) < 0) {
+        int err = errno;
+        close(fd);
+        return -err;
+    }
+    socklen_t len = sizeof addr;
+    getsockname(fd, (struct sockaddr *)&addr, &len);
+    listen_fd = fd;
+    return ntohs(addr.sin_port);
+}
 
 /* -- motors ------------------------------------------------------------------------------ */
 
@@ -254,6 +357,7 @@ static void uart_out_hook(struct avr_irq_t *irq, uint32_t value, void *param)
     (void)param;
     if (tx_len == 0) tx_first_cycle = total_cycles;
     tx_buf[tx_len++] = (uint8_t)value;
+    to_client((uint8_t)value);
     bytes_out++;
     if (tx_len == MAX_MSG) flush_tx();
 }
@@ -448,6 +552,29 @@ static void handle(uint8_t type, const uint8_t *p, size_t len)
     case M_PROFILE:
         send_profile();
         break;
+    case M_LISTEN: {
+        if (len < 7 || len > 6 + 63) die("bad listen message");
+        char host[64];
+        uint16_t port = (uint16_t)(p[0] | (p[1] << 8));
+        memcpy(&dtr_boot_ms, p + 2, 4);
+        memcpy(host, p + 6, len - 6);
+        host[len - 6] = 0;
+        int32_t bound = listen_fd >= 0 ? -EISCONN : start_listening(host, port);
+        send_msg(M_LISTENING, &bound, 4);
+        break;
+    }
+    case M_UNLISTEN:
+        close_client();
+        if (listen_fd >= 0) close(listen_fd);
+        listen_fd = -1;
+        send_msg(M_UNLISTENED, NULL, 0);
+        break;
+    case M_DROP: {
+        uint8_t had = client_fd >= 0;
+        close_client();
+        send_msg(M_DROPPED, &had, 1);
+        break;
+    }
     case M_QUIT:
         stopping = 1;
         break;
@@ -476,6 +603,36 @@ static void read_socket(int timeout_ms)
     }
     memmove(in_buf, in_buf + at, in_len - at);
     in_len -= at;
+}
+
+static void service_network(void)
+{
+    if (listen_fd >= 0) {
+        int fd = accept4(listen_fd, NULL, NULL, SOCK_NONBLOCK | SOCK_CLOEXEC);
+        if (fd >= 0) {
+            /* A new connection replaces the old one and resets the MCU, as the DTR line of
+             * an Uno's USB serial port does when the port is opened. */
+            close_client();
+            int one = 1;
+            setsockopt(fd, IPPROTO_TCP, TCP_NODELAY, &one, sizeof one);
+            client_fd = fd;
+            connections++;
+            mcu_reset(0x02, dtr_boot_ms);
+            send_client_state();
+        }
+    }
+    if (client_fd >= 0) {
+        uint8_t buf[4096];
+        ssize_t got = recv(client_fd, buf, sizeof buf, MSG_DONTWAIT);
+        if (got == 0) {
+            close_client();
+        } else if (got > 0) {
+            handle(M_UART_IN, buf, (size_t)got);
+        } else if (errno != EAGAIN && errno != EWOULDBLOCK && errno != EINTR) {
+            close_client();
+        }
+    }
+    flush_client();
 }
 
 /* -- running ---------------------------------------------------------------------------------- */
@@ -621,11 +778,17 @@ int main(int argc, char **argv)
                 if (now >= deadline || stopping) break;
                 uint64_t wait = deadline - now;
                 struct timespec ts = {(time_t)(wait / 1000000000u), (long)(wait % 1000000000u)};
-                struct pollfd pfd = {sock, POLLIN, 0};
-                if (ppoll(&pfd, 1, &ts, NULL) > 0) read_socket(0);
+                struct pollfd pfd[3] = {{sock, POLLIN, 0}, {listen_fd, POLLIN, 0},
+                                        {client_fd, POLLIN, 0}};
+                if (ppoll(pfd, 3, &ts, NULL) > 0) {
+                    if (pfd[0].revents) read_socket(0);
+                    if (pfd[1].revents || pfd[2].revents) service_network();
+                }
             }
         }
         read_socket(0);
+        service_network();
+        flush_out();
     }
     flush_tx();
     avr_terminate(avr);
