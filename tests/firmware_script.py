@@ -168,7 +168,8 @@ def run_conformance_script(port: int, *, settle_s: float = 0.12) -> list[dict[st
         client.wait_for(Hello)
         time.sleep(0.1)
         steps.append({"step": "hello", "answers": _answers(client.since(0)),
-                      "flags": client.latest_flags(since=0) & _STATE_FLAGS})
+                      "flags": client.latest_flags(since=0) & _STATE_FLAGS,
+                      "delimiter_first": client.raw[:1] == b"\x00"})
         step("wheels before arm", lambda: client.send(SetWheels(1000, 1000, 200)))
         step("params", lambda: client.send(SetParams(1440, *GAINS_Q8, 300)))
         step("params zero ticks", lambda: client.send(SetParams(0, *GAINS_Q8, 300)))
@@ -210,7 +211,8 @@ def run_conformance_script(port: int, *, settle_s: float = 0.12) -> list[dict[st
         client.wait_for(Hello)
         time.sleep(0.1)
         steps.append({"step": "reset (reconnect)", "answers": _answers(client.since(0)),
-                      "flags": client.latest_flags(since=0) & _STATE_FLAGS})
+                      "flags": client.latest_flags(since=0) & _STATE_FLAGS,
+                      "delimiter_first": client.raw[:1] == b"\x00"})
     finally:
         client.close()
     return steps

@@ -64,6 +64,8 @@ def test_python_and_firmware_boards_answer_the_same_script(built: tuple[Path, Pa
             FirmwareServer(board) as server:
         got = run_conformance_script(server.port)
     assert [s["step"] for s in got] == [s["step"] for s in expected]
+    # both begin every boot with a delimiter before HELLO
+    assert all(s["delimiter_first"] for s in expected + got if "delimiter_first" in s)
     differences = [(e["step"], e, g) for e, g in zip(expected, got, strict=True) if e != g]
     assert not differences, "\n".join(f"{name}:\n  python   {e}\n  firmware {g}"
                                       for name, e, g in differences)

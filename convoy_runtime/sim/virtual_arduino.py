@@ -170,6 +170,8 @@ class VirtualArduino:
             self._next_telemetry_s = now + self._telemetry_period_s
             self._stats.boots += 1
             major, minor, patch = FIRMWARE_VERSION
+            # As the firmware: a delimiter first ends any fragment a reset left on the line.
+            self._out += b"\x00"
             self._send(Hello(PROTOCOL_VERSION, major, minor, patch, int(self._reset_flags)))
         if self._armed and now >= self._deadline_s:
             self._armed = False
