@@ -250,7 +250,20 @@ def test_a_board_that_falls_behind_real_time_is_a_fault() -> None:
                               lambda r: events.append(r.msg))
         board = runner.arduino("r1")
         assert isinstance(board, FirmwareBoard)
-        os.kill(board.pid, signal.SIGSTOP)  # the host cannot run the AVR for 0.2 s
+        # Disarmed, motors off: a lag only delays its answers, it is no fault.
+        os.kill(board.pid, signal.SIGSTOP)
+        time.sleep(0.2)
+        os.kill(board.pid, signal.SIGCONT)
+        time.sleep(0.2)
+        assert runner.plugged("r1") and runner.stats.board_faults == 0
+        client = LinkClient(runner.ports["r1"]["arduino"])
+        client.wait_for(Hello)
+        client.send(SetParams(1440, *GAINS_Q8, 300))
+        client.send(Arm())
+        client.send(SetWheels(2000, 2000, 300))
+        time.sleep(0.1)
+        assert board.armed
+        os.kill(board.pid, signal.SIGSTOP)  # armed and driving: the host cannot run it 0.2 s
         time.sleep(0.2)
         os.kill(board.pid, signal.SIGCONT)
         deadline = time.monotonic() + 3.0
@@ -260,6 +273,7 @@ def test_a_board_that_falls_behind_real_time_is_a_fault() -> None:
         assert not runner.plugged("r1")  # cut off: its port refuses connections
         assert [e.robots for e in events if e.kind == SimEventKind.BOARD_FAULT] == [("r1",)]
         assert runner.stats.board_max_lag_s > 0.05
+        client.close()
         runner.replug("r1")  # a replug powers it up again, in real time
         time.sleep(0.3)
         assert runner.plugged("r1") and runner.stats.board_faults == 1

@@ -1190,7 +1190,9 @@ class WorldRunner:
         beyond the world's own lateness (or whose bridge died) is a fault, not slower physics:
         the world cuts its power (the port closes, the motors stop, as if unplugged) and
         reports ``board_fault``. A stall of the whole machine delays the world's own ticks as
-        much; that is the world's overrun (counted), not the board's fault."""
+        much; that is the world's overrun (counted), not the board's fault. Only a board that
+        is armed or driving its motors is judged: a disarmed one with its motors off only
+        answers late while it catches up."""
         board = slot.arduino
         assert isinstance(board, FirmwareBoard)
         lag_s = board.lag_s
@@ -1201,6 +1203,8 @@ class WorldRunner:
                                default=0.0)
         if slot.faulted or not slot.plugged:
             return
+        if not board.armed and board.motor_duties == (0.0, 0.0):
+            return  # nothing it drives can go wrong: it catches up (a busy start, say)
         limit_s = self.settings.firmware.max_lag_ms / 1000.0
         if lag_s - world_late_s <= limit_s and board.alive:
             return
