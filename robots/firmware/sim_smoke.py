@@ -1,7 +1,8 @@
 """Optional smoke test (make sim): boot the firmware in simavr and look at its UART output.
 
 simavr prints the UART's bytes on stderr inside ANSI colour escapes and shows bytes below 0x20
-as '.', so frames cannot be decoded exactly; the type bytes (0x81 HELLO, 0x82 TELEMETRY) survive.
+as '.', so frames cannot be decoded exactly; the type bytes (0x81 HELLO, 0x82 TELEMETRY) survive. The
+firmware starts with a 0x00 delimiter, then HELLO: its COBS code byte, then its type.
 Passes if the first frame is a HELLO and telemetry keeps flowing (no hardware-watchdog
 reset loop, which would repeat the HELLO and stall telemetry).
 """
@@ -30,9 +31,9 @@ def main(elf: str) -> int:
         output = expired.stderr or b""
     uart = re.sub(rb"\x1b\[[0-9;]*m|\n", b"", output)
     telemetry = uart.count(b"\x82")
-    print(f"simavr: {len(uart)} UART bytes, first frame type 0x{uart[1:2].hex()}, "
+    print(f"simavr: {len(uart)} UART bytes, first frame type 0x{uart[2:3].hex()}, "
           f"{telemetry} telemetry type bytes")
-    if uart[1:2] != b"\x81":
+    if uart[2:3] != b"\x81":
         print("FAIL: the first frame is not HELLO")
         return 1
     if telemetry < MIN_TELEMETRY_FRAMES:
