@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from convoy_runtime.engine.bus.memory import MemoryBus
-from convoy_runtime.tools.sim.firmware_board import FirmwareBoard
+from convoy_runtime.engine.errors import ConfigError
+from convoy_runtime.tools.sim.firmware_board import FirmwareBoard, FirmwareServer
 from convoy_runtime.tools.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from convoy_runtime.tools.sim.world import WorldRunner
 from convoy_runtime.tools.sim.world_config import FirmwareSimSettings, SimRobot, WorldSettings
@@ -60,9 +61,11 @@ def test_python_and_firmware_boards_answer_the_same_script(built: tuple[Path, Pa
     with VirtualArduinoServer(python_board, self_step_hz=500) as server:
         expected = run_conformance_script(server.port)
     with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge) as board, \
-            VirtualArduinoServer(board) as server:
+            FirmwareServer(board) as server:
         got = run_conformance_script(server.port)
     assert [s["step"] for s in got] == [s["step"] for s in expected]
+    # both begin every boot with a delimiter before HELLO
+    assert all(s["delimiter_first"] for s in expected + got if "delimiter_first" in s)
     differences = [(e["step"], e, g) for e, g in zip(expected, got, strict=True) if e != g]
     assert not differences, "\n".join(f"{name}:\n  python   {e}\n  firmware {g}"
                                       for name, e, g in differences)
@@ -90,7 +93,7 @@ def test_firmware_stops_the_motors_within_the_ttl_and_latches_until_arm(
         built: tuple[Path, Path, Path]) -> None:
     elf, _, bridge = built
     with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge, record=True) as board, \
-            VirtualArduinoServer(board) as server:
+            FirmwareServer(board) as server:
         client = LinkClient(server.port)
         try:
             client.wait_for(Hello)
@@ -128,7 +131,7 @@ def test_firmware_stops_the_motors_within_the_ttl_and_latches_until_arm(
 def test_hardware_watchdog_resets_a_hung_main_loop(built: tuple[Path, Path, Path]) -> None:
     _, test_elf, bridge = built
     with FirmwareBoard(ticks_per_rev=1440, elf=test_elf, bridge=bridge, record=True) as board, \
-            VirtualArduinoServer(board) as server:
+            FirmwareServer(board) as server:
         client = LinkClient(server.port)
         try:
             client.wait_for(Hello)
@@ -144,7 +147,7 @@ def test_hardware_watchdog_resets_a_hung_main_loop(built: tuple[Path, Path, Path
             client.send_raw(raw_wire(0x7F, client.next_seq()))  # test build: hang the loop
             hello = client.wait_for(Hello, since=mark, timeout_s=2.0)
             assert hello.frame.reset_flags & ResetCause.WATCHDOG
-            time.sleep(0.05)  # the bridge reports its counters every 5 ms
+            time.sleep(0.05)  # the bridge reports its counters every 10 ms
             assert board.stats.watchdog_resets == 1
             boot = [e for e in board.events if e.kind == "boot"][boots]
             assert boot.value & ResetCause.WATCHDOG
@@ -168,7 +171,7 @@ def test_hardware_watchdog_resets_a_hung_main_loop(built: tuple[Path, Path, Path
 def test_malformed_frames_are_counted_and_never_acted_on(built: tuple[Path, Path, Path]) -> None:
     elf, _, bridge = built
     with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge) as board, \
-            VirtualArduinoServer(board) as server:
+            FirmwareServer(board) as server:
         client = LinkClient(server.port)
         try:
             client.wait_for(Hello)
@@ -247,7 +250,20 @@ def test_a_board_that_falls_behind_real_time_is_a_fault() -> None:
                               lambda r: events.append(r.msg))
         board = runner.arduino("r1")
         assert isinstance(board, FirmwareBoard)
-        os.kill(board.pid, signal.SIGSTOP)  # the host cannot run the AVR for 0.2 s
+        # Disarmed, motors off: a lag only delays its answers, it is no fault.
+        os.kill(board.pid, signal.SIGSTOP)
+        time.sleep(0.2)
+        os.kill(board.pid, signal.SIGCONT)
+        time.sleep(0.2)
+        assert runner.plugged("r1") and runner.stats.board_faults == 0
+        client = LinkClient(runner.ports["r1"]["arduino"])
+        client.wait_for(Hello)
+        client.send(SetParams(1440, *GAINS_Q8, 300))
+        client.send(Arm())
+        client.send(SetWheels(2000, 2000, 300))
+        time.sleep(0.1)
+        assert board.armed
+        os.kill(board.pid, signal.SIGSTOP)  # armed and driving: the host cannot run it 0.2 s
         time.sleep(0.2)
         os.kill(board.pid, signal.SIGCONT)
         deadline = time.monotonic() + 3.0
@@ -257,6 +273,7 @@ def test_a_board_that_falls_behind_real_time_is_a_fault() -> None:
         assert not runner.plugged("r1")  # cut off: its port refuses connections
         assert [e.robots for e in events if e.kind == SimEventKind.BOARD_FAULT] == [("r1",)]
         assert runner.stats.board_max_lag_s > 0.05
+        client.close()
         runner.replug("r1")  # a replug powers it up again, in real time
         time.sleep(0.3)
         assert runner.plugged("r1") and runner.stats.board_faults == 1
@@ -279,3 +296,51 @@ def test_bench_firmware_prints_its_figures() -> None:
     assert 50 < figures["uart"]["margin_pct"] < 100
     assert 0 < figures["memory"]["flash_bytes"] <= 0.75 * 32768
     assert 0 < figures["memory"]["ram_bytes"] <= 0.6 * 2048
+
+
+def test_board_settings_select_per_robot_and_refuse_bad_values(tmp_path: Path) -> None:
+    settings = WorldSettings(board="firmware", robots=[
+        SimRobot(id="r1", x_m=1.0, y_m=1.0), SimRobot(id="r2", x_m=2.0, y_m=1.0, board="python")])
+    assert [settings.board_of(r) for r in settings.robots] == ["firmware", "python"]
+    assert WorldSettings().board == "python"  # the fast default
+    with pytest.raises(ValueError, match="board"):
+        WorldSettings(board="arduino")
+    missing = tmp_path / "nope.elf"
+    with pytest.raises(ConfigError, match=str(missing)):
+        WorldRunner(WorldSettings(board="firmware", firmware=FirmwareSimSettings(
+            elf=str(missing)), robots=[SimRobot(id="r1", x_m=1.0, y_m=1.0)]), bus=MemoryBus())
+
+
+def test_a_misplaced_robot_leaves_no_bridge_running() -> None:
+    before = _bridges()
+    with pytest.raises(ConfigError, match="overlaps"):
+        WorldRunner(WorldSettings(board="firmware", robots=[
+            SimRobot(id="r1", x_m=1.0, y_m=1.0), SimRobot(id="r2", x_m=1.05, y_m=1.0)]),
+            bus=MemoryBus())
+    deadline = time.monotonic() + 3.0
+    while _bridges() - before and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _bridges() - before
+
+
+def _bridges() -> set[int]:
+    """Pids of this process's board bridges."""
+    pids = set()
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+                cmd = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"board_bridge" in cmd and int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid():
+                pids.add(int(entry.name))
+    return pids
+
+
+def test_bridge_runs_at_the_priority_asked(built: tuple[Path, Path, Path]) -> None:
+    elf, _, bridge = built
+    # A positive nice needs no privilege; the world asks for -10 (CAP_SYS_NICE) by default.
+    with FirmwareBoard(ticks_per_rev=1440, elf=elf, bridge=bridge, nice=5) as board:
+        assert os.getpriority(os.PRIO_PROCESS, board.pid) == 5
+    assert FirmwareSimSettings().nice == -10

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import socket
 import struct
 import subprocess
@@ -52,6 +53,7 @@ __all__ = [
     "FirmwareBoard",
     "FirmwareBoardStats",
     "FirmwareProfile",
+    "FirmwareServer",
     "build_firmware",
 ]
 
@@ -196,6 +198,8 @@ class FirmwareBoard:
         record: keep :attr:`events` (frames, duty changes, boots with their AVR cycle).
         full_duty_speed_radps: the motor's no-load wheel speed at 100 % duty; scales
             :attr:`wheel_setpoints_radps`, what the world's motor model is driven towards.
+        nice: scheduling priority asked for the bridge (``setpriority``); a negative value
+            needs CAP_SYS_NICE and is skipped, with a log line, where it is refused.
     """
 
     def __init__(
@@ -209,6 +213,7 @@ class FirmwareBoard:
         profile: bool = False,
         record: bool = False,
         full_duty_speed_radps: float = 10.2,
+        nice: int = 0,
     ) -> None:
         if ticks_per_rev <= 0:
             raise ValueError(f"ticks_per_rev must be positive, got {ticks_per_rev}")
@@ -243,7 +248,11 @@ class FirmwareBoard:
         self._flags = TelemetryFlags(0)
         self._reset_flags = int(ResetCause.POWER_ON)
         self._hello_seen = False
-        self._replies: dict[str, list[bytes]] = {"k": [], "g": []}
+        self._replies: dict[str, list[bytes]] = {"k": [], "g": [], "l": [], "x": [], "d": []}
+        self._served = False
+        self.connections = 0
+        """Clients the bridge's own TCP port accepted (see :class:`FirmwareServer`)."""
+        self._client_connected = False
         self._reply_cv = threading.Condition(self._lock)
         self._closed = False
         parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -262,6 +271,12 @@ class FirmwareBoard:
             raise DeviceError(f"cannot start the board bridge {bridge}: {exc}") from None
         finally:
             child.close()
+        if nice:
+            try:
+                os.setpriority(os.PRIO_PROCESS, self._proc.pid, nice)
+            except OSError as exc:
+                log.info("board bridge keeps its priority (nice %d refused: %s)", nice,
+                         exc.strerror)
         self._ready = threading.Event()
         self._reader = threading.Thread(target=self._read_loop, name="firmware-board",
                                         daemon=True)
@@ -341,7 +356,10 @@ class FirmwareBoard:
             elif kind == "Y":
                 (self._freq,) = struct.unpack("<I", payload)
                 self._ready.set()
-            elif kind in ("k", "g"):
+            elif kind == "c":
+                self.connections, connected = struct.unpack("<IB", payload)
+                self._client_connected = bool(connected)
+            elif kind in self._replies:
                 self._replies[kind].append(payload)
                 self._reply_cv.notify_all()
 
@@ -366,6 +384,8 @@ class FirmwareBoard:
             if self._record:
                 self.events.append(BoardEvent(cycle, "frame", received))
         self._stats.rejected = dict(self._decoder.rejected)
+        if self._served:
+            return  # the bridge wrote these bytes to its client itself
         if self._sink is not None:
             self._sink(data)
         else:
@@ -538,6 +558,41 @@ class FirmwareBoard:
                 self._reply_cv.wait(left)
             return self._replies[reply].pop(0)
 
+    def listen(self, host: str, port: int, *, timeout_s: float = 5.0) -> int:
+        """Have the bridge serve the board's TCP port itself (see :class:`FirmwareServer`).
+
+        Returns:
+            The port bound.
+
+        Raises:
+            DeviceError: the port cannot be bound (the message names it and why).
+        """
+        payload = struct.pack("<HI", port, round(self._boot_delay_s * 1000)) + host.encode()
+        reply = self._request("L", payload, "l", timeout_s)
+        (bound,) = struct.unpack("<i", reply)
+        if bound < 0:
+            raise DeviceError(f"the firmware board cannot listen on {host}:{port}: "
+                              f"{os.strerror(-bound)}")
+        with self._lock:
+            self._served = True
+        return bound
+
+    def unlisten(self, *, timeout_s: float = 5.0) -> None:
+        """Close the served port and its client (the device vanishes)."""
+        self._request("X", b"", "x", timeout_s)
+        with self._lock:
+            self._served = False
+            self._client_connected = False
+
+    def drop_client(self, *, timeout_s: float = 2.0) -> bool:
+        """Close the served client's connection; True if one was connected."""
+        return bool(self._request("D", b"", "d", timeout_s)[0])
+
+    @property
+    def client_connected(self) -> bool:
+        with self._lock:
+            return self._client_connected
+
     def peek(self, address: int, length: int, *, timeout_s: float = 2.0) -> bytes:
         """``length`` bytes of the AVR's data space from ``address`` (RAM or I/O registers)."""
         if not 0 < length <= 255:
@@ -582,3 +637,78 @@ class FirmwareBoard:
             if not self._closed and self._proc.poll() is None:
                 self._proc.kill()
 
+
+
+class FirmwareServer:
+    """The TCP port of a :class:`FirmwareBoard`, served by its bridge directly.
+
+    The same interface as :class:`~convoy_runtime.tools.sim.virtual_arduino.VirtualArduinoServer`
+    (``start``, ``close``, ``port``, ``url``, ``drop_client``, ``poll_input``), but the bytes
+    do not pass through Python: the bridge, which runs the AVR in real time, accepts the
+    client, resets the MCU on each new connection (DTR) and moves the UART's bytes itself. On
+    a loaded machine a relay through the world's process would delay the host's commands on
+    their way to a board whose clock does not wait, and trip its motor watchdog.
+
+    Args:
+        board: the board whose bridge serves the port.
+        host: an IPv4 address to bind.
+        port: TCP port, 0 for a free one; kept across ``close``/``start`` (a replug).
+    """
+
+    def __init__(self, board: FirmwareBoard, *, host: str = "127.0.0.1", port: int = 0) -> None:
+        self._board = board
+        self._host = host
+        self._port = port
+        self._listening = False
+
+    @property
+    def port(self) -> int:
+        """The TCP port served (assigned by ``start`` when constructed with 0)."""
+        return self._port
+
+    @property
+    def url(self) -> str:
+        """The pyserial URL a driver opens: ``socket://HOST:PORT``."""
+        return f"socket://{self._host}:{self._port}"
+
+    @property
+    def connections(self) -> int:
+        """Clients accepted since the board started."""
+        return self._board.connections
+
+    @property
+    def client_connected(self) -> bool:
+        return self._board.client_connected
+
+    def start(self) -> None:
+        """Bind and listen (idempotent while running).
+
+        Raises:
+            DeviceError: the port cannot be bound.
+        """
+        if self._listening:
+            return
+        self._port = self._board.listen(self._host, self._port)
+        self._listening = True
+
+    def close(self) -> None:
+        """Close the port and its client (idempotent)."""
+        if not self._listening:
+            return
+        self._listening = False
+        if self._board.alive:
+            self._board.unlisten()
+
+    def drop_client(self, *, timeout_s: float = 2.0) -> bool:
+        """Close the current client's connection, as if the USB cable were pulled."""
+        return self._listening and self._board.drop_client(timeout_s=timeout_s)
+
+    def poll_input(self) -> None:
+        """Nothing to do: the bridge reads its client as the bytes arrive."""
+
+    def __enter__(self) -> FirmwareServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
