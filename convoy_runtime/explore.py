@@ -7,8 +7,9 @@ planner) and one agent per robot, as separate processes on loopback. The leader'
 ``[[goal]]`` entries) are sent once the convoy is up; the followers keep the convoy behind it.
 The run ends when every goal is reported reached or unreachable (or at the time cap). It
 writes, in the output folder, ``report.json`` (the convoy report plus ``goals_reached``,
-``goal_events``, ``map_distance_errors``, ``mapper``) and ``map.png``: the last occupancy grid
-with every robot's ground-truth path and the goals, like the paper's Fig. 8.
+``goal_events``, ``map_distance_errors``, ``mapper``), ``map.png``: the last occupancy grid
+with every robot's ground-truth path and the goals, like the paper's Fig. 8, and that grid as
+``map.pgm`` + ``map.yaml`` for ROS map_server (:mod:`offboard.ros_map`).
 
 Entry point: :func:`run_explore` (``convoy demo --explore`` calls it).
 """
@@ -314,6 +315,10 @@ def _finish(opts: ExploreOptions, ids: list[str], view: FleetView, seen: _GoalVi
                "map_distance_errors": distance_errors, "mapper": mapper},
     )
     write_report(report, out_dir)
+    if grid is not None:
+        from offboard.ros_map import write_ros_map
+
+        write_ros_map(grid, out_dir / "map.yaml")  # map.pgm + map.yaml for ROS map_server
     try:
         plot_map(grid, tracks, ids, world_map, list(opts.goals), reached, out_dir / "map.png")
     except ImportError:

@@ -242,6 +242,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "convoy_runtime.cli.operate",
     "convoy_runtime.cli.faults",
     "convoy_runtime.cli.offboard",
+    "convoy_runtime.cli.mapping",
     "convoy_runtime.cli.topology",
 )
 """Modules whose import registers more commands on :data:`app` (one per topic)."""

@@ -1,0 +1,99 @@
+"""``convoy map``: the offboard mapper's map as files other tools open.
+
+Registered on import (see ``_COMMAND_MODULES`` in :mod:`convoy_runtime.cli.main`); numpy is
+imported inside the commands only.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from convoy_runtime.cli.main import app, fail
+from convoy_runtime.cli.operate import ConfigOpt, ConnectOpt, FleetOpt, _connect
+from convoy_runtime.errors import ConvoyError
+
+if TYPE_CHECKING:
+    from protocols.messages import OccupancyGrid
+
+map_app = typer.Typer(help="Export the offboard mapper's map (ROS map_server files).",
+                      no_args_is_help=True)
+app.add_typer(map_app, name="map", rich_help_panel="Operate")
+
+_FORMATS = ("ros",)
+
+
+def grid_from_recording(path: Path) -> OccupancyGrid:
+    """The last occupancy grid (``map`` key) of an MCAP recording.
+
+    Raises:
+        ConvoyError: the file is not a recording, or holds no grid.
+    """
+    from convoy_runtime.operator.record import read_recording
+    from protocols.codec import decode
+    from protocols.messages import OccupancyGrid
+
+    last: bytes | None = None
+    for msg in read_recording(path):
+        if msg.kind == "map":
+            last = msg.payload
+    if last is None:
+        raise ConvoyError(f"{path} holds no occupancy grid (no message on a 'map' key)")
+    return decode(last, OccupancyGrid)
+
+
+@map_app.command("export")
+def export(
+    name: Annotated[Path, typer.Argument(help="Output: writes NAME.pgm and NAME.yaml.")],
+    fmt: Annotated[str, typer.Option("--format", help="File format: ros (map_server).")] = "ros",
+    source: Annotated[
+        Path | None,
+        typer.Option("--from", help="Take the last grid of this MCAP recording instead of "
+                                    "asking the running offboard service."),
+    ] = None,
+    timeout: Annotated[float, typer.Option(min=0.1, help="Seconds to wait for the map.")] = 3.0,
+    connect: ConnectOpt = None,
+    fleet: FleetOpt = None,
+    config: ConfigOpt = None,
+) -> None:
+    """Write the map as a ROS map_server pair (PGM + YAML) that Nav2 loads unchanged.
+
+    The grid comes from the running offboard service (its ``map`` queryable) or, with
+    --from, from a recording. Occupied cells (≥ 65 %) are black, free ones (≤ 25 %) white,
+    the rest unknown grey (205); origin is the lower-left corner of the image.
+
+    Examples:
+
+      convoy map export lab --format ros
+
+      convoy map export maps/lab --from run.mcap
+
+      ros2 run nav2_map_server map_server --ros-args -p yaml_filename:=lab.yaml
+    """
+    if fmt not in _FORMATS:
+        fail(f"unknown --format {fmt!r}; choose one of: {', '.join(_FORMATS)}")
+    from offboard.ros_map import write_ros_map
+    from protocols.keys import fleet_key
+    from protocols.messages import OccupancyGrid
+
+    try:
+        if source is not None:
+            grid = grid_from_recording(source)
+        else:
+            settings, bus = _connect(config, connect, fleet, "operator-map")
+            try:
+                key = fleet_key(settings.fleet, "map")
+                grids = bus.query(key, OccupancyGrid, timeout_s=timeout)
+            finally:
+                bus.close()
+            if not grids:
+                fail(f"no map on {key} within {timeout:g} s: is `convoy offboard` running "
+                     f"for fleet {settings.fleet!r} and has it mapped a scan?", code=3)
+            grid = grids[-1]
+        pgm, yaml_path = write_ros_map(grid, name)
+    except ConvoyError as exc:
+        fail(str(exc), code=3)
+    typer.echo(f"wrote {pgm} and {yaml_path} ({grid.width}x{grid.height} cells at "
+               f"{grid.resolution_m:g} m)")
