@@ -1,8 +1,10 @@
 """Grid path planner: inflated obstacles, unknown space free, clearance-preferring cost.
 
-Obstacles (occupied cells of the map) are inflated by the robot radius plus a margin with a
-Euclidean distance transform; unknown cells count as free, as move_base and Nav2 treat them,
-so the robot plans into unexplored space and replans as the map fills in.
+Obstacles (occupied cells of the map) are inflated by the robot radius plus a margin; unknown
+cells count as free, as move_base and Nav2 treat them, so the robot plans into unexplored
+space and replans as the map fills in. Clearance comes from a Euclidean distance transform
+windowed to the inflation radius plus the clearance falloff (exact there, which is all the
+cost needs), so building the field costs a few passes over the grid, not a full transform.
 
 The search is Dijkstra (``scipy.sparse.csgraph``, in C) on the 8-connected grid, run coarse
 to fine so a 40 m × 40 m map at 5 cm plans in tens of milliseconds: first on a grid of
@@ -40,8 +42,17 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 _SQRT2 = math.sqrt(2.0)
-# (d_row, d_col, length in cells) for the 4 "forward" neighbours; edges are undirected.
-_EDGE_OFFSETS = ((0, 1, 1.0), (1, 0, 1.0), (1, 1, _SQRT2), (1, -1, _SQRT2))
+# (d_row, d_col, length in cells) of the 8 neighbours, in row-major order.
+_NEIGHBOURS = tuple(
+    (dr, dc, _SQRT2 if dr and dc else 1.0)
+    for dr in (-1, 0, 1)
+    for dc in (-1, 0, 1)
+    if dr or dc
+)
+
+
+#: Shortcut probes whose lines are sampled and tested together.
+_SHORTCUT_BATCH = 8
 
 
 class PlanStatus(enum.Enum):
@@ -105,35 +116,89 @@ class PlanResult:
 
 @dataclass
 class _Field:
-    """The cost field derived from one grid, cached while the grid does not change."""
+    """The cost field derived from one grid, cached while the grid does not change.
+
+    ``dist2`` is the squared distance (cells²) to the nearest obstacle, exact up to the
+    inflation radius plus the falloff (see :func:`_capped_squared_distance`). Cost and
+    clearance are functions of it, looked up in ``lut_cost`` and ``lut_clear_m`` where they
+    are needed (nodes of a search, cells of a line), never materialised for the whole grid.
+    """
 
     origin_xy_m: tuple[float, float]
     resolution_m: float
     occupied: BoolArray
-    clearance_m: FloatArray
+    dist2: NDArray[np.integer]
     traversable: BoolArray
-    cost: FloatArray
-    coarse: tuple[BoolArray, FloatArray] | None = None
+    lut_cost: FloatArray
+    lut_clear_m: FloatArray
+    coarse: tuple[BoolArray, NDArray[np.integer]] | None = None
+
+    def clearance_m(self, index: tuple[int, int] | tuple[slice, slice]) -> FloatArray:
+        """Clearance (m) of one cell or a window of cells."""
+        return np.asarray(self.lut_clear_m[self.dist2[index]])
+
+
+def _capped_squared_distance(occupied: BoolArray, cap: int) -> NDArray[np.integer]:
+    """Squared distance (cells²) from each cell centre to the nearest occupied one, exact up
+    to ``cap`` cells; beyond it some value above ``cap²``.
+
+    The two passes of an exact Euclidean distance transform, windowed: the distance along
+    each row to the nearest obstacle (two running max-accumulations), then, per cell, the
+    minimum of ``k² + row_distance²`` over the rows ``k = -cap .. cap`` away. The window is
+    what makes it fast: the planner needs clearance only up to the inflation radius plus the
+    clearance falloff (a dozen cells), not across the whole map.
+    """
+    rows, cols = occupied.shape
+    far = cap + 1
+    pos = np.arange(cols, dtype=np.int32)
+    never = np.int32(-far - cols)
+    left = np.where(occupied, pos, never)
+    np.maximum.accumulate(left, axis=1, out=left)
+    np.subtract(pos, left, out=left)
+    right = np.where(occupied[:, ::-1], pos, never)
+    np.maximum.accumulate(right, axis=1, out=right)
+    np.subtract(pos, right, out=right)
+    row_d = np.minimum(left, right[:, ::-1])
+    np.minimum(row_d, far, out=row_d)
+    # (cap + 1)² + cap² must fit: int32 always does; int16 halves the memory traffic.
+    small = 2 * far * far < np.iinfo(np.int16).max
+    row_d2 = np.square(row_d).astype(np.int16 if small else np.int32)
+    d2 = row_d2.copy()
+    tmp = np.empty_like(row_d2)
+    for k in range(1, min(cap, rows - 1) + 1):
+        kk = row_d2.dtype.type(k * k)
+        t = tmp[: rows - k]
+        np.add(row_d2[:-k], kk, out=t)
+        np.minimum(d2[k:], t, out=d2[k:])
+        np.add(row_d2[k:], kk, out=t)
+        np.minimum(d2[:-k], t, out=d2[:-k])
+    return d2
 
 
 def _build_field(
     occupied: BoolArray, origin: tuple[float, float], res: float, cfg: PlannerConfig
 ) -> _Field:
-    """Clearance, inflation and cost from the obstacle mask (in place, float64: no copies)."""
-    if occupied.any():
-        clearance = ndimage.distance_transform_edt(~occupied)
-        clearance *= res
-    else:
-        clearance = np.full(occupied.shape, 1e9)
-    traversable = clearance > cfg.inflation_radius_m
+    """Clearance, inflation and cost from the obstacle mask.
+
+    Clearance is exact up to the inflation radius plus the falloff (where cost and
+    traversability depend on it) and a lower bound above that beyond; cost and clearance
+    come from lookup tables indexed by the squared cell distance.
+    """
+    cap = math.ceil((cfg.inflation_radius_m + cfg.clearance_falloff_m) / res)
+    # Per squared cell distance: clearance in metres, then the cost it gives.
+    lut_clear = np.sqrt(np.arange(2 * (cap + 1) ** 2 + 1, dtype=np.float64)) * res
     # cost = 1 + w * clip(1 - (clearance - inflation) / falloff, 0, 1)
-    cost = clearance - cfg.inflation_radius_m
-    cost *= -1.0 / cfg.clearance_falloff_m
-    cost += 1.0
-    np.clip(cost, 0.0, 1.0, out=cost)
-    cost *= cfg.clearance_weight
-    cost += 1.0
-    return _Field(origin, res, occupied, clearance, traversable, cost)
+    lut_cost = 1.0 + cfg.clearance_weight * np.clip(
+        1.0 - (lut_clear - cfg.inflation_radius_m) / cfg.clearance_falloff_m, 0.0, 1.0
+    )
+    if occupied.any():
+        d2 = _capped_squared_distance(occupied, cap)
+    else:
+        d2 = np.full(occupied.shape, len(lut_clear) - 1, dtype=np.int16)
+    # Clearance > inflation, as an integer test on d2: the first table entry past it.
+    first_clear = int(np.searchsorted(lut_clear, cfg.inflation_radius_m, side="right"))
+    traversable = d2 >= first_clear
+    return _Field(origin, res, occupied, d2, traversable, lut_cost, lut_clear)
 
 
 def _occupied_from(
@@ -151,62 +216,61 @@ def _cells_of(xy: FloatArray, origin: tuple[float, float], res: float) -> NDArra
     return np.stack([row, col], axis=-1).astype(np.int64)
 
 
-def _line_cells(a_rc: NDArray[np.int64], b_rc: NDArray[np.int64]) -> NDArray[np.int64]:
-    n = int(np.max(np.abs(b_rc - a_rc))) * 2 + 1
-    t = np.linspace(0.0, 1.0, n)
-    return np.rint(a_rc[None, :] + (b_rc - a_rc)[None, :] * t[:, None]).astype(np.int64)
-
-
 def _grid_graph(
-    region: BoolArray, cost: FloatArray, passable: BoolArray
+    region: BoolArray, dist2: NDArray[np.integer], lut_cost: FloatArray, passable: BoolArray
 ) -> tuple[csr_matrix, NDArray[np.int64]]:
-    """Undirected 8-connected graph over ``region & passable``; returns graph and node→flat.
+    """Directed 8-connected graph over ``region & passable``; returns graph and node→flat.
 
-    Edges are built from the node list, so the work is proportional to the region's size,
-    not the grid's.
+    Both directions of every edge are stored (same weight), so the search needs no
+    transpose, and the CSR arrays are written directly: node i's neighbours are row i of an
+    ``(n, 8)`` table in row-major neighbour order, so no sort is needed. The work is
+    proportional to the region's size, not the grid's.
     """
     nodes_mask = region & passable
     rows, cols = nodes_mask.shape
     flat_nodes = np.flatnonzero(nodes_mask)
-    node_of = np.full(rows * cols, -1, dtype=np.int64)
-    node_of[flat_nodes] = np.arange(flat_nodes.size)
+    n = flat_nodes.size
+    # Node numbers and passability on the grid padded by one cell (no node, not passable):
+    # a neighbour's padded flat index is the node's plus a constant, so every neighbour
+    # lookup is one gather, with no bounds test.
+    width = cols + 2
+    node_of = np.full((rows + 2) * width, -1, dtype=np.int32)
     rr, cc = np.divmod(flat_nodes, cols)
-    node_cost = cost.reshape(-1)[flat_nodes]
-    src_all: list[NDArray[np.int64]] = []
-    dst_all: list[NDArray[np.int64]] = []
-    w_all: list[FloatArray] = []
-    for dr, dc, length in _EDGE_OFFSETS:
-        r2, c2 = rr + dr, cc + dc
-        ok = (r2 < rows) & (c2 >= 0) & (c2 < cols)
-        idx = np.flatnonzero(ok)
-        nb = node_of[r2[idx] * cols + c2[idx]]
-        keep = nb >= 0
-        idx, nb = idx[keep], nb[keep]
+    padded = (rr + 1) * width + (cc + 1)
+    node_of[padded] = np.arange(n, dtype=np.int32)
+    pass_pad = np.zeros((rows + 2, width), dtype=bool)
+    pass_pad[1:-1, 1:-1] = passable
+    pass_flat = pass_pad.reshape(-1)
+    node_cost = lut_cost[dist2.reshape(-1)[flat_nodes]]
+    neighbour = np.empty((n, len(_NEIGHBOURS)), dtype=np.int32)
+    weight = np.empty((n, len(_NEIGHBOURS)), dtype=np.float64)
+    for j, (dr, dc, length) in enumerate(_NEIGHBOURS):
+        nb = node_of[padded + (dr * width + dc)]
         if dr and dc:
             # No corner cutting: both cells beside a diagonal step must be passable too.
-            side = passable[rr[idx] + dr, cc[idx]] & passable[rr[idx], cc[idx] + dc]
-            idx, nb = idx[side], nb[side]
-        src_all.append(idx)
-        dst_all.append(nb)
-        w_all.append(length * 0.5 * (node_cost[idx] + node_cost[nb]))
-    src = np.concatenate(src_all)
-    dst = np.concatenate(dst_all)
-    w = np.concatenate(w_all)
-    n = flat_nodes.size
-    graph = csr_matrix((w, (src, dst)), shape=(n, n))
+            nb[~(pass_flat[padded + dr * width] & pass_flat[padded + dc])] = -1
+        neighbour[:, j] = nb
+        weight[:, j] = node_cost[nb]
+        weight[:, j] += node_cost
+        weight[:, j] *= 0.5 * length
+    valid = neighbour >= 0
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(valid.sum(axis=1), out=indptr[1:])
+    graph = csr_matrix((weight[valid], neighbour[valid], indptr), shape=(n, n))
     return graph, flat_nodes
 
 
 def _search(
     region: BoolArray,
-    cost: FloatArray,
+    dist2: NDArray[np.integer],
+    lut_cost: FloatArray,
     passable: BoolArray,
     start_rc: tuple[int, int],
     goal_rc: tuple[int, int],
 ) -> NDArray[np.int64] | None:
     """Cheapest 8-connected cell path from start to goal inside ``region``, or None."""
     cols = region.shape[1]
-    graph, flat_nodes = _grid_graph(region, cost, passable)
+    graph, flat_nodes = _grid_graph(region, dist2, lut_cost, passable)
     start_flat = start_rc[0] * cols + start_rc[1]
     goal_flat = goal_rc[0] * cols + goal_rc[1]
     s = np.searchsorted(flat_nodes, start_flat)
@@ -218,7 +282,7 @@ def _search(
         or flat_nodes[g] != goal_flat
     ):
         return None
-    dist, pred = dijkstra(graph, directed=False, indices=int(s), return_predecessors=True)
+    dist, pred = dijkstra(graph, directed=True, indices=int(s), return_predecessors=True)
     if not np.isfinite(dist[g]):
         return None
     chain = [int(g)]
@@ -270,8 +334,8 @@ class Planner:
         res = fld.resolution_m
         s_rc = tuple(int(v) for v in _cells_of(start, fld.origin_xy_m, res))
         g_rc = tuple(int(v) for v in _cells_of(goal, fld.origin_xy_m, res))
-        start_clear = float(fld.clearance_m[s_rc])
-        goal_clear = float(fld.clearance_m[g_rc])
+        start_clear = float(fld.clearance_m((s_rc[0], s_rc[1])))
+        goal_clear = float(fld.clearance_m((g_rc[0], g_rc[1])))
         if start_clear < cfg.robot_radius_m:
             return PlanResult(
                 PlanStatus.START_BLOCKED,
@@ -299,7 +363,7 @@ class Planner:
             rr, cc = np.ogrid[lo_r:hi_r, lo_c:hi_c]
             near = (rr - r0) ** 2 + (cc - c0) ** 2 <= reach**2
             window = (slice(lo_r, hi_r), slice(lo_c, hi_c))
-            passable[window] |= near & (fld.clearance_m[window] >= cfg.robot_radius_m)
+            passable[window] |= near & (fld.clearance_m(window) >= cfg.robot_radius_m)
         cells = self._coarse_to_fine(fld, passable, s_rc, g_rc)
         if cells is None:
             return PlanResult(
@@ -309,7 +373,7 @@ class Planner:
                 plan_time_s=time.perf_counter() - t0,
             )
         if cfg.shortcut:
-            cells = self._shortcut(cells, fld.cost, passable)
+            cells = self._shortcut(cells, fld.dist2, fld.lut_cost, passable)
         path = np.column_stack(
             [
                 fld.origin_xy_m[0] + (cells[:, 1] + 0.5) * res,
@@ -350,17 +414,17 @@ class Planner:
         rows, cols = passable.shape
         full: BoolArray = np.ones(passable.shape, dtype=bool)
         if f == 1 or min(rows, cols) < 4 * f:
-            return _search(full, fld.cost, passable, (s_rc[0], s_rc[1]), (g_rc[0], g_rc[1]))
+            return _search(full, fld.dist2, fld.lut_cost, passable, (s_rc[0], s_rc[1]), (g_rc[0], g_rc[1]))
         cr, cc = math.ceil(rows / f), math.ceil(cols / f)
         if passable is fld.traversable and fld.coarse is not None:
-            coarse_pass, coarse_cost = fld.coarse
+            coarse_pass, coarse_d2 = fld.coarse
         else:
-            coarse_pass, coarse_cost = self._coarsen(passable, fld.cost, f)
+            coarse_pass, coarse_d2 = self._coarsen(passable, fld.dist2, f)
             if passable is fld.traversable:
-                fld.coarse = (coarse_pass, coarse_cost)
+                fld.coarse = (coarse_pass, coarse_d2)
         cs = (s_rc[0] // f, s_rc[1] // f)
         cg = (g_rc[0] // f, g_rc[1] // f)
-        coarse = _search(np.ones_like(coarse_pass), coarse_cost, coarse_pass, cs, cg)
+        coarse = _search(np.ones_like(coarse_pass), coarse_d2, fld.lut_cost, coarse_pass, cs, cg)
         if coarse is None:
             return None
         for width in (cfg.corridor_cells, 3 * cfg.corridor_cells):
@@ -370,61 +434,106 @@ class Planner:
                 corridor_c, structure=np.ones((3, 3), bool), iterations=width
             )
             corridor = np.repeat(np.repeat(corridor_c, f, axis=0), f, axis=1)[:rows, :cols]
-            cells = _search(corridor, fld.cost, passable, (s_rc[0], s_rc[1]), (g_rc[0], g_rc[1]))
+            cells = _search(
+                corridor, fld.dist2, fld.lut_cost, passable, (s_rc[0], s_rc[1]), (g_rc[0], g_rc[1])
+            )
             if cells is not None:
                 return cells
-        return _search(full, fld.cost, passable, (s_rc[0], s_rc[1]), (g_rc[0], g_rc[1]))
+        return _search(full, fld.dist2, fld.lut_cost, passable, (s_rc[0], s_rc[1]), (g_rc[0], g_rc[1]))
 
     @staticmethod
-    def _coarsen(passable: BoolArray, cost: FloatArray, f: int) -> tuple[BoolArray, FloatArray]:
+    def _coarsen(
+        passable: BoolArray, dist2: NDArray[np.integer], f: int
+    ) -> tuple[BoolArray, NDArray[np.integer]]:
         rows, cols = passable.shape
         cr, cc = math.ceil(rows / f), math.ceil(cols / f)
         pad = ((0, cr * f - rows), (0, cc * f - cols))
         if pad != ((0, 0), (0, 0)):
             passable = np.pad(passable, pad, constant_values=False)
-            cost = np.pad(cost, pad, mode="edge")
+            dist2 = np.pad(dist2, pad, mode="edge")
         # Block reductions as f² strided views combined in place: several times faster than
         # reducing a (cr, f, cc, f) reshape over its inner axes.
         # Optimistic coarse grid: a coarse cell is passable if any fine cell in it is; the
         # fine search inside the corridor decides for real.
         coarse_pass: BoolArray = passable[::f, ::f].copy()
-        # Impassable cells carry the highest cost, so a block's minimum is a passable cell's.
-        coarse_cost: FloatArray = cost[::f, ::f].copy()
+        # Cost falls as the distance grows, so a block's cheapest cell is its farthest from
+        # obstacles; impassable cells are the nearest, so a block's maximum is a passable
+        # cell's.
+        coarse_d2 = dist2[::f, ::f].copy()
         for dr in range(f):
             for dc in range(f):
                 if dr or dc:
                     np.logical_or(coarse_pass, passable[dr::f, dc::f], out=coarse_pass)
-                    np.minimum(coarse_cost, cost[dr::f, dc::f], out=coarse_cost)
-        return coarse_pass, coarse_cost
+                    np.maximum(coarse_d2, dist2[dr::f, dc::f], out=coarse_d2)
+        return coarse_pass, coarse_d2
 
     @staticmethod
     def _shortcut(
-        cells: NDArray[np.int64], cost: FloatArray, passable: BoolArray
+        cells: NDArray[np.int64],
+        dist2: NDArray[np.integer],
+        lut_cost: FloatArray,
+        passable: BoolArray,
     ) -> NDArray[np.int64]:
-        """Greedy line-of-sight shortcutting that never raises the worst cost crossed."""
+        """Greedy line-of-sight shortcutting that never raises the worst cost crossed.
+
+        From each kept cell it probes cells farther along the path in growing strides and
+        keeps the last one before the first probe whose straight line leaves the passable
+        cells or crosses a cell costlier than the worst probed so far. The probes are tested
+        a batch at a time, all their lines sampled at once.
+        """
         if len(cells) <= 2:
             return cells
-        cell_cost = cost[cells[:, 0], cells[:, 1]]
+        cell_cost = lut_cost[dist2[cells[:, 0], cells[:, 1]]]
         keep = [0]
         anchor = 0
         n = len(cells)
         while anchor < n - 1:
-            best = anchor + 1
-            worst = float(cell_cost[best])
+            # Probe farther in growing strides: paths are long, most lines are clear.
+            probes: list[int] = []
             j = anchor + 2
             while j < n:
-                worst = max(worst, float(cell_cost[j]))
-                line = _line_cells(cells[anchor], cells[j])
-                if not passable[line[:, 0], line[:, 1]].all():
-                    break
-                if float(cost[line[:, 0], line[:, 1]].max()) > worst + 1e-6:
-                    break
-                best = j
-                # Probe farther in growing strides: paths are long, most lines are clear.
+                probes.append(j)
                 j += 1 + (j - anchor) // 4
+            best = anchor + 1
+            worst = float(cell_cost[best])
+            for lo in range(0, len(probes), _SHORTCUT_BATCH):
+                batch = np.asarray(probes[lo : lo + _SHORTCUT_BATCH])
+                ok, line_cost = _lines_from(cells[anchor], cells[batch], dist2, lut_cost,
+                                            passable)
+                worst_at = np.maximum(worst, np.maximum.accumulate(cell_cost[batch]))
+                good = ok & (line_cost <= worst_at + 1e-6)
+                bad = np.flatnonzero(~good)
+                if bad.size:
+                    if bad[0] > 0:
+                        best = int(batch[bad[0] - 1])
+                    break
+                best = int(batch[-1])
+                worst = float(worst_at[-1])
             keep.append(best)
             anchor = best
         return cells[np.array(keep)]
+
+
+def _lines_from(
+    a_rc: NDArray[np.int64],
+    b_rc: NDArray[np.int64],
+    dist2: NDArray[np.integer],
+    lut_cost: FloatArray,
+    passable: BoolArray,
+) -> tuple[BoolArray, FloatArray]:
+    """For the straight lines from cell ``a_rc`` to each of ``b_rc`` ``(m, 2)``: whether
+    all their cells are passable, and the highest cost they cross. A line is sampled at
+    twice its Chebyshev length in cells, rounded to cells."""
+    steps = np.max(np.abs(b_rc - a_rc), axis=1) * 2
+    counts = steps + 1
+    line = np.repeat(np.arange(len(b_rc)), counts)
+    first = np.cumsum(counts) - counts
+    k = np.arange(int(counts.sum())) - np.repeat(first, counts)
+    t = k / np.maximum(steps, 1)[line]
+    pts = np.rint(a_rc[None, :] + (b_rc - a_rc)[line] * t[:, None]).astype(np.int64)
+    ok = np.logical_and.reduceat(passable[pts[:, 0], pts[:, 1]], first)
+    nearest = np.minimum.reduceat(dist2[pts[:, 0], pts[:, 1]], first)
+    return ok, lut_cost[nearest]
 
 
 def is_path_blocked(

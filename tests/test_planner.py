@@ -4,10 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from convoy_runtime.bench.planner import make_obstacle_map, run_planner_bench
 from offboard.grid import GridExport, OccupancyGrid
-from offboard.planner import Planner, PlannerConfig, PlanStatus, is_path_blocked
+from offboard.planner import (
+    Planner,
+    PlannerConfig,
+    PlanStatus,
+    _capped_squared_distance,
+    is_path_blocked,
+)
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -133,16 +140,66 @@ def test_planner_bench_plans_on_a_40m_map() -> None:
 
 
 @pytest.mark.parametrize("shape", [(40, 40), (41, 39), (7, 13)])
-def test_coarse_grid_is_the_block_any_and_min(shape: tuple[int, int]) -> None:
+def test_coarse_grid_is_the_block_any_and_farthest(shape: tuple[int, int]) -> None:
     rng = np.random.default_rng(sum(shape))
     passable = rng.random(shape) < 0.3
-    cost = rng.uniform(1.0, 5.0, size=shape)
+    dist2 = rng.integers(0, 300, size=shape).astype(np.int16)
     f = 4
-    coarse_pass, coarse_cost = Planner._coarsen(passable, cost, f)
+    coarse_pass, coarse_d2 = Planner._coarsen(passable, dist2, f)
     rows, cols = -(-shape[0] // f), -(-shape[1] // f)
-    assert coarse_pass.shape == coarse_cost.shape == (rows, cols)
+    assert coarse_pass.shape == coarse_d2.shape == (rows, cols)
     for r in range(rows):
         for c in range(cols):
             block = (slice(r * f, (r + 1) * f), slice(c * f, (c + 1) * f))
             assert coarse_pass[r, c] == passable[block].any()
-            assert coarse_cost[r, c] == cost[block].min()
+            # The farthest cell from obstacles is the cheapest: the block's cost is its.
+            assert coarse_d2[r, c] == dist2[block].max()
+
+
+@pytest.mark.parametrize("shape", [(60, 80), (1, 50), (50, 1), (13, 9)])
+def test_capped_distance_is_exact_within_the_cap(shape: tuple[int, int]) -> None:
+    rng = np.random.default_rng(shape[0] * 100 + shape[1])
+    occupied = rng.random(shape) < 0.02
+    occupied.flat[rng.integers(0, occupied.size)] = True
+    cap = 7
+    d2 = _capped_squared_distance(occupied, cap)
+    exact2 = ndimage.distance_transform_edt(~occupied) ** 2
+    near = exact2 <= cap * cap
+    np.testing.assert_array_equal(d2[near], np.rint(exact2[near]).astype(int))
+    assert (d2[~near] > cap * cap).all()
+
+
+def test_coarse_to_fine_path_costs_about_what_the_full_search_costs() -> None:
+    grid = make_obstacle_map(seed=2, size_m=12.0)
+    fine = Planner(PlannerConfig(coarse_factor=1, shortcut=False))
+    fast = Planner(PlannerConfig(shortcut=False))
+    rng = np.random.default_rng(5)
+    compared = 0
+    while compared < 5:
+        start, goal = rng.uniform(0.5, 11.5, size=(2, 2))
+        a, b = fine.plan(grid, start, goal), fast.plan(grid, start, goal)
+        if not a.ok:
+            continue
+        assert b.ok, b.reason
+        # The full search is optimal; the corridor may miss a little, never much.
+        assert b.length_m <= 1.1 * a.length_m + 0.2
+        assert _clearance_along(b.path_xy_m, grid) > PlannerConfig().inflation_radius_m - RES
+        compared += 1
+
+
+def test_a_rebuilt_grid_is_planned_on_not_the_cached_one() -> None:
+    grid = _maze()
+    planner = Planner(PlannerConfig(robot_radius_m=0.15, inflation_margin_m=0.05))
+    first = planner.plan(grid, (1.0, 1.0), (1.0, 9.0))
+    assert first.ok and first.path_xy_m[:, 0].max() > 8.0
+    # After a loop closure the same walls are rebuilt 0.5 m further up, the gaps swapped.
+    rebuilt = np.zeros_like(grid.data)
+    rebuilt[:2, :] = rebuilt[-2:, :] = rebuilt[:, :2] = rebuilt[:, -2:] = 100
+    rebuilt[70:73, 40:] = 100
+    rebuilt[140:143, :160] = 100
+    moved = GridExport(data=rebuilt, origin_xy_m=grid.origin_xy_m, resolution_m=RES)
+    second = planner.plan(moved, (1.0, 1.0), (1.0, 9.0))
+    assert second.ok, second.reason
+    assert _clearance_along(second.path_xy_m, moved) > 0.2 - 1.5 * RES
+    assert not is_path_blocked(second.path_xy_m, moved, clearance_m=0.15)
+    assert is_path_blocked(first.path_xy_m, moved, clearance_m=0.15)

@@ -106,7 +106,7 @@ def bench_planner(
     plans: Annotated[int, typer.Option(min=1, help="Start/goal pairs to plan.")] = 20,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
-    """Plan time on a 40 m × 40 m map at 5 cm with obstacles (target ≤ 100 ms a plan).
+    """Plan time on a 40 m × 40 m map at 5 cm with obstacles (target ≤ 50 ms a cold plan).
 
     Example: convoy bench planner --json
     """
