@@ -46,7 +46,7 @@ __all__ = [
     "parse_wheel_filename",
 ]
 
-FORBIDDEN: tuple[str, ...] = ("numpy", "scipy", "kiss-icp", "matplotlib")
+FORBIDDEN: tuple[str, ...] = ("numpy", "scipy", "kiss-icp", "gtsam", "matplotlib")
 """Laptop-side packages that must never reach a robot (no armv7l wheels, not needed there)."""
 
 _GLIBC_MAX_MINOR = 36

@@ -26,6 +26,7 @@ stopped and joined by :meth:`OffboardService.close`; :func:`run_offboard` is the
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import threading
@@ -34,12 +35,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from convoy_runtime.bus import Bus, LatestChannel, Received, RingChannel, Subscription
 from offboard.grid import GridError, GridExport
 from offboard.grid import OccupancyGrid as LogOddsGrid
 from offboard.mapper import Mapper, MapperConfig, MapperError, MapperResult
 from offboard.planner import Planner, PlannerConfig, is_path_blocked
+from offboard.pose_graph import CorrectionLimiter, PoseGraphMapper
 from offboard.settings import OffboardSettings
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
@@ -61,6 +64,7 @@ __all__ = ["MappingCore", "OffboardService", "OffboardStats", "grid_message", "r
 log = logging.getLogger("convoy.offboard")
 
 _MAX_GRID_CELLS_SIDE = 8192
+FloatPose = tuple[float, float, float]
 _TRAJECTORY_CAPACITY = 200_000
 
 
@@ -106,20 +110,46 @@ class MappingCore:
     """Registration plus occupancy grid for one scanner: the mapping half of the service,
     pure (no threads, no bus), shared by the service and ``convoy bench mapper --sim``.
 
+    With ``loop_closure`` the registration feeds a keyframe pose graph
+    (:class:`offboard.pose_graph.PoseGraphMapper`); after a loop closure the grid is rebuilt
+    from the keyframes' scans on their optimised poses (at most every
+    ``rebuild_period_s`` of scan time), and the published correction glides to the
+    optimised one through a :class:`~offboard.pose_graph.CorrectionLimiter`.
+
     Args:
         resolution_m: grid cell edge.
         voxel_size_m: kiss-icp fine map voxel edge.
         sensor_mount_x_m: the scanner ahead of the wheel axle; the mapper registers the
             axle's pose (the frame of the scans' ``odom_pose``), the grid traces from the
             scanner.
+        loop_closure: keep the pose graph and close loops.
+        rebuild_period_s: the least scan time between two grid rebuilds.
+        correction_max_speed_mps, correction_max_yaw_rate_radps: the correction limiter's
+            rates.
     """
 
     def __init__(self, *, resolution_m: float = 0.05, voxel_size_m: float = 0.05,
-                 sensor_mount_x_m: float = 0.05) -> None:
+                 sensor_mount_x_m: float = 0.05, loop_closure: bool = False,
+                 rebuild_period_s: float = 2.0, correction_max_speed_mps: float = 0.1,
+                 correction_max_yaw_rate_radps: float = 0.1) -> None:
         self.mount_x_m = sensor_mount_x_m
-        self.mapper = Mapper(MapperConfig(voxel_size_m=voxel_size_m))
-        self.grid = LogOddsGrid(resolution_m=resolution_m, initial_size_m=10.0,
-                                max_free_range_m=self.mapper.config.max_range_m)
+        config = MapperConfig(voxel_size_m=voxel_size_m)
+        self.mapper: Mapper | PoseGraphMapper = (
+            PoseGraphMapper(config) if loop_closure else Mapper(config))
+        self.resolution_m = resolution_m
+        self.grid = self._new_grid()
+        self.rebuild_period_s = rebuild_period_s
+        self.rebuilds = 0
+        self._limiter = CorrectionLimiter(max_speed_mps=correction_max_speed_mps,
+                                          max_yaw_rate_radps=correction_max_yaw_rate_radps)
+        self._keyframe_scans: list[tuple[NDArray[np.float64], NDArray[np.float64], float,
+                                         float, FloatPose]] = []
+        self._loops_seen = 0
+        self._last_rebuild_s = -math.inf
+
+    def _new_grid(self) -> LogOddsGrid:
+        return LogOddsGrid(resolution_m=self.resolution_m, initial_size_m=10.0,
+                           max_free_range_m=self.mapper.config.max_range_m)
 
     def process(self, scan: LaserScan) -> MapperResult:
         """Register ``scan`` seeded with its ``odom_pose`` and trace it into the grid.
@@ -134,11 +164,40 @@ class MappingCore:
         pts = np.column_stack([ranges[hit] * np.cos(angles[hit]) + mount,
                                ranges[hit] * np.sin(angles[hit])])
         odom = (scan.odom_pose.x_m, scan.odom_pose.y_m, scan.odom_pose.yaw_rad)
-        result = self.mapper.process(pts, odom, scan.stamp_ns * 1e-9)
+        stamp_s = scan.stamp_ns * 1e-9
+        mapper = self.mapper
+        keyframes_before = len(mapper.keyframes) if isinstance(mapper, PoseGraphMapper) else 0
+        result = mapper.process(pts, odom, stamp_s)
         sensor = _compose(result.pose_xyyaw, (mount, 0.0, 0.0))
         self.grid.integrate_ranges(sensor, ranges, angles, max_range_m=scan.range_max_m,
                                    min_range_m=scan.range_min_m, no_return=ranges <= 0.0)
-        return result
+        if not isinstance(mapper, PoseGraphMapper):
+            return result
+        if len(mapper.keyframes) > keyframes_before:
+            self._keyframe_scans.append((ranges, np.asarray(angles, dtype=np.float64),
+                                         scan.range_min_m, scan.range_max_m, (mount, 0.0, 0.0)))
+        accepted = mapper.closures().accepted
+        if accepted > self._loops_seen and stamp_s - self._last_rebuild_s >= self.rebuild_period_s:
+            self._loops_seen = accepted
+            self._last_rebuild_s = stamp_s
+            self.rebuild_grid()
+        return dataclasses.replace(
+            result, map_to_odom_xyyaw=self._limiter.step(result.map_to_odom_xyyaw, stamp_s))
+
+    def rebuild_grid(self) -> None:
+        """Rebuild the grid from every keyframe's scan on its optimised pose."""
+        mapper = self.mapper
+        if not isinstance(mapper, PoseGraphMapper):
+            return
+        poses = mapper.keyframe_poses()
+        grid = self._new_grid()
+        for pose, (ranges, angles, rmin, rmax, mount) in zip(
+                poses, self._keyframe_scans, strict=False):
+            sensor = _compose((float(pose[0]), float(pose[1]), float(pose[2])), mount)
+            grid.integrate_ranges(sensor, ranges, angles, max_range_m=rmax, min_range_m=rmin,
+                                  no_return=ranges <= 0.0)
+        self.grid = grid
+        self.rebuilds += 1
 
 
 class OffboardService:
@@ -165,7 +224,11 @@ class OffboardService:
         self._status_key = fleet_key(fleet, "goal_status")
         ms, ps = settings.mapper, settings.planner
         self.core = MappingCore(resolution_m=ms.resolution_m, voxel_size_m=ms.voxel_size_m,
-                                sensor_mount_x_m=ms.sensor_mount_x_m)
+                                sensor_mount_x_m=ms.sensor_mount_x_m,
+                                loop_closure=ms.loop_closure,
+                                rebuild_period_s=ms.rebuild_period_s,
+                                correction_max_speed_mps=ms.correction_max_speed_mps,
+                                correction_max_yaw_rate_radps=ms.correction_max_yaw_rate_radps)
         self._planner = Planner(PlannerConfig(robot_radius_m=ps.robot_radius_m,
                                               inflation_margin_m=ps.inflation_margin_m))
         self._lock = threading.Lock()

@@ -41,6 +41,20 @@ class MapperSettings(Section):
         0.25, gt=0, le=5, description="How often the planner's copy of the grid is refreshed."
     )
     voxel_size_m: float = Field(0.05, gt=0, description="kiss-icp fine map voxel edge.")
+    loop_closure: bool = Field(
+        True, description="Keep a keyframe pose graph (gtsam) and close loops; the grid is "
+        "rebuilt from the optimised poses after a closure.",
+    )
+    rebuild_period_s: float = Field(
+        2.0, gt=0, description="Least time between two grid rebuilds after loop closures."
+    )
+    correction_max_speed_mps: float = Field(
+        0.1, gt=0, description="The published map correction follows a loop closure at most "
+        "this fast (translation).",
+    )
+    correction_max_yaw_rate_radps: float = Field(
+        0.1, gt=0, description="... and at most this fast in heading."
+    )
 
 
 class PlannerSettings(Section):

@@ -23,14 +23,16 @@ from offboard.carmen import CarmenFormatError, read_scans
 from offboard.grid import OccupancyGrid
 from offboard.mapper import Mapper, MapperConfig, scan_to_points_xy
 from offboard.metrics import (
+    absolute_trajectory_error_m,
     final_drift_m,
     relative_pose_error,
     se2_between,
     se2_compose,
     travelled_distance_m,
 )
+from offboard.pose_graph import PoseGraphConfig, PoseGraphMapper
 
-__all__ = ["log_mapper_config", "noisy_odometry", "run_mapper_bench_log"]
+__all__ = ["log_mapper_config", "noisy_odometry", "run_mapper_bench_all", "run_mapper_bench_log"]
 
 FloatArray = NDArray[np.float64]
 
@@ -87,6 +89,7 @@ def _scores(estimate: FloatArray, reference: FloatArray, prefix: str) -> dict[st
         f"{prefix}rpe_rot_1m_rad": round(r1.rot_rad, 5),
         f"{prefix}rpe_trans_5m_m": round(r5.trans_m, 4),
         f"{prefix}drift_m": round(final_drift_m(estimate, reference), 4),
+        f"{prefix}ate_m": round(absolute_trajectory_error_m(estimate, reference), 4),
     }
 
 
@@ -103,6 +106,8 @@ def run_mapper_bench_log(
     progress: Callable[[int, int], None] | None = None,
     config: MapperConfig | None = None,
     grid_resolution_m: float = 0.05,
+    loop_closure: bool = True,
+    graph: PoseGraphConfig | None = None,
 ) -> dict[str, object]:
     """Replay ``log_path`` through mapper and grid; return the figures issue 5 asks for.
 
@@ -113,10 +118,20 @@ def run_mapper_bench_log(
         progress: called as ``progress(done, total)`` every 100 scans and at the end.
         config: mapper parameters; default :func:`log_mapper_config`.
         grid_resolution_m: occupancy grid cell size.
+        loop_closure: map with the pose graph and loop closures
+            (:class:`~offboard.pose_graph.PoseGraphMapper`); False runs the front end alone,
+            as the mapper did before it had a back end.
+        graph: pose graph parameters (default :class:`~offboard.pose_graph.PoseGraphConfig`).
 
-    Returns a JSON-ready dict: ``scans``, ``travel_m``, ``scans_per_s`` (mapper plus grid
-    update), ``rpe_trans_1m_m``, ``rpe_rot_1m_rad``, ``rpe_trans_5m_m``, ``drift_m``, the same
-    four prefixed ``odom_`` for odometry alone, and the grid's size.
+    With loop closure the poses scored are the final ones (every scan re-placed on its
+    optimised keyframe at the end), and the grid is rebuilt from them, inside the timed part.
+
+    Returns a JSON-ready dict: ``scans``, ``travel_m``, ``scans_per_s`` (mapper, graph and
+    grid, amortised; ``scans_per_cpu_s`` the same per second of this process's CPU time,
+    which a shared machine inflates less), ``rpe_trans_1m_m``, ``rpe_rot_1m_rad``, ``rpe_trans_5m_m``,
+    ``drift_m``, ``ate_m`` (RMSE after SE(2) alignment), the same five prefixed ``odom_`` for
+    odometry alone, ``keyframes``, ``loops_found`` / ``loops_accepted`` / ``loops_rejected``,
+    and the grid's size.
 
     Raises:
         offboard.carmen.CarmenFormatError: the log cannot be read or has no scans.
@@ -136,12 +151,18 @@ def run_mapper_bench_log(
         heading_sigma_rad=heading_sigma_rad,
     )
     cfg = config or log_mapper_config()
-    mapper = Mapper(cfg)
-    grid = OccupancyGrid(
-        resolution_m=grid_resolution_m,
-        center_xy_m=(float(reference[0, 0]), float(reference[0, 1])),
-        max_free_range_m=cfg.max_range_m,
+    mapper: Mapper | PoseGraphMapper = (
+        PoseGraphMapper(cfg, graph) if loop_closure else Mapper(cfg)
     )
+
+    def new_grid() -> OccupancyGrid:
+        return OccupancyGrid(
+            resolution_m=grid_resolution_m,
+            center_xy_m=(float(reference[0, 0]), float(reference[0, 1])),
+            max_free_range_m=cfg.max_range_m,
+        )
+
+    grid = new_grid()
     # Polar → Cartesian is the scanner driver's job, outside the timed loop.
     polar = [
         (np.asarray(s.ranges_m), np.asarray(s.angles_rad), np.asarray(s.no_return)) for s in scans
@@ -151,11 +172,16 @@ def run_mapper_bench_log(
         for r, a, nr in polar
     ]
     estimate = np.empty_like(reference)
+    front = np.empty_like(reference)
+    keyframe_of = np.zeros(len(scans), dtype=np.int64)
     total = len(scans)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k, scan in enumerate(scans):
         result = mapper.process(points[k], odom[k], scan.stamp_s)
         estimate[k] = result.pose_xyyaw
+        if isinstance(mapper, PoseGraphMapper):
+            front[k] = mapper.front.pose_xyyaw or odom[k]
+            keyframe_of[k] = len(mapper.keyframes) - 1
         r, a, nr = polar[k]
         grid.integrate_ranges(
             result.pose_xyyaw,
@@ -167,7 +193,17 @@ def run_mapper_bench_log(
         )
         if progress is not None and ((k + 1) % 100 == 0 or k + 1 == total):
             progress(k + 1, total)
+    if isinstance(mapper, PoseGraphMapper):
+        # The final map: every scan on its optimised keyframe, the grid rebuilt from them.
+        for k in range(total):
+            estimate[k] = mapper.scan_pose(int(keyframe_of[k]), front[k])
+        grid = new_grid()
+        for k in range(total):
+            r, a, nr = polar[k]
+            grid.integrate_ranges(estimate[k], r, a, max_range_m=cfg.max_range_m,
+                                  min_range_m=cfg.min_range_m, no_return=nr)
     elapsed_s = time.perf_counter() - t0
+    cpu_s = time.process_time() - c0
     figures: dict[str, object] = {
         "log": str(log_path),
         "scans": total,
@@ -175,9 +211,33 @@ def run_mapper_bench_log(
         "travel_m": round(float(travelled_distance_m(reference)[-1]), 2),
         "seed": seed,
         "scans_per_s": round(total / elapsed_s, 1),
+        "scans_per_cpu_s": round(total / cpu_s, 1) if cpu_s > 0 else None,
     }
     figures.update(_scores(estimate, reference, ""))
     figures.update(_scores(odom, reference, "odom_"))
+    if isinstance(mapper, PoseGraphMapper):
+        loops = mapper.closures()
+        figures["keyframes"] = len(mapper.keyframes)
+        figures["loops_found"] = loops.found
+        figures["loops_accepted"] = loops.accepted
+        figures["loops_rejected"] = loops.rejected
     figures["grid_cells"] = list(grid.shape)
     figures["grid_resolution_m"] = grid.resolution_m
     return figures
+
+
+def run_mapper_bench_all(
+    folder: str | Path, **options: object
+) -> list[dict[str, object]]:
+    """:func:`run_mapper_bench_log` on every ``*.log`` / ``*.log.gz`` of ``folder``, sorted
+    by name; ``options`` are passed on. Returns one figures dict per log.
+
+    Raises:
+        offboard.carmen.CarmenFormatError: the folder holds no log, or one cannot be read.
+    """
+    logs = sorted(p for p in Path(folder).iterdir()
+                  if p.is_file() and (p.name.endswith(".log") or p.name.endswith(".log.gz")))
+    if not logs:
+        raise CarmenFormatError("no *.log or *.log.gz file in the folder", path=str(folder),
+                                line_no=0)
+    return [run_mapper_bench_log(p, **options) for p in logs]  # type: ignore[arg-type]

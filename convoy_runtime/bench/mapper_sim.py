@@ -124,7 +124,7 @@ def run_mapper_bench_sim(
     tracker = PathTracker(lookahead_m=0.35, cruise_mps=cruise_mps, max_omega_radps=1.5,
                           decel_mps2=0.5)
     tracker.set_path(_densify(route))
-    core = MappingCore(resolution_m=resolution_m, sensor_mount_x_m=mount_x_m)
+    core = MappingCore(resolution_m=resolution_m, sensor_mount_x_m=mount_x_m, loop_closure=True)
 
     m_per_tick = 2.0 * math.pi * params.wheel_radius_m / params.ticks_per_rev
     odom = [x0, y0, yaw0]

@@ -10,7 +10,7 @@ import dataclasses
 import json
 import threading
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -58,7 +58,16 @@ def bench_mapper(
     log: Annotated[
         Path | None, typer.Option(help="Replay this CARMEN log (FLASER lines, plain or .gz).")
     ] = None,
+    all_dir: Annotated[
+        Path | None,
+        typer.Option("--all", help="Replay every CARMEN log (*.log, *.log.gz) of this folder "
+                                   "and print one table."),
+    ] = None,
     sim: Annotated[bool, typer.Option(help="Drive the simulated room instead.")] = False,
+    loops: Annotated[
+        bool, typer.Option(help="--log/--all: pose graph with loop closures (--no-loops: the "
+                                "registration front end alone).")
+    ] = True,
     seed: Annotated[int, typer.Option(help="Seed of the odometry / sensor noise.")] = 0,
     forward_scale_sigma: Annotated[float, typer.Option(help="--log: forward scale σ.")] = 0.05,
     lateral_sigma_frac: Annotated[
@@ -70,16 +79,43 @@ def bench_mapper(
     max_scans: Annotated[int | None, typer.Option(help="--log: stop after this many.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
-    """Mapper accuracy: a CARMEN log with noisy odometry, or the simulated room.
+    """Mapper accuracy: a CARMEN log with noisy odometry, every log of a folder, or the
+    simulated room.
+
+    Per log: RPE at 1 m and 5 m, ATE (RMSE after SE(2) alignment) and end drift against the
+    log's reference poses, the same for the noisy odometry alone, loop closures found /
+    accepted / rejected, and scans/s.
 
     Examples:
 
       convoy bench mapper --log ../shared/datasets/intel-corrected.log.gz --json
 
+      convoy bench mapper --all ../shared/datasets
+
+      convoy bench mapper --all ../shared/datasets --no-loops
+
       convoy bench mapper --sim --json
     """
-    if (log is None) == (not sim):
-        fail("give exactly one of --log FILE or --sim")
+    if sum((log is not None, all_dir is not None, sim)) != 1:
+        fail("give exactly one of --log FILE, --all DIR or --sim")
+    noise: dict[str, Any] = {"seed": seed, "forward_scale_sigma": forward_scale_sigma,
+             "lateral_sigma_frac": lateral_sigma_frac, "lateral_sigma_m": lateral_sigma_m,
+             "heading_scale_sigma": heading_scale_sigma, "heading_sigma_rad": heading_sigma_rad}
+    if all_dir is not None:
+        from convoy_runtime.bench.mapper import run_mapper_bench_all
+
+        if not all_dir.is_dir():
+            fail(f"--all {all_dir}: not a folder")
+        try:
+            rows = run_mapper_bench_all(all_dir, loop_closure=loops, max_scans=max_scans,
+                                        **noise)
+        except ConvoyError as exc:
+            fail(str(exc), code=3)
+        if as_json:
+            typer.echo(json.dumps(rows, indent=2))
+        else:
+            _print_log_table(rows)
+        return
     try:
         if sim:
             from convoy_runtime.bench.mapper_sim import run_mapper_bench_sim
@@ -89,12 +125,8 @@ def bench_mapper(
             from convoy_runtime.bench.mapper import run_mapper_bench_log
 
             assert log is not None
-            figures = run_mapper_bench_log(
-                log, seed=seed, forward_scale_sigma=forward_scale_sigma,
-                lateral_sigma_frac=lateral_sigma_frac, lateral_sigma_m=lateral_sigma_m,
-                heading_scale_sigma=heading_scale_sigma, heading_sigma_rad=heading_sigma_rad,
-                max_scans=max_scans,
-            )
+            figures = run_mapper_bench_log(log, max_scans=max_scans, loop_closure=loops,
+                                           **noise)
     except ConvoyError as exc:
         fail(str(exc), code=3)
     _print(figures, as_json, "mapper")
@@ -113,6 +145,29 @@ def bench_planner(
     from convoy_runtime.bench.planner import run_planner_bench
 
     _print(dict(run_planner_bench(seed=seed, n_plans=plans)), as_json, "planner")
+
+
+def _print_log_table(rows: list[dict[str, object]]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="convoy bench mapper --all (odometry alone in brackets)")
+    for name in ("log", "scans", "travel m", "RPE@1 m cm", "RPE@5 m cm", "ATE m", "drift m",
+                 "loops f/a/r", "scans/s"):
+        table.add_column(name, justify="left" if name == "log" else "right")
+    def pair(r: dict[str, object], key: str, scale: float = 1.0, digits: int = 2) -> str:
+        ours, odom = float(str(r[key])), float(str(r["odom_" + key]))
+        return f"{ours * scale:.{digits}f} ({odom * scale:.{digits}f})"
+
+    for r in rows:
+
+        loops = (f"{r['loops_found']}/{r['loops_accepted']}/{r['loops_rejected']}"
+                 if "loops_found" in r else "-")
+        table.add_row(Path(str(r["log"])).name.split(".")[0], str(r["scans"]), str(r["travel_m"]),
+                      pair(r, "rpe_trans_1m_m", 100.0), pair(r, "rpe_trans_5m_m", 100.0),
+                      pair(r, "ate_m", 1.0, 3), pair(r, "drift_m", 1.0, 2), loops,
+                      str(r["scans_per_s"]))
+    Console().print(table)
 
 
 def _print(figures: dict[str, object], as_json: bool, title: str) -> None:

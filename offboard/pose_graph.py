@@ -1,0 +1,416 @@
+"""Loop-closing SLAM back end: a pose graph over keyframes of the kiss-icp front end.
+
+:class:`PoseGraphMapper` feeds every scan to :class:`offboard.mapper.Mapper` (scan-to-map
+registration seeded with wheel odometry, unchanged) and keeps a graph of keyframes, one
+every ``keyframe_distance_m`` of travel or ``keyframe_angle_rad`` of turn:
+
+- **Odometry edges.** Between consecutive keyframes two Pose2 factors on the same relative
+  motion: the front end's registration (fixed sigmas, a Huber kernel so a registration that
+  slipped cannot drag the graph), and the wheel odometry, its sigmas grown with the distance
+  and the turn travelled (``odom_*``). The optimum weighs them, so locally the graph is never
+  worse than the better of the two.
+- **Loop edges.** Place recognition is geometric: every ``loop_check_distance_m`` the newest
+  keyframe looks for older ones (at least ``loop_min_travel_m`` of travel back) whose
+  optimised position is within ``loop_search_radius_m`` (grown by ``loop_radius_per_m`` per
+  metre travelled since the last accepted closure, as the drift grows). The nearest is
+  verified by registration: a submap of the newest keyframes (``loop_submap_m`` of travel) is
+  aligned with kiss-icp's ICP (coarse, then fine) to a submap around the candidate, starting
+  from the graph's current relative pose; it is accepted when at least
+  ``loop_min_inlier_fraction`` of its points land within ``loop_inlier_m`` of the candidate's
+  points. An accepted closure is a Pose2 factor under a Cauchy kernel, so one that slips past
+  the check is down-weighted by the optimiser instead of bending the map.
+- **Optimisation.** gtsam's iSAM2, incrementally: each keyframe is one update; a closure
+  adds ``loop_extra_iterations`` more, then every keyframe pose is read back.
+
+Poses of scans between keyframes follow their keyframe: optimised keyframe pose composed
+with the front end's motion since it. :meth:`PoseGraphMapper.process` returns, per scan, the
+same :class:`MapperResult` as the front end, the pose and the ``map_to_odom`` correction
+taken from the graph; :meth:`PoseGraphMapper.closures` counts the loops found, accepted and
+rejected; :meth:`PoseGraphMapper.keyframe_poses` are what a grid is rebuilt from.
+
+The core is pure (no threads, no I/O), like the front end.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
+
+from offboard.mapper import Mapper, MapperConfig, MapperError, MapperResult, _to_matrix, _to_se2
+from offboard.metrics import se2_between, se2_compose, se2_inverse, wrap_angle_rad
+
+__all__ = [
+    "CorrectionLimiter",
+    "Keyframe",
+    "LoopClosureStats",
+    "PoseGraphConfig",
+    "PoseGraphMapper",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+class PoseGraphConfig(BaseModel):
+    """Pose graph parameters (metres, radians)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    keyframe_distance_m: float = Field(default=0.3, ge=0.0, description="travel between keyframes")
+    keyframe_angle_rad: float = Field(default=0.3, gt=0.0, description="turn between keyframes")
+    registration_sigma_xy_m: float = Field(
+        default=0.02, gt=0.0, description="front end's relative motion between keyframes: x, y"
+    )
+    registration_sigma_yaw_rad: float = Field(default=0.003, gt=0.0)
+    registration_huber: float = Field(
+        default=1.345, gt=0.0, description="Huber kernel width on registration edges (sigmas)"
+    )
+    odom_forward_frac: float = Field(default=0.05, ge=0.0, description="forward σ per metre")
+    odom_lateral_frac: float = Field(default=0.02, ge=0.0, description="lateral σ per metre")
+    odom_floor_m: float = Field(default=0.005, gt=0.0, description="σ floor per scan step")
+    odom_turn_frac: float = Field(default=0.05, ge=0.0, description="heading σ per radian turned")
+    odom_heading_floor_rad: float = Field(default=0.01, gt=0.0, description="σ floor per step")
+    loop_closure: bool = Field(default=True, description="False: odometry edges only")
+    loop_check_distance_m: float = Field(
+        default=1.0, gt=0.0, description="travel between two searches for a loop"
+    )
+    loop_min_travel_m: float = Field(
+        default=8.0, gt=0.0, description="a candidate is at least this much travel back"
+    )
+    loop_search_radius_m: float = Field(
+        default=3.0, gt=0.0, description="candidates within this of the newest keyframe"
+    )
+    loop_radius_per_m: float = Field(
+        default=0.02, ge=0.0, description="search radius growth per metre since the last loop"
+    )
+    loop_max_radius_m: float = Field(default=6.0, gt=0.0)
+    loop_submap_m: float = Field(
+        default=4.0, gt=0.0, description="travel of keyframes in each submap registered"
+    )
+    loop_inlier_m: float = Field(default=0.15, gt=0.0, description="inlier distance, verification")
+    loop_min_inlier_fraction: float = Field(default=0.45, gt=0.0, le=1.0)
+    loop_min_points: int = Field(default=100, ge=10)
+    loop_max_correction_m: float = Field(
+        default=3.0, gt=0.0, description="registration moving the guess farther: rejected"
+    )
+    loop_sigma_xy_m: float = Field(default=0.05, gt=0.0)
+    loop_sigma_yaw_rad: float = Field(default=0.01, gt=0.0)
+    loop_cauchy: float = Field(default=1.0, gt=0.0, description="Cauchy kernel width (sigmas)")
+    loop_extra_iterations: int = Field(default=1, ge=0)
+
+
+@dataclass(frozen=True, slots=True)
+class LoopClosureStats:
+    """Loop closures so far: candidates ``found`` by the search, ``accepted`` by the
+    registration check (and added to the graph), ``rejected`` by it."""
+
+    found: int = 0
+    accepted: int = 0
+    rejected: int = 0
+
+
+@dataclass
+class Keyframe:
+    """One graph node: the scan's points (robot frame) and the poses it was made with."""
+
+    index: int
+    scan_index: int
+    points_xy: NDArray[np.float32]
+    front_pose: FloatArray
+    odom_pose: FloatArray
+    travel_m: float
+    edges_to: list[int] = field(default_factory=list)
+
+
+def _import_gtsam() -> Any:
+    try:
+        import gtsam
+    except ImportError as exc:
+        raise MapperError(
+            "loop closure needs gtsam: pip install 'convoy-runtime[offboard]'"
+        ) from exc
+    return gtsam
+
+
+class PoseGraphMapper:
+    """The front end (:class:`Mapper`) plus a keyframe pose graph with loop closures.
+
+    The map frame coincides with the odometry frame at the first scan. Not thread-safe.
+    """
+
+    def __init__(
+        self, config: MapperConfig | None = None, graph: PoseGraphConfig | None = None
+    ) -> None:
+        self.front = Mapper(config)
+        self.config = self.front.config
+        self.graph_config = graph or PoseGraphConfig()
+        gt = _import_gtsam()
+        self._gt = gt
+        params = gt.ISAM2Params()
+        params.setRelinearizeThreshold(0.01)
+        params.relinearizeSkip = 1
+        self._isam = gt.ISAM2(params)
+        self.keyframes: list[Keyframe] = []
+        self.loops: list[tuple[int, int, FloatArray]] = []
+        """Accepted loop edges: (older keyframe, newer keyframe, relative pose older → newer)."""
+        self._poses: FloatArray = np.zeros((0, 3))
+        self._travel: FloatArray = np.zeros(0)
+        self._stats = LoopClosureStats()
+        self._travel_m = 0.0
+        self._odom_var = np.zeros(3)
+        self._last_odom: FloatArray | None = None
+        self._last_check_travel_m = -math.inf
+        self._last_loop_travel_m = 0.0
+        self.scans_processed = 0
+        self.optimisations = 0
+
+    # -- accessors --------------------------------------------------------------------------
+
+    def closures(self) -> LoopClosureStats:
+        """Loop closures found / accepted / rejected so far."""
+        return self._stats
+
+    def keyframe_poses(self) -> FloatArray:
+        """``(K, 3)`` optimised keyframe poses, map frame."""
+        return self._poses.copy()
+
+    def scan_pose(self, keyframe: int, front_pose: ArrayLike) -> FloatArray:
+        """The map pose of a scan registered at ``front_pose`` after keyframe ``keyframe``."""
+        kf = self.keyframes[keyframe]
+        return se2_compose(self._poses[keyframe], se2_between(kf.front_pose, front_pose))
+
+    # -- processing -------------------------------------------------------------------------
+
+    def process(
+        self, scan_points_xy: ArrayLike, odom_pose: ArrayLike, stamp_s: float
+    ) -> MapperResult:
+        """Register one scan (see :meth:`Mapper.process`) and update the graph.
+
+        Raises:
+            MapperError: wrong shapes or non-finite values.
+        """
+        result = self.front.process(scan_points_xy, odom_pose, stamp_s)
+        odom = np.asarray(odom_pose, dtype=np.float64)
+        front = np.asarray(result.pose_xyyaw)
+        cfg = self.graph_config
+        if self._last_odom is not None:
+            step = se2_between(self._last_odom, odom)
+            length = float(np.hypot(step[0], step[1]))
+            self._travel_m += length
+            self._odom_var += np.array([
+                (cfg.odom_forward_frac * abs(step[0])) ** 2 + cfg.odom_floor_m**2,
+                (cfg.odom_lateral_frac * length + cfg.odom_floor_m) ** 2,
+                (cfg.odom_turn_frac * abs(float(step[2]))) ** 2 + cfg.odom_heading_floor_rad**2,
+            ])
+        self._last_odom = odom
+        self.scans_processed += 1
+        if self._is_keyframe(front):
+            self._add_keyframe(np.asarray(scan_points_xy, dtype=np.float64), front, odom)
+        pose = self.scan_pose(len(self.keyframes) - 1, front)
+        correction = se2_compose(pose, se2_inverse(odom))
+        return replace(
+            result,
+            pose_xyyaw=(float(pose[0]), float(pose[1]), float(wrap_angle_rad(pose[2]))),
+            map_to_odom_xyyaw=(float(correction[0]), float(correction[1]),
+                               float(wrap_angle_rad(correction[2]))),
+        )
+
+    def _is_keyframe(self, front: FloatArray) -> bool:
+        if not self.keyframes:
+            return True
+        last = self.keyframes[-1]
+        rel = se2_between(last.front_pose, front)
+        cfg = self.graph_config
+        return bool(
+            np.hypot(rel[0], rel[1]) >= cfg.keyframe_distance_m
+            or abs(float(rel[2])) >= cfg.keyframe_angle_rad
+        )
+
+    def _add_keyframe(self, pts: FloatArray, front: FloatArray, odom: FloatArray) -> None:
+        gt, cfg = self._gt, self.graph_config
+        r = np.hypot(pts[:, 0], pts[:, 1]) if len(pts) else np.zeros(0)
+        keep = (r >= self.config.min_range_m) & (r < self.config.max_range_m)
+        kf = Keyframe(
+            index=len(self.keyframes), scan_index=self.scans_processed - 1,
+            points_xy=pts[keep].astype(np.float32), front_pose=front.copy(),
+            odom_pose=odom.copy(), travel_m=self._travel_m,
+        )
+        graph = gt.NonlinearFactorGraph()
+        values = gt.Values()
+        if not self.keyframes:
+            guess = front.copy()
+            graph.add(gt.PriorFactorPose2(0, gt.Pose2(*guess),
+                                          gt.noiseModel.Isotropic.Sigma(3, 1e-6)))
+        else:
+            prev = self.keyframes[-1]
+            reg = se2_between(prev.front_pose, front)
+            reg_noise = gt.noiseModel.Robust.Create(
+                gt.noiseModel.mEstimator.Huber.Create(cfg.registration_huber),
+                gt.noiseModel.Diagonal.Sigmas(np.array([
+                    cfg.registration_sigma_xy_m, cfg.registration_sigma_xy_m,
+                    cfg.registration_sigma_yaw_rad])),
+            )
+            graph.add(gt.BetweenFactorPose2(prev.index, kf.index, gt.Pose2(*reg), reg_noise))
+            wheel = se2_between(prev.odom_pose, odom)
+            odom_noise = gt.noiseModel.Diagonal.Sigmas(np.sqrt(self._odom_var))
+            graph.add(gt.BetweenFactorPose2(prev.index, kf.index, gt.Pose2(*wheel), odom_noise))
+            guess = se2_compose(self._poses[prev.index], reg)
+        values.insert(kf.index, gt.Pose2(*guess))
+        self._odom_var = np.zeros(3)
+        self.keyframes.append(kf)
+        self._poses = np.vstack([self._poses, guess[None, :]])
+        self._travel = np.append(self._travel, kf.travel_m)
+        loop = self._find_loop(kf) if cfg.loop_closure else None
+        if loop is not None:
+            j, rel = loop
+            loop_noise = gt.noiseModel.Robust.Create(
+                gt.noiseModel.mEstimator.Cauchy.Create(cfg.loop_cauchy),
+                gt.noiseModel.Diagonal.Sigmas(np.array([
+                    cfg.loop_sigma_xy_m, cfg.loop_sigma_xy_m, cfg.loop_sigma_yaw_rad])),
+            )
+            graph.add(gt.BetweenFactorPose2(j, kf.index, gt.Pose2(*rel), loop_noise))
+            kf.edges_to.append(j)
+            self.loops.append((j, kf.index, rel))
+        self._isam.update(graph, values)
+        self.optimisations += 1
+        if loop is not None:
+            for _ in range(self.graph_config.loop_extra_iterations):
+                self._isam.update()
+            self._read_all()
+            self._last_loop_travel_m = kf.travel_m
+        else:
+            p = self._isam.calculateEstimatePose2(kf.index)
+            self._poses[kf.index] = (p.x(), p.y(), p.theta())
+
+    def _read_all(self) -> None:
+        est = self._isam.calculateEstimate()
+        poses = self._gt.utilities.extractPose2(est)
+        keys = sorted(int(k) for k in est.keys())  # noqa: SIM118 (a gtsam KeyVector)
+        self._poses[np.asarray(keys)] = np.asarray(poses).reshape(-1, 3)
+
+    # -- loops ------------------------------------------------------------------------------
+
+    def _find_loop(self, kf: Keyframe) -> tuple[int, FloatArray] | None:
+        cfg = self.graph_config
+        if kf.travel_m - self._last_check_travel_m < cfg.loop_check_distance_m:
+            return None
+        self._last_check_travel_m = kf.travel_m
+        old = np.flatnonzero(self._travel <= kf.travel_m - cfg.loop_min_travel_m)
+        if old.size == 0:
+            return None
+        radius = min(cfg.loop_max_radius_m, cfg.loop_search_radius_m
+                     + cfg.loop_radius_per_m * (kf.travel_m - self._last_loop_travel_m))
+        d = np.hypot(*(self._poses[old, :2] - self._poses[kf.index, :2]).T)
+        near = old[d <= radius]
+        if near.size == 0:
+            return None
+        j = int(near[np.argmin(d[d <= radius])])
+        self._stats = replace(self._stats, found=self._stats.found + 1)
+        rel = self._verify(j, kf.index)
+        if rel is None:
+            self._stats = replace(self._stats, rejected=self._stats.rejected + 1)
+            return None
+        self._stats = replace(self._stats, accepted=self._stats.accepted + 1)
+        return j, rel
+
+    def _submap(self, centre: int, travel_lo: float, travel_hi: float) -> FloatArray:
+        """Points of the keyframes with travel in [lo, hi], in keyframe ``centre``'s frame."""
+        members = np.flatnonzero((self._travel >= travel_lo) & (self._travel <= travel_hi))
+        rels = se2_compose(se2_inverse(self._poses[centre]), self._poses[members])
+        chunks = []
+        for i, rel in zip(members, rels, strict=True):
+            k = self.keyframes[int(i)]
+            if not len(k.points_xy):
+                continue
+            c, s = math.cos(rel[2]), math.sin(rel[2])
+            pts = k.points_xy.astype(np.float64)
+            chunks.append(np.column_stack([rel[0] + c * pts[:, 0] - s * pts[:, 1],
+                                           rel[1] + s * pts[:, 0] + c * pts[:, 1]]))
+        return np.vstack(chunks) if chunks else np.zeros((0, 2))
+
+    def _verify(self, j: int, k: int) -> FloatArray | None:
+        """The relative pose j → k registered from submaps, or None if the check fails."""
+        cfg, mcfg = self.graph_config, self.config
+        kiss = self.front._kiss
+        half = 0.5 * cfg.loop_submap_m
+        tj, tk = self.keyframes[j].travel_m, self.keyframes[k].travel_m
+        target = self._submap(j, tj - half, tj + half)
+        source = self._submap(k, tk - cfg.loop_submap_m, tk)
+        if len(target) < cfg.loop_min_points or len(source) < cfg.loop_min_points:
+            return None
+        guess = se2_between(self._poses[j], self._poses[k])
+        t3 = np.zeros((len(target), 3))
+        t3[:, :2] = target
+        s3 = np.zeros((len(source), 3))
+        s3[:, :2] = source
+        s3 = np.asarray(kiss._voxel_down_sample(kiss._Vector3dVector(s3), 0.5 * mcfg.voxel_size_m))
+        pose = guess
+        steps: list[tuple[float, float]] = []
+        if mcfg.coarse_voxel_size_m is not None:
+            steps.append((mcfg.coarse_voxel_size_m, 2.0 * mcfg.coarse_voxel_size_m))
+        steps.append((mcfg.voxel_size_m, 3.0 * mcfg.voxel_size_m))
+        for voxel_m, threshold_m in steps:
+            vmap = kiss._VoxelHashMap(voxel_m, 1e6, mcfg.max_points_per_voxel)
+            vmap._update(kiss._Vector3dVector(t3), np.eye(4))
+            src = np.asarray(kiss._voxel_down_sample(kiss._Vector3dVector(s3), voxel_m))
+            m = self.front._icp._align_points_to_map(
+                points=kiss._Vector3dVector(src), voxel_map=vmap,
+                initial_guess=_to_matrix(pose),
+                max_correspondance_distance=3.0 * threshold_m,
+                kernel=mcfg.kernel_factor * threshold_m,
+            )
+            pose = _to_se2(np.asarray(m))
+        if float(np.hypot(*(pose[:2] - guess[:2]))) > cfg.loop_max_correction_m:
+            return None
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        moved = np.column_stack([pose[0] + c * s3[:, 0] - s * s3[:, 1],
+                                 pose[1] + s * s3[:, 0] + c * s3[:, 1]])
+        dist, _ = cKDTree(target).query(moved, distance_upper_bound=cfg.loop_inlier_m)
+        if float(np.mean(np.isfinite(dist))) < cfg.loop_min_inlier_fraction:
+            return None
+        return pose
+
+
+class CorrectionLimiter:
+    """The map→odom correction as published: it follows the optimised one at a bounded rate.
+
+    A loop closure moves the optimised map pose, and with it the correction, at once by as
+    much as the drift it removed. Published as is, the robot's map pose would jump; through
+    this the published correction moves towards the optimised one by at most
+    ``max_speed_mps`` (translation) and ``max_yaw_rate_radps`` (heading) per second of scan
+    time, so the pose glides onto the corrected map. The first correction passes unchanged.
+    """
+
+    def __init__(self, *, max_speed_mps: float = 0.1, max_yaw_rate_radps: float = 0.1) -> None:
+        if max_speed_mps <= 0.0 or max_yaw_rate_radps <= 0.0:
+            raise MapperError("correction limits must be positive")
+        self.max_speed_mps = max_speed_mps
+        self.max_yaw_rate_radps = max_yaw_rate_radps
+        self._value: FloatArray | None = None
+        self._stamp_s = 0.0
+
+    def step(self, target: ArrayLike, stamp_s: float) -> tuple[float, float, float]:
+        """Move towards ``target`` (x_m, y_m, yaw_rad) for the time since the last call."""
+        goal = np.asarray(target, dtype=np.float64)
+        if self._value is None:
+            self._value = goal.copy()
+            self._stamp_s = stamp_s
+            return (float(goal[0]), float(goal[1]), float(goal[2]))
+        dt = max(0.0, stamp_s - self._stamp_s)
+        self._stamp_s = max(self._stamp_s, stamp_s)
+        delta = goal[:2] - self._value[:2]
+        dist = float(np.hypot(delta[0], delta[1]))
+        reach = self.max_speed_mps * dt
+        if dist > reach:
+            delta *= reach / dist
+        dyaw = float(wrap_angle_rad(goal[2] - self._value[2]))
+        turn = self.max_yaw_rate_radps * dt
+        dyaw = max(-turn, min(turn, dyaw))
+        self._value = np.array([self._value[0] + delta[0], self._value[1] + delta[1],
+                                float(wrap_angle_rad(self._value[2] + dyaw))])
+        return (float(self._value[0]), float(self._value[1]), float(self._value[2]))
