@@ -131,8 +131,9 @@ def write_ros_map(
     text = (
         f"image: {pgm_path.name}\n"
         "mode: trinary\n"
-        f"resolution: {res!r}\n"
-        f"origin: [{ox!r}, {oy!r}, 0.0]\n"
+        # Rounded to 1e-9 m: a float32 0.05 off the wire is written as 0.05.
+        f"resolution: {round(res, 9)!r}\n"
+        f"origin: [{round(ox, 9)!r}, {round(oy, 9)!r}, 0.0]\n"
         "negate: 0\n"
         f"occupied_thresh: {YAML_OCCUPIED_THRESH}\n"
         f"free_thresh: {YAML_FREE_THRESH}\n"

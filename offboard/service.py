@@ -180,7 +180,10 @@ class MappingCore:
         if accepted > self._loops_seen and stamp_s - self._last_rebuild_s >= self.rebuild_period_s:
             self._loops_seen = accepted
             self._last_rebuild_s = stamp_s
+            t0 = time.perf_counter()
             self.rebuild_grid()
+            log.info("loop closures: %d accepted; grid rebuilt from %d keyframes in %.0f ms",
+                     accepted, len(self._keyframe_scans), 1e3 * (time.perf_counter() - t0))
         return dataclasses.replace(
             result, map_to_odom_xyyaw=self._limiter.step(result.map_to_odom_xyyaw, stamp_s))
 

@@ -10,6 +10,7 @@ unknown keys are errors naming the key and the file)::
     [mapper]
     resolution_m = 0.05
     sensor_mount_x_m = 0.05     # as the leader's [lidar] mount_x_m
+    loop_closure = true         # pose graph + loop closures (docs/mapping.md)
 
     [planner]
     robot_radius_m = 0.1

@@ -13,10 +13,13 @@ from pathlib import Path
 import pytest
 
 from convoy_runtime.config import AgentSettings, load_settings
-from convoy_runtime.explore import ExploreOptions, run_explore
+from convoy_runtime.explore import ExploreOptions, map_distance_errors, run_explore
 from convoy_runtime.launch import plan_fleet
 from convoy_runtime.report import Track, build_report
 from convoy_runtime.sim.world_config import WorldSettings
+from convoy_runtime.sim.world_map import load_map, shipped_maps
+from offboard.ros_map import read_ros_map
+from offboard.service import grid_message
 from offboard.settings import OffboardSettings
 
 
@@ -75,3 +78,9 @@ def test_two_goals_with_one_follower(tmp_path: Path) -> None:
     assert report["mapper"]["scans_processed"] > 0
     assert report["map_distance_errors"]["L1"]["measured_m"] is not None
     assert (tmp_path / "report.json").exists() and (tmp_path / "map.png").exists()
+    # The same grid for ROS map_server: it measures the room's wall as the report did.
+    ros = read_ros_map(tmp_path / "map.yaml")
+    assert (tmp_path / "map.pgm").exists() and (ros.data == 100).sum() > 100
+    from_ros = map_distance_errors(grid_message(ros), load_map(shipped_maps()["room"]))
+    assert from_ros["L1"]["measured_m"] == pytest.approx(
+        report["map_distance_errors"]["L1"]["measured_m"], abs=0.1)
