@@ -19,8 +19,9 @@ every ``keyframe_distance_m`` of travel or ``keyframe_angle_rad`` of turn:
   ``loop_min_inlier_fraction`` of its points land within ``loop_inlier_m`` of the candidate's
   points. An accepted closure is a Pose2 factor under a Cauchy kernel, so one that slips past
   the check is down-weighted by the optimiser instead of bending the map.
-- **Optimisation.** gtsam's iSAM2, incrementally: each keyframe is one update; a closure
-  adds ``loop_extra_iterations`` more, then every keyframe pose is read back.
+- **Optimisation.** gtsam's iSAM2, incrementally: every ``isam_batch`` keyframes are one
+  update (a closure is added at once); a closure adds ``loop_extra_iterations`` more, then
+  every keyframe pose is read back.
 
 Poses of scans between keyframes follow their keyframe: optimised keyframe pose composed
 with the front end's motion since it. :meth:`PoseGraphMapper.process` returns, per scan, the
@@ -79,6 +80,10 @@ class PoseGraphConfig(BaseModel):
     loop_check_distance_m: float = Field(
         default=1.0, gt=0.0, description="travel between two searches for a loop"
     )
+    loop_check_after_closure_m: float = Field(
+        default=1.0, ge=0.0, description="after an accepted closure, the next search waits "
+        "this much travel (consecutive closures along a revisit add little)",
+    )
     loop_min_travel_m: float = Field(
         default=8.0, gt=0.0, description="a candidate is at least this much travel back"
     )
@@ -102,6 +107,13 @@ class PoseGraphConfig(BaseModel):
     loop_sigma_yaw_rad: float = Field(default=0.01, gt=0.0)
     loop_cauchy: float = Field(default=1.0, gt=0.0, description="Cauchy kernel width (sigmas)")
     loop_extra_iterations: int = Field(default=1, ge=0)
+    isam_batch: int = Field(
+        default=1, ge=1, description="keyframes added to iSAM2 per update (a closure: at once); "
+        "the waiting ones follow the front end from the last optimised keyframe",
+    )
+    relinearize_threshold: float = Field(
+        default=0.01, gt=0.0, description="iSAM2: variables whose update exceeds this relinearize"
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -152,9 +164,12 @@ class PoseGraphMapper:
         gt = _import_gtsam()
         self._gt = gt
         params = gt.ISAM2Params()
-        params.setRelinearizeThreshold(0.01)
+        params.setRelinearizeThreshold(self.graph_config.relinearize_threshold)
         params.relinearizeSkip = 1
         self._isam = gt.ISAM2(params)
+        self._pending_graph = gt.NonlinearFactorGraph()
+        self._pending_values = gt.Values()
+        self._pending_keys: list[int] = []
         self.keyframes: list[Keyframe] = []
         self.loops: list[tuple[int, int, FloatArray]] = []
         """Accepted loop edges: (older keyframe, newer keyframe, relative pose older → newer)."""
@@ -176,7 +191,8 @@ class PoseGraphMapper:
         return self._stats
 
     def keyframe_poses(self) -> FloatArray:
-        """``(K, 3)`` optimised keyframe poses, map frame."""
+        """``(K, 3)`` optimised keyframe poses, map frame (waiting keyframes optimised first)."""
+        self.flush()
         return self._poses.copy()
 
     def scan_pose(self, keyframe: int, front_pose: ArrayLike) -> FloatArray:
@@ -240,8 +256,7 @@ class PoseGraphMapper:
             points_xy=pts[keep].astype(np.float32), front_pose=front.copy(),
             odom_pose=odom.copy(), travel_m=self._travel_m,
         )
-        graph = gt.NonlinearFactorGraph()
-        values = gt.Values()
+        graph, values = self._pending_graph, self._pending_values
         if not self.keyframes:
             guess = front.copy()
             graph.add(gt.PriorFactorPose2(0, gt.Pose2(*guess),
@@ -276,16 +291,32 @@ class PoseGraphMapper:
             graph.add(gt.BetweenFactorPose2(j, kf.index, gt.Pose2(*rel), loop_noise))
             kf.edges_to.append(j)
             self.loops.append((j, kf.index, rel))
-        self._isam.update(graph, values)
-        self.optimisations += 1
+        self._pending_keys.append(kf.index)
         if loop is not None:
+            self._last_loop_travel_m = kf.travel_m
+        if loop is not None or len(self._pending_keys) >= cfg.isam_batch:
+            self._flush(read_all=loop is not None)
+
+    def flush(self) -> None:
+        """Optimise the keyframes still waiting for their batch (see ``isam_batch``)."""
+        if self._pending_keys:
+            self._flush(read_all=False)
+
+    def _flush(self, *, read_all: bool) -> None:
+        gt = self._gt
+        self._isam.update(self._pending_graph, self._pending_values)
+        self.optimisations += 1
+        if read_all:
             for _ in range(self.graph_config.loop_extra_iterations):
                 self._isam.update()
             self._read_all()
-            self._last_loop_travel_m = kf.travel_m
         else:
-            p = self._isam.calculateEstimatePose2(kf.index)
-            self._poses[kf.index] = (p.x(), p.y(), p.theta())
+            for key in self._pending_keys:
+                p = self._isam.calculateEstimatePose2(key)
+                self._poses[key] = (p.x(), p.y(), p.theta())
+        self._pending_graph = gt.NonlinearFactorGraph()
+        self._pending_values = gt.Values()
+        self._pending_keys = []
 
     def _read_all(self) -> None:
         est = self._isam.calculateEstimate()
@@ -298,6 +329,8 @@ class PoseGraphMapper:
     def _find_loop(self, kf: Keyframe) -> tuple[int, FloatArray] | None:
         cfg = self.graph_config
         if kf.travel_m - self._last_check_travel_m < cfg.loop_check_distance_m:
+            return None
+        if kf.travel_m - self._last_loop_travel_m < cfg.loop_check_after_closure_m:
             return None
         self._last_check_travel_m = kf.travel_m
         old = np.flatnonzero(self._travel <= kf.travel_m - cfg.loop_min_travel_m)

@@ -124,7 +124,8 @@ def run_mapper_bench_log(
         graph: pose graph parameters (default :class:`~offboard.pose_graph.PoseGraphConfig`).
 
     With loop closure the poses scored are the final ones (every scan re-placed on its
-    optimised keyframe at the end), and the grid is rebuilt from them, inside the timed part.
+    optimised keyframe at the end), and the grid is built from them once at the end, inside
+    the timed part (one ray trace per scan either way, as the front end alone does online).
 
     Returns a JSON-ready dict: ``scans``, ``travel_m``, ``scans_per_s`` (mapper, graph and
     grid, amortised; ``scans_per_cpu_s`` the same per second of this process's CPU time,
@@ -180,8 +181,12 @@ def run_mapper_bench_log(
         result = mapper.process(points[k], odom[k], scan.stamp_s)
         estimate[k] = result.pose_xyyaw
         if isinstance(mapper, PoseGraphMapper):
+            # The grid is built once, from the final poses, below.
             front[k] = mapper.front.pose_xyyaw or odom[k]
             keyframe_of[k] = len(mapper.keyframes) - 1
+            if progress is not None and ((k + 1) % 100 == 0 or k + 1 == total):
+                progress(k + 1, total)
+            continue
         r, a, nr = polar[k]
         grid.integrate_ranges(
             result.pose_xyyaw,
@@ -195,6 +200,7 @@ def run_mapper_bench_log(
             progress(k + 1, total)
     if isinstance(mapper, PoseGraphMapper):
         # The final map: every scan on its optimised keyframe, the grid rebuilt from them.
+        mapper.flush()
         for k in range(total):
             estimate[k] = mapper.scan_pose(int(keyframe_of[k]), front[k])
         grid = new_grid()
