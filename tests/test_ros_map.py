@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -18,6 +20,7 @@ from offboard.ros_map import RosMapError, read_ros_map, write_ros_map
 from offboard.service import grid_message
 from protocols.codec import encode
 from protocols.keys import fleet_key
+from tests.conftest import RouterProcess, subprocess_env, zenoh_settings
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -155,3 +158,37 @@ def test_cli_exports_the_last_grid_of_a_recording(tmp_path: Path) -> None:
     none = runner.invoke(app, ["map", "export", str(out), "--from",
                                str(tmp_path / "empty.mcap")])
     assert none.exit_code == 3 and "holds no occupancy grid" in none.output
+
+
+@pytest.mark.integration
+def test_cli_exports_the_grid_the_offboard_service_serves(
+    router: RouterProcess, tmp_path: Path
+) -> None:
+    from convoy_runtime.bus.zenoh_bus import ZenohBus
+
+    grid = _grid()
+    bus = ZenohBus(zenoh_settings(router), node_id="offboard")
+    served = bus.serve(fleet_key("lab", "map"),
+                       lambda key, params: [(fleet_key("lab", "map"), grid_message(grid))])
+    try:
+        out = tmp_path / "live"
+        proc = subprocess.run(
+            [sys.executable, "-m", "convoy_runtime.cli.main", "map", "export", str(out),
+             "--format", "ros", "--connect", router.endpoint, "--fleet", "lab"],
+            capture_output=True, text=True, timeout=60, env=subprocess_env(), check=False,
+            stdin=subprocess.DEVNULL,
+        )
+        assert proc.returncode == 0, proc.stderr
+        np.testing.assert_array_equal(read_ros_map(out.with_suffix(".yaml")).data,
+                                      _trinary(grid.data))
+        # Nobody serves fleet "other": the error names the key and what to start.
+        none = subprocess.run(
+            [sys.executable, "-m", "convoy_runtime.cli.main", "map", "export", str(out),
+             "--connect", router.endpoint, "--fleet", "other", "--timeout", "0.5"],
+            capture_output=True, text=True, timeout=60, env=subprocess_env(), check=False,
+            stdin=subprocess.DEVNULL,
+        )
+        assert none.returncode == 3 and "convoy offboard" in none.stderr, none.stderr
+    finally:
+        served.close()
+        bus.close()
