@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from convoy_runtime.bench.planner import make_obstacle_map, run_planner_bench
+from convoy_runtime.tools.bench.planner import make_obstacle_map, run_planner_bench
 from offboard.grid import GridExport, OccupancyGrid
 from offboard.planner import (
     Planner,

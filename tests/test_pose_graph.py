@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from convoy_runtime.bench.mapper import noisy_odometry, run_mapper_bench_log
 from convoy_runtime.cli.main import _register_optional_commands, app
+from convoy_runtime.tools.bench.mapper import noisy_odometry, run_mapper_bench_log
 from offboard.mapper import Mapper, MapperConfig, MapperError, scan_to_points_xy
 from offboard.metrics import absolute_trajectory_error_m, relative_pose_error, se2_between
 from offboard.pose_graph import CorrectionLimiter, PoseGraphConfig, PoseGraphMapper

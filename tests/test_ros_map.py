@@ -133,7 +133,7 @@ def test_bad_input_is_named(tmp_path: Path) -> None:
 
 
 def test_cli_exports_the_last_grid_of_a_recording(tmp_path: Path) -> None:
-    from convoy_runtime.operator.record import McapRecorder
+    from convoy_runtime.tools.operator.record import McapRecorder
 
     first = GridExport(data=np.zeros((4, 4), np.int8), origin_xy_m=(0.0, 0.0), resolution_m=RES)
     last = _grid()
@@ -164,7 +164,7 @@ def test_cli_exports_the_last_grid_of_a_recording(tmp_path: Path) -> None:
 def test_cli_exports_the_grid_the_offboard_service_serves(
     router: RouterProcess, tmp_path: Path
 ) -> None:
-    from convoy_runtime.bus.zenoh_bus import ZenohBus
+    from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
 
     grid = _grid()
     bus = ZenohBus(zenoh_settings(router), node_id="offboard")

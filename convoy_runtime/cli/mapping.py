@@ -11,9 +11,9 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from convoy_runtime.cli.main import app, fail
+from convoy_runtime.cli.app import app, fail
 from convoy_runtime.cli.operate import ConfigOpt, ConnectOpt, FleetOpt, _connect
-from convoy_runtime.errors import ConvoyError
+from convoy_runtime.engine.errors import ConvoyError
 
 if TYPE_CHECKING:
     from protocols.messages import OccupancyGrid
@@ -31,7 +31,7 @@ def grid_from_recording(path: Path) -> OccupancyGrid:
     Raises:
         ConvoyError: the file is not a recording, or holds no grid.
     """
-    from convoy_runtime.operator.record import read_recording
+    from convoy_runtime.tools.operator.record import read_recording
     from protocols.codec import decode
     from protocols.messages import OccupancyGrid
 

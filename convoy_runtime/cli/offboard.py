@@ -14,8 +14,8 @@ from typing import Annotated, Any
 
 import typer
 
-from convoy_runtime.cli.main import RUN, app, bench_app, fail, setup_logging
-from convoy_runtime.errors import ConvoyError
+from convoy_runtime.cli.app import RUN, app, bench_app, fail, setup_logging
+from convoy_runtime.engine.errors import ConvoyError
 
 
 @app.command(rich_help_panel=RUN)
@@ -32,8 +32,8 @@ def offboard(
 
     Example: convoy offboard --config offboard.toml   (convoy config dump --role offboard)
     """
-    from convoy_runtime.config import load_settings
-    from convoy_runtime.proc import install_stop_signals
+    from convoy_runtime.engine.config import load_settings
+    from convoy_runtime.engine.proc import install_stop_signals
     from offboard.settings import OffboardSettings
 
     try:
@@ -102,7 +102,7 @@ def bench_mapper(
              "lateral_sigma_frac": lateral_sigma_frac, "lateral_sigma_m": lateral_sigma_m,
              "heading_scale_sigma": heading_scale_sigma, "heading_sigma_rad": heading_sigma_rad}
     if all_dir is not None:
-        from convoy_runtime.bench.mapper import run_mapper_bench_all
+        from convoy_runtime.tools.bench.mapper import run_mapper_bench_all
 
         if not all_dir.is_dir():
             fail(f"--all {all_dir}: not a folder")
@@ -118,11 +118,11 @@ def bench_mapper(
         return
     try:
         if sim:
-            from convoy_runtime.bench.mapper_sim import run_mapper_bench_sim
+            from convoy_runtime.tools.bench.mapper_sim import run_mapper_bench_sim
 
             figures = run_mapper_bench_sim(seed=seed)
         else:
-            from convoy_runtime.bench.mapper import run_mapper_bench_log
+            from convoy_runtime.tools.bench.mapper import run_mapper_bench_log
 
             assert log is not None
             figures = run_mapper_bench_log(log, max_scans=max_scans, loop_closure=loops,
@@ -142,7 +142,7 @@ def bench_planner(
 
     Example: convoy bench planner --json
     """
-    from convoy_runtime.bench.planner import run_planner_bench
+    from convoy_runtime.tools.bench.planner import run_planner_bench
 
     _print(dict(run_planner_bench(seed=seed, n_plans=plans)), as_json, "planner")
 
