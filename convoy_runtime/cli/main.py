@@ -187,6 +187,7 @@ from convoy_runtime.cli import (  # noqa: E402
     deploy,
     faults,
     firmware,
+    mapping,
     offboard,
     operate,
     ros2,
@@ -195,7 +196,7 @@ from convoy_runtime.cli import (  # noqa: E402
 )
 
 _COMMAND_MODULES = (
-    commands, security, deploy, operate, faults, firmware, offboard, topology, ros2,
+    commands, security, deploy, operate, faults, firmware, mapping, offboard, topology, ros2,
 )
 
 
