@@ -8,11 +8,13 @@ and the lockstep benchmark (laptop) step the very same classes. Typical use on a
     # every predecessor pose received, with the reference (PathPoint or None) it carried:
     ctrl.add(t_pred_s, x_m, y_m, yaw_rad, v_mps, omega_radps, reference)
     # every tick; cmd.reference goes out with this robot's own pose:
-    cmd = ctrl.step(FollowerInputs(x_m, y_m, yaw_rad, v_mps, omega_radps), t_on_pred_clock_s)
+    # bodies: every other robot's newest broadcast pose (Body), for the collision guard.
+    cmd = ctrl.step(FollowerInputs(x_m, y_m, yaw_rad, v_mps, omega_radps), t_on_pred_clock_s,
+                    bodies=bodies)
 """
 
 from convoy_runtime.control.estimator import PoseEkf
-from convoy_runtime.control.guard import GuardLimits, GuardOutput, SafetyGuard
+from convoy_runtime.control.guard import Body, GuardLimits, GuardOutput, SafetyGuard
 from convoy_runtime.control.history import Coverage, HistoryLookup, PoseHistory, wrap_angle
 from convoy_runtime.control.laws import (
     CONTROLLER_NAMES,
@@ -30,6 +32,7 @@ from convoy_runtime.control.laws import (
 
 __all__ = [
     "CONTROLLER_NAMES",
+    "Body",
     "Coverage",
     "DirectLaw",
     "FollowerCommand",

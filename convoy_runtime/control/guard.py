@@ -1,24 +1,71 @@
 """The distance guard and saturation every follower command passes through.
 
 Whatever law produced a command, the same guard bounds it: forward speed limited so that the
-robot can always stop before it comes closer than the safety distance to the robot ahead,
-no reverse motion unless configured, speed / yaw-rate and acceleration limits, and a stop when
-the predecessor's data goes stale. Pure Python, no I/O: the robot agent and the lockstep
-benchmark use this one class.
+robot can always stop before it comes closer than the safety distance to the robot ahead and
+to every other robot body it knows of, no reverse motion unless configured, speed / yaw-rate
+and acceleration limits, and a stop when the predecessor's data goes stale. Pure Python, no
+I/O: the robot agent and the lockstep harnesses use this one class.
+
+The collision guard against every body (:meth:`SafetyGuard.max_speed_for_bodies`):
+
+=========================  =================================================================
+what counts                every :class:`Body` given (all robots of the fleet the caller
+                           knows of, any column, standing or moving), at its broadcast pose
+                           moved on along its broadcast (v, ω) by its age, at most
+                           ``body_extrapolation_s``; bodies older than ``body_max_age_s``
+                           are left out
+along what                 the robot's own predicted arc: the constant-curvature arc of the
+                           (v, ω) the law asks for, after saturation
+limit                      the first arc length at which the centre would come closer to a
+                           body's centre than ``safety_distance_m + stop_margin_m`` (from
+                           inside that: than the safety distance plus half the margin, or
+                           than now if closer still); the speed is what stops the robot
+                           there (the same ramp as the gap to the robot ahead)
+never limited              motion that keeps or opens the distance to every body (a robot
+                           already too close may always move apart), and turning in place
+                           (the centre does not move)
+=========================  =================================================================
+
+Only what lies on the forward arc counts, so a robot is never held by a body beside or behind
+it, and two robots facing each other can each turn away and leave. A speed the bodies lower
+keeps the law's curvature, so the robot drives the arc that was checked, more slowly.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from collections.abc import Iterable, Sequence
 from typing import NamedTuple
 
-__all__ = ["GuardLimits", "GuardOutput", "SafetyGuard"]
+__all__ = ["Body", "GuardLimits", "GuardOutput", "SafetyGuard"]
 
 # Within this much of its stopping point a robot held by the gap stops instead of creeping up
 # on it at gap_gain_per_s × the free distance, which never quite ends and which each robot
 # behind a creeping one would add to.
 _CREEP_M = 0.005
+# Too close already, a robot may still drive an arc that brings it at most this much closer
+# to the body (m): abreast of it, rounding and noise must not hold the robot.
+_APPROACH_M = 1e-3
+# At most this many points of a body's path are checked (a long path's are farther apart
+# than a quarter of the keep distance then).
+_SWEEP_POINTS = 32
+# A body's heading crosses this robot's way when it points at least 15° across it.
+_CROSSING_SIN = math.sin(math.radians(15.0))
+# Below this |curvature| (1/m) the predicted arc is taken as a straight line.
+_STRAIGHT_PER_M = 1e-6
+
+
+class Body(NamedTuple):
+    """Another robot as the guard sees it: its newest broadcast pose and motion, and how old
+    that pose is (units in the names)."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float = 0.0
+    v_mps: float = 0.0
+    omega_radps: float = 0.0
+    age_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -45,12 +92,29 @@ class GuardLimits:
     scaling the yaw rate down with it would widen the turn.)"""
     stale_after_s: float = 1.5
     """Predecessor data older than this stops the follower."""
+    body_guard: bool = True
+    """Limit the speed for every :class:`Body` on the predicted arc (False: only the gap to
+    the robot ahead limits it)."""
+    body_extrapolation_s: float = 0.5
+    """A body's pose is moved on along its broadcast motion by its age, at most this long (s):
+    an agent that falls silent has its board stop it within the SET_WHEELS ttl."""
+    body_lookahead_s: float = 2.0
+    """A moving body is yielded to when, both moving on at constant velocity, it would come
+    within the safety distance plus margin ahead of the robot this soon (s); its path over
+    this long then counts as occupied."""
+    body_max_age_s: float = 30.0
+    """Bodies whose pose is older than this are left out (s). A robot that stops
+    broadcasting stands where its board stopped it, so its last pose stays an obstacle for
+    this long; a robot powered down and carried away no longer blocks the path after it."""
 
     def __post_init__(self) -> None:
         if self.safety_distance_m < 0.0 or self.stop_margin_m < 0.0:
             raise ValueError("safety_distance_m and stop_margin_m must be >= 0")
+        if self.body_extrapolation_s < 0.0:
+            raise ValueError("body_extrapolation_s must be >= 0")
         for name in ("gap_gain_per_s", "v_max_mps", "omega_max_radps", "a_max_mps2",
-                     "alpha_max_radps2", "stale_after_s"):
+                     "alpha_max_radps2", "stale_after_s", "body_max_age_s",
+                     "body_lookahead_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0")
 
@@ -64,16 +128,24 @@ class GuardOutput(NamedTuple):
     """True when the distance to the robot ahead lowered the speed."""
     stale: bool
     """True when the predecessor's data was too old and the guard commanded a stop."""
+    body_limited: bool = False
+    """True when a body on the predicted arc lowered the speed (below the gap's limit)."""
 
 
 class SafetyGuard:
     """Distance guard plus saturation with acceleration limits; stateful (last command)."""
 
-    __slots__ = ("_last_t_s", "_last_v", "_last_w", "limits")
+    __slots__ = ("_horizon_m", "_last_t_s", "_last_v", "_last_w", "limits")
 
     def __init__(self, limits: GuardLimits | None = None) -> None:
         """Create a guard. ``limits`` defaults to :class:`GuardLimits` defaults."""
         self.limits = limits if limits is not None else GuardLimits()
+        lim = self.limits
+        # Arc length beyond which no body lowers the speed below v_max: the free distance
+        # from which the gap ramp allows full speed, plus the margin.
+        v = lim.v_max_mps
+        self._horizon_m = (max(v * v / (2.0 * lim.a_max_mps2), v / lim.gap_gain_per_s)
+                           + lim.stop_margin_m + _CREEP_M)
         self.reset()
 
     def reset(self, *, v_mps: float = 0.0, omega_radps: float = 0.0) -> None:
@@ -91,6 +163,163 @@ class SafetyGuard:
             return 0.0
         return min(math.sqrt(2.0 * lim.a_max_mps2 * free), lim.gap_gain_per_s * free)
 
+    def arc_clearance_m(self, x_m: float, y_m: float, yaw_rad: float, v_mps: float,
+                        omega_radps: float, bodies: Iterable[Body]) -> float:
+        """Arc length (m) the robot at ``(x_m, y_m, yaw_rad)`` may still drive forward along
+        the arc of ``(v_mps, omega_radps)`` before it must stand, for the bodies near that
+        arc; ``inf`` when none within the guard's horizon lies on it.
+
+        For each body (taken where it is now: its pose moved on by its age, at most
+        :attr:`GuardLimits.body_extrapolation_s`), with ``d`` the present centre distance,
+        ``D`` the safety distance and ``m`` the stop margin:
+
+        * ``d >= D + m``: the arc length until the centre comes within ``D + m``;
+        * ``D + m/2 <= d < D + m`` (inside the margin): the arc length until it comes within
+          ``D + m/2``, less ``m/2``: only an arc that passes the body at ``D + m/2`` or more
+          goes on (a robot that drifted into the margin beside a body is not held there);
+        * ``d < D + m/2`` (too close already): the arc length until it comes closer than now
+          (less 1 mm), less ``m/2``: only motion apart goes on;
+        * a body that moves and would meet the robot (both moving on at constant velocity,
+          the two would come within ``D + m`` of each other ahead of the robot within
+          :attr:`GuardLimits.body_lookahead_s`): also the arc length until the robot comes
+          within ``D + m`` of any point the body passes over the look-ahead, so a robot
+          crossing or coming the other way is yielded to before it reaches the arc.
+        """
+        lim = self.limits
+        safety = lim.safety_distance_m
+        margin = lim.stop_margin_m
+        # Bodies that pass beside the arc within the stop margin count too: poses carry noise.
+        keep = safety + margin
+        # Inside the margin an arc may still pass a body at half the margin or more.
+        floor = safety + 0.5 * margin
+        reach = self._horizon_m + keep
+        c = math.cos(yaw_rad)
+        s = math.sin(yaw_rad)
+        k = omega_radps / v_mps if v_mps > 1e-9 else 0.0
+        vx = v_mps * c
+        vy = v_mps * s
+        keep2 = keep * keep
+        straight = abs(k) < _STRAIGHT_PER_M
+        rho = 0.0 if straight else 1.0 / k
+        best = math.inf
+        for body in bodies:
+            age = body.age_s
+            if not age <= lim.body_max_age_s:
+                continue
+            bx, by = body.x_m, body.y_m
+            tau = min(max(age, 0.0), lim.body_extrapolation_s)
+            if tau > 0.0 and body.v_mps != 0.0:
+                bx, by = _advance(bx, by, body.yaw_rad, body.v_mps, body.omega_radps, tau)
+            dx = bx - x_m
+            dy = by - y_m
+            d2 = dx * dx + dy * dy
+            vb = body.v_mps
+            if vb != 0.0 and d2 >= keep2 and v_mps > 0.0 and self._meets(
+                    dx, dy, d2, vb, body.yaw_rad, vx, vy, c, s, keep2):
+                # It would meet this robot ahead: its own path over the look-ahead counts
+                # as occupied, so the robot stops short of where it is going to pass.
+                swept = self._path_hit(bx, by, body.yaw_rad, vb, body.omega_radps,
+                                       lim.body_lookahead_s, x_m, y_m, c, s, straight, rho,
+                                       keep)
+                if swept < best:
+                    best = swept
+            if d2 >= keep2 and c * dx + s * dy > 0.0 and c * dy - s * dx < 0.0 and (
+                    math.sin(body.yaw_rad - yaw_rad) > _CROSSING_SIN):
+                # Right of way: a body ahead on the right, headed across this robot's way,
+                # goes first, moving or not; its straight way ahead counts as occupied, so
+                # two robots meeting at a crossing never both creep in and lock.
+                ray = self._path_hit(bx, by, body.yaw_rad, 1.0, 0.0, math.sqrt(d2) + reach,
+                                     x_m, y_m, c, s, straight, rho, keep)
+                if ray < best:
+                    best = ray
+            if abs(dx) > reach or abs(dy) > reach or d2 > reach * reach:
+                continue
+            if d2 >= keep2:
+                r = keep
+                less = 0.0
+            else:
+                d0 = math.sqrt(d2)
+                r = floor if d0 >= floor else d0 - _APPROACH_M
+                less = keep - floor
+                if r <= 0.0:
+                    continue
+            a = c * dx + s * dy
+            b = c * dy - s * dx
+            if straight:
+                q = r * r - b * b
+                if q <= 0.0:
+                    continue
+                root = math.sqrt(q)
+                if a + root <= 0.0:
+                    continue
+                hit = max(0.0, a - root)
+            else:
+                hit = _circle_hit(a, b, rho, r)
+            free = hit - less
+            if free < best:
+                best = free
+        return best
+
+    def _meets(self, dx: float, dy: float, d2: float, vb: float, yaw_b: float, vx: float,
+               vy: float, c: float, s: float, keep2: float) -> bool:
+        """Whether a body at ``(dx, dy)`` from this robot, both moving on at constant
+        velocity, comes within ``sqrt(keep2)`` of it ahead of it within the look-ahead."""
+        wx = vb * math.cos(yaw_b) - vx
+        wy = vb * math.sin(yaw_b) - vy
+        ww = wx * wx + wy * wy
+        pw = dx * wx + dy * wy
+        if pw >= 0.0 or ww <= 0.0:
+            return False
+        disc = pw * pw - ww * (d2 - keep2)
+        if disc <= 0.0:
+            return False
+        tc = (-pw - math.sqrt(disc)) / ww
+        return tc <= self.limits.body_lookahead_s and (
+            c * (dx + wx * tc) + s * (dy + wy * tc) > 0.0)
+
+    def _path_hit(self, bx: float, by: float, yaw_b: float, v_mps: float, omega_radps: float,
+                  duration_s: float, x_m: float, y_m: float, c: float, s: float,
+                  straight: bool, rho: float, keep: float) -> float:
+        """Arc length until this robot comes within ``keep`` of any point of the path a body
+        at ``(bx, by, yaw_b)`` drives in ``duration_s`` at ``(v_mps, omega_radps)``, sampled
+        every ``keep / 4`` (at most ``_SWEEP_POINTS`` points). A point already within
+        ``keep`` of the robot holds it if the robot heads towards it."""
+        span = abs(v_mps) * duration_s
+        n = min(_SWEEP_POINTS, max(1, math.ceil(span / (0.25 * keep))))
+        keep2 = keep * keep
+        best = math.inf
+        for j in range(1, n + 1):
+            qx, qy = _advance(bx, by, yaw_b, v_mps, omega_radps, duration_s * j / n)
+            dx = qx - x_m
+            dy = qy - y_m
+            a = c * dx + s * dy
+            if dx * dx + dy * dy < keep2:
+                if a > _APPROACH_M:
+                    return 0.0
+                continue
+            b = c * dy - s * dx
+            if straight:
+                q = keep2 - b * b
+                if q <= 0.0 or a + math.sqrt(q) <= 0.0:
+                    continue
+                hit = max(0.0, a - math.sqrt(q))
+            else:
+                hit = _circle_hit(a, b, rho, keep)
+            if hit < best:
+                best = hit
+        return best
+
+    def max_speed_for_bodies(self, x_m: float, y_m: float, yaw_rad: float, v_mps: float,
+                             omega_radps: float, bodies: Iterable[Body]) -> float:
+        """Highest forward speed (m/s) from which the robot, driving the arc of ``(v_mps,
+        omega_radps)``, still stops within :meth:`arc_clearance_m` (the same ramp as
+        :meth:`max_speed_for_gap`); ``inf`` when no body lies on that arc."""
+        free = self.arc_clearance_m(x_m, y_m, yaw_rad, v_mps, omega_radps, bodies)
+        if free == math.inf:
+            return math.inf
+        lim = self.limits
+        return self.max_speed_for_gap(free + lim.safety_distance_m + lim.stop_margin_m)
+
     def apply(
         self,
         v_mps: float,
@@ -99,6 +328,8 @@ class SafetyGuard:
         t_s: float,
         gap_m: float | None,
         data_age_s: float = 0.0,
+        pose: tuple[float, float, float] | None = None,
+        bodies: Sequence[Body] = (),
     ) -> GuardOutput:
         """Bound one command.
 
@@ -108,6 +339,9 @@ class SafetyGuard:
             gap_m: centre-to-centre distance to the robot ahead (m) when it is in front of
                 this robot; None when unknown or not in front (no distance limit applies).
             data_age_s: age of the newest predecessor sample (s).
+            pose: this robot's ``(x_m, y_m, yaw_rad)``, in the bodies' frame; with it, the
+                speed is also limited for every body on the predicted arc (module docstring).
+            bodies: the other robots (their pose ages on this command's time line).
         """
         lim = self.limits
         dt = 0.0 if self._last_t_s is None else min(max(t_s - self._last_t_s, 0.0), 0.5)
@@ -129,12 +363,22 @@ class SafetyGuard:
             if v > v_gap:
                 v = v_gap
                 gap_limited = True
+        body_limited = False
+        if pose is not None and bodies and lim.body_guard and v > 0.0:
+            v_body = self.max_speed_for_bodies(pose[0], pose[1], pose[2], v, w, bodies)
+            if v > v_body:
+                # Keep the curvature checked: the robot drives that arc, more slowly. Held to
+                # a stand, it may turn in place (its centre stays) and so aim at a free arc.
+                if v_body > 0.0:
+                    w *= v_body / v
+                v = v_body
+                body_limited = True
         if dt > 0.0:
             dv = lim.a_max_mps2 * dt
             dw = lim.alpha_max_radps2 * dt
             v_hi = self._last_v + dv
             v_low = self._last_v - dv
-            if gap_limited:
+            if gap_limited or body_limited:
                 # Braking for the robot ahead may use twice the nominal deceleration: the gap
                 # limit already assumes nominal braking, the extra covers the command lag.
                 v_low = self._last_v - 2.0 * dv
@@ -144,4 +388,45 @@ class SafetyGuard:
             w = min(max(w, self._last_w - dw), self._last_w + dw)
         self._last_v = v
         self._last_w = w
-        return GuardOutput(v, w, gap_limited, stale)
+        return GuardOutput(v, w, gap_limited, stale, body_limited)
+
+
+def _advance(x_m: float, y_m: float, yaw_rad: float, v_mps: float, omega_radps: float,
+             dt_s: float) -> tuple[float, float]:
+    """Position after ``dt_s`` on the arc of constant ``(v_mps, omega_radps)`` (m)."""
+    dth = omega_radps * dt_s
+    if abs(dth) < 1e-9:
+        return x_m + v_mps * dt_s * math.cos(yaw_rad), y_m + v_mps * dt_s * math.sin(yaw_rad)
+    radius = v_mps / omega_radps
+    return (x_m + radius * (math.sin(yaw_rad + dth) - math.sin(yaw_rad)),
+            y_m - radius * (math.cos(yaw_rad + dth) - math.cos(yaw_rad)))
+
+
+def _circle_hit(a_m: float, b_m: float, rho_m: float, r_m: float) -> float:
+    """First arc length (m) at which a point driving the circle of signed radius ``rho_m``
+    (centre ``(0, rho_m)``, starting at the origin heading +x) comes within ``r_m`` of the
+    point ``(a_m, b_m)``; ``inf`` when it never does, 0 when it starts within it."""
+    ey = b_m - rho_m
+    dist_c = math.hypot(a_m, ey)
+    arad = abs(rho_m)
+    if dist_c < 1e-12:
+        return math.inf if arad >= r_m else 0.0
+    # On the circle the squared distance is rho² + L² - 2|rho|L cos(Δ): within r_m while
+    # cos(Δ) > cos_lim, Δ the angle round the centre from the robot to the body.
+    cos_lim = (arad * arad + dist_c * dist_c - r_m * r_m) / (2.0 * arad * dist_c)
+    if cos_lim >= 1.0:
+        return math.inf
+    if cos_lim <= -1.0:
+        return 0.0
+    half = math.acos(cos_lim)
+    # Polar angles round the centre: the robot's start (0, 0) and the body.
+    start = math.atan2(-rho_m, 0.0)
+    ang = math.atan2(ey, a_m)
+    delta = (ang - start) if rho_m > 0.0 else (start - ang)
+    delta %= _TWO_PI
+    if delta - half <= 0.0 or delta + half >= _TWO_PI:
+        return 0.0
+    return (delta - half) * arad
+
+
+_TWO_PI = 2.0 * math.pi

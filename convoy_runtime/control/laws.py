@@ -52,9 +52,10 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import fields
+from collections.abc import Sequence
 from typing import Any, ClassVar, NamedTuple
 
-from convoy_runtime.control.guard import GuardLimits, SafetyGuard
+from convoy_runtime.control.guard import Body, GuardLimits, SafetyGuard
 from convoy_runtime.control.history import Coverage, PathLookup, PoseHistory, wrap_angle
 from convoy_runtime.errors import ConfigError
 
@@ -119,7 +120,7 @@ class FollowerCommand(NamedTuple):
     v_mps: float
     omega_radps: float
     gap_limited: bool
-    """The distance guard lowered the speed."""
+    """The distance guard lowered the speed (for the robot ahead or another body)."""
     stale: bool
     """No (recent) predecessor data: the guard commanded a stop."""
     coverage: Coverage
@@ -409,12 +410,17 @@ class FollowerController:
         """The law's registry name."""
         return self.law.name
 
-    def step(self, inputs: FollowerInputs, t_s: float) -> FollowerCommand:
+    def step(self, inputs: FollowerInputs, t_s: float, *, bodies: Sequence[Body] = (),
+             pose: tuple[float, float, float] | None = None) -> FollowerCommand:
         """One control tick.
 
         Args:
             inputs: own pose estimate and speeds, optional measured gap.
             t_s: now, on the predecessor's time line (s).
+            bodies: every other robot this robot knows of (the predecessor too), for the
+                guard's collision check along the predicted arc (:mod:`.guard`).
+            pose: the robot's own ``(x_m, y_m, yaw_rad)`` for that check, when ``inputs``
+                carries a shifted pose (a manoeuvre's lateral offset); default ``inputs``'.
 
         Returns:
             The guarded command. With no predecessor sample yet the command is a stop (stale).
@@ -433,14 +439,18 @@ class FollowerController:
             # Only a robot in front limits forward speed.
             if dx * math.cos(inputs.yaw_rad) + dy * math.sin(inputs.yaw_rad) > 0.0:
                 gap_m = math.hypot(dx, dy)
+        if bodies and pose is None:
+            pose = (inputs.x_m, inputs.y_m, inputs.yaw_rad)
         out = self.guard.apply(
-            v_raw, w_raw, t_s=t_s, gap_m=gap_m, data_age_s=t_s - newest_t_s
+            v_raw, w_raw, t_s=t_s, gap_m=gap_m, data_age_s=t_s - newest_t_s, pose=pose,
+            bodies=bodies,
         )
-        if out.stale or (out.gap_limited and not abreast):
+        held = out.gap_limited or out.body_limited
+        if out.stale or (held and not abreast):
             # A point the robot was asked to reach but is held back from is not its path.
             reference = None
         return FollowerCommand(
-            out.v_mps, out.omega_radps, out.gap_limited, out.stale, coverage, v_raw, w_raw,
+            out.v_mps, out.omega_radps, held, out.stale, coverage, v_raw, w_raw,
             self.near(reference, inputs.x_m, inputs.y_m),
         )
 

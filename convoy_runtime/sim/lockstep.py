@@ -20,18 +20,20 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from convoy_runtime.control.guard import Body
 from convoy_runtime.control.laws import (
     FollowerController,
     FollowerInputs,
     PathPoint,
     make_controller,
 )
-from convoy_runtime.sim.scenario import Scenario
+from convoy_runtime.sim.scenario import Scenario, Segment
 
 __all__ = ["LockstepResult", "build_controller", "leader_commands", "nominal_path", "run_lockstep"]
 
@@ -39,7 +41,8 @@ __all__ = ["LockstepResult", "build_controller", "leader_commands", "nominal_pat
 @dataclass(frozen=True, slots=True)
 class LockstepResult:
     """Ground truth of one lockstep run. Arrays are indexed ``[robot, step]``; robot 0 is the
-    leader; step 0 is the initial state at t = 0 and step k the state after k steps."""
+    leader, 1..followers its followers, then each of the scenario's extra columns (leader,
+    followers); step 0 is the initial state at t = 0 and step k the state after k steps."""
 
     scenario: Scenario
     controller: str
@@ -77,15 +80,17 @@ class LockstepResult:
         return 1e6 * self.control_s / self.control_calls if self.control_calls else 0.0
 
 
-def leader_commands(scenario: Scenario) -> tuple[list[float], list[float]]:
-    """The leader's commanded ``(v, ω)`` for every step of the run (lists of floats)."""
+def leader_commands(scenario: Scenario, segments: Sequence[Segment] | None = None
+                    ) -> tuple[list[float], list[float]]:
+    """The leader's commanded ``(v, ω)`` for every step of the run (lists of floats);
+    ``segments``: another leader's profile (a :class:`Column`'s), zero after its end."""
     dt = scenario.dt_s
     n_steps = round(scenario.duration_s / dt)
     v_cmd = [0.0] * n_steps
     w_cmd = [0.0] * n_steps
     bounds = []
     t_end = 0.0
-    for seg in scenario.leader:
+    for seg in scenario.leader if segments is None else segments:
         t_end += seg.duration_s
         bounds.append((t_end, seg.v_mps, seg.omega_radps))
     j = 0
@@ -159,34 +164,53 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
         ConfigError: unknown controller or parameter.
     """
     dt = scenario.dt_s
-    n_robots = scenario.followers + 1
     lim = scenario.limits
     noise = scenario.noise
-    v_cmd_lead, w_cmd_lead = leader_commands(scenario)
-    n_steps = len(v_cmd_lead)
     pose_every = round(1.0 / (scenario.pose_rate_hz * dt))
     ctrl_every = round(1.0 / (scenario.control_rate_hz * dt))
     rng = np.random.default_rng(scenario.seed)
 
-    v0 = scenario.initial_speed_mps
+    # Every column: (leader's start pose, followers, profile); the main one first.
+    columns = [(0.0, 0.0, 0.0, scenario.followers, list(scenario.leader))]
+    columns += [(c.x_m, c.y_m, c.yaw_rad, c.followers, list(c.leader)) for c in scenario.columns]
+    xs: list[float] = []
+    ys: list[float] = []
+    yaws: list[float] = []
+    vs: list[float] = []
+    pred: list[int] = []
+    """Each robot's predecessor (-1: a column's leader)."""
+    profiles: dict[int, tuple[list[float], list[float]]] = {}
+    for x0, y0, yaw0, n_fol, segments in columns:
+        v_col = segments[0].v_mps
+        spacing = scenario.spacing_for(v_col)
+        head = len(xs)
+        profiles[head] = leader_commands(scenario, segments)
+        for i in range(n_fol + 1):
+            xs.append(x0 - i * spacing * math.cos(yaw0))
+            ys.append(y0 - i * spacing * math.sin(yaw0))
+            yaws.append(yaw0)
+            vs.append(v_col)
+            pred.append(head + i - 1 if i else -1)
+    n_robots = len(xs)
+    n_steps = len(profiles[0][0])
     spacing = scenario.spacing_m
-    xs = [-i * spacing for i in range(n_robots)]
-    ys = [0.0] * n_robots
-    yaws = [0.0] * n_robots
-    vs = [v0] * n_robots
     ws = [0.0] * n_robots
-    cmd_v = [v0] * n_robots
+    cmd_v = list(vs)
     cmd_w = [0.0] * n_robots
 
-    controllers = [build_controller(scenario, controller, **overrides) for _ in range(n_robots - 1)]
+    followers = [(i, build_controller(scenario, controller, **overrides))
+                 for i in range(n_robots) if pred[i] >= 0]
+    controllers = [ctrl for _, ctrl in followers]
     # Each follower starts with its predecessor's straight pre-history (T plus margin of it).
     pre_s = scenario.delay_s + 2.0
     pre_steps = round(pre_s * scenario.pose_rate_hz)
-    for i, ctrl in enumerate(controllers, start=1):
-        for j in range(-pre_steps, 0):
-            t_j = j / scenario.pose_rate_hz
-            ctrl.add(t_j, xs[i - 1] + v0 * t_j, 0.0, 0.0, v0, 0.0)
-        ctrl.guard.reset(v_mps=v0)
+    for i, ctrl in followers:
+        j = pred[i]
+        cj, sj = math.cos(yaws[j]), math.sin(yaws[j])
+        for k in range(-pre_steps, 0):
+            t_k = k / scenario.pose_rate_hz
+            ctrl.add(t_k, xs[j] + vs[j] * t_k * cj, ys[j] + vs[j] * t_k * sj, yaws[j], vs[j], 0.0)
+        ctrl.guard.reset(v_mps=vs[i])
 
     def draws(sigma: float, rows: int) -> list[list[float]] | None:
         if sigma <= 0.0:
@@ -213,7 +237,7 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
     sin = math.sin
     clock = time.process_time
     robots = range(n_robots)
-    followers = list(enumerate(controllers, start=1))
+    leaders = [(i, *profiles[i]) for i in sorted(profiles)]
 
     rec_x = list(xs)
     rec_y = list(ys)
@@ -228,36 +252,45 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
     refs: list[PathPoint | None] = [None] * n_robots
     ref_t: list[float | None] = [None] * n_robots
 
+    # Every robot's newest broadcast pose and its time: the bodies each follower's guard sees.
+    bcast: list[Body] = []
+    bcast_t = 0.0
     wall0 = time.perf_counter()
     cpu0 = clock()
     for k in range(n_steps):
         t = k * dt
         if k % pose_every == 0:
             p = k // pose_every
-            for i, ctrl in followers:
-                j = i - 1
-                ctrl.add(
-                    t,
+            bcast = [
+                Body(
                     xs[j] + (pn_x[p][j] if pn_x else 0.0),
                     ys[j] + (pn_y[p][j] if pn_y else 0.0),
                     yaws[j] + (pn_yaw[p][j] if pn_yaw else 0.0),
                     vs[j] * (1.0 + od_v[p][j]) if od_v else vs[j],
                     ws[j] + (od_w[p][j] if od_w else 0.0),
-                    refs[j],
-                    ref_t[j],
                 )
+                for j in robots
+            ]
+            bcast_t = t
+            for i, ctrl in followers:
+                j = pred[i]
+                ctrl.add(t, *bcast[j][:5], refs[j], ref_t[j])
         if k % ctrl_every == 0:
             c0 = clock()
+            age = t - bcast_t
+            seen = bcast if age <= 0.0 else [b._replace(age_s=age) for b in bcast]
             for i, ctrl in followers:
-                cmd = ctrl.step(FollowerInputs(xs[i], ys[i], yaws[i], vs[i], ws[i]), t)
+                cmd = ctrl.step(FollowerInputs(xs[i], ys[i], yaws[i], vs[i], ws[i]), t,
+                                bodies=seen[:i] + seen[i + 1:])
                 refs[i] = cmd.reference
                 ref_t[i] = t
                 cmd_v[i] = cmd.v_mps
                 cmd_w[i] = cmd.omega_radps
             control_s += clock() - c0
-            control_calls += n_robots - 1
-        cmd_v[0] = v_cmd_lead[k]
-        cmd_w[0] = w_cmd_lead[k]
+            control_calls += len(followers)
+        for i, v_prof, w_prof in leaders:
+            cmd_v[i] = v_prof[k]
+            cmd_w[i] = w_prof[k]
         rec_cv.extend(cmd_v)
         rec_cw.extend(cmd_w)
         av = act_v[k] if act_v else None
@@ -309,5 +342,5 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
         cpu_s=cpu_s,
         control_calls=control_calls,
         control_s=control_s,
-        prehistory_m=spacing * (n_robots + 1),
+        prehistory_m=spacing * (scenario.followers + 2),
     )

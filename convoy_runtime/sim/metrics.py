@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 __all__ = [
     "CrossTrack",
     "PathReference",
+    "body_gaps_m",
     "circle_radius_m",
     "gap_series_m",
     "omega_total_variation",
@@ -96,6 +97,29 @@ class PathReference:
 def gap_series_m(x_a: np.ndarray, y_a: np.ndarray, x_b: np.ndarray, y_b: np.ndarray) -> np.ndarray:
     """Centre-to-centre distance between two robots at every sample (m)."""
     return np.hypot(np.asarray(x_a) - np.asarray(x_b), np.asarray(y_a) - np.asarray(y_b))
+
+
+def body_gaps_m(x_m: np.ndarray, y_m: np.ndarray, robot_radius_m: float
+                ) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """All-pairs body-to-body gaps of trajectories ``[robot, step]`` (m).
+
+    Returns each robot's smallest gap to any other robot over the run, and ``(i, j, step)``
+    of the smallest gap of all (``(0, 0, 0)`` with fewer than two robots).
+    """
+    x = np.asarray(x_m, float)
+    y = np.asarray(y_m, float)
+    n = x.shape[0]
+    per = np.full(n, np.inf)
+    best = (np.inf, (0, 0, 0))
+    for i in range(n - 1):
+        d = np.hypot(x[i + 1:] - x[i], y[i + 1:] - y[i]) - 2.0 * robot_radius_m
+        low = d.min(axis=1)
+        per[i] = min(per[i], float(low.min()))
+        per[i + 1:] = np.minimum(per[i + 1:], low)
+        j = int(np.argmin(low))
+        if low[j] < best[0]:
+            best = (float(low[j]), (i, i + 1 + j, int(np.argmin(d[j]))))
+    return per, best[1]
 
 
 def omega_total_variation(omega_radps: np.ndarray, duration_s: float) -> float:

@@ -18,6 +18,7 @@ from convoy_runtime.errors import ConfigError
 
 __all__ = [
     "SCENARIO_DIR",
+    "Column",
     "Corridor",
     "Limits",
     "Noise",
@@ -89,6 +90,24 @@ class Corridor(_Strict):
     """Body radius for wall contacts; unset: the scenario's ``robot_radius_m``."""
 
 
+class Column(_Strict):
+    """One more column on the course: its own leader, velocity profile and followers, on the
+    same laws, limits and T as the main column. A column of no followers whose profile
+    stands (``v_mps = 0``) is a robot parked where it starts."""
+
+    x_m: float = Field(default=0.0, ge=-1e4, le=1e4)
+    y_m: float = Field(default=0.0, ge=-1e4, le=1e4)
+    yaw_rad: float = Field(default=0.0, ge=-10.0, le=10.0)
+    """Start pose of the column's leader; its followers start behind it on its heading."""
+    followers: int = Field(default=0, ge=0, le=100)
+    leader: list[Segment] = Field(min_length=1)
+
+    @property
+    def initial_speed_mps(self) -> float:
+        """The column leader's speed in its first segment (m/s)."""
+        return self.leader[0].v_mps
+
+
 class Scenario(_Strict):
     """A whole lockstep benchmark scenario."""
 
@@ -116,6 +135,9 @@ class Scenario(_Strict):
     noise: Noise = Noise()
     leader: list[Segment] = Field(min_length=1)
     corridor: Corridor | None = None
+    columns: list[Column] = Field(default_factory=list)
+    """More columns (robots parked on the path, columns crossing the main one); the guard of
+    every follower sees every robot's broadcast pose."""
     controllers: dict[str, dict[str, float | bool]] = Field(default_factory=dict)
     """Per-controller parameter overrides, e.g. ``[controllers.paper] k1 = 1.0``."""
 
@@ -159,7 +181,11 @@ class Scenario(_Strict):
     def spacing_m(self) -> float:
         """Initial centre-to-centre spacing: v·T on the straight pre-history, at least
         twice the safety distance plus 0.1 m between bodies (m)."""
-        return max(abs(self.initial_speed_mps) * self.delay_s,
+        return self.spacing_for(self.initial_speed_mps)
+
+    def spacing_for(self, v_mps: float) -> float:
+        """Initial centre-to-centre spacing of a column starting at ``v_mps`` (m)."""
+        return max(abs(v_mps) * self.delay_s,
                    2.0 * (self.safety_distance_m + self.robot_radius_m) + 0.1)
 
 
