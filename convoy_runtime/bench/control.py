@@ -19,6 +19,7 @@ from convoy_runtime.control.laws import CONTROLLER_NAMES
 from convoy_runtime.sim.lockstep import LockstepResult, nominal_path, run_lockstep
 from convoy_runtime.sim.metrics import (
     PathReference,
+    body_gaps_m,
     gap_series_m,
     omega_total_variation,
     restart_delays_s,
@@ -127,6 +128,8 @@ def evaluate(res: LockstepResult) -> dict[str, Any]:
         )
 
     leader_tv = omega_total_variation(res.omega_radps[0], duration_s)
+    # Gaps between every pair of bodies, the extra columns' robots included.
+    all_gaps, (pair_a, pair_b, pair_k) = body_gaps_m(res.x_m, res.y_m, sc.robot_radius_m)
     robots: list[dict[str, Any]] = []
     prev_rms = 0.0
     for i in range(1, sc.followers + 1):
@@ -141,7 +144,8 @@ def evaluate(res: LockstepResult) -> dict[str, Any]:
             "cross_track_max_m": ct.max_m,
             "signed_mean_m": ct.signed_mean_m,
             "gamma": (ct.rms_m / prev_rms) if i > 1 and prev_rms > 0.0 else None,
-            "min_gap_m": float(np.min(gaps)) - 2.0 * sc.robot_radius_m,
+            "min_gap_m": float(all_gaps[i]),
+            "min_gap_pred_m": float(np.min(gaps)) - 2.0 * sc.robot_radius_m,
             "time_gap_error_s": time_gap_error_s(
                 res.t_s, res.x_m[i], res.y_m[i], res.v_mps[i], pred_path, sc.delay_s
             ),
@@ -169,11 +173,21 @@ def evaluate(res: LockstepResult) -> dict[str, Any]:
             "circle_radius_m": radius(0),
         },
         "robots": robots,
+        "min_gap_all_m": float(np.min(all_gaps)),
+        "min_gap_pair": [int(pair_a), int(pair_b)],
+        "min_gap_t_s": float(res.t_s[pair_k]),
+        "guard_limited_frac": _guard_share(res),
     }
     if res.controller == "paper" and omega_c is not None:
         out["steady_state"] = steady_state_radii(sc, omega_c)
     out["checks"] = _checks(out, sc)
     return out
+
+
+def _guard_share(res: LockstepResult) -> float:
+    """Share of the followers' control steps in which the guard held the robot below its
+    law's speed (for the robot ahead or another body)."""
+    return res.guard_limited_steps / res.control_calls if res.control_calls else 0.0
 
 
 def _check(name: str, value: Any, ok: bool) -> dict[str, Any]:
@@ -214,9 +228,10 @@ def _checks(out: dict[str, Any], sc: Scenario) -> list[dict[str, Any]]:
     if name == "s-bend" and ctrl == "default":
         total = sum(r["wall_contacts"] for r in robots)
         checks.append(_check("zero wall contacts", total, total == 0))
+    gap = out["min_gap_all_m"]
+    checks.append(_check(f"min gap between all bodies >= {sc.safety_distance_m:g} m", gap,
+                         gap >= sc.safety_distance_m))
     if name == "stop-and-go":
-        gap = min(r["min_gap_m"] for r in robots)
-        checks.append(_check("min_gap_m >= 0.15", gap, gap >= 0.15))
         rev = any(r["reverse"] for r in robots)
         checks.append(_check("no reverse motion", rev, not rev))
         delays = [r["restart_delay_s"] for r in robots if r["restart_delay_s"] is not None]
@@ -302,6 +317,9 @@ def print_tables(results: dict[str, Any] | list[dict[str, Any]]) -> None:
         restarts = [r.get("restart_delay_s") for r in item["robots"]]
         if any(r is not None for r in restarts):
             extra += " restart s: " + " ".join(_fmt(r, 2) for r in restarts)
+        a, b = item["min_gap_pair"]
+        extra += (f", min gap all pairs {item['min_gap_all_m']:.3f} m (robots {a}–{b} at "
+                  f"{item['min_gap_t_s']:.1f} s), guard-held {100 * item['guard_limited_frac']:.0f}%")
         console.print(
             f"[bold]{item['controller']}[/]: realtime ×{item['realtime_factor']:.0f}, "
             f"step {item['step_us_mean']:.1f} µs, leader ωTV {item['leader']['omega_tv']:.4f}, "

@@ -16,11 +16,13 @@ what counts                every :class:`Body` given (all robots of the fleet th
                            are left out
 along what                 the robot's own predicted arc: the constant-curvature arc of the
                            (v, ω) the law asks for, after saturation
-limit                      the first arc length at which the centre would come closer to a
-                           body's centre than ``safety_distance_m + stop_margin_m`` (from
-                           inside that: than the safety distance plus half the margin, or
-                           than now if closer still); the speed is what stops the robot
-                           there (the same ramp as the gap to the robot ahead)
+limit                      half the stop margin before the first arc length at which the
+                           centre would come closer to a body's centre than the safety
+                           distance plus half the margin (or than now, if closer already);
+                           the speed is what stops the robot there (the same ramp as the
+                           gap to the robot ahead): head on, it stops at the safety distance
+                           plus the margin; an arc passing a body at half the margin or
+                           more is not limited
 never limited              motion that keeps or opens the distance to every body (a robot
                            already too close may always move apart), and turning in place
                            (the centre does not move)
@@ -34,8 +36,8 @@ keeps the law's curvature, so the robot drives the arc that was checked, more sl
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from typing import NamedTuple
 
 __all__ = ["Body", "GuardLimits", "GuardOutput", "SafetyGuard"]
@@ -52,6 +54,8 @@ _APPROACH_M = 1e-3
 _SWEEP_POINTS = 32
 # A body's heading crosses this robot's way when it points at least 15° across it.
 _CROSSING_SIN = math.sin(math.radians(15.0))
+# A body slower than this is taken as standing (m/s): no path of its own is checked.
+_MOVING_MPS = 0.01
 # Below this |curvature| (1/m) the predicted arc is taken as a straight line.
 _STRAIGHT_PER_M = 1e-6
 
@@ -173,17 +177,20 @@ class SafetyGuard:
         :attr:`GuardLimits.body_extrapolation_s`), with ``d`` the present centre distance,
         ``D`` the safety distance and ``m`` the stop margin:
 
-        * ``d >= D + m``: the arc length until the centre comes within ``D + m``;
-        * ``D + m/2 <= d < D + m`` (inside the margin): the arc length until it comes within
-          ``D + m/2``, less ``m/2``: only an arc that passes the body at ``D + m/2`` or more
-          goes on (a robot that drifted into the margin beside a body is not held there);
+        * ``d >= D + m/2``: the arc length until the centre comes within ``D + m/2``, less
+          ``m/2``: head on, the robot stops at ``D + m``, and an arc that passes the body at
+          ``D + m/2`` or more goes on at any speed (a robot beside a body is not held);
         * ``d < D + m/2`` (too close already): the arc length until it comes closer than now
           (less 1 mm), less ``m/2``: only motion apart goes on;
         * a body that moves and would meet the robot (both moving on at constant velocity,
           the two would come within ``D + m`` of each other ahead of the robot within
-          :attr:`GuardLimits.body_lookahead_s`): also the arc length until the robot comes
-          within ``D + m`` of any point the body passes over the look-ahead, so a robot
-          crossing or coming the other way is yielded to before it reaches the arc.
+          :attr:`GuardLimits.body_lookahead_s`): also every point the body passes over the
+          look-ahead, taken as a standing body, so a robot crossing or coming the other way
+          is yielded to before it reaches the arc;
+        * a body ahead on the right, headed across the robot's way (by 15° or more), moving
+          or not: also every point of its straight way ahead, up to the guard's horizon past
+          the robot; it has right of way, so two robots meeting at a crossing never both
+          creep in and lock each other.
         """
         lim = self.limits
         safety = lim.safety_distance_m
@@ -192,6 +199,8 @@ class SafetyGuard:
         keep = safety + margin
         # Inside the margin an arc may still pass a body at half the margin or more.
         floor = safety + 0.5 * margin
+        floor2 = floor * floor
+        less = keep - floor
         reach = self._horizon_m + keep
         c = math.cos(yaw_rad)
         s = math.sin(yaw_rad)
@@ -214,13 +223,12 @@ class SafetyGuard:
             dy = by - y_m
             d2 = dx * dx + dy * dy
             vb = body.v_mps
-            if vb != 0.0 and d2 >= keep2 and v_mps > 0.0 and self._meets(
+            if abs(vb) > _MOVING_MPS and d2 >= keep2 and v_mps > 0.0 and self._meets(
                     dx, dy, d2, vb, body.yaw_rad, vx, vy, c, s, keep2):
                 # It would meet this robot ahead: its own path over the look-ahead counts
                 # as occupied, so the robot stops short of where it is going to pass.
                 swept = self._path_hit(bx, by, body.yaw_rad, vb, body.omega_radps,
-                                       lim.body_lookahead_s, x_m, y_m, c, s, straight, rho,
-                                       keep)
+                                       lim.body_lookahead_s, x_m, y_m, c, s, straight, rho)
                 if swept < best:
                     best = swept
             if d2 >= keep2 and c * dx + s * dy > 0.0 and c * dy - s * dx < 0.0 and (
@@ -229,18 +237,17 @@ class SafetyGuard:
                 # goes first, moving or not; its straight way ahead counts as occupied, so
                 # two robots meeting at a crossing never both creep in and lock.
                 ray = self._path_hit(bx, by, body.yaw_rad, 1.0, 0.0, math.sqrt(d2) + reach,
-                                     x_m, y_m, c, s, straight, rho, keep)
+                                     x_m, y_m, c, s, straight, rho)
                 if ray < best:
                     best = ray
             if abs(dx) > reach or abs(dy) > reach or d2 > reach * reach:
                 continue
-            if d2 >= keep2:
-                r = keep
-                less = 0.0
+            # Stop half the margin (along the arc) short of D + m/2 from the body, or of the
+            # present distance when closer than that already.
+            if d2 >= floor2:
+                r = floor
             else:
-                d0 = math.sqrt(d2)
-                r = floor if d0 >= floor else d0 - _APPROACH_M
-                less = keep - floor
+                r = math.sqrt(d2) - _APPROACH_M
                 if r <= 0.0:
                     continue
             a = c * dx + s * dy
@@ -279,34 +286,39 @@ class SafetyGuard:
 
     def _path_hit(self, bx: float, by: float, yaw_b: float, v_mps: float, omega_radps: float,
                   duration_s: float, x_m: float, y_m: float, c: float, s: float,
-                  straight: bool, rho: float, keep: float) -> float:
-        """Arc length until this robot comes within ``keep`` of any point of the path a body
-        at ``(bx, by, yaw_b)`` drives in ``duration_s`` at ``(v_mps, omega_radps)``, sampled
-        every ``keep / 4`` (at most ``_SWEEP_POINTS`` points). A point already within
-        ``keep`` of the robot holds it if the robot heads towards it."""
+                  straight: bool, rho: float) -> float:
+        """The free arc length for the points of the path a body at ``(bx, by, yaw_b)``
+        drives in ``duration_s`` at ``(v_mps, omega_radps)``, each taken as a standing body
+        (the rule of :meth:`arc_clearance_m` outside ``D + m/2``), sampled every quarter of
+        ``D + m`` (at most ``_SWEEP_POINTS`` points). A point already within ``D + m/2`` of
+        the robot holds it if the robot heads towards it."""
+        lim = self.limits
+        floor = lim.safety_distance_m + 0.5 * lim.stop_margin_m
+        less = 0.5 * lim.stop_margin_m
         span = abs(v_mps) * duration_s
-        n = min(_SWEEP_POINTS, max(1, math.ceil(span / (0.25 * keep))))
-        keep2 = keep * keep
+        step = 0.25 * (lim.safety_distance_m + lim.stop_margin_m)
+        n = min(_SWEEP_POINTS, max(1, math.ceil(span / step))) if step > 0.0 else 1
+        floor2 = floor * floor
         best = math.inf
         for j in range(1, n + 1):
             qx, qy = _advance(bx, by, yaw_b, v_mps, omega_radps, duration_s * j / n)
             dx = qx - x_m
             dy = qy - y_m
             a = c * dx + s * dy
-            if dx * dx + dy * dy < keep2:
+            if dx * dx + dy * dy < floor2:
                 if a > _APPROACH_M:
                     return 0.0
                 continue
             b = c * dy - s * dx
             if straight:
-                q = keep2 - b * b
+                q = floor2 - b * b
                 if q <= 0.0 or a + math.sqrt(q) <= 0.0:
                     continue
                 hit = max(0.0, a - math.sqrt(q))
             else:
-                hit = _circle_hit(a, b, rho, keep)
-            if hit < best:
-                best = hit
+                hit = _circle_hit(a, b, rho, floor)
+            if hit - less < best:
+                best = hit - less
         return best
 
     def max_speed_for_bodies(self, x_m: float, y_m: float, yaw_rad: float, v_mps: float,

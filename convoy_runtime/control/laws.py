@@ -51,8 +51,8 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from dataclasses import fields
 from collections.abc import Sequence
+from dataclasses import fields
 from typing import Any, ClassVar, NamedTuple
 
 from convoy_runtime.control.guard import Body, GuardLimits, SafetyGuard

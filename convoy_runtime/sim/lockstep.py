@@ -68,6 +68,8 @@ class LockstepResult:
     """Number of follower ``step`` calls and the CPU time (process time) they took (s)."""
     prehistory_m: float
     """Length of the straight pre-history the column starts on, behind the leader (m)."""
+    guard_limited_steps: int = 0
+    """Follower ``step`` calls in which the guard lowered the law's speed (gap or body)."""
 
     @property
     def realtime_factor(self) -> float:
@@ -248,6 +250,7 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
     rec_cw: list[float] = []
     control_s = 0.0
     control_calls = 0
+    held = 0
     # Each robot's reference at its latest control tick and that tick's time (the leader has none).
     refs: list[PathPoint | None] = [None] * n_robots
     ref_t: list[float | None] = [None] * n_robots
@@ -286,6 +289,7 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
                 ref_t[i] = t
                 cmd_v[i] = cmd.v_mps
                 cmd_w[i] = cmd.omega_radps
+                held += cmd.gap_limited
             control_s += clock() - c0
             control_calls += len(followers)
         for i, v_prof, w_prof in leaders:
@@ -343,4 +347,5 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
         control_calls=control_calls,
         control_s=control_s,
         prehistory_m=spacing * (scenario.followers + 2),
+        guard_limited_steps=held,
     )

@@ -4,9 +4,10 @@ The same classes as on the robots: :class:`~convoy_runtime.topology.TopologyCore
 manager's state machine, stepped on simulated time), :class:`~convoy_runtime.topology.Manoeuvre`
 and :func:`~convoy_runtime.topology.measure_on_path` (how a follower closes a gap or drives
 onto / off its predecessor's path) and the guarded :class:`FollowerController` of
-:mod:`convoy_runtime.sim.lockstep`. Each follower keeps the history of whichever robot the
-topology makes its target; on a re-target it is backfilled with that robot's past, as the
-agent's ``history`` query does. A robot at the head of a column that is not the original
+:mod:`convoy_runtime.sim.lockstep`, whose guard sees every robot's broadcast pose (the other
+column after a split, robots standing out of every column). Each follower keeps the history
+of whichever robot the topology makes its target; on a re-target it is backfilled with that
+robot's past, as the agent's ``history`` query does. A robot at the head of a column that is not the original
 leader holds (brakes to a stop and stands); a robot out of every column stands still.
 
 Scenarios (:data:`TOPOLOGY_SCENARIOS`): ``join-tail``, ``leave-middle``, ``split``, ``merge``.
@@ -23,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from convoy_runtime.control.guard import Body
 from convoy_runtime.control.laws import FollowerController, FollowerInputs, PathPoint
 from convoy_runtime.errors import ConfigError
 from convoy_runtime.sim.lockstep import build_controller, leader_commands
@@ -292,6 +294,10 @@ def run_topology_lockstep(name: str, *, limits: ManoeuvreLimits | None = None
             for f in followers.values():
                 feed(f.ctrl, f.target, k, k)
         if k % ctrl_every == 0:
+            # Every robot's newest broadcast pose (standing ones and other columns too): the
+            # bodies each follower's guard keeps clear of.
+            kp = k - k % pose_every
+            bodies = [Body(*sample(i, kp)[1:6], age_s=(k - kp) * dt) for i in range(n)]
             for j, f in list(followers.items()):
                 man = f.man
                 man.step(ctrl_dt)
@@ -301,7 +307,8 @@ def run_topology_lockstep(name: str, *, limits: ManoeuvreLimits | None = None
                 ahead = dx * math.cos(yaws[j]) + dy * math.sin(yaws[j]) > 0.0
                 gap = math.hypot(dx, dy) if ahead else None
                 x, y, yaw = shifted_pose(xs[j], ys[j], yaws[j], man.offset_m)
-                cmd = f.ctrl.step(FollowerInputs(x, y, yaw, vs[j], ws[j], gap), t)
+                cmd = f.ctrl.step(FollowerInputs(x, y, yaw, vs[j], ws[j], gap), t,
+                                  bodies=bodies[:j] + bodies[j + 1:], pose=(xs[j], ys[j], yaws[j]))
                 v, w = cmd.v_mps, cmd.omega_radps
                 # The law saw the shifted pose: the robot itself must be on the point.
                 refs[j][k] = f.ctrl.near(cmd.reference, xs[j], ys[j])
