@@ -4,7 +4,8 @@
 robot the topology names as its predecessor, keeps that robot's history (backfilled from its
 ``history`` queryable when it (re)targets), maps its own clock onto the predecessor's time line
 (:class:`convoy_runtime.clock.ClockMap`) and, each tick, asks the configured control law for a
-guarded command.
+guarded command; the guard also keeps clear of every other robot of the fleet
+(:class:`robots.bodies.FleetBodies`).
 
 Topology changes (``docs/topology.md``) reach it through :meth:`FollowerRole.apply_topology`:
 a robot JOINING drives onto its predecessor's path from where it stands (its lateral offset
@@ -46,6 +47,7 @@ from protocols.messages import (
     TopologyRequest,
     Twist2D,
 )
+from robots.bodies import FleetBodies
 
 SETTLED_REPEAT_S = 2.0
 """A SETTLED report is repeated this often until the topology's mode changes (s)."""
@@ -79,6 +81,9 @@ class FollowerRole:
         self._last_mono_ns: int | None = None
         self._latest: PoseEstimate | None = None
         self._controller = self._make_controller()
+        # Every robot of the fleet, for the guard against collisions with any body.
+        self._bodies = FleetBodies(bus, settings.fleet, settings.robot_id,
+                                   max_age_s=self._controller.guard.limits.body_max_age_s)
         self.gap_m: float | None = None
         """Body-to-body distance to the predecessor at the last tick (None: unknown)."""
         self.reference: PathReference | None = None
@@ -298,9 +303,10 @@ class FollowerRole:
         gap_in = centre_m - extra_gap_m if ahead else None
         # The law tracks the path shifted by the manoeuvre's lateral offset.
         x, y, yaw = shifted_pose(pose.x_m, pose.y_m, pose.yaw_rad, man.offset_m)
+        bodies = self._bodies.bodies(now_mono_ns)
         with self._lock:
             cmd = ctrl.step(FollowerInputs(x, y, yaw, twist.v_mps, twist.omega_radps, gap_in),
-                            t_pred)
+                            t_pred, bodies=bodies, pose=(pose.x_m, pose.y_m, pose.yaw_rad))
         v, w = cmd.v_mps, cmd.omega_radps
         # The law saw the pose shifted by the manoeuvre's offset: hand the point down only if
         # the robot itself is on it.
@@ -382,7 +388,8 @@ class FollowerRole:
         log.info("%s settled (topology v%d)", self.mode.value, self._topology_version)
 
     def close(self) -> None:
-        """Undeclare the predecessor subscription."""
+        """Undeclare the predecessor and fleet pose subscriptions."""
         if self._sub is not None:
             self._sub.close()
             self._sub = None
+        self._bodies.close()

@@ -222,6 +222,8 @@ class SafetyGuard:
             dx = bx - x_m
             dy = by - y_m
             d2 = dx * dx + dy * dy
+            if not d2 < math.inf:
+                continue  # a pose that is not finite is no body (the models reject them)
             vb = body.v_mps
             if abs(vb) > _MOVING_MPS and d2 >= keep2 and v_mps > 0.0 and self._meets(
                     dx, dy, d2, vb, body.yaw_rad, vx, vy, c, s, keep2):

@@ -1,0 +1,79 @@
+"""Every robot body a follower knows of: the newest broadcast pose of each robot of its fleet.
+
+:class:`FleetBodies` subscribes to the pose key of every robot of the fleet
+(``convoy/@v1/<fleet>/*/pose``, :func:`protocols.keys.robot_wildcard`), whatever column it
+is in, standing or moving, and hands the follower's collision guard
+(:meth:`convoy_runtime.control.SafetyGuard.apply`) one :class:`~convoy_runtime.control.Body`
+per robot other than this one, aged on this robot's monotonic clock. The robot is named by
+the robot chunk of the key the pose arrived on, not by the message's ``sender`` field.
+
+Ages: the guard moves a pose on along its broadcast motion for at most
+``body_extrapolation_s`` (0.5 s) of its age and leaves out poses older than
+``body_max_age_s`` (30 s): a robot that falls silent stands where its board stopped it (the
+SET_WHEELS ttl), so its last pose stays an obstacle for that long. Robot side: no numpy.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+from convoy_runtime.bus import Bus, Received, Subscription
+from convoy_runtime.control import Body
+from protocols.errors import KeySpaceError
+from protocols.keys import parse_key, robot_wildcard
+from protocols.messages import PoseEstimate
+
+__all__ = ["FleetBodies"]
+
+
+class FleetBodies:
+    """The newest pose of every other robot of a fleet, for the collision guard.
+
+    Args:
+        bus: the agent's bus.
+        fleet: the fleet id.
+        robot_id: this robot (its own poses are left out).
+        max_age_s: poses older than this are forgotten (s).
+    """
+
+    def __init__(self, bus: Bus, fleet: str, robot_id: str, *, max_age_s: float) -> None:
+        self._robot_id = robot_id
+        self._max_age_ns = int(max_age_s * 1e9)
+        self._lock = threading.Lock()
+        self._latest: dict[str, tuple[float, float, float, float, float, int]] = {}
+        self._sub: Subscription | None = bus.subscribe(
+            robot_wildcard(fleet, "pose"), PoseEstimate, self._on_pose)
+
+    def _on_pose(self, rec: Received[PoseEstimate]) -> None:
+        try:
+            robot = parse_key(rec.key).robot
+        except KeySpaceError:
+            return
+        if robot is None or robot == self._robot_id:
+            return
+        p, tw = rec.msg.pose, rec.msg.twist
+        state = (p.x_m, p.y_m, p.yaw_rad, tw.v_mps, tw.omega_radps)
+        if not all(math.isfinite(v) for v in state):
+            return
+        with self._lock:
+            self._latest[robot] = (*state, rec.recv_mono_ns)
+
+    def bodies(self, now_mono_ns: int) -> list[Body]:
+        """One :class:`Body` per robot heard from within ``max_age_s``, aged at
+        ``now_mono_ns`` (this robot's monotonic clock); older ones are forgotten."""
+        out: list[Body] = []
+        with self._lock:
+            for robot, (x, y, yaw, v, w, t_ns) in list(self._latest.items()):
+                age_ns = now_mono_ns - t_ns
+                if age_ns > self._max_age_ns:
+                    del self._latest[robot]
+                    continue
+                out.append(Body(x, y, yaw, v, w, max(age_ns, 0) * 1e-9))
+        return out
+
+    def close(self) -> None:
+        """Undeclare the subscription."""
+        if self._sub is not None:
+            self._sub.close()
+            self._sub = None
