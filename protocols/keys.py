@@ -100,7 +100,8 @@ ROBOT_SUBJECTS: dict[str, KeySpec] = {
     spec.subject: spec
     for spec in (
         KeySpec("pose", "robot", "pose", "20 Hz", QOS_STATE, "every agent",
-                "its follower, status, record, viz, offboard (leader)"),
+                "every follower (its guard; its own follower tracks it), status, record, viz, "
+                "offboard (leader)"),
         KeySpec("odom", "robot", "odom", "20 Hz", QOS_TELEMETRY, "every agent",
                 "offboard (leader), record"),
         KeySpec("scan", "robot", "scan", "10 Hz", QOS_BULK, "leader agent",

@@ -266,3 +266,26 @@ def test_the_default_law_passes_the_hairpin_and_the_crossing_and_waits_at_the_pa
         # Each follower covers at least 60 % of the leader's course (the parked robot and
         # the crossing column hold the column for 10-15 s of it).
         assert min(travelled[1:]) >= 0.6 * travelled[0], (name, travelled)
+
+
+def test_bench_control_reports_all_pairs_gaps_with_and_without_the_body_guard() -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    import convoy_runtime.cli.commands  # noqa: F401  (registers ``bench control``)
+    from convoy_runtime.cli.main import app
+
+    runner = CliRunner()
+    gaps = {}
+    for flag in ("--body-guard", "--no-body-guard"):
+        res = runner.invoke(app, ["bench", "control", "--scenario", "parked", "--controller",
+                                  "default", "--json", flag])
+        assert res.exit_code == 0, res.output
+        out = json.loads(res.output)
+        assert out["body_guard"] is (flag == "--body-guard")
+        # The parked robot (index 5) is in no follower's row, but in the all-pairs figure.
+        assert out["min_gap_all_m"] == pytest.approx(min(r["min_gap_m"] for r in out["robots"]))
+        gaps[flag] = (out["min_gap_all_m"], out["min_gap_pair"])
+    assert gaps["--body-guard"][0] >= MIN_GAP_M
+    assert gaps["--no-body-guard"][0] < 0.0 and 5 in gaps["--no-body-guard"][1]

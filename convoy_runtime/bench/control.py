@@ -177,6 +177,7 @@ def evaluate(res: LockstepResult) -> dict[str, Any]:
         "min_gap_pair": [int(pair_a), int(pair_b)],
         "min_gap_t_s": float(res.t_s[pair_k]),
         "guard_limited_frac": _guard_share(res),
+        "body_guard": res.body_guard,
     }
     if res.controller == "paper" and omega_c is not None:
         out["steady_state"] = steady_state_radii(sc, omega_c)
@@ -324,7 +325,8 @@ def print_tables(results: dict[str, Any] | list[dict[str, Any]]) -> None:
             f"[bold]{item['controller']}[/]: realtime ×{item['realtime_factor']:.0f}, "
             f"step {item['step_us_mean']:.1f} µs, leader ωTV {item['leader']['omega_tv']:.4f}, "
             f"reverse {'yes' if any(r['reverse'] for r in item['robots']) else 'no'}, "
-            f"follows {item['follows']}" + extra
+            f"follows {item['follows']}"
+            + ("" if item.get("body_guard", True) else ", body guard off") + extra
         )
         over = item.get("gamma_over_seeds")
         if over and over.get("links"):
@@ -409,17 +411,21 @@ def main(
     plot: str | Path | None = None,
     seeds: int = 1,
     follows: str | None = None,
+    body_guard: bool = True,
 ) -> dict[str, Any] | list[dict[str, Any]]:
     """What ``convoy bench control`` does: run, print (JSON or tables), optionally plot.
 
     With ``plot`` and ``controller="all"`` one figure per controller is written, the
     controller's name inserted before the suffix (``out-paper.png``). ``seeds`` > 1 adds
     ``gamma_over_seeds`` (:func:`gamma_over_seeds`) to each result; ``follows`` (``"path"``
-    or ``"pose"``) overrides what every controller tracks.
+    or ``"pose"``) overrides what every controller tracks; ``body_guard`` False leaves the
+    guard against every body out (only the predecessor ahead limits the speed).
     """
     sc = load_scenario(scenario)
     names = list(CONTROLLER_NAMES) if controller == "all" else [controller]
     overrides: dict[str, Any] = {} if follows is None else {"follows": follows}
+    if not body_guard:
+        overrides["body_guard"] = False
     results = []
     for name in names:
         res = run_lockstep(sc, name, **overrides)

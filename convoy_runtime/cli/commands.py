@@ -158,7 +158,8 @@ def bench_bus(
 def bench_control(
     scenario: Annotated[
         str, typer.Option(help="A shipped scenario (figure8, figure8-noisy, corner, s-bend, "
-                          "stop-and-go) or a path to a scenario TOML file.")
+                          "stop-and-go, hairpin, parked, crossing) or a path to a scenario "
+                          "TOML file.")
     ] = "figure8",
     controller: Annotated[
         str, typer.Option(help="default, paper, direct, or all (side-by-side table).")
@@ -176,6 +177,10 @@ def bench_control(
                                  "references handed down the column) or pose (the "
                                  "predecessor's poses). Default: each law's own choice.")
     ] = None,
+    body_guard: Annotated[
+        bool, typer.Option(help="Let the guard keep clear of every robot body; "
+                           "--no-body-guard: of the predecessor ahead only.")
+    ] = True,
 ) -> None:
     """Lockstep simulation of the follower laws (no Zenoh): tracking, gaps, string stability.
 
@@ -188,6 +193,8 @@ def bench_control(
       convoy bench control --scenario figure8-noisy --follows pose
 
       convoy bench control --scenario my-course.toml --controller paper --json --plot out.png
+
+      convoy bench control --scenario crossing --controller all --no-body-guard
     """
     from convoy_runtime.bench.control import main as control_main
 
@@ -195,7 +202,7 @@ def bench_control(
         fail(f"--follows must be path or pose, not {follows!r}")
     try:
         control_main(scenario, controller, as_json=as_json, plot=plot, seeds=seeds,
-                     follows=follows)
+                     follows=follows, body_guard=body_guard)
     except ConvoyError as exc:
         fail(str(exc))
 

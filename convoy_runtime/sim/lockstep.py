@@ -70,6 +70,8 @@ class LockstepResult:
     """Length of the straight pre-history the column starts on, behind the leader (m)."""
     guard_limited_steps: int = 0
     """Follower ``step`` calls in which the guard lowered the law's speed (gap or body)."""
+    body_guard: bool = True
+    """Whether the followers' guard kept clear of every body (False: the robot ahead only)."""
 
     @property
     def realtime_factor(self) -> float:
@@ -348,4 +350,5 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
         control_s=control_s,
         prehistory_m=spacing * (scenario.followers + 2),
         guard_limited_steps=held,
+        body_guard=controllers[0].guard.limits.body_guard if controllers else True,
     )
