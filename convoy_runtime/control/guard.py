@@ -26,6 +26,13 @@ limit                      half the stop margin before the first arc length at w
 never limited              motion that keeps or opens the distance to every body (a robot
                            already too close may always move apart), and turning in place
                            (the centre does not move)
+moving bodies              one that would meet the robot ahead within ``body_lookahead_s``
+                           (both at constant velocity): the points it passes over that time
+                           count as standing bodies, so a robot crossing or coming the other
+                           way is yielded to before it reaches the arc
+right of way               a body ahead on the right headed across the robot's way, moving
+                           or not: the points of its straight way ahead count too, so two
+                           robots meeting at a crossing never both creep in and lock
 =========================  =================================================================
 
 Only what lies on the forward arc counts, so a robot is never held by a body beside or behind
@@ -49,8 +56,8 @@ _CREEP_M = 0.005
 # Too close already, a robot may still drive an arc that brings it at most this much closer
 # to the body (m): abreast of it, rounding and noise must not hold the robot.
 _APPROACH_M = 1e-3
-# At most this many points of a body's path are checked (a long path's are farther apart
-# than a quarter of the keep distance then).
+# At most this many points of a body's path are checked (a long path's are then farther apart
+# than a quarter of the safety distance plus margin).
 _SWEEP_POINTS = 32
 # A body's heading crosses this robot's way when it points at least 15° across it.
 _CROSSING_SIN = math.sin(math.radians(15.0))
@@ -77,7 +84,7 @@ class GuardLimits:
     """Robot limits and safety numbers the guard enforces (units in the names)."""
 
     safety_distance_m: float = 0.15
-    """Centre-to-centre distance to the robot ahead that is never undercut."""
+    """Centre-to-centre distance to the robot ahead, and to every body, never undercut."""
     stop_margin_m: float = 0.03
     """Extra distance the guard aims to stop short of the safety distance by."""
     gap_gain_per_s: float = 1.5

@@ -6,10 +6,12 @@ the robot agent runs (history, law, guard), against unicycle robots with a first
 actuation lag, speed / yaw-rate / acceleration limits and actuation noise. Each robot broadcasts
 its pose (ground truth plus the scenario's broadcast noise) to its follower at ``pose_rate_hz``,
 with the reference its law steered to at its latest control tick, stamped with that tick's time
-(exact: it is data the robot computed, not a measurement), as the agent does. Each follower
-steers from its own ground-truth pose at ``control_rate_hz`` (localisation is evaluated
-separately, by :mod:`convoy_runtime.bench.localization`). The run is deterministic for the
-scenario's seed.
+(exact: it is data the robot computed, not a measurement), as the agent does; every
+follower's guard gets every other robot's newest broadcast pose as a body, as the agent's
+does. Each follower steers from its own ground-truth pose at ``control_rate_hz``
+(localisation is evaluated separately, by :mod:`convoy_runtime.bench.localization`). The
+scenario's extra columns (``[[columns]]``: parked robots, columns crossing) run in the same
+loop, each leader on its own profile. The run is deterministic for the scenario's seed.
 
 The loop keeps the per-step cost low on purpose: plain Python floats and lists (tiny numpy
 arrays cost more per operation than they save), random numbers drawn up front, no allocation
@@ -181,8 +183,7 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
     ys: list[float] = []
     yaws: list[float] = []
     vs: list[float] = []
-    pred: list[int] = []
-    """Each robot's predecessor (-1: a column's leader)."""
+    pred: list[int] = []  # each robot's predecessor, -1 for a column's leader
     profiles: dict[int, tuple[list[float], list[float]]] = {}
     for x0, y0, yaw0, n_fol, segments in columns:
         v_col = segments[0].v_mps
