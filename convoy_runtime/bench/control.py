@@ -155,6 +155,7 @@ def evaluate(res: LockstepResult) -> dict[str, Any]:
             "reverse": bool(np.min(res.v_mps[i]) < -1e-3),
             "restart_delay_s": max(restart_lead) if restart_lead else None,
             "restart_delay_pred_s": max(restart_pred) if restart_pred else None,
+            "travelled_m": _travelled_m(res, i),
         }
         entry["circle_radius_m"] = radius(i)
         robots.append(entry)
@@ -171,6 +172,7 @@ def evaluate(res: LockstepResult) -> dict[str, Any]:
             "omega_tv": leader_tv,
             "wall_contacts": contacts(0),
             "circle_radius_m": radius(0),
+            "travelled_m": _travelled_m(res, 0),
         },
         "robots": robots,
         "min_gap_all_m": float(np.min(all_gaps)),
@@ -183,6 +185,11 @@ def evaluate(res: LockstepResult) -> dict[str, Any]:
         out["steady_state"] = steady_state_radii(sc, omega_c)
     out["checks"] = _checks(out, sc)
     return out
+
+
+def _travelled_m(res: LockstepResult, robot: int) -> float:
+    """Length of a robot's path over the run (m): a follower that stops for good shows here."""
+    return float(np.sum(np.hypot(np.diff(res.x_m[robot]), np.diff(res.y_m[robot]))))
 
 
 def _guard_share(res: LockstepResult) -> float:
