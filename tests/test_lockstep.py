@@ -159,7 +159,10 @@ def test_bodies_set_the_guard_the_gaps_and_the_corridor(tmp_path: Path) -> None:
     res = run_lockstep(sc, "default")
     centres = np.hypot(res.x_m[1:] - res.x_m[:-1], res.y_m[1:] - res.y_m[:-1])
     robots = evaluate(res)["robots"]
-    assert [r["min_gap_m"] for r in robots] == pytest.approx(list(centres.min(axis=1) - 0.2))
+    assert [r["min_gap_pred_m"] for r in robots] == pytest.approx(list(centres.min(axis=1) - 0.2))
+    # min_gap_m: to any other body, here the robot ahead or the one behind.
+    to_any = np.minimum(np.r_[centres.min(axis=1), np.inf], np.r_[np.inf, centres.min(axis=1)])
+    assert [r["min_gap_m"] for r in robots] == pytest.approx(list(to_any[1:] - 0.2))
     assert load_scenario("figure8").robot_radius_m == 0.0
     bend = load_scenario("s-bend")
     assert bend.body_radius_m == 0.1
