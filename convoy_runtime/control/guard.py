@@ -215,6 +215,8 @@ class SafetyGuard:
         vx = v_mps * c
         vy = v_mps * s
         keep2 = keep * keep
+        reach2 = reach * reach
+        look_s = lim.body_lookahead_s
         straight = abs(k) < _STRAIGHT_PER_M
         rho = 0.0 if straight else 1.0 / k
         best = math.inf
@@ -231,25 +233,29 @@ class SafetyGuard:
             d2 = dx * dx + dy * dy
             if not d2 < math.inf:
                 continue  # a pose that is not finite is no body (the models reject them)
-            vb = body.v_mps
-            if abs(vb) > _MOVING_MPS and d2 >= keep2 and v_mps > 0.0 and self._meets(
-                    dx, dy, d2, vb, body.yaw_rad, vx, vy, c, s, keep2):
+            vb = abs(body.v_mps)
+            near = d2 <= reach2
+            if vb > _MOVING_MPS and d2 >= keep2 and v_mps > 0.0 and (
+                    near or math.sqrt(d2) - reach < vb * look_s) and self._meets(
+                    dx, dy, d2, body.v_mps, body.yaw_rad, vx, vy, c, s, keep2):
                 # It would meet this robot ahead: its own path over the look-ahead counts
-                # as occupied, so the robot stops short of where it is going to pass.
-                swept = self._path_hit(bx, by, body.yaw_rad, vb, body.omega_radps,
-                                       lim.body_lookahead_s, x_m, y_m, c, s, straight, rho)
+                # as occupied, so the robot stops short of where it is going to pass. (A
+                # body farther than the horizon plus that path cannot reach the arc.)
+                swept = self._path_hit(bx, by, body.yaw_rad, body.v_mps, body.omega_radps,
+                                       look_s, x_m, y_m, c, s, straight, rho)
                 if swept < best:
                     best = swept
             if d2 >= keep2 and c * dx + s * dy > 0.0 and c * dy - s * dx < 0.0 and (
                     math.sin(body.yaw_rad - yaw_rad) > _CROSSING_SIN):
                 # Right of way: a body ahead on the right, headed across this robot's way,
-                # goes first, moving or not; its straight way ahead counts as occupied, so
-                # two robots meeting at a crossing never both creep in and lock.
+                # goes first, moving or not; its straight way ahead (up to the horizon past
+                # this robot) counts as occupied, so two robots meeting at a crossing never
+                # both creep in and lock.
                 ray = self._path_hit(bx, by, body.yaw_rad, 1.0, 0.0, math.sqrt(d2) + reach,
                                      x_m, y_m, c, s, straight, rho)
                 if ray < best:
                     best = ray
-            if abs(dx) > reach or abs(dy) > reach or d2 > reach * reach:
+            if not near:
                 continue
             # Stop half the margin (along the arc) short of D + m/2 from the body, or of the
             # present distance when closer than that already.
