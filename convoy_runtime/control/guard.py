@@ -220,39 +220,48 @@ class SafetyGuard:
         straight = abs(k) < _STRAIGHT_PER_M
         rho = 0.0 if straight else 1.0 / k
         best = math.inf
-        for body in bodies:
-            age = body.age_s
-            if not age <= lim.body_max_age_s:
+        max_age_s = lim.body_max_age_s
+        ext_s = lim.body_extrapolation_s
+        for bx, by, byaw, bv, bw, age in bodies:
+            if not age <= max_age_s:
                 continue
-            bx, by = body.x_m, body.y_m
-            tau = min(max(age, 0.0), lim.body_extrapolation_s)
-            if tau > 0.0 and body.v_mps != 0.0:
-                bx, by = _advance(bx, by, body.yaw_rad, body.v_mps, body.omega_radps, tau)
+            if age > 0.0 and bv != 0.0:
+                bx, by = _advance(bx, by, byaw, bv, bw, age if age < ext_s else ext_s)
             dx = bx - x_m
             dy = by - y_m
             d2 = dx * dx + dy * dy
             if not d2 < math.inf:
                 continue  # a pose that is not finite is no body (the models reject them)
-            vb = abs(body.v_mps)
+            vb = bv if bv >= 0.0 else -bv
             near = d2 <= reach2
             if vb > _MOVING_MPS and d2 >= keep2 and v_mps > 0.0 and (
-                    near or math.sqrt(d2) - reach < vb * look_s) and self._meets(
-                    dx, dy, d2, body.v_mps, body.yaw_rad, vx, vy, c, s, keep2):
-                # It would meet this robot ahead: its own path over the look-ahead counts
-                # as occupied, so the robot stops short of where it is going to pass. (A
-                # body farther than the horizon plus that path cannot reach the arc.)
-                swept = self._path_hit(bx, by, body.yaw_rad, body.v_mps, body.omega_radps,
-                                       look_s, x_m, y_m, c, s, straight, rho)
-                if swept < best:
-                    best = swept
+                    near or math.sqrt(d2) - reach < vb * look_s):
+                # Relative motion at constant velocities: would the two come within D + m of
+                # each other ahead of this robot within the look-ahead? Then the body's own
+                # path over the look-ahead counts as occupied, so the robot stops short of
+                # where it is going to pass. (A body farther than the horizon plus that path
+                # cannot reach the arc.)
+                wx = bv * math.cos(byaw) - vx
+                wy = bv * math.sin(byaw) - vy
+                pw = dx * wx + dy * wy
+                if pw < 0.0:
+                    ww = wx * wx + wy * wy
+                    disc = pw * pw - ww * (d2 - keep2)
+                    if disc > 0.0:
+                        tc = (-pw - math.sqrt(disc)) / ww
+                        if tc <= look_s and c * (dx + wx * tc) + s * (dy + wy * tc) > 0.0:
+                            swept = self._path_hit(bx, by, byaw, bv, bw, look_s, x_m, y_m, c,
+                                                   s, straight, rho)
+                            if swept < best:
+                                best = swept
             if d2 >= keep2 and c * dx + s * dy > 0.0 and c * dy - s * dx < 0.0 and (
-                    math.sin(body.yaw_rad - yaw_rad) > _CROSSING_SIN):
+                    math.sin(byaw - yaw_rad) > _CROSSING_SIN):
                 # Right of way: a body ahead on the right, headed across this robot's way,
                 # goes first, moving or not; its straight way ahead (up to the horizon past
                 # this robot) counts as occupied, so two robots meeting at a crossing never
                 # both creep in and lock.
-                ray = self._path_hit(bx, by, body.yaw_rad, 1.0, 0.0, math.sqrt(d2) + reach,
-                                     x_m, y_m, c, s, straight, rho)
+                ray = self._path_hit(bx, by, byaw, 1.0, 0.0, math.sqrt(d2) + reach, x_m, y_m, c,
+                                     s, straight, rho)
                 if ray < best:
                     best = ray
             if not near:
@@ -281,23 +290,6 @@ class SafetyGuard:
             if free < best:
                 best = free
         return best
-
-    def _meets(self, dx: float, dy: float, d2: float, vb: float, yaw_b: float, vx: float,
-               vy: float, c: float, s: float, keep2: float) -> bool:
-        """Whether a body at ``(dx, dy)`` from this robot, both moving on at constant
-        velocity, comes within ``sqrt(keep2)`` of it ahead of it within the look-ahead."""
-        wx = vb * math.cos(yaw_b) - vx
-        wy = vb * math.sin(yaw_b) - vy
-        ww = wx * wx + wy * wy
-        pw = dx * wx + dy * wy
-        if pw >= 0.0 or ww <= 0.0:
-            return False
-        disc = pw * pw - ww * (d2 - keep2)
-        if disc <= 0.0:
-            return False
-        tc = (-pw - math.sqrt(disc)) / ww
-        return tc <= self.limits.body_lookahead_s and (
-            c * (dx + wx * tc) + s * (dy + wy * tc) > 0.0)
 
     def _path_hit(self, bx: float, by: float, yaw_b: float, v_mps: float, omega_radps: float,
                   duration_s: float, x_m: float, y_m: float, c: float, s: float,
