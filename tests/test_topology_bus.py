@@ -107,7 +107,10 @@ def test_join_leave_split_merge_over_the_bus(tmp_path: Path) -> None:
         # join at the tail: r1 follows r3, goes JOINING -> FOLLOWING on its own report.
         manager.join("r1")
         assert _wait(lambda: shows("r1", pred="r3", convoy="main"), 10.0)
-        assert manager.wait_state("r1", {"FOLLOWING"}, timeout_s=40.0), manager.state_of("r1")
+        # r1 joins once r3 has passed it; r2 and r3 keep 0.15 m from r1's body on the way (on
+        # the world's ground truth r1-r2 and r2-r3 touched here before the guard kept every
+        # body apart), which takes them about 30 s.
+        assert manager.wait_state("r1", {"FOLLOWING"}, timeout_s=75.0), manager.state_of("r1")
 
         # split, sent by the CLI over the bus: r3 leads convoy main-2.
         topo = request_and_wait(cli, FLEET, TopologyRequest(op=TopologyOp.SPLIT, robot="r3",
