@@ -3,7 +3,7 @@
 :class:`FleetBodies` subscribes to the pose key of every robot of the fleet
 (``convoy/@v1/<fleet>/*/pose``, :func:`protocols.keys.robot_wildcard`), whatever column it
 is in, standing or moving, and hands the follower's collision guard
-(:meth:`convoy_runtime.control.SafetyGuard.apply`) one :class:`~convoy_runtime.control.Body`
+(:meth:`convoy_runtime.engine.control.SafetyGuard.apply`) one :class:`~convoy_runtime.engine.control.Body`
 per robot other than this one, aged on this robot's monotonic clock. The robot is named by
 the robot chunk of the key the pose arrived on, not by the message's ``sender`` field.
 
@@ -18,8 +18,8 @@ from __future__ import annotations
 import math
 import threading
 
-from convoy_runtime.bus import Bus, Received, Subscription
-from convoy_runtime.control import Body
+from convoy_runtime.engine.bus import Bus, Received, Subscription
+from convoy_runtime.engine.control import Body
 from protocols.errors import KeySpaceError
 from protocols.keys import parse_key, robot_wildcard
 from protocols.messages import PoseEstimate

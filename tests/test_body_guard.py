@@ -13,12 +13,12 @@ import time
 
 import pytest
 
-from convoy_runtime.bus import MemoryBus, MemoryNetwork
-from convoy_runtime.config import AgentSettings
-from convoy_runtime.control import CONTROLLER_NAMES, Body, GuardLimits, SafetyGuard
-from convoy_runtime.sim.lockstep import run_lockstep
-from convoy_runtime.sim.metrics import body_gaps_m
-from convoy_runtime.sim.scenario import load_scenario
+from convoy_runtime.engine.bus import MemoryBus, MemoryNetwork
+from convoy_runtime.engine.config import AgentSettings
+from convoy_runtime.engine.control import CONTROLLER_NAMES, Body, GuardLimits, SafetyGuard
+from convoy_runtime.tools.sim.lockstep import run_lockstep
+from convoy_runtime.tools.sim.metrics import body_gaps_m
+from convoy_runtime.tools.sim.scenario import load_scenario
 from protocols.keys import robot_key
 from protocols.messages import Pose2D, PoseEstimate, Twist2D
 from robots.bodies import FleetBodies
