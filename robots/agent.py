@@ -27,8 +27,9 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from convoy_runtime.bus import Bus, Publisher, Received
 from convoy_runtime.config import AgentSettings, load_settings
@@ -71,6 +72,9 @@ _STOP_STATES = frozenset({RobotState.HOLD, RobotState.ESTOP, RobotState.FAULT})
 EXIT_OK = 0
 EXIT_CONFIG = 2
 EXIT_RUNTIME = 3
+EXIT_CRASH = 4
+"""The control tick or a bus callback raised: the board was sent ESTOP, FAULT was published
+once and the process exits, so that systemd restarts it (``docs/safety.md``, a dead loop)."""
 
 FALLBACK_SLACK_MAX_S = 0.025
 """Longest wait past the period for a follower's next predecessor pose before the loop ticks
@@ -113,6 +117,47 @@ class LatencyLog:
             self.pose_to_wheels_ms.append((t_wall_ns - stamp_ns) * 1e-6)
             self.arrival_to_wheels_ms.append((t_wall_ns - arrival_ns) * 1e-6)
             self.pending = None
+
+
+class _CrashingBus:
+    """The agent's bus as its roles see it: every callback they register on it (subscribers,
+    presence watchers, query handlers) is wrapped so that an exception in it ends the agent.
+
+    The bus alone would log and count the exception and go on, leaving a robot whose state
+    stopped changing while its process looks alive.
+    """
+
+    def __init__(self, bus: Bus, on_crash: Callable[[str, BaseException], None]) -> None:
+        self._bus = bus
+        self._on_crash = on_crash
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._bus, name)
+
+    def _guard(self, where: str, fn: Callable[..., Any], fallback: Any = None
+               ) -> Callable[..., Any]:
+        on_crash = self._on_crash
+
+        def guarded(*args: Any) -> Any:
+            try:
+                return fn(*args)
+            except Exception as exc:
+                on_crash(where, exc)
+                return fallback
+
+        return guarded
+
+    def subscribe(self, key_expr: str, msg_type: Any, callback: Callable[..., None],
+                  **kwargs: Any) -> Any:
+        return self._bus.subscribe(key_expr, msg_type,
+                                   self._guard(f"callback {key_expr}", callback), **kwargs)
+
+    def serve(self, key_expr: str, handler: Callable[..., Any]) -> Any:
+        return self._bus.serve(key_expr, self._guard(f"query handler {key_expr}", handler, []))
+
+    def watch_presence(self, key_expr: str, callback: Callable[..., None], **kwargs: Any) -> Any:
+        return self._bus.watch_presence(
+            key_expr, self._guard(f"presence callback {key_expr}", callback), **kwargs)
 
 
 class Agent:
@@ -173,6 +218,8 @@ class Agent:
         self.follower: FollowerRole | None = None
         self.camera: CameraStreamer | None = None
         self._stop = threading.Event()
+        self._crash: tuple[str, BaseException] | None = None
+        self._crash_lock = threading.Lock()
 
     # -- wiring ---------------------------------------------------------------------------
 
@@ -201,8 +248,9 @@ class Agent:
             from convoy_runtime.bus.zenoh_bus import ZenohBus
 
             self._bus = ZenohBus(s.zenoh, node_id=self.robot_id, stop=self._stop)
-        self.leader = LeaderRole(s, self._bus, link=self._link)
-        self.follower = FollowerRole(s, self._bus, self._on_pred_pose)
+        roles_bus = cast(Bus, _CrashingBus(self._bus, self._crashed))
+        self.leader = LeaderRole(s, roles_bus, link=self._link)
+        self.follower = FollowerRole(s, roles_bus, self._on_pred_pose)
         self.leader.open()
         if s.camera.source:
             # Monitoring only: the streamer opens the camera on its own thread and retries, so
@@ -211,8 +259,8 @@ class Agent:
                                        robot_id=self.robot_id, stamp_ns=self._stamp_ns)
 
     def _declare(self) -> None:
-        bus = self._bus
-        assert bus is not None
+        assert self._bus is not None
+        bus = cast(Bus, _CrashingBus(self._bus, self._crashed))
         bus.declare_token(self._key("alive"))
         bus.subscribe(fleet_key(self.fleet, "topology"), ConvoyTopology, self._on_topology)
         bus.subscribe(fleet_key(self.fleet, "operator"), OperatorCommand, self._on_operator)
@@ -221,6 +269,19 @@ class Agent:
         bus.watch_presence(f"convoy/@v1/{self.fleet}/*/alive", self._on_presence)
 
     # -- callbacks (transport threads: keep short) -------------------------------------------
+
+    def _crashed(self, where: str, exc: BaseException) -> None:
+        """A callback or the tick raised: the loop ends at its next wake-up (the first crash
+        is the one reported)."""
+        with self._crash_lock:
+            if self._crash is None:
+                self._crash = (where, exc)
+        # Not blocking on the loop's lock: the crash may come from a thread that holds it.
+        if self._wake.acquire(timeout=0.05):
+            try:
+                self._wake.notify()
+            finally:
+                self._wake.release()
 
     def _on_frame_sent(self, frame_type: Any, seq: int, t_ns: int) -> None:
         if getattr(frame_type, "name", None) == "SET_WHEELS":
@@ -571,12 +632,14 @@ class Agent:
                 driven = self.role is Role.FOLLOWER and follower.predecessor is not None
                 deadline = last_ns * 1e-9 + period_s + (follow_slack_s if driven else 0.0)
                 with wake:
-                    while not self._new_pose and not stop.is_set():
+                    while not self._new_pose and not stop.is_set() and self._crash is None:
                         remaining = deadline - monotonic()
                         if remaining <= 0:
                             break
                         wake.wait(remaining)
                     self._new_pose = False
+                if self._crash is not None:
+                    break
                 now_ns = time.monotonic_ns()
                 dt_s = (now_ns - last_ns) * 1e-9
                 # Against the period, not the deadline: the slack never hides a stall.
@@ -587,12 +650,38 @@ class Agent:
                 if now_ns * 1e-9 >= next_status_s:
                     self._publish_status(now_ns, pose, twist)
                     next_status_s = now_ns * 1e-9 + status_period_s
-        except ConvoyError as exc:
-            log.error("fatal: %s", exc)
-            self._shutdown()
-            return EXIT_RUNTIME
+        except Exception as exc:
+            self._crashed("control tick", exc)
+        if self._crash is not None:
+            where, exc = self._crash
+            self._stop_dead(where, exc)
+            return EXIT_RUNTIME if isinstance(exc, ConvoyError) else EXIT_CRASH
         self._shutdown()
         return EXIT_OK
+
+    def _stop_dead(self, where: str, exc: BaseException) -> None:
+        """The loop is dead: ESTOP to the board, the traceback to the log, FAULT on the bus
+        once, then the normal shutdown. Each step is best effort: the next must still run."""
+        if isinstance(exc, ConvoyError):
+            log.error("fatal in %s: %s", where, exc)
+        else:
+            log.critical("%s raised; the motors are stopped and the agent exits for a restart",
+                         where, exc_info=exc)
+        if self._link is not None:
+            try:
+                self._link.estop()
+            except Exception as stop_exc:
+                log.error("ESTOP to the board failed: %s", stop_exc)
+        if self._bus is not None:
+            try:
+                self._bus.publish(self._key("status"), RobotStatus(
+                    robot_id=self.robot_id, role=self.role, state=RobotState.FAULT,
+                    faults=(f"crashed:{type(exc).__name__}", f"in:{where}"[:200]),
+                    seq=(self._status_seq + 1) % 2**32, sender=self.robot_id,
+                    stamp_ns=self._stamp_ns()))
+            except Exception as pub_exc:
+                log.error("FAULT status not published: %s", pub_exc)
+        self._shutdown()
 
     def _shutdown(self) -> None:
         """Motors first, then the bus and the port."""
@@ -630,7 +719,8 @@ def build_parser() -> argparse.ArgumentParser:
             "  convoy agent --config /etc/convoy/r1.toml\n"
             "  CONVOY_ZENOH__CONNECT='[\"tcp/192.168.1.10:7447\"]' convoy agent --config r1.toml\n"
             "  convoy config dump --role follower > r1.toml   # a commented starting point\n"
-            "exit codes: 0 stopped by a signal, 2 bad configuration, 3 fatal runtime error"
+            "exit codes: 0 stopped by a signal, 2 bad configuration, 3 fatal runtime error,\n"
+            "  4 the control loop or a bus callback raised (motors stopped, FAULT published)"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -658,6 +748,11 @@ def main(argv: list[str] | None = None) -> int:
     code = agent.run(stop)
     if args.metrics_out is not None:
         args.metrics_out.write_text(json.dumps(agent.metrics()))
+    if code == EXIT_CRASH:
+        # A thread left wedged by the crash must not keep a dead agent's process alive.
+        logging.shutdown()
+        sys.stderr.flush()
+        os._exit(code)
     return code
 
 
