@@ -252,6 +252,8 @@ def _robot_config_template() -> str:
         "role": "follower", "robot_id": "r1",
         "zenoh": {"connect": ["tcp/192.168.1.10:7447"]},
         "serial": {"port": "/dev/convoy-arduino"},
+        # The unit's only writable directory: a restarted agent resumes from its last pose.
+        "state": {"dir": "/var/lib/convoy"},
     })
 
 

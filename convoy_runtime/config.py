@@ -142,8 +142,8 @@ class GeometrySettings(Section):
     wheel_base_m: float = Field(0.16, gt=0, description="Distance between the driven wheels.")
     ticks_per_rev: int = Field(1440, gt=0, description="Encoder counts per wheel revolution.")
     radius_m: float = Field(0.1, gt=0, description="Radius of the circle enclosing the body.")
-    max_v_mps: float = Field(0.3, gt=0, description="Forward speed limit.")
-    max_omega_radps: float = Field(2.0, gt=0, description="Yaw-rate limit.")
+    max_v_mps: float = Field(0.3, gt=0, le=1.0, description="Forward speed limit.")
+    max_omega_radps: float = Field(2.0, gt=0, le=6.0, description="Yaw-rate limit.")
     max_accel_mps2: float = Field(0.5, gt=0, description="Forward acceleration limit.")
     max_alpha_radps2: float = Field(6.0, gt=0, description="Yaw acceleration limit.")
 
@@ -263,6 +263,20 @@ class InitialPoseSettings(Section):
     yaw_rad: float = Field(0.0, description="Start heading (counter-clockwise from +x).")
 
 
+class StateSettings(Section):
+    """Where the agent keeps its last pose, so that a restart mid-run resumes from it
+    (``robots/pose_store.py``, ``docs/safety.md``)."""
+
+    dir: Path | None = Field(
+        None, description="Directory of the state file <robot>.pose.json; unset: no file, and "
+        "every start is a fresh start from initial_pose (simulations, tests)."
+    )
+    resume_window_s: float = Field(
+        60.0, gt=0, le=3600, description="A moving robot's stored pose is resumed from only "
+        "when saved this recently (by the same boot); an older one leaves the pose unknown."
+    )
+
+
 class PublishSettings(Section):
     """Rates of what the agent publishes."""
 
@@ -351,6 +365,7 @@ class AgentSettings(ProcessSettings):
     leader: LeaderSettings = Field(default_factory=LeaderSettings)
     publish: PublishSettings = Field(default_factory=PublishSettings)
     initial_pose: InitialPoseSettings = Field(default_factory=InitialPoseSettings)
+    state: StateSettings = Field(default_factory=StateSettings)
     camera: CameraSettings = Field(default_factory=CameraSettings)
 
 

@@ -533,15 +533,24 @@ class PathPoint:
     """The nearest point is the predecessor's newest one: it has not passed the robot."""
 
 
+NEAREST_MAX_STEPS = 1000
+""":func:`nearest_on_path` looks at no more points than this (a tick's worth of work): a
+history that spans longer than ``NEAREST_MAX_STEPS * step_s`` (a sample stamped far from the
+others) is searched with a coarser step."""
+
+
 def nearest_on_path(history: PoseHistory, x_m: float, y_m: float, t_s: float, *,
                     step_s: float = 0.05) -> PathPoint | None:
     """The point of the predecessor's stored path nearest (x_m, y_m), searched every
-    ``step_s`` of its history, with the gap and offset of :func:`measure_on_path`."""
+    ``step_s`` of its history (coarser past :data:`NEAREST_MAX_STEPS` points), with the gap
+    and offset of :func:`measure_on_path`."""
     oldest, newest = history.oldest_t_s, history.newest_t_s
     if oldest is None or newest is None:
         return None
     best_t, best_d2, best_k = newest, math.inf, 0
-    n = max(1, int((newest - oldest) / step_s))
+    span_s = newest - oldest
+    step_s = max(step_s, span_s / NEAREST_MAX_STEPS)
+    n = max(1, min(NEAREST_MAX_STEPS, int(span_s / step_s)))
     for k in range(n + 1):
         t = newest - k * step_s
         p = history.at(t)

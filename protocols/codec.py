@@ -39,16 +39,18 @@ truncated, oversized, wrong magic or wrong schema version — raises
 from __future__ import annotations
 
 import struct
+import typing
 import zlib
 from collections.abc import Callable
 from functools import partial
 from typing import TypeVar
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from protocols.errors import DecodeError, ProtocolError
 from protocols.messages import (
     MAX_IMAGE_BYTES,
+    MESSAGE_TYPES,
     SCHEMA_VERSION,
     CameraFrame,
     LaserScan,
@@ -158,12 +160,39 @@ def _decode_as(data: bytes | bytearray | memoryview, *, msg_type: type[M]) -> M:
     return decode(data, msg_type)
 
 
+_RANGE_ERRORS = frozenset({"greater_than", "greater_than_equal", "less_than", "less_than_equal"})
+
+
+def _field_names() -> frozenset[str]:
+    names: set[str] = set()
+    todo: list[type[BaseModel]] = list(MESSAGE_TYPES)
+    while todo:
+        model = todo.pop()
+        for name, info in model.model_fields.items():
+            names.add(name)
+            for arg in typing.get_args(info.annotation) or (info.annotation,):
+                if isinstance(arg, type) and issubclass(arg, BaseModel) and arg not in todo:
+                    todo.append(arg)
+    return frozenset(names)
+
+
+_FIELD_NAMES = _field_names()
+"""Every field name of every message model (a rejection's label names one, never a value)."""
+
+
 def _reason(exc: ValidationError) -> str:
+    """The rejection counter's label: ``version``, ``malformed``, ``range:<field>`` (a number
+    outside its physical range, :mod:`protocols.messages`) or ``invalid``."""
     for err in exc.errors():
         if err.get("loc") and err["loc"][0] == "schema_version":
             return "version"
         if err.get("type") == "json_invalid":
             return "malformed"
+    for err in exc.errors():
+        if err.get("type") in _RANGE_ERRORS:
+            # The innermost field name: a dict key or a tuple index on the path is data.
+            field = next((p for p in reversed(err.get("loc", ())) if p in _FIELD_NAMES), "value")
+            return f"range:{field}"
     return "invalid"
 
 

@@ -11,6 +11,12 @@ Conventions (see ``protocols/README.md``):
   ``seq`` (per publisher, wraps at 2**32) and ``sender`` (node id of the publisher).
 - Models are immutable (``frozen``) and reject unknown fields, so a typo on the wire is an
   error rather than a silently dropped value.
+- Every number has a physical range (the ``*_LIMIT*`` constants below): positions within
+  ±10 km, speeds within twice the fastest configurable robot, angles within ±2π, durations,
+  counts and stamps within fixed bounds. A value outside is rejected like a malformed payload
+  (``DecodeError`` reason ``range:<field>``), so that no number that passes can overflow the
+  arithmetic of the control core. Stamps are checked against the receiver's clock only where a
+  robot acts on them (``docs/safety.md``, bounded inputs): recordings keep their old stamps.
 """
 
 from __future__ import annotations
@@ -28,8 +34,38 @@ SCHEMA_VERSION: Final = 1
 _U32 = 2**32
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-F32 = Annotated[float, Field(allow_inf_nan=False, ge=-3.4e38, le=3.4e38)]
-"""A float carried as a 32-bit float on a binary wire form (scans, grids)."""
+
+POSITION_LIMIT_M: Final = 10_000.0
+"""A position lies within ±10 km of its frame's origin."""
+SPEED_LIMIT_MPS: Final = 2.0
+"""Twice the fastest forward speed a robot may be configured with (``max_v_mps`` ≤ 1)."""
+YAW_RATE_LIMIT_RADPS: Final = 12.0
+"""Twice the fastest yaw rate a robot may be configured with (``max_omega_radps`` ≤ 6)."""
+ANGLE_LIMIT_RAD: Final = 2.0 * math.pi
+"""Angles are wrapped to (-pi, pi] by their senders; one turn of slack either way."""
+DURATION_LIMIT_S: Final = 1e9
+"""Ages, clocks and periods in seconds (about 31 years)."""
+DISTANCE_LIMIT_M: Final = 1e8
+"""Cumulative distances (a wheel's odometry) in metres."""
+COVARIANCE_LIMIT: Final = 1e12
+"""Magnitude of a covariance entry (m², m·rad, rad²)."""
+COUNT_LIMIT: Final = 2**63
+"""Counters, versions and nanosecond stamps fit a signed 64-bit integer."""
+
+Position = Annotated[float, Field(allow_inf_nan=False, ge=-POSITION_LIMIT_M,
+                                  le=POSITION_LIMIT_M)]
+Gap = Annotated[float, Field(allow_inf_nan=False, ge=-3 * POSITION_LIMIT_M,
+                             le=3 * POSITION_LIMIT_M)]
+"""A distance between two positions (m)."""
+Speed = Annotated[float, Field(allow_inf_nan=False, ge=-SPEED_LIMIT_MPS, le=SPEED_LIMIT_MPS)]
+YawRate = Annotated[float, Field(allow_inf_nan=False, ge=-YAW_RATE_LIMIT_RADPS,
+                                 le=YAW_RATE_LIMIT_RADPS)]
+Angle = Annotated[float, Field(allow_inf_nan=False, ge=-ANGLE_LIMIT_RAD, le=ANGLE_LIMIT_RAD)]
+Duration = Annotated[float, Field(allow_inf_nan=False, ge=-DURATION_LIMIT_S,
+                                  le=DURATION_LIMIT_S)]
+Range = Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=1000.0)]
+"""A laser range or range limit (m)."""
+Count = Annotated[int, Field(ge=0, lt=COUNT_LIMIT)]
 NodeId = Annotated[str, Field(max_length=64, pattern=r"^[\x20-\x7e]*$")]
 """Printable ASCII, at most 64 characters (ids are validated further by the key space)."""
 
@@ -52,7 +88,7 @@ class Message(BaseModel):
     ENCODING: ClassVar[Literal["json", "binary"]] = "json"
 
     schema_version: Literal[1] = SCHEMA_VERSION
-    stamp_ns: int = Field(default_factory=now_ns, ge=0, lt=2**63)
+    stamp_ns: int = Field(default_factory=now_ns, ge=0, lt=COUNT_LIMIT)
     seq: int = Field(default=0, ge=0, lt=_U32)
     sender: NodeId = ""
 
@@ -67,9 +103,9 @@ class Pose2D(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    x_m: FiniteFloat = 0.0
-    y_m: FiniteFloat = 0.0
-    yaw_rad: FiniteFloat = 0.0
+    x_m: Position = 0.0
+    y_m: Position = 0.0
+    yaw_rad: Angle = 0.0
 
 
 class Twist2D(BaseModel):
@@ -77,15 +113,18 @@ class Twist2D(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    v_mps: FiniteFloat = 0.0
-    omega_radps: FiniteFloat = 0.0
+    v_mps: Speed = 0.0
+    omega_radps: YawRate = 0.0
 
 
 def _identity_cov() -> tuple[float, ...]:
     return (1e-4, 0.0, 0.0, 0.0, 1e-4, 0.0, 0.0, 0.0, 1e-4)
 
 
-Covariance3 = Annotated[tuple[FiniteFloat, ...], Field(min_length=9, max_length=9)]
+Covariance3 = Annotated[
+    tuple[Annotated[float, Field(allow_inf_nan=False, ge=-COVARIANCE_LIMIT,
+                                 le=COVARIANCE_LIMIT)], ...],
+    Field(min_length=9, max_length=9)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -132,8 +171,10 @@ class Odometry(Message):
 
     pose: Pose2D
     twist: Twist2D = Twist2D()
-    left_m: FiniteFloat = 0.0
-    right_m: FiniteFloat = 0.0
+    left_m: float = Field(default=0.0, allow_inf_nan=False, ge=-DISTANCE_LIMIT_M,
+                          le=DISTANCE_LIMIT_M)
+    right_m: float = Field(default=0.0, allow_inf_nan=False, ge=-DISTANCE_LIMIT_M,
+                           le=DISTANCE_LIMIT_M)
 
 
 class LaserScan(Message):
@@ -149,12 +190,12 @@ class LaserScan(Message):
     KIND: ClassVar[str] = "scan"
     ENCODING: ClassVar[Literal["json", "binary"]] = "binary"
 
-    angle_min_rad: F32
-    angle_increment_rad: F32
-    range_min_m: F32 = 0.02
-    range_max_m: F32 = 5.6
-    scan_time_s: F32 = 0.1
-    ranges_m: tuple[FiniteFloat, ...] = Field(max_length=4096)
+    angle_min_rad: Angle
+    angle_increment_rad: Angle
+    range_min_m: Range = 0.02
+    range_max_m: Range = 5.6
+    scan_time_s: float = Field(default=0.1, allow_inf_nan=False, ge=0.0, le=10.0)
+    ranges_m: tuple[Range, ...] = Field(max_length=4096)
     odom_pose: Pose2D = Pose2D()
 
 
@@ -198,8 +239,8 @@ class VelocityCommand(Message):
 
     KIND: ClassVar[str] = "cmd"
 
-    v_mps: FiniteFloat
-    omega_radps: FiniteFloat
+    v_mps: Speed
+    omega_radps: YawRate
     ttl_ms: int = Field(default=300, ge=1, le=1000)
 
 
@@ -218,9 +259,9 @@ class Goal(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     name: str = Field(min_length=1, max_length=64)
-    x_m: FiniteFloat
-    y_m: FiniteFloat
-    tolerance_m: FiniteFloat = Field(default=0.2, gt=0)
+    x_m: Position
+    y_m: Position
+    tolerance_m: float = Field(default=0.2, allow_inf_nan=False, gt=0, le=1000.0)
 
 
 class GoalList(Message):
@@ -256,7 +297,7 @@ class MapCorrection(Message):
     KIND: ClassVar[str] = "correction"
 
     map_from_odom: Pose2D
-    odom_stamp_ns: int = Field(default=0, ge=0)
+    odom_stamp_ns: Count = 0
 
 
 class RobotState(StrEnum):
@@ -296,19 +337,19 @@ class RobotStatus(Message):
     robot_id: NodeId
     role: Role
     state: RobotState
-    index: int = Field(default=-1, ge=-1)
+    index: int = Field(default=-1, ge=-1, le=256)
     predecessor: NodeId | None = None
     convoy_id: str = Field(default="", max_length=64)
-    topology_version: int = Field(default=0, ge=0)
+    topology_version: Count = 0
     faults: tuple[str, ...] = Field(default=(), max_length=64)
-    link_ages_s: dict[str, FiniteFloat] = Field(default_factory=dict, max_length=32)
-    rejected: dict[str, int] = Field(default_factory=dict, max_length=128)
+    link_ages_s: dict[str, Duration] = Field(default_factory=dict, max_length=32)
+    rejected: dict[str, Count] = Field(default_factory=dict, max_length=128)
     pose: Pose2D = Pose2D()
-    v_mps: FiniteFloat = 0.0
-    gap_m: FiniteFloat | None = None
+    v_mps: Speed = 0.0
+    gap_m: Gap | None = None
     controller: str = Field(default="", max_length=32)
-    recoveries: int = Field(default=0, ge=0)
-    course_s: FiniteFloat | None = None
+    recoveries: Count = 0
+    course_s: Duration | None = None
 
 
 class Column(BaseModel):
@@ -358,10 +399,11 @@ class ConvoyTopology(Message):
 
     KIND: ClassVar[str] = "topology"
 
-    version: int = Field(ge=0)
+    version: Count
     columns: tuple[Column, ...] = Field(default=(), max_length=64)
     modes: dict[NodeId, TopologyMode] = Field(default_factory=dict, max_length=256)
-    pull_out_m: dict[NodeId, FiniteFloat] = Field(default_factory=dict, max_length=256)
+    pull_out_m: dict[NodeId, Annotated[float, Field(allow_inf_nan=False, ge=-100.0, le=100.0)]
+                     ] = Field(default_factory=dict, max_length=256)
 
     @field_validator("columns")
     @classmethod
@@ -428,11 +470,11 @@ class OccupancyGrid(Message):
     KIND: ClassVar[str] = "map"
     ENCODING: ClassVar[Literal["json", "binary"]] = "binary"
 
-    resolution_m: Annotated[float, Field(allow_inf_nan=False, ge=1e-6, le=1e6)]
+    resolution_m: Annotated[float, Field(allow_inf_nan=False, ge=1e-3, le=100.0)]
     width: int = Field(ge=0, le=8192)
     height: int = Field(ge=0, le=8192)
-    origin_x_m: FiniteFloat = 0.0
-    origin_y_m: FiniteFloat = 0.0
+    origin_x_m: Position = 0.0
+    origin_y_m: Position = 0.0
     cells: bytes
 
     def model_post_init(self, __context: object) -> None:
@@ -449,12 +491,17 @@ class OperatorAction(StrEnum):
     ESTOP = "estop"
     RESUME = "resume"
     HOLD = "hold"
+    POSE = "pose"
+    """Tell a standing robot where it is (``convoy pose``): ``pose``, or its configured
+    initial pose when ``pose`` is None."""
 
 
 class OperatorCommand(Message):
-    """An operator's command: emergency stop, hold, or resume (clear a latched HOLD/ESTOP).
+    """An operator's command: emergency stop, hold, resume (clear a latched HOLD/ESTOP), or
+    set a robot's pose.
 
-    ``targets`` empty means every robot of the fleet.
+    ``targets`` empty means every robot of the fleet (a ``pose`` order needs exactly one).
+    ``pose`` is the map-frame pose of a ``pose`` order.
     """
 
     KIND: ClassVar[str] = "operator"
@@ -462,6 +509,7 @@ class OperatorCommand(Message):
     action: OperatorAction
     targets: tuple[NodeId, ...] = Field(default=(), max_length=256)
     reason: str = Field(default="", max_length=256)
+    pose: Pose2D | None = None
 
     def applies_to(self, robot_id: str) -> bool:
         """Whether this command addresses ``robot_id``."""
@@ -499,7 +547,7 @@ class TopologyRequest(Message):
     clear: bool = False
     convoy: str = Field(default="", max_length=64)
     behind: str = Field(default="", max_length=64)
-    version: int = Field(default=0, ge=0)
+    version: Count = 0
 
 
 class GroundTruth(Message):
@@ -510,7 +558,7 @@ class GroundTruth(Message):
     robot_id: NodeId
     pose: Pose2D
     twist: Twist2D = Twist2D()
-    sim_time_s: FiniteFloat = 0.0
+    sim_time_s: float = Field(default=0.0, allow_inf_nan=False, ge=0.0, le=DURATION_LIMIT_S)
 
 
 class SimEventKind(StrEnum):
@@ -528,9 +576,9 @@ class SimEvent(Message):
 
     kind: SimEventKind
     robots: tuple[NodeId, ...] = Field(default=(), max_length=8)
-    x_m: FiniteFloat = 0.0
-    y_m: FiniteFloat = 0.0
-    sim_time_s: FiniteFloat = 0.0
+    x_m: Position = 0.0
+    y_m: Position = 0.0
+    sim_time_s: float = Field(default=0.0, allow_inf_nan=False, ge=0.0, le=DURATION_LIMIT_S)
 
 
 class SimAction(StrEnum):

@@ -60,6 +60,14 @@ from protocols.messages import (
 from robots.camera import CameraStreamer, start_camera
 from robots.follower import FollowerRole
 from robots.leader import LeaderRole
+from robots.pose_store import (
+    MOVED_M,
+    PoseStore,
+    StartDecision,
+    StartKind,
+    UnreadableStore,
+    decide_start,
+)
 
 log = logging.getLogger("convoy.agent")
 
@@ -68,6 +76,9 @@ _REARM_STATES = frozenset({RobotState.READY, RobotState.HOLD})
 robot stands; a trip while RUNNING leads to READY (safety rule 6a) or HOLD first)."""
 _STOP_STATES = frozenset({RobotState.HOLD, RobotState.ESTOP, RobotState.FAULT})
 """Entering one of these is logged as a warning."""
+
+_STATUS_REJECTED_MAX = 128
+"""Rejection labels one RobotStatus carries (``RobotStatus.rejected``)."""
 
 EXIT_OK = 0
 EXIT_CONFIG = 2
@@ -103,6 +114,18 @@ def compose(base: Pose2D, rel_x: float, rel_y: float, rel_yaw: float) -> tuple[f
             wrap_angle(base.yaw_rad + rel_yaw))
 
 
+def inverse(pose: Pose2D) -> Pose2D:
+    """The inverse transform: ``compose(pose, *inverse(pose))`` is the identity."""
+    c, s = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
+    return Pose2D(x_m=-c * pose.x_m - s * pose.y_m, y_m=s * pose.x_m - c * pose.y_m,
+                  yaw_rad=wrap_angle(-pose.yaw_rad))
+
+
+POSE_UNKNOWN = "pose:unknown"
+"""The fault of a robot that does not know where it stands: it stays READY, publishes no pose,
+and waits for ``convoy pose`` (``docs/safety.md``, a restarted agent)."""
+
+
 class LatencyLog:
     """Pose-arrival → SET_WHEELS-sent latencies (ms), for ``convoy bench agent``."""
 
@@ -119,17 +142,38 @@ class LatencyLog:
             self.pending = None
 
 
-class _CrashingBus:
-    """The agent's bus as its roles see it: every callback they register on it (subscribers,
-    presence watchers, query handlers) is wrapped so that an exception in it ends the agent.
+STAMP_WINDOW_S = 86_400.0
+"""A message a robot acts on is stamped within a day of the robot's own wall clock (s).
 
-    The bus alone would log and count the exception and go on, leaving a robot whose state
-    stopped changing while its process looks alive.
+Clocks of different robots need not agree (``protocols/messages.py``), but a day apart is no
+clock offset: it is a replay of an old recording, or a broken or hostile sender."""
+
+
+class _AgentBus:
+    """The agent's bus as its roles see it.
+
+    - Live inputs only: a received message (or history reply) stamped more than
+      :data:`STAMP_WINDOW_S` away from this robot's wall clock is rejected and counted as
+      ``<subject>:range:stamp_ns`` (a recording keeps its stamps; only a robot acting on one
+      checks them against now).
+    - Every callback registered on it (subscribers, presence watchers, query handlers) is
+      wrapped so that an exception in it ends the agent: the bus alone would log and count
+      the exception and go on, leaving a robot whose state stopped changing while its process
+      looks alive.
     """
 
     def __init__(self, bus: Bus, on_crash: Callable[[str, BaseException], None]) -> None:
         self._bus = bus
         self._on_crash = on_crash
+        self._window_ns = int(STAMP_WINDOW_S * 1e9)
+
+    def _live(self, key: str, stamp_ns: int, now_ns: int) -> bool:
+        if abs(stamp_ns - now_ns) <= self._window_ns:
+            return True
+        self._bus.stats.reject(key, "range:stamp_ns")
+        log.debug("rejected a message on %s stamped %.0f s from now", key,
+                  (stamp_ns - now_ns) * 1e-9)
+        return False
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._bus, name)
@@ -149,8 +193,19 @@ class _CrashingBus:
 
     def subscribe(self, key_expr: str, msg_type: Any, callback: Callable[..., None],
                   **kwargs: Any) -> Any:
-        return self._bus.subscribe(key_expr, msg_type,
-                                   self._guard(f"callback {key_expr}", callback), **kwargs)
+        guarded = self._guard(f"callback {key_expr}", callback)
+
+        def live(rec: Received[Any]) -> None:
+            if self._live(rec.key, rec.msg.stamp_ns, rec.recv_ns):
+                guarded(rec)
+
+        return self._bus.subscribe(key_expr, msg_type, live, **kwargs)
+
+    def query(self, selector: str, msg_type: Any, *, timeout_s: float = 1.0) -> list[Any]:
+        replies = self._bus.query(selector, msg_type, timeout_s=timeout_s)
+        now_ns = time.time_ns()
+        key = selector.partition("?")[0]
+        return [m for m in replies if self._live(key, m.stamp_ns, now_ns)]
 
     def serve(self, key_expr: str, handler: Callable[..., Any]) -> Any:
         return self._bus.serve(key_expr, self._guard(f"query handler {key_expr}", handler, []))
@@ -220,6 +275,16 @@ class Agent:
         self._stop = threading.Event()
         self._crash: tuple[str, BaseException] | None = None
         self._crash_lock = threading.Lock()
+        ip = settings.initial_pose
+        self._start_pose: Pose2D | None = Pose2D(x_m=ip.x_m, y_m=ip.y_m, yaw_rad=ip.yaw_rad)
+        """The map-frame pose of the odometry's origin (None: unknown, ``pose:unknown``)."""
+        self._moved_base_m = 0.0
+        """Wheel travel of the odometry when the pose was last set (``moved`` counts from it)."""
+        self._resumed_moved = False
+        """The pose was resumed from a robot that had moved: it stays "moved" (only a pose an
+        operator or the configuration set makes a standing robot's stored pose trusted)."""
+        self._pose_store: PoseStore | None = None
+        self.start_decision: StartDecision | None = None
 
     # -- wiring ---------------------------------------------------------------------------
 
@@ -248,7 +313,7 @@ class Agent:
             from convoy_runtime.bus.zenoh_bus import ZenohBus
 
             self._bus = ZenohBus(s.zenoh, node_id=self.robot_id, stop=self._stop)
-        roles_bus = cast(Bus, _CrashingBus(self._bus, self._crashed))
+        roles_bus = cast(Bus, _AgentBus(self._bus, self._crashed))
         self.leader = LeaderRole(s, roles_bus, link=self._link)
         self.follower = FollowerRole(s, roles_bus, self._on_pred_pose)
         self.leader.open()
@@ -260,7 +325,7 @@ class Agent:
 
     def _declare(self) -> None:
         assert self._bus is not None
-        bus = cast(Bus, _CrashingBus(self._bus, self._crashed))
+        bus = cast(Bus, _AgentBus(self._bus, self._crashed))
         bus.declare_token(self._key("alive"))
         bus.subscribe(fleet_key(self.fleet, "topology"), ConvoyTopology, self._on_topology)
         bus.subscribe(fleet_key(self.fleet, "operator"), OperatorCommand, self._on_operator)
@@ -320,6 +385,9 @@ class Agent:
         cmd = rec.msg
         if not cmd.applies_to(self.robot_id):
             return
+        if cmd.action is OperatorAction.POSE:
+            self._set_pose(cmd)
+            return
         with self._lock:
             if cmd.action is OperatorAction.ESTOP:
                 self.supervisor.estop(cmd.reason or "operator estop")
@@ -358,20 +426,92 @@ class Agent:
 
     # -- control loop -----------------------------------------------------------------------
 
+    def _decide_start(self) -> None:
+        """Where this robot starts from: the configured pose, its stored last pose, or
+        nowhere (``robots/pose_store.py``)."""
+        state = self.s.state
+        if state.dir is None:
+            return
+        store = PoseStore(state.dir / f"{self.robot_id}.pose.json")
+        ip = self.s.initial_pose
+        try:
+            stored, unreadable = store.load(), ""
+        except UnreadableStore as exc:
+            stored, unreadable = None, str(exc)
+        decision = decide_start(stored, configured=(ip.x_m, ip.y_m, ip.yaw_rad),
+                                now_ns=time.time_ns(), boot=store.boot,
+                                resume_window_s=state.resume_window_s, unreadable=unreadable)
+        self.start_decision = decision
+        self._pose_store = store
+        if decision.pose is None:
+            self._start_pose = None
+            log.warning("pose unknown: %s; the robot stays READY until an operator sets its "
+                        "pose (convoy pose %s --xy X,Y --yaw YAW)", decision.reason,
+                        self.robot_id)
+        else:
+            x, y, yaw = decision.pose
+            self._start_pose = Pose2D(x_m=x, y_m=y, yaw_rad=wrap_angle(yaw))
+            log.log(logging.WARNING if decision.kind is StartKind.RESUMED else logging.INFO,
+                    "start pose (%.3f, %.3f, %.3f): %s", x, y, yaw, decision.reason)
+            self._resumed_moved = decision.kind is StartKind.RESUMED
+            # The file says at once where this robot stands.
+            store.save(x, y, yaw, moved=self._resumed_moved)
+        store.start()
+
+    def _set_pose(self, cmd: OperatorCommand) -> None:
+        """An operator's ``pose`` order: from now on the robot stands at ``cmd.pose`` (or at
+        its configured initial pose). Only a standing robot takes it."""
+        ip = self.s.initial_pose
+        given = cmd.pose or Pose2D(x_m=ip.x_m, y_m=ip.y_m, yaw_rad=ip.yaw_rad)
+        if len(cmd.targets) != 1:
+            log.warning("a pose order must name exactly one robot (got %s): ignored",
+                        list(cmd.targets) or "all")
+            return
+        if self._link is None:
+            return
+        with self._lock:
+            state = self.supervisor.state
+        if state in (RobotState.RUNNING, RobotState.DEGRADED):
+            log.warning("pose order ignored: the robot is %s (hold it first)", state.value)
+            return
+        odo = self._link.odometry
+        correction = self._correction(time.monotonic_ns())
+        # correction ∘ start ∘ odo = given, so start = correction⁻¹ ∘ given ∘ odo⁻¹.
+        odo_inv = inverse(Pose2D(x_m=odo.x_m, y_m=odo.y_m, yaw_rad=wrap_angle(odo.yaw_rad)))
+        at_given = Pose2D(**dict(zip(("x_m", "y_m", "yaw_rad"),
+                                     compose(given, odo_inv.x_m, odo_inv.y_m, odo_inv.yaw_rad),
+                                     strict=True)))
+        c_inv = inverse(correction)
+        start = Pose2D(**dict(zip(("x_m", "y_m", "yaw_rad"),
+                                  compose(c_inv, at_given.x_m, at_given.y_m, at_given.yaw_rad),
+                                  strict=True)))
+        with self._lock:
+            self._start_pose = start
+            self._moved_base_m = abs(odo.left_m) + abs(odo.right_m)
+            self._resumed_moved = False
+        if self._pose_store is not None:
+            self._pose_store.save(given.x_m, given.y_m, given.yaw_rad, moved=False)
+        log.warning("pose set by the operator: (%.3f, %.3f, %.3f)%s", given.x_m, given.y_m,
+                    given.yaw_rad, "" if cmd.pose else " (the configured initial pose)")
+
+    def _correction(self, now_mono_ns: int) -> Pose2D:
+        if self.leader is not None:
+            return self.leader.map_from_odom(now_mono_ns)
+        with self._lock:
+            return self._map_from_odom
+
     def _stamp_ns(self) -> int:
         """This robot's wall clock for message stamps (shifted by the test clock offset)."""
         return time.time_ns() + self._clock_offset_ns
 
     def _own_pose(self) -> tuple[Pose2D, Twist2D, Any]:
+        """This robot's map-frame pose and twist, and its odometry (with the pose unknown,
+        the pose is the odometry's own, which is never published)."""
         odo = self._link.odometry
-        ip = self.s.initial_pose
-        start = Pose2D(x_m=ip.x_m, y_m=ip.y_m, yaw_rad=ip.yaw_rad)
+        with self._lock:
+            start = self._start_pose or Pose2D()
         x, y, yaw = compose(start, odo.x_m, odo.y_m, odo.yaw_rad)
-        if self.leader is not None:
-            correction = self.leader.map_from_odom(time.monotonic_ns())
-        else:
-            with self._lock:
-                correction = self._map_from_odom
+        correction = self._correction(time.monotonic_ns())
         x, y, yaw = compose(correction, x, y, yaw)
         return Pose2D(x_m=x, y_m=y, yaw_rad=yaw), Twist2D(v_mps=odo.v_mps,
                                                           omega_radps=odo.omega_radps), odo
@@ -453,15 +593,23 @@ class Agent:
         self._board_resets_seen = resets
         pose, twist, odo = self._own_pose()
         stamp_ns = self._stamp_ns()
+        with self._lock:
+            pose_known = self._start_pose is not None
+            moved = self._resumed_moved or (
+                abs(odo.left_m) + abs(odo.right_m) - self._moved_base_m > MOVED_M)
+        if pose_known and self._pose_store is not None:
+            self._pose_store.offer(pose.x_m, pose.y_m, pose.yaw_rad, moved=moved)
 
         leading = self.role is Role.LEADER
-        if leading:
+        if leading and pose_known:
             # Nothing waits on a leader's tick but its followers, and this pose is their input:
             # out at once. A follower publishes after its SET_WHEELS (below).
             self._publish_pose(pose, twist, odo, seq, stamp_ns=stamp_ns)
         pred_age = None if leading else follower.predecessor_age_s(now_mono_ns)
         planner_age = leader.command_age_s(now_mono_ns) if leading else None
         start_allowed = not (leading and leader.waiting_to_start) or self._column_present()
+        # Never drive from a guess: a robot that does not know where it stands waits.
+        start_allowed = start_allowed and pose_known
         if self.supervisor.recovering:
             # Back from a stall or a trip: start only on a board state reported since then.
             age_s = st.last_telemetry_age_s
@@ -495,6 +643,8 @@ class Agent:
                             "within %.0f s latches HOLD)", recoveries, STALL_REPEAT_S)
         if leading and leader.obstacle_blocked:
             self._faults += ("obstacle:ahead",)
+        if not pose_known:
+            self._faults += (POSE_UNKNOWN,)
         if leading and out.state is RobotState.RUNNING:
             leader.start_course(now_mono_ns * 1e-9)
 
@@ -532,7 +682,7 @@ class Agent:
                 link.set_velocity(v, w, ttl_ms=self.s.safety.cmd_ttl_ms)
             except ConvoyError as exc:
                 log.debug("SET_WHEELS not sent: %s", exc)
-        if not leading:
+        if not leading and pose_known:
             # After the wheels are commanded, so a predecessor pose's arrival → SET_WHEELS
             # path does not wait for two encodes and two puts; the stamp is still the time the
             # pose was read.
@@ -576,6 +726,12 @@ class Agent:
         rejected = {f"bus:{k}": v for k, v in self._bus.stats.snapshot().items()}
         for reason, count in self._link.stats.rejected.items():
             rejected[f"serial:{reason}"] = count
+        if len(rejected) > _STATUS_REJECTED_MAX:
+            # The status holds so many labels (one per subject, reason and field): the largest
+            # counts by name, the rest together.
+            ranked = sorted(rejected.items(), key=lambda kv: kv[1], reverse=True)
+            rejected = dict(ranked[:_STATUS_REJECTED_MAX - 1])
+            rejected["other"] = sum(count for _, count in ranked[_STATUS_REJECTED_MAX - 1:])
         found = topo.locate(self.robot_id) if topo is not None else None
         gap = None if leading else self.follower.gap_m
         self._status_seq += 1
@@ -596,6 +752,7 @@ class Agent:
     def run(self, stop: threading.Event) -> int:
         """Run until ``stop`` is set. Returns the process exit code."""
         self._stop = stop
+        self._decide_start()
         try:
             self._open()
             self._declare()
@@ -653,9 +810,9 @@ class Agent:
         except Exception as exc:
             self._crashed("control tick", exc)
         if self._crash is not None:
-            where, exc = self._crash
-            self._stop_dead(where, exc)
-            return EXIT_RUNTIME if isinstance(exc, ConvoyError) else EXIT_CRASH
+            where, error = self._crash
+            self._stop_dead(where, error)
+            return EXIT_RUNTIME if isinstance(error, ConvoyError) else EXIT_CRASH
         self._shutdown()
         return EXIT_OK
 
@@ -684,13 +841,16 @@ class Agent:
         self._shutdown()
 
     def _shutdown(self) -> None:
-        """Motors first, then the bus and the port."""
+        """Motors first, then the stored pose, the bus and the port."""
         if self._link is not None:
             try:
                 self._link.stop()
             except ConvoyError as exc:
                 log.debug("stop on shutdown: %s", exc)
+            self._store_final_pose()
             self._link.close()
+        if self._pose_store is not None:
+            self._pose_store.stop()
         if self.leader is not None:
             self.leader.close()
         if self.follower is not None:
@@ -700,6 +860,22 @@ class Agent:
         if self._bus is not None:
             self._bus.close()
         log.info("%s stopped", self.robot_id)
+
+    def _store_final_pose(self) -> None:
+        """Hand the pose at the motors' stop to the store (with the pose known)."""
+        if self._pose_store is None:
+            return
+        try:
+            pose, _, odo = self._own_pose()
+            with self._lock:
+                known = self._start_pose is not None
+                moved = self._resumed_moved or (
+                abs(odo.left_m) + abs(odo.right_m) - self._moved_base_m > MOVED_M)
+        except Exception as exc:
+            log.error("the last pose was not stored: %s", exc)
+            return
+        if known:
+            self._pose_store.offer(pose.x_m, pose.y_m, pose.yaw_rad, moved=moved)
 
     def metrics(self) -> dict[str, Any]:
         """Latency samples collected while running (for ``convoy bench agent``)."""

@@ -54,9 +54,11 @@ def test_malformed_json_is_refused(data: bytes) -> None:
 
 def test_invalid_json_values_are_refused_as_invalid() -> None:
     good = json.loads(encode(POSE))
-    for change in ({"seq": -1}, {"seq": "three"}, {"pose": {"x_m": "far"}}, {"speed": 1.0},
+    for change in ({"seq": "three"}, {"pose": {"x_m": "far"}}, {"speed": 1.0},
                    {"frame": "world"}, {"covariance": [0.0] * 8}):
         assert _reason(json.dumps({**good, **change}).encode(), m.PoseEstimate) == "invalid"
+    # A number outside its range names the field (protocols.messages, physical ranges).
+    assert _reason(json.dumps({**good, "seq": -1}).encode(), m.PoseEstimate) == "range:seq"
     del good["pose"]
     assert _reason(json.dumps(good).encode(), m.PoseEstimate) == "invalid"
 

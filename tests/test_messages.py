@@ -18,9 +18,16 @@ pytestmark = pytest.mark.timeout(120)
 
 # ------------------------------------------------------------------------------ strategies
 
-finite = st.floats(allow_nan=False, allow_infinity=False)
-# f32 fields of the binary forms: anything a float32 can hold (larger values cannot be packed).
-f32_range = st.floats(min_value=-3.0e38, max_value=3.0e38, allow_nan=False)
+# Every number anywhere in its physical range (protocols.messages), the limits included.
+position = st.floats(-m.POSITION_LIMIT_M, m.POSITION_LIMIT_M)
+angle = st.floats(-m.ANGLE_LIMIT_RAD, m.ANGLE_LIMIT_RAD)
+speed = st.floats(-m.SPEED_LIMIT_MPS, m.SPEED_LIMIT_MPS)
+yaw_rate = st.floats(-m.YAW_RATE_LIMIT_RADPS, m.YAW_RATE_LIMIT_RADPS)
+duration = st.floats(-m.DURATION_LIMIT_S, m.DURATION_LIMIT_S)
+gap = st.floats(-3 * m.POSITION_LIMIT_M, 3 * m.POSITION_LIMIT_M)
+distance = st.floats(-m.DISTANCE_LIMIT_M, m.DISTANCE_LIMIT_M)
+covariance = st.floats(-m.COVARIANCE_LIMIT, m.COVARIANCE_LIMIT)
+laser_range = st.floats(0.0, 1000.0)
 # Node ids are printable ASCII (so a binary header's one-byte length always fits).
 node_id = st.text(alphabet=st.characters(min_codepoint=0x20, max_codepoint=0x7E), max_size=64)
 binary_node_id = node_id
@@ -37,12 +44,11 @@ def header(sender: st.SearchStrategy[str] = node_id) -> dict[str, st.SearchStrat
     }
 
 
-pose2d = st.builds(m.Pose2D, x_m=finite, y_m=finite, yaw_rad=finite)
-pose2d_f32 = st.builds(m.Pose2D, x_m=f32_range, y_m=f32_range, yaw_rad=f32_range)
-twist2d = st.builds(m.Twist2D, v_mps=finite, omega_radps=finite)
+pose2d = st.builds(m.Pose2D, x_m=position, y_m=position, yaw_rad=angle)
+twist2d = st.builds(m.Twist2D, v_mps=speed, omega_radps=yaw_rate)
 goal = st.builds(
-    m.Goal, name=st.text(min_size=1, max_size=64), x_m=finite, y_m=finite,
-    tolerance_m=st.floats(min_value=1e-6, max_value=1e6),
+    m.Goal, name=st.text(min_size=1, max_size=64), x_m=position, y_m=position,
+    tolerance_m=st.floats(min_value=1e-6, max_value=1000.0),
 )
 
 
@@ -60,7 +66,7 @@ def topologies(draw: st.DrawFn) -> m.ConvoyTopology:
             columns.append(m.Column(convoy_id=f"c{i}", robots=tuple(robots[bounds[i]:bounds[i + 1]])))
     modes = draw(st.dictionaries(st.sampled_from(robots), st.sampled_from(m.TopologyMode),
                                  max_size=len(robots))) if robots else {}
-    pull_out = draw(st.dictionaries(st.sampled_from(robots), finite,
+    pull_out = draw(st.dictionaries(st.sampled_from(robots), st.floats(-100.0, 100.0),
                                     max_size=len(robots))) if robots else {}
     return draw(st.builds(m.ConvoyTopology, version=st.integers(0, 2**40),
                           columns=st.just(tuple(columns)), modes=st.just(modes),
@@ -75,7 +81,7 @@ def grids(draw: st.DrawFn) -> m.OccupancyGrid:
     cells = draw(st.binary(min_size=width * height, max_size=width * height))
     return draw(st.builds(
         m.OccupancyGrid, resolution_m=st.floats(min_value=1e-3, max_value=100.0),
-        width=st.just(width), height=st.just(height), origin_x_m=finite, origin_y_m=finite,
+        width=st.just(width), height=st.just(height), origin_x_m=position, origin_y_m=position,
         cells=st.just(cells), **header(binary_node_id),
     ))
 
@@ -83,23 +89,25 @@ def grids(draw: st.DrawFn) -> m.OccupancyGrid:
 STRATEGIES: dict[type[m.Message], st.SearchStrategy[m.Message]] = {
     m.PoseEstimate: st.builds(
         m.PoseEstimate, pose=pose2d, twist=twist2d,
-        covariance=st.tuples(*[finite] * 9), frame=st.sampled_from(["map", "odom"]),
+        covariance=st.tuples(*[covariance] * 9), frame=st.sampled_from(["map", "odom"]),
         reference=st.none() | st.builds(m.PathReference, pose=pose2d, twist=twist2d), **header(),
     ),
-    m.Odometry: st.builds(m.Odometry, pose=pose2d, twist=twist2d, left_m=finite, right_m=finite,
+    m.Odometry: st.builds(m.Odometry, pose=pose2d, twist=twist2d, left_m=distance, right_m=distance,
                           **header()),
     m.LaserScan: st.builds(
-        m.LaserScan, angle_min_rad=f32_range, angle_increment_rad=f32_range,
-        range_min_m=f32_range, range_max_m=f32_range, scan_time_s=f32_range,
-        ranges_m=st.lists(st.floats(min_value=-1.0, max_value=80.0), max_size=800).map(tuple),
-        odom_pose=pose2d_f32, **header(binary_node_id),
+        # Senders wrap angles to (-pi, pi]; the limit ±2π itself does not survive the f32 wire.
+        m.LaserScan, angle_min_rad=st.floats(-math.pi, math.pi),
+        angle_increment_rad=st.floats(-math.pi, math.pi),
+        range_min_m=laser_range, range_max_m=laser_range, scan_time_s=st.floats(0.0, 10.0),
+        ranges_m=st.lists(st.floats(min_value=0.0, max_value=80.0), max_size=800).map(tuple),
+        odom_pose=pose2d, **header(binary_node_id),
     ),
     m.CameraFrame: st.builds(
         m.CameraFrame, width=st.integers(1, 8192), height=st.integers(1, 8192),
         data=st.binary(max_size=2048).map(lambda body: m.JPEG_SOI + body),
         **header(binary_node_id),
     ),
-    m.VelocityCommand: st.builds(m.VelocityCommand, v_mps=finite, omega_radps=finite,
+    m.VelocityCommand: st.builds(m.VelocityCommand, v_mps=speed, omega_radps=yaw_rate,
                                  ttl_ms=st.integers(1, 1000), **header()),
     m.Path: st.builds(m.Path, poses=st.lists(pose2d, max_size=20).map(tuple),
                       goal_name=short_text, **header()),
@@ -108,17 +116,17 @@ STRATEGIES: dict[type[m.Message], st.SearchStrategy[m.Message]] = {
                             state=st.sampled_from(m.GoalState),
                             reason=st.text(max_size=256), **header()),
     m.MapCorrection: st.builds(m.MapCorrection, map_from_odom=pose2d,
-                               odom_stamp_ns=st.integers(0, 2**63), **header()),
+                               odom_stamp_ns=st.integers(0, 2**63 - 1), **header()),
     m.RobotStatus: st.builds(
         m.RobotStatus, robot_id=node_id, role=st.sampled_from(m.Role),
-        state=st.sampled_from(m.RobotState), index=st.integers(-1, 300),
+        state=st.sampled_from(m.RobotState), index=st.integers(-1, 256),
         predecessor=st.none() | node_id, convoy_id=short_text,
         topology_version=st.integers(0, 2**40),
         faults=st.lists(st.text(max_size=40), max_size=6).map(tuple),
-        link_ages_s=st.dictionaries(st.text(max_size=16), finite, max_size=6),
+        link_ages_s=st.dictionaries(st.text(max_size=16), duration, max_size=6),
         rejected=st.dictionaries(st.text(max_size=24), st.integers(0, 2**62), max_size=6),
-        pose=pose2d, v_mps=finite, gap_m=st.none() | finite, controller=st.text(max_size=32),
-        recoveries=st.integers(0, 2**40), course_s=st.none() | finite,
+        pose=pose2d, v_mps=speed, gap_m=st.none() | gap, controller=st.text(max_size=32),
+        recoveries=st.integers(0, 2**40), course_s=st.none() | duration,
         **header(),
     ),
     m.ConvoyTopology: topologies(),
@@ -134,11 +142,11 @@ STRATEGIES: dict[type[m.Message], st.SearchStrategy[m.Message]] = {
         **header(),
     ),
     m.GroundTruth: st.builds(m.GroundTruth, robot_id=node_id, pose=pose2d, twist=twist2d,
-                             sim_time_s=finite, **header()),
+                             sim_time_s=st.floats(0.0, m.DURATION_LIMIT_S), **header()),
     m.SimEvent: st.builds(
         m.SimEvent, kind=st.sampled_from(m.SimEventKind),
-        robots=st.lists(node_id, max_size=8).map(tuple), x_m=finite, y_m=finite,
-        sim_time_s=finite, **header(),
+        robots=st.lists(node_id, max_size=8).map(tuple), x_m=position, y_m=position,
+        sim_time_s=st.floats(0.0, m.DURATION_LIMIT_S), **header(),
     ),
     m.SimControl: st.builds(m.SimControl, action=st.sampled_from(m.SimAction),
                             robot_id=node_id, **header()),
@@ -222,9 +230,9 @@ def test_grid_round_trip_up_to_quantisation(msg: m.OccupancyGrid) -> None:
 
 def test_scan_ranges_are_millimetres_clipped_to_the_u16_range() -> None:
     scan = m.LaserScan(angle_min_rad=0.0, angle_increment_rad=0.01,
-                       ranges_m=(0.0, 0.0004, 0.0006, 1.2344, -3.0, 65.535, 100.0))
+                       ranges_m=(0.0, 0.0004, 0.0006, 1.2344, 65.535, 100.0))
     got = decode(encode(scan), m.LaserScan).ranges_m
-    assert got == (0.0, 0.0, 0.001, 1.234, 0.0, 65.535, 65.535)
+    assert got == (0.0, 0.0, 0.001, 1.234, 65.535, 65.535)
 
 
 def _binary_message(msg_type: type[m.Message], **fields: object) -> m.Message | None:

@@ -84,7 +84,8 @@ def sample_messages() -> dict[str, m.Message]:
         m.CameraFrame(width=160, height=120,
                       data=m.JPEG_SOI + bytes((i * 37) % 251 for i in range(4500)), **header),
         m.VelocityCommand(v_mps=0.2, omega_radps=0.1, ttl_ms=300, **header),
-        m.Path(poses=tuple(m.Pose2D(x_m=i * 0.05, y_m=math.sin(i * 0.05), yaw_rad=0.1 * i)
+        m.Path(poses=tuple(m.Pose2D(x_m=i * 0.05, y_m=math.sin(i * 0.05),
+                                    yaw_rad=m.wrap_angle(0.1 * i))
                            for i in range(200)), goal_name="B", **header),
         m.GoalList(goals=tuple(m.Goal(name=n, x_m=float(i), y_m=-float(i))
                                for i, n in enumerate("ABCD")), **header),

@@ -1,5 +1,5 @@
 """Operator commands: ``status``, ``record``, ``replay``, ``viz``, ``report``, ``estop``,
-``hold``, ``resume``, ``goal``.
+``hold``, ``resume``, ``pose``, ``goal``.
 
 Every command connects to the local router ``tcp/127.0.0.1:7447`` unless given ``--connect
 ENDPOINT`` or ``--config FILE`` (a ProcessSettings TOML), shows progress while it runs and
@@ -404,6 +404,78 @@ def resume(
     if robots and all_robots:
         fail("give robot ids or --all, not both")
     _order("resume", robots, fleet, connect, config, reason, timeout)
+
+
+@app.command(rich_help_panel=OPERATE)
+def pose(
+    robot: Annotated[str, typer.Argument(help="The robot whose pose is set.")],
+    xy: Annotated[
+        str | None, typer.Option("--xy", help="Where it stands: X,Y in metres (map frame).")
+    ] = None,
+    yaw: Annotated[
+        float | None, typer.Option("--yaw", help="Its heading (rad, counter-clockwise from +x).")
+    ] = None,
+    start: Annotated[
+        bool, typer.Option("--start", help="It stands at its configured initial pose.")
+    ] = False,
+    fleet: FleetOpt = None,
+    reason: ReasonOpt = "",
+    timeout: TimeoutOpt = 3.0,
+    connect: ConnectOpt = None,
+    config: ConfigOpt = None,
+) -> None:
+    """Tell a standing robot where it is (clears its pose:unknown; a moving robot ignores it).
+
+    A restarted agent that cannot trust its last stored pose waits in READY with the fault
+    pose:unknown until this is done (docs/safety.md).
+
+    Examples:
+
+      convoy pose r2 --xy 1.25,-0.4 --yaw 1.5708
+
+      convoy pose r2 --start
+    """
+    import math
+
+    from convoy_runtime.operator.commands import send_pose
+    from protocols.messages import POSITION_LIMIT_M, Pose2D, wrap_angle
+
+    if start == (xy is not None):
+        fail("give --xy X,Y and --yaw YAW, or --start (not both)")
+    given = None
+    if xy is not None:
+        if yaw is None:
+            fail("--xy needs --yaw (the heading in radians)")
+        try:
+            x_text, y_text = xy.split(",")
+            x_m, y_m = float(x_text), float(y_text)
+        except ValueError:
+            fail(f"--xy {xy!r} is not X,Y in metres (e.g. --xy 1.25,-0.4)")
+        if not all(math.isfinite(v) for v in (x_m, y_m, yaw)):
+            fail("--xy and --yaw must be finite numbers")
+        if max(abs(x_m), abs(y_m)) > POSITION_LIMIT_M:
+            fail(f"--xy {xy!r} is more than {POSITION_LIMIT_M:g} m from the map's origin")
+        given = Pose2D(x_m=x_m, y_m=y_m, yaw_rad=wrap_angle(yaw))
+    elif yaw is not None:
+        fail("--yaw goes with --xy")
+    settings, bus = _connect(config, connect, fleet, "operator")
+    console = _console()
+    try:
+        with console.status(f"pose: waiting for {robot} to confirm"):
+            result = send_pose(bus, settings.fleet, robot, given, reason=reason,
+                               timeout_s=timeout)
+    finally:
+        bus.close()
+    where = "its configured initial pose" if given is None else (
+        f"({given.x_m:g}, {given.y_m:g}, {given.yaw_rad:.4g} rad)")
+    if result.confirmed:
+        console.print(f"pose of {robot} set to {where} on fleet {settings.fleet!r} "
+                      f"(sent {result.sends}x, {result.elapsed_s:.1f} s)")
+        return
+    if not result.present:
+        fail(f"{robot} is not present on fleet {settings.fleet!r} (no liveliness token)", code=1)
+    fail(f"{robot} did not confirm its pose within {timeout:g} s (state {result.state}, faults "
+         f"{list(result.faults)}): a moving robot ignores it; hold it first", code=1)
 
 
 @app.command(rich_help_panel=OPERATE)

@@ -1,4 +1,4 @@
-"""Operator orders: ``convoy estop / hold / resume`` and ``convoy goal``.
+"""Operator orders: ``convoy estop / hold / resume / pose`` and ``convoy goal``.
 
 An order is published on the fleet's ``operator`` (or ``goals``) key and then *confirmed*: the
 tool watches the robots' statuses (or the planner's goal status) and re-sends the order every
@@ -9,6 +9,7 @@ does not leave the operator believing a robot stopped when it did not.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -25,6 +26,8 @@ from protocols.messages import (
     GoalStatus,
     OperatorAction,
     OperatorCommand,
+    Pose2D,
+    wrap_angle,
 )
 
 RESEND_S = 0.5
@@ -126,6 +129,72 @@ def send_order(
             time.sleep(0.05)
     result.elapsed_s = time.monotonic() - started
     return result
+
+
+POSE_TOLERANCE_M = 0.05
+POSE_TOLERANCE_RAD = 0.05
+"""A pose order is confirmed by a status whose pose is this close to the one sent."""
+
+
+@dataclass
+class PoseResult:
+    """What came of a pose order: confirmed (the robot's status shows the pose and no
+    ``pose:unknown``), and the robot's last state and faults as its status said."""
+
+    robot: str
+    confirmed: bool = False
+    present: bool = False
+    state: str | None = None
+    faults: tuple[str, ...] = ()
+    sends: int = 0
+    elapsed_s: float = 0.0
+
+
+def send_pose(bus: Bus, fleet: str, robot: str, pose: Pose2D | None, *, reason: str = "",
+              timeout_s: float = 3.0) -> PoseResult:
+    """Tell ``robot`` where it stands (``pose``; None: its configured initial pose) and wait
+    until its status shows it. Re-sent every :data:`RESEND_S` (a pose order is idempotent
+    while the robot stands; a moving robot ignores it)."""
+    key = fleet_key(fleet, "operator")
+    result = PoseResult(robot)
+    started = time.monotonic()
+    with StatusBoard(bus, fleet) as board:
+        last_send = -math.inf
+        sent_at = started
+        while True:
+            now = time.monotonic()
+            if now - last_send >= RESEND_S:
+                bus.publish(key, OperatorCommand(
+                    action=OperatorAction.POSE, targets=(robot,), pose=pose,
+                    reason=reason or "operator pose (convoy pose)", seq=result.sends,
+                    sender=bus.node_id))
+                if result.sends == 0:
+                    sent_at = now
+                result.sends += 1
+                last_send = now
+            row = board.snapshot().row(robot)
+            if row is not None:
+                result.present = row.present
+                result.state, result.faults = row.state, row.faults
+                fresh = row.status_age_s is not None and row.status_age_s < now - sent_at
+                if fresh and "pose:unknown" not in row.faults and _at(row, pose):
+                    result.confirmed = True
+                    break
+            if now - started >= timeout_s:
+                break
+            time.sleep(0.05)
+    result.elapsed_s = time.monotonic() - started
+    return result
+
+
+def _at(row: object, pose: Pose2D | None) -> bool:
+    if pose is None:
+        return True
+    x, y, yaw = (getattr(row, name) for name in ("x_m", "y_m", "yaw_rad"))
+    if x is None or y is None or yaw is None:
+        return False
+    return (math.hypot(x - pose.x_m, y - pose.y_m) <= POSE_TOLERANCE_M
+            and abs(wrap_angle(yaw - pose.yaw_rad)) <= POSE_TOLERANCE_RAD)
 
 
 # -- goals --------------------------------------------------------------------------------------
