@@ -597,8 +597,6 @@ class Agent:
             pose_known = self._start_pose is not None
             moved = self._resumed_moved or (
                 abs(odo.left_m) + abs(odo.right_m) - self._moved_base_m > MOVED_M)
-        if pose_known and self._pose_store is not None:
-            self._pose_store.offer(pose.x_m, pose.y_m, pose.yaw_rad, moved=moved)
 
         leading = self.role is Role.LEADER
         if leading and pose_known:
@@ -677,11 +675,18 @@ class Agent:
         if (st.connected and st.watchdog_tripped and not st.estop_latched
                 and out.state in _REARM_STATES):
             self._rearm(now_mono_ns, out.state)
+        sent = False
         if st.connected and not out.estop:
             try:
                 link.set_velocity(v, w, ttl_ms=self.s.safety.cmd_ttl_ms)
+                sent = True
             except ConvoyError as exc:
                 log.debug("SET_WHEELS not sent: %s", exc)
+        if pose_known and self._pose_store is not None:
+            # With the command the board drives on with should this process die now.
+            self._pose_store.offer(pose.x_m, pose.y_m, pose.yaw_rad, moved=moved,
+                                   v_mps=v if sent else 0.0, omega_radps=w if sent else 0.0,
+                                   coast_s=self.s.safety.cmd_ttl_ms * 1e-3 if sent else 0.0)
         if not leading and pose_known:
             # After the wheels are commanded, so a predecessor pose's arrival → SET_WHEELS
             # path does not wait for two encodes and two puts; the stamp is still the time the

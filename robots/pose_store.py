@@ -1,17 +1,21 @@
 """A robot's last pose on local storage, so that a restarted agent resumes where its robot
 stands (``docs/safety.md``, a restarted agent).
 
-The agent hands the store its map-frame pose every tick; a writer thread puts the newest one
-in ``<dir>/<robot>.pose.json`` at most every :data:`WRITE_PERIOD_S` (written to a temporary
-file and renamed over the old one, so a crash mid-write leaves the previous pose, never half
-of one). At start, :func:`decide_start` tells a fresh start from a restart mid-run:
+The agent hands the store its map-frame pose every tick, with the velocity it commanded and
+how long the board drives on with it unheard (the command's ttl); a writer thread puts the
+newest one in ``<dir>/<robot>.pose.json`` at most every :data:`WRITE_PERIOD_S` (written to a
+temporary file and renamed over the old one, so a crash mid-write leaves the previous pose,
+never half of one). A process that ends on purpose stores its pose once more after the motors
+were stopped (no coast). At start, :func:`decide_start` tells a fresh start from a restart
+mid-run:
 
 ======================================================  =========================================
 what the store holds                                    the agent starts from
 ======================================================  =========================================
 no file (first boot, or removed by the operator)        the configured ``initial_pose`` (fresh)
-a pose saved by this boot within ``resume_window_s``    that pose (a restart mid-run: the motors
-                                                        were stopped from the old process's end)
+a pose saved by this boot within ``resume_window_s``    that pose, moved on by its coast (a
+                                                        restart mid-run: the board drove the last
+                                                        command until its watchdog, then stood)
 a pose of a robot that has not moved since its pose     that pose (it stands where it was set)
 was set (configured or by ``convoy pose``)
 anything else (older, another boot, unreadable)         nothing: READY with ``pose:unknown``
@@ -35,8 +39,9 @@ from pathlib import Path
 
 log = logging.getLogger("convoy.pose_store")
 
-WRITE_PERIOD_S = 0.2
-"""The stored pose is at most this old when a process dies without saying so (SIGKILL)."""
+WRITE_PERIOD_S = 0.1
+"""The stored pose is at most this old when a process dies without saying so (SIGKILL): ten
+small writes a second."""
 MOVED_M = 0.01
 """Wheel travel (m, both wheels together) after which the robot has moved from its set pose."""
 BOOT_ID_FILE = Path("/proc/sys/kernel/random/boot_id")
@@ -63,6 +68,23 @@ class StoredPose:
     saved_ns: int
     boot_id: str
     moved: bool
+    v_mps: float = 0.0
+    omega_radps: float = 0.0
+    coast_s: float = 0.0
+    """How long the board drives on at (v_mps, omega_radps) if nothing follows this pose (the
+    ttl of the last command; 0 once the motors were stopped)."""
+
+    def coasted(self) -> tuple[float, float, float]:
+        """The pose after the coast: the arc driven at (v, ω) for ``coast_s``."""
+        v, w, t = self.v_mps, self.omega_radps, max(0.0, self.coast_s)
+        yaw = self.yaw_rad
+        if abs(w) < 1e-9:
+            return (self.x_m + v * t * math.cos(yaw), self.y_m + v * t * math.sin(yaw), yaw)
+        r = v / w
+        yaw_end = yaw + w * t
+        return (self.x_m + r * (math.sin(yaw_end) - math.sin(yaw)),
+                self.y_m - r * (math.cos(yaw_end) - math.cos(yaw)),
+                math.remainder(yaw_end, math.tau))
 
 
 class StartKind(StrEnum):
@@ -112,8 +134,9 @@ def decide_start(stored: StoredPose | None, *, configured: tuple[float, float, f
         return StartDecision(StartKind.STANDING, pose, "the robot has not moved since its "
                              "pose was set")
     if same_boot and 0.0 <= age_s <= resume_window_s:
-        return StartDecision(StartKind.RESUMED, pose, f"a restart mid-run: resuming from the "
-                             f"pose stored {age_s:.1f} s ago")
+        return StartDecision(StartKind.RESUMED, stored.coasted(), f"a restart mid-run: "
+                             f"resuming from the pose stored {age_s:.1f} s ago (+ "
+                             f"{stored.coast_s:.2f} s of coast)")
     why = (f"stored {age_s:.0f} s ago (more than {resume_window_s:g} s)" if same_boot
            else "stored before this machine booted")
     return StartDecision(StartKind.UNKNOWN, None, f"the robot had moved and its last pose was "
@@ -158,21 +181,32 @@ class PoseStore:
             data = json.loads(text)
             stored = StoredPose(x_m=float(data["x_m"]), y_m=float(data["y_m"]),
                                 yaw_rad=float(data["yaw_rad"]), saved_ns=int(data["saved_ns"]),
-                                boot_id=str(data["boot_id"]), moved=bool(data["moved"]))
-        except (ValueError, TypeError, KeyError) as exc:
+                                boot_id=str(data["boot_id"]), moved=bool(data["moved"]),
+                                v_mps=float(data.get("v_mps", 0.0)),
+                                omega_radps=float(data.get("omega_radps", 0.0)),
+                                coast_s=float(data.get("coast_s", 0.0)))
+        except (ValueError, TypeError, KeyError, AttributeError) as exc:
             raise UnreadableStore(f"{self.path}: {exc!r}") from None
-        if not all(math.isfinite(v) for v in (stored.x_m, stored.y_m, stored.yaw_rad)):
-            raise UnreadableStore(f"{self.path}: a coordinate is not finite")
+        numbers = (stored.x_m, stored.y_m, stored.yaw_rad, stored.v_mps, stored.omega_radps,
+                   stored.coast_s)
+        if not all(math.isfinite(v) for v in numbers):
+            raise UnreadableStore(f"{self.path}: a number is not finite")
+        if abs(stored.v_mps) > 10.0 or abs(stored.omega_radps) > 50.0 or not (
+                0.0 <= stored.coast_s <= 1.0):
+            raise UnreadableStore(f"{self.path}: the stored velocity or coast is out of range")
         return stored
 
     def save(self, x_m: float, y_m: float, yaw_rad: float, *, moved: bool) -> None:
         """Write the pose now (on the caller's thread), atomically."""
         self._write(StoredPose(x_m, y_m, yaw_rad, time.time_ns(), self._boot, moved))
 
-    def offer(self, x_m: float, y_m: float, yaw_rad: float, *, moved: bool) -> None:
-        """Hand over the newest pose; the writer thread stores it within WRITE_PERIOD_S."""
+    def offer(self, x_m: float, y_m: float, yaw_rad: float, *, moved: bool, v_mps: float = 0.0,
+              omega_radps: float = 0.0, coast_s: float = 0.0) -> None:
+        """Hand over the newest pose (and the command the board drives on with, for
+        ``coast_s``); the writer thread stores it within WRITE_PERIOD_S."""
         with self._lock:
-            self._pending = StoredPose(x_m, y_m, yaw_rad, time.time_ns(), self._boot, moved)
+            self._pending = StoredPose(x_m, y_m, yaw_rad, time.time_ns(), self._boot, moved,
+                                       v_mps, omega_radps, coast_s)
         self._wake.set()
 
     def start(self) -> None:
@@ -211,7 +245,8 @@ class PoseStore:
             tmp.write_text(json.dumps({
                 "x_m": stored.x_m, "y_m": stored.y_m, "yaw_rad": stored.yaw_rad,
                 "saved_ns": stored.saved_ns, "boot_id": stored.boot_id,
-                "moved": stored.moved}))
+                "moved": stored.moved, "v_mps": stored.v_mps,
+                "omega_radps": stored.omega_radps, "coast_s": stored.coast_s}))
             os.replace(tmp, self.path)
         except OSError as exc:
             self.write_errors += 1

@@ -60,6 +60,19 @@ def test_a_fresh_start_is_told_apart_from_a_restart_mid_run(
     assert decision.reason
 
 
+def test_a_resumed_pose_moves_on_by_the_boards_coast() -> None:
+    # The board drove the last command until its watchdog cut it: a straight line, an arc.
+    straight = StoredPose(1.0, 2.0, 0.0, NOW_NS, "b1", True, v_mps=0.2, coast_s=0.25)
+    assert straight.coasted() == pytest.approx((1.05, 2.0, 0.0))
+    quarter = StoredPose(0.0, 0.0, 0.0, NOW_NS, "b1", True, v_mps=math.pi / 2,
+                         omega_radps=math.pi / 2, coast_s=1.0)
+    assert quarter.coasted() == pytest.approx((1.0, 1.0, math.pi / 2))
+    decision = decide_start(straight, configured=CONFIGURED, now_ns=NOW_NS + 10**9, boot="b1",
+                            resume_window_s=60.0)
+    assert decision.kind is StartKind.RESUMED
+    assert decision.pose == pytest.approx((1.05, 2.0, 0.0))
+
+
 def test_the_store_writes_atomically_and_refuses_a_broken_file(tmp_path: Path) -> None:
     store = PoseStore(tmp_path / "state" / "r1.pose.json")
     assert store.load() is None

@@ -21,6 +21,7 @@ import pytest
 
 from convoy_runtime.bench.faults import (
     FAULTS_BY_NAME,
+    TARGET_CROSS_TRACK_M,
     TARGET_MIN_GAP_M,
     TARGET_PLANNER_LOSS_S,
     FaultConvoy,
@@ -164,6 +165,17 @@ def test_board_reset_mid_run(convoy: FaultConvoy) -> None:
 def test_process_restart_rejoins(convoy: FaultConvoy) -> None:
     _episode(convoy, "process_restart")
     assert convoy.agents["r2"].alive
+
+
+@pytest.mark.timeout(60)
+def test_an_agent_restarted_mid_run_resumes_from_its_stored_pose(convoy: FaultConvoy) -> None:
+    result = _episode(convoy, "agent_restarted")
+    assert convoy.agents["r2"].alive
+    log = (convoy.out_dir / "logs" / f"r2-{convoy._restarts['r2']}.log").read_text()
+    assert "a restart mid-run: resuming from the pose stored" in log
+    assert "pose:unknown" not in result["faults_seen"]["r2"]
+    after = result["cross_track_m"]["after"]
+    assert after is not None and after["max"] <= TARGET_CROSS_TRACK_M, result
 
 
 @pytest.mark.timeout(40)

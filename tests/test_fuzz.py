@@ -31,8 +31,12 @@ FUZZ = settings(max_examples=60, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 SAMPLES = sample_messages()
 
+# Finite extremes too: a float64's largest, the square that overflows, subnormals, ints past 2^63.
+extremes = st.sampled_from([1.7976931348623157e308, -1e308, 1e155, -1e155, 5e-324, 1e4 + 1e-9,
+                            2**63, -(2**63), 2**64 + 1])
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats() | st.text(max_size=20),
+    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats() | extremes
+    | st.text(max_size=20),
     lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=12), inner,
                                                                 max_size=6),
     max_leaves=20,

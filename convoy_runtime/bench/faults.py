@@ -27,6 +27,10 @@ RUNNING and moving again. Figures:
     every robot RUNNING and moving (> 0.02 m/s ground truth) within 20 s of the resume.
 ``messages_rejected``
     growth of the rejection counters of every robot's status (``RobotStatus.rejected``).
+``cross_track_m``
+    (the ``agent_restarted`` episode) the restarted robot's distance to the leader's path
+    (ground truth) over the 4 s before the fault and the 4 s after the convoy tracks again:
+    ``before`` / ``after``, each the mean and the worst.
 ``timing_slack_s``
     how far this machine fell behind during the fault: ``world_late_s``, the worst late
     world tick (a virtual board's watchdog trips only when the world steps it), and
@@ -51,6 +55,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import signal
 import tempfile
 import threading
@@ -119,6 +124,10 @@ OFFBOARD_LAPS = 8
 """Laps of goals sent: far more than any run drives (a lap takes over a minute)."""
 RUNNING_TIMEOUT_S = 20.0
 RECOVER_TIMEOUT_S = 20.0
+TARGET_CROSS_TRACK_M = 0.05
+"""A robot restarted mid-run steers within 5 cm of the leader's path (it resumes from its
+stored pose; from a wrong one it would steer the error into the path)."""
+CROSS_TRACK_WINDOW_S = 4.0
 COURSE_TOML = """name = "circle"
 description = "Faults benchmark: one slow circle, radius 1.5 m, for as long as it takes."
 
@@ -195,6 +204,8 @@ class FaultConvoy:
         from convoy_runtime.sim.world_config import WorldSettings
 
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        # A fresh run: no robot resumes from the poses a previous run stored here.
+        shutil.rmtree(self.state_dir, ignore_errors=True)
         self.robot_ids, self._router_endpoint, self._config_files = self._write_configs()
         self._router_port = int(self._router_endpoint.rsplit(":", 1)[1])
         self.group = ProcessGroup(log_dir=self.out_dir / "logs")
@@ -215,6 +226,11 @@ class FaultConvoy:
         if not self.wait_tracking(since_s=time.monotonic(), timeout_s=RUNNING_TIMEOUT_S + 15):
             raise RuntimeError(f"the convoy never ran ({self.describe_robots()}); "
                                f"see the logs in {self.group.log_dir}{self.log_warnings()}")
+
+    @property
+    def state_dir(self) -> Path:
+        """The agents' ``[state] dir``: where each stores its last pose."""
+        return self.out_dir / "state"
 
     def _write_configs(self) -> tuple[list[str], str, dict[str, Path]]:
         """Write every process's config; (robot ids leader first, router endpoint, files)."""
@@ -307,6 +323,7 @@ class FaultConvoy:
         if rid == OFFSET_ROBOT:
             full_env["CONVOY_TEST_CLOCK_OFFSET_S"] = str(CLOCK_OFFSET_S)
         full_env["CONVOY_SAFETY__CMD_TTL_MS"] = str(CMD_TTL_MS)
+        full_env.setdefault("CONVOY_STATE__DIR", str(self.state_dir))
         n = self._restarts.get(rid, 0)
         self._restarts[rid] = n + 1
         name = rid if n == 0 else f"{rid}-{n + 1}"
@@ -336,6 +353,35 @@ class FaultConvoy:
             "CONVOY_INITIAL_POSE__Y_M": repr(truth.pose.y_m),
             "CONVOY_INITIAL_POSE__YAW_RAD": repr(truth.pose.yaw_rad),
         })
+
+    def restart_agent_from_store(self, rid: str) -> None:
+        """Start ``rid``'s agent again (after it died) with nothing told: it finds its pose in
+        its state directory, as on a robot that systemd restarts."""
+        child = self.agents[rid]
+        with contextlib.suppress(Exception):
+            child.popen.wait(timeout=10.0)
+        self.start_agent(rid)
+
+    def cross_track_m(self, rid: str, t0_s: float, t1_s: float) -> dict[str, float] | None:
+        """Mean and worst distance of ``rid`` to the column's path in [t0_s, t1_s] (ground
+        truth): the leader's positions of the two minutes before, after the start line (the
+        column stands on it, behind the leader, when it starts)."""
+        leader, tail = self.robot_ids[0], self.robot_ids[-1]
+        with self._lock:
+            first = self._samples[0] if self._samples else None
+        path: list[tuple[float, float]] = []
+        if first is not None:
+            (x0, y0), (x1, y1) = ((first.x_m[tail], first.y_m[tail]),
+                                  (first.x_m[leader], first.y_m[leader]))
+            n = max(1, int(math.hypot(x1 - x0, y1 - y0) / 0.005))
+            path += [(x0 + (x1 - x0) * k / n, y0 + (y1 - y0) * k / n) for k in range(n + 1)]
+        path += [(s.x_m[leader], s.y_m[leader]) for s in self.samples(t0_s - 120.0, t1_s)][::4]
+        window = self.samples(t0_s, t1_s)
+        if not path or not window:
+            return None
+        dists = [min(math.hypot(s.x_m[rid] - x, s.y_m[rid] - y) for x, y in path)
+                 for s in window[::20]]
+        return {"mean": round(sum(dists) / len(dists), 3), "max": round(max(dists), 3)}
 
     # -- bus --------------------------------------------------------------------------------
 
@@ -702,6 +748,9 @@ class Fault:
     convoy: str = "course"
     """``"course"``: the 3-robot :class:`FaultConvoy`; ``"planner"``: the
     :class:`OffboardFaultConvoy` (a planner-driven leader and the offboard service)."""
+    cross_track: str | None = None
+    """A robot whose distance to the leader's path is measured before and after the fault
+    (``cross_track_m``), e.g. one whose agent restarted."""
 
 
 _TARGETS = {"predecessor_loss": TARGET_PREDECESSOR_LOSS_S,
@@ -758,6 +807,10 @@ FAULTS: tuple[Fault, ...] = (
     Fault("process_restart", lambda c: c.signal_agent("r2", signal.SIGTERM),
           lambda c: c.restart_agent_in_place("r2"), 0.5, (("r2", "command_loss"),),
           "r2's agent stopped (SIGTERM) and started again while the others run"),
+    Fault("agent_restarted", lambda c: c.signal_agent("r2", signal.SIGKILL),
+          lambda c: c.restart_agent_from_store("r2"), 0.5, (("r2", "command_loss"),),
+          "agent restarted mid-run: SIGKILL of r2's agent, started again with no pose given "
+          "(it resumes from its stored pose)", cross_track="r2"),
     Fault("clock_offset", _nothing, _nothing, 4.0, (),
           f"r1 stamps with a +{CLOCK_OFFSET_S} s clock offset (all run); 4 s watched"),
     Fault("offboard_killed", lambda c: _offboard(c).kill_offboard(),
@@ -809,8 +862,13 @@ def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
         resumes = 2
         recovered = convoy.wait_tracking(since_s=t_resume, timeout_s=RECOVER_TIMEOUT_S / 2)
     t_recovered = time.monotonic()
-    time.sleep(2.0)
+    time.sleep(CROSS_TRACK_WINDOW_S if fault.cross_track else 2.0)
     min_gap = convoy.min_gap_m(t0, time.monotonic())
+    cross_track = None if fault.cross_track is None else {
+        "robot": fault.cross_track,
+        "before": convoy.cross_track_m(fault.cross_track, t0 - CROSS_TRACK_WINDOW_S, t0),
+        "after": convoy.cross_track_m(fault.cross_track, t_recovered,
+                                      t_recovered + CROSS_TRACK_WINDOW_S)}
     if not recovered:
         convoy.restart_tracking()
     stops: list[dict[str, Any]] = []
@@ -826,12 +884,16 @@ def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
     stop_ok = all(s["commanded_zero_s"] is not None and s["commanded_zero_s"] <= s["target_s"]
                   for s in stops)
     gap_ok = min_gap is not None and min_gap >= TARGET_MIN_GAP_M
+    track_ok = cross_track is None or (
+        cross_track["after"] is not None and recovered
+        and cross_track["after"]["max"] <= TARGET_CROSS_TRACK_M)
     return {
         "fault": fault.name,
         "description": fault.description,
         "time_to_safe_stop_s": safe_stop,
         "stops": stops,
         "min_gap_m": _r(min_gap),
+        **({} if cross_track is None else {"cross_track_m": cross_track}),
         "timing_slack_s": convoy.timing_slack_s(t0, t_clear),
         "recovered": bool(recovered),
         "recovery_s": _r(t_recovered - t_resume) if recovered else None,
@@ -842,7 +904,7 @@ def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
         "restarted_before": restarted_before,
         "resumes": resumes,
         "settled": settled,
-        "ok": bool(pre_ok and recovered and stop_ok and gap_ok),
+        "ok": bool(pre_ok and recovered and stop_ok and gap_ok and track_ok),
     }
 
 
@@ -885,7 +947,8 @@ def run_faults_bench(*, only: Iterable[str] | None = None,
                     "command_loss_stop_s": TARGET_COMMAND_LOSS_S,
                     "planner_loss_stop_s": TARGET_PLANNER_LOSS_S,
                     "column_loss_stop_s": TARGET_COLUMN_LOSS_S,
-                    "min_gap_m": TARGET_MIN_GAP_M},
+                    "min_gap_m": TARGET_MIN_GAP_M,
+                    "cross_track_after_restart_m": TARGET_CROSS_TRACK_M},
         "setup": {"robots": 3, "delay_s": 3.0, "course": "circle r = 1.5 m at 0.15 m/s",
                   "proxied_robot": PROXIED_ROBOT, "clock_offset_robot": OFFSET_ROBOT,
                   "clock_offset_s": CLOCK_OFFSET_S, "cpus": os.cpu_count(),
@@ -914,6 +977,11 @@ def print_faults_bench(result: dict[str, Any]) -> None:
     for r in result["faults"]:
         per = ", ".join(f"{s['robot']} {s['cause']}: {fmt(s['commanded_zero_s'])}/"
                         f"{fmt(s['halted_s'])}" for s in r["stops"]) or "no stop needed"
+        track = r.get("cross_track_m")
+        if track is not None:
+            per += "; cross-track mean/max before " + "/".join(
+                fmt((track["before"] or {}).get(k)) for k in ("mean", "max")) + ", after " + \
+                "/".join(fmt((track["after"] or {}).get(k)) for k in ("mean", "max"))
         table.add_row(r["fault"], fmt(r["time_to_safe_stop_s"]), per, fmt(r["min_gap_m"]),
                       str(r["recovered"]), str(r["messages_rejected"]),
                       "[green]yes[/]" if r["ok"] else "[red]NO[/]")
