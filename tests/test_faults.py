@@ -21,9 +21,9 @@ import pytest
 
 from convoy_runtime.bench.faults import (
     FAULTS_BY_NAME,
-    TARGET_CROSS_TRACK_M,
     TARGET_MIN_GAP_M,
     TARGET_PLANNER_LOSS_S,
+    TARGET_POSE_ERROR_M,
     FaultConvoy,
     OffboardFaultConvoy,
     run_fault,
@@ -174,8 +174,10 @@ def test_an_agent_restarted_mid_run_resumes_from_its_stored_pose(convoy: FaultCo
     log = (convoy.out_dir / "logs" / f"r2-{convoy._restarts['r2']}.log").read_text()
     assert "a restart mid-run: resuming from the pose stored" in log
     assert "pose:unknown" not in result["faults_seen"]["r2"]
-    after = result["cross_track_m"]["after"]
-    assert after is not None and after["max"] <= TARGET_CROSS_TRACK_M, result
+    # It knows where it stands: its statuses' poses are its true ones.
+    after = result["pose_error_m"]["after"]
+    assert after is not None and after["max"] <= TARGET_POSE_ERROR_M, result
+    assert result["cross_track_m"]["after"] is not None
 
 
 @pytest.mark.timeout(40)

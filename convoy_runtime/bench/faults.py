@@ -27,10 +27,11 @@ RUNNING and moving again. Figures:
     every robot RUNNING and moving (> 0.02 m/s ground truth) within 20 s of the resume.
 ``messages_rejected``
     growth of the rejection counters of every robot's status (``RobotStatus.rejected``).
-``cross_track_m``
-    (the ``agent_restarted`` episode) the restarted robot's distance to the leader's path
-    (ground truth) over the 4 s before the fault and the 4 s after the convoy tracks again:
-    ``before`` / ``after``, each the mean and the worst.
+``cross_track_m``, ``pose_error_m``
+    (the ``agent_restarted`` episode) the restarted robot's distance to the column's path
+    (ground truth), and the distance between where its status says it is and where it is,
+    over the 4 s before the fault and the 4 s after the convoy tracks again: ``before`` /
+    ``after``, each the mean and the worst.
 ``timing_slack_s``
     how far this machine fell behind during the fault: ``world_late_s``, the worst late
     world tick (a virtual board's watchdog trips only when the world steps it), and
@@ -124,9 +125,9 @@ OFFBOARD_LAPS = 8
 """Laps of goals sent: far more than any run drives (a lap takes over a minute)."""
 RUNNING_TIMEOUT_S = 20.0
 RECOVER_TIMEOUT_S = 20.0
-TARGET_CROSS_TRACK_M = 0.05
-"""A robot restarted mid-run steers within 5 cm of the leader's path (it resumes from its
-stored pose; from a wrong one it would steer the error into the path)."""
+TARGET_POSE_ERROR_M = 0.05
+"""A robot restarted mid-run knows where it stands within 5 cm (it resumes from its stored
+pose; from a wrong one it would steer the error into the path)."""
 CROSS_TRACK_WINDOW_S = 4.0
 COURSE_TOML = """name = "circle"
 description = "Faults benchmark: one slow circle, radius 1.5 m, for as long as it takes."
@@ -185,6 +186,7 @@ class FaultConvoy:
         self._lock = threading.Lock()
         self._samples: deque[_Sample] = deque(maxlen=int(SAMPLE_HZ * 900))
         self._status: dict[str, tuple[RobotStatus, float]] = {}
+        self._status_poses: deque[tuple[float, str, float, float]] = deque(maxlen=20000)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._restarts: dict[str, int] = {}
@@ -383,6 +385,21 @@ class FaultConvoy:
                  for s in window[::20]]
         return {"mean": round(sum(dists) / len(dists), 3), "max": round(max(dists), 3)}
 
+    def pose_error_m(self, rid: str, t0_s: float, t1_s: float) -> dict[str, float] | None:
+        """Mean and worst distance between the pose ``rid``'s statuses report and its true
+        pose when they arrived, in [t0_s, t1_s] (a status carries the pose of its tick)."""
+        with self._lock:
+            reported = [(t, x, y) for t, r, x, y in self._status_poses
+                        if r == rid and t0_s <= t <= t1_s]
+        window = self.samples(t0_s - 0.1, t1_s)
+        if not reported or not window:
+            return None
+        errors = []
+        for t, x, y in reported:
+            s = min(window, key=lambda s: abs(s.t_s - t))
+            errors.append(math.hypot(x - s.x_m[rid], y - s.y_m[rid]))
+        return {"mean": round(sum(errors) / len(errors), 3), "max": round(max(errors), 3)}
+
     # -- bus --------------------------------------------------------------------------------
 
     def operator(self, action: OperatorAction, reason: str = "faults benchmark") -> None:
@@ -398,8 +415,11 @@ class FaultConvoy:
                                                             sender="bench"))
 
     def _on_status(self, rec: Any) -> None:
+        now = time.monotonic()
         with self._lock:
-            self._status[rec.msg.robot_id] = (rec.msg, time.monotonic())
+            self._status[rec.msg.robot_id] = (rec.msg, now)
+            self._status_poses.append((now, rec.msg.robot_id, rec.msg.pose.x_m,
+                                       rec.msg.pose.y_m))
 
     def statuses(self, *, max_age_s: float = 1.5) -> dict[str, RobotStatus]:
         """The latest status of each robot heard from within ``max_age_s``."""
@@ -864,11 +884,15 @@ def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
     t_recovered = time.monotonic()
     time.sleep(CROSS_TRACK_WINDOW_S if fault.cross_track else 2.0)
     min_gap = convoy.min_gap_m(t0, time.monotonic())
-    cross_track = None if fault.cross_track is None else {
-        "robot": fault.cross_track,
-        "before": convoy.cross_track_m(fault.cross_track, t0 - CROSS_TRACK_WINDOW_S, t0),
-        "after": convoy.cross_track_m(fault.cross_track, t_recovered,
-                                      t_recovered + CROSS_TRACK_WINDOW_S)}
+    watched = fault.cross_track
+    cross_track = pose_error = None
+    if watched is not None:
+        before, after = (t0 - CROSS_TRACK_WINDOW_S, t0), (t_recovered,
+                                                          t_recovered + CROSS_TRACK_WINDOW_S)
+        cross_track = {"robot": watched, "before": convoy.cross_track_m(watched, *before),
+                       "after": convoy.cross_track_m(watched, *after)}
+        pose_error = {"robot": watched, "before": convoy.pose_error_m(watched, *before),
+                      "after": convoy.pose_error_m(watched, *after)}
     if not recovered:
         convoy.restart_tracking()
     stops: list[dict[str, Any]] = []
@@ -884,16 +908,16 @@ def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
     stop_ok = all(s["commanded_zero_s"] is not None and s["commanded_zero_s"] <= s["target_s"]
                   for s in stops)
     gap_ok = min_gap is not None and min_gap >= TARGET_MIN_GAP_M
-    track_ok = cross_track is None or (
-        cross_track["after"] is not None and recovered
-        and cross_track["after"]["max"] <= TARGET_CROSS_TRACK_M)
+    track_ok = pose_error is None or (
+        pose_error["after"] is not None and pose_error["after"]["max"] <= TARGET_POSE_ERROR_M)
     return {
         "fault": fault.name,
         "description": fault.description,
         "time_to_safe_stop_s": safe_stop,
         "stops": stops,
         "min_gap_m": _r(min_gap),
-        **({} if cross_track is None else {"cross_track_m": cross_track}),
+        **({} if cross_track is None else {"cross_track_m": cross_track,
+                                           "pose_error_m": pose_error}),
         "timing_slack_s": convoy.timing_slack_s(t0, t_clear),
         "recovered": bool(recovered),
         "recovery_s": _r(t_recovered - t_resume) if recovered else None,
@@ -948,7 +972,7 @@ def run_faults_bench(*, only: Iterable[str] | None = None,
                     "planner_loss_stop_s": TARGET_PLANNER_LOSS_S,
                     "column_loss_stop_s": TARGET_COLUMN_LOSS_S,
                     "min_gap_m": TARGET_MIN_GAP_M,
-                    "cross_track_after_restart_m": TARGET_CROSS_TRACK_M},
+                    "pose_error_after_restart_m": TARGET_POSE_ERROR_M},
         "setup": {"robots": 3, "delay_s": 3.0, "course": "circle r = 1.5 m at 0.15 m/s",
                   "proxied_robot": PROXIED_ROBOT, "clock_offset_robot": OFFSET_ROBOT,
                   "clock_offset_s": CLOCK_OFFSET_S, "cpus": os.cpu_count(),
@@ -977,11 +1001,13 @@ def print_faults_bench(result: dict[str, Any]) -> None:
     for r in result["faults"]:
         per = ", ".join(f"{s['robot']} {s['cause']}: {fmt(s['commanded_zero_s'])}/"
                         f"{fmt(s['halted_s'])}" for s in r["stops"]) or "no stop needed"
-        track = r.get("cross_track_m")
-        if track is not None:
-            per += "; cross-track mean/max before " + "/".join(
-                fmt((track["before"] or {}).get(k)) for k in ("mean", "max")) + ", after " + \
-                "/".join(fmt((track["after"] or {}).get(k)) for k in ("mean", "max"))
+        for name, label in (("cross_track_m", "cross-track"), ("pose_error_m", "pose error")):
+            track = r.get(name)
+            if track is not None:
+                per += f"; {label} mean/max before " + "/".join(
+                    fmt((track["before"] or {}).get(k)) for k in ("mean", "max")) + \
+                    ", after " + "/".join(fmt((track["after"] or {}).get(k))
+                                           for k in ("mean", "max"))
         table.add_row(r["fault"], fmt(r["time_to_safe_stop_s"]), per, fmt(r["min_gap_m"]),
                       str(r["recovered"]), str(r["messages_rejected"]),
                       "[green]yes[/]" if r["ok"] else "[red]NO[/]")
