@@ -121,6 +121,10 @@ def inverse(pose: Pose2D) -> Pose2D:
                   yaw_rad=wrap_angle(-pose.yaw_rad))
 
 
+STOP_WAIT_S = 0.5
+"""On its way out the agent waits this long at most for the wheels to stand before it stores
+its last pose."""
+
 POSE_UNKNOWN = "pose:unknown"
 """The fault of a robot that does not know where it stands: it stays READY, publishes no pose,
 and waits for ``convoy pose`` (``docs/safety.md``, a restarted agent)."""
@@ -683,10 +687,14 @@ class Agent:
             except ConvoyError as exc:
                 log.debug("SET_WHEELS not sent: %s", exc)
         if pose_known and self._pose_store is not None:
-            # With the command the board drives on with should this process die now.
+            # With the command the board drives on with should this process die now: until
+            # its watchdog (the ttl), then braking (as far as the ttl's distance plus
+            # v²/2a, so half of v/a more at that speed).
+            coast_s = self.s.safety.cmd_ttl_ms * 1e-3 + abs(v) / (
+                2.0 * self.s.geometry.max_accel_mps2)
             self._pose_store.offer(pose.x_m, pose.y_m, pose.yaw_rad, moved=moved,
                                    v_mps=v if sent else 0.0, omega_radps=w if sent else 0.0,
-                                   coast_s=self.s.safety.cmd_ttl_ms * 1e-3 if sent else 0.0)
+                                   coast_s=coast_s if sent else 0.0)
         if not leading and pose_known:
             # After the wheels are commanded, so a predecessor pose's arrival → SET_WHEELS
             # path does not wait for two encodes and two puts; the stamp is still the time the
@@ -867,10 +875,15 @@ class Agent:
         log.info("%s stopped", self.robot_id)
 
     def _store_final_pose(self) -> None:
-        """Hand the pose at the motors' stop to the store (with the pose known)."""
+        """Hand the pose at the motors' stop to the store (with the pose known): once the
+        wheels stand (at most :data:`STOP_WAIT_S` after the stop command), so the braking
+        distance is in it."""
         if self._pose_store is None:
             return
         try:
+            deadline = time.monotonic() + STOP_WAIT_S
+            while abs(self._link.odometry.v_mps) > 1e-3 and time.monotonic() < deadline:
+                time.sleep(0.02)
             pose, _, odo = self._own_pose()
             with self._lock:
                 known = self._start_pose is not None
