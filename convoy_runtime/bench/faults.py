@@ -885,14 +885,15 @@ def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
     time.sleep(CROSS_TRACK_WINDOW_S if fault.cross_track else 2.0)
     min_gap = convoy.min_gap_m(t0, time.monotonic())
     watched = fault.cross_track
-    cross_track = pose_error = None
+    cross_track: dict[str, Any] | None = None
+    pose_error: dict[str, Any] | None = None
     if watched is not None:
-        before, after = (t0 - CROSS_TRACK_WINDOW_S, t0), (t_recovered,
-                                                          t_recovered + CROSS_TRACK_WINDOW_S)
-        cross_track = {"robot": watched, "before": convoy.cross_track_m(watched, *before),
-                       "after": convoy.cross_track_m(watched, *after)}
-        pose_error = {"robot": watched, "before": convoy.pose_error_m(watched, *before),
-                      "after": convoy.pose_error_m(watched, *after)}
+        ahead = (t0 - CROSS_TRACK_WINDOW_S, t0)
+        behind = (t_recovered, t_recovered + CROSS_TRACK_WINDOW_S)
+        cross_track = {"robot": watched, "before": convoy.cross_track_m(watched, *ahead),
+                       "after": convoy.cross_track_m(watched, *behind)}
+        pose_error = {"robot": watched, "before": convoy.pose_error_m(watched, *ahead),
+                      "after": convoy.pose_error_m(watched, *behind)}
     if not recovered:
         convoy.restart_tracking()
     stops: list[dict[str, Any]] = []
