@@ -125,6 +125,11 @@ STOP_WAIT_S = 0.5
 """On its way out the agent waits this long at most for the wheels to stand before it stores
 its last pose."""
 
+RESUMED_GAP_MARGIN_M = 0.10
+"""A robot resumed from a pose stored by a process that ended unannounced (a SIGKILL: its
+coast is a prediction) keeps this much more gap to the robot ahead, until an operator sets its
+pose: the prediction may be off by as much (``docs/safety.md``, a restarted agent)."""
+
 POSE_UNKNOWN = "pose:unknown"
 """The fault of a robot that does not know where it stands: it stays READY, publishes no pose,
 and waits for ``convoy pose`` (``docs/safety.md``, a restarted agent)."""
@@ -289,6 +294,8 @@ class Agent:
         operator or the configuration set makes a standing robot's stored pose trusted)."""
         self._pose_store: PoseStore | None = None
         self.start_decision: StartDecision | None = None
+        self._gap_margin_m = 0.0
+        """Extra gap kept for an uncertain resumed pose (:data:`RESUMED_GAP_MARGIN_M`)."""
 
     # -- wiring ---------------------------------------------------------------------------
 
@@ -458,6 +465,11 @@ class Agent:
             log.log(logging.WARNING if decision.kind is StartKind.RESUMED else logging.INFO,
                     "start pose (%.3f, %.3f, %.3f): %s", x, y, yaw, decision.reason)
             self._resumed_moved = decision.kind is StartKind.RESUMED
+            if self._resumed_moved and stored is not None and stored.coast_s > 0.0:
+                self._gap_margin_m = RESUMED_GAP_MARGIN_M
+                log.warning("the last pose was stored while driving (the process ended "
+                            "unannounced): keeping %.2f m more gap until an operator sets the "
+                            "pose", RESUMED_GAP_MARGIN_M)
             # The file says at once where this robot stands.
             store.save(x, y, yaw, moved=self._resumed_moved)
         store.start()
@@ -493,6 +505,7 @@ class Agent:
             self._start_pose = start
             self._moved_base_m = abs(odo.left_m) + abs(odo.right_m)
             self._resumed_moved = False
+            self._gap_margin_m = 0.0
         if self._pose_store is not None:
             self._pose_store.save(given.x_m, given.y_m, given.yaw_rad, moved=False)
         log.warning("pose set by the operator: (%.3f, %.3f, %.3f)%s", given.x_m, given.y_m,
@@ -660,7 +673,8 @@ class Agent:
             if leading:
                 v, w = leader.command(pose, now_mono_ns=now_mono_ns)
             else:
-                v, w = follower.command(pose, twist, extra_gap_m=out.extra_gap_m,
+                v, w = follower.command(pose, twist,
+                                        extra_gap_m=out.extra_gap_m + self._gap_margin_m,
                                         now_mono_ns=now_mono_ns)
                 reference = follower.reference
             # Scale the turn rate with the speed: the path's curvature is kept, and a scale of 0

@@ -343,12 +343,14 @@ class FaultConvoy:
 
         A fresh agent dead-reckons from ``initial_pose``; the robot's true pose is handed to
         it through ``CONVOY_INITIAL_POSE__*``, as an operator (or the offboard localizer)
-        would tell a restarted robot where it is.
+        would tell a restarted robot where it is; its stored pose is removed first, so that it
+        starts from that one (:meth:`restart_agent_from_store` is the restart told nothing).
         """
         assert self.runner is not None
         child = self.agents[rid]
         with contextlib.suppress(Exception):
             child.popen.wait(timeout=10.0)
+        (self.state_dir / f"{rid}.pose.json").unlink(missing_ok=True)
         truth = self.runner.truth(rid)
         self.start_agent(rid, env={
             "CONVOY_INITIAL_POSE__X_M": repr(truth.pose.x_m),
