@@ -4,7 +4,7 @@ The shell around the pure cores :class:`offboard.mapper.Mapper`,
 :class:`offboard.grid.OccupancyGrid` and :class:`offboard.planner.Planner`:
 
 - **Mapper thread.** The leader's :class:`LaserScan` stream arrives through a
-  :class:`~convoy_runtime.bus.RingChannel` (bounded: the oldest scans are dropped when the
+  :class:`~convoy_runtime.engine.bus.RingChannel` (bounded: the oldest scans are dropped when the
   mapper falls behind) and is read on this thread, never in the transport's callback; when
   scans are queued it skips to the newest. Each scan is registered seeded with the scan's
   ``odom_pose``, ray-traced into the grid, and answered with a :class:`MapCorrection` on the
@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from convoy_runtime.bus import Bus, LatestChannel, Received, RingChannel, Subscription
+from convoy_runtime.engine.bus import Bus, LatestChannel, Received, RingChannel, Subscription
 from offboard.grid import GridError, GridExport
 from offboard.grid import OccupancyGrid as LogOddsGrid
 from offboard.mapper import Mapper, MapperConfig, MapperError, MapperResult
@@ -491,7 +491,7 @@ def run_offboard(settings: OffboardSettings, *, stop: threading.Event,
     """
     own_bus = bus is None
     if bus is None:
-        from convoy_runtime.bus.zenoh_bus import ZenohBus
+        from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
 
         bus = ZenohBus(settings.zenoh, node_id="offboard")
     try:

@@ -1,7 +1,7 @@
 """Configuration of the offboard service (``convoy offboard --config offboard.toml``).
 
 One :class:`OffboardSettings` tree, loaded like every process's settings with
-:func:`convoy_runtime.config.load_settings` (TOML file, ``CONVOY_`` environment overrides,
+:func:`convoy_runtime.engine.config.load_settings` (TOML file, ``CONVOY_`` environment overrides,
 unknown keys are errors naming the key and the file)::
 
     fleet = "demo"
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from convoy_runtime.config import ProcessSettings, RobotId, Section
+from convoy_runtime.engine.config import ProcessSettings, RobotId, Section
 
 __all__ = ["MapperSettings", "OffboardSettings", "PlannerSettings"]
 

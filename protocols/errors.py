@@ -6,9 +6,9 @@
     ├── ProtocolError           bytes on a wire did not make a valid message
     │   └── DecodeError         malformed, truncated, oversized or wrong-version payload
     ├── KeySpaceError           a robot/fleet id or key expression is not valid
-    ├── ConfigError             (convoy_runtime.errors) a config file or env value is wrong
-    ├── BusError                (convoy_runtime.errors) the Zenoh session failed
-    └── DeviceError             (convoy_runtime.errors) a serial device is missing or misbehaves
+    ├── ConfigError             (convoy_runtime.engine.errors) a config file or env value is wrong
+    ├── BusError                (convoy_runtime.engine.errors) the Zenoh session failed
+    └── DeviceError             (convoy_runtime.engine.errors) a serial device is missing or misbehaves
 
 Foreign exceptions (pydantic's ValidationError, zenoh.ZError, serial.SerialException) are
 mapped to these where they enter the project, so callers catch one family.

@@ -8,10 +8,10 @@ declares its presence, and runs one control loop:
 - the **leader** drives a scripted course, or velocity commands from the bus;
 - a **follower** finds its predecessor in the convoy topology on the bus (so the order can
   change while running), keeps its predecessor's pose history, takes the reference at ``t - T``
-  on the predecessor's own time line (:mod:`convoy_runtime.clock`), applies the configured
+  on the predecessor's own time line (:mod:`convoy_runtime.engine.clock`), applies the configured
   control law under the distance guard, and sends SET_WHEELS with a short ttl.
 
-The safety supervisor (:mod:`convoy_runtime.safety`) decides every tick whether the robot
+The safety supervisor (:mod:`convoy_runtime.engine.safety`) decides every tick whether the robot
 may move. On SIGINT/SIGTERM the motors are commanded to stop first, then everything closes.
 Robot side: nothing here imports numpy.
 """
@@ -31,10 +31,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
-from convoy_runtime.bus import Bus, Publisher, Received
-from convoy_runtime.config import AgentSettings, load_settings
-from convoy_runtime.errors import ConvoyError
-from convoy_runtime.safety import (
+from convoy_runtime.engine.bus import Bus, Publisher, Received
+from convoy_runtime.engine.config import AgentSettings, load_settings
+from convoy_runtime.engine.errors import ConvoyError
+from convoy_runtime.engine.safety import (
     STALL_REPEAT_S,
     STALL_SETTLE_S,
     SafetyInputs,
@@ -321,7 +321,7 @@ class Agent:
             )
         self._link.open()
         if self._bus is None:
-            from convoy_runtime.bus.zenoh_bus import ZenohBus
+            from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
 
             self._bus = ZenohBus(s.zenoh, node_id=self.robot_id, stop=self._stop)
         roles_bus = cast(Bus, _AgentBus(self._bus, self._crashed))
@@ -948,7 +948,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_CONFIG
     logging.basicConfig(level=settings.log_level, stream=sys.stderr,
                         format=f"%(asctime)s %(levelname)s {settings.robot_id}: %(message)s")
-    from convoy_runtime.proc import install_stop_signals
+    from convoy_runtime.engine.proc import install_stop_signals
 
     stop = threading.Event()
     install_stop_signals(stop)

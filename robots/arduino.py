@@ -29,7 +29,7 @@ from typing import Any
 
 import serial
 
-from convoy_runtime.errors import DeviceError
+from convoy_runtime.engine.errors import DeviceError
 from protocols.arduino_link import (
     MAX_TTL_MS,
     Ack,

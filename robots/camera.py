@@ -42,9 +42,9 @@ from urllib.parse import urlsplit
 
 from pydantic import ValidationError
 
-from convoy_runtime.bus import Bus
-from convoy_runtime.config import CameraSettings
-from convoy_runtime.errors import ConvoyError, DeviceError
+from convoy_runtime.engine.bus import Bus
+from convoy_runtime.engine.config import CameraSettings
+from convoy_runtime.engine.errors import ConvoyError, DeviceError
 from protocols import camera_link
 from protocols.errors import DecodeError
 from protocols.keys import robot_key

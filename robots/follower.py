@@ -3,12 +3,12 @@
 :class:`FollowerRole` is owned by :class:`robots.agent.Agent`. It subscribes to the pose of the
 robot the topology names as its predecessor, keeps that robot's history (backfilled from its
 ``history`` queryable when it (re)targets), maps its own clock onto the predecessor's time line
-(:class:`convoy_runtime.clock.ClockMap`) and, each tick, asks the configured control law for a
+(:class:`convoy_runtime.engine.clock.ClockMap`) and, each tick, asks the configured control law for a
 guarded command.
 
 Topology changes (``docs/topology.md``) reach it through :meth:`FollowerRole.apply_topology`:
 a robot JOINING drives onto its predecessor's path from where it stands (its lateral offset
-and time gap move at bounded rates, :class:`convoy_runtime.topology.Manoeuvre`), a robot whose
+and time gap move at bounded rates, :class:`convoy_runtime.engine.topology.Manoeuvre`), a robot whose
 predecessor changes closes (or opens) the time gap the same way, a robot LEAVING pulls out to
 the offset the topology gives and stops; the JOINING or LEAVING robot reports SETTLED to the
 authority when its manoeuvre is done. Robot side: no numpy.
@@ -23,12 +23,12 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from convoy_runtime.bus import Bus, Received, Subscription
-from convoy_runtime.clock import ClockMap
-from convoy_runtime.config import AgentSettings
-from convoy_runtime.control import FollowerInputs, PathPoint
-from convoy_runtime.errors import ConvoyError
-from convoy_runtime.topology import (
+from convoy_runtime.engine.bus import Bus, Received, Subscription
+from convoy_runtime.engine.clock import ClockMap
+from convoy_runtime.engine.config import AgentSettings
+from convoy_runtime.engine.control import FollowerInputs, PathPoint
+from convoy_runtime.engine.errors import ConvoyError
+from convoy_runtime.engine.topology import (
     Manoeuvre,
     join_ready,
     nearest_on_path,
@@ -102,7 +102,7 @@ class FollowerRole:
         self._in_place_s = 0.0
 
     def _make_controller(self) -> Any:
-        from convoy_runtime.control import make_controller
+        from convoy_runtime.engine.control import make_controller
 
         c, g = self.s.control, self.s.geometry
         params: dict[str, Any] = {

@@ -3,7 +3,7 @@
 :class:`LeaderRole` is owned by :class:`robots.agent.Agent`. Sources (``[leader] source``):
 
 ``course``
-    A scripted velocity profile (:mod:`convoy_runtime.course`). It starts once every robot of
+    A scripted velocity profile (:mod:`convoy_runtime.engine.course`). It starts once every robot of
     the leader's column is present on the bus, ``start_delay_s`` after the robot is RUNNING.
     Its clock counts driving ticks only: after a stall or a HOLD it goes on where it stopped.
 ``bus``
@@ -38,9 +38,9 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from convoy_runtime.bus import Bus, Received
-from convoy_runtime.config import AgentSettings
-from convoy_runtime.errors import ConvoyError
+from convoy_runtime.engine.bus import Bus, Received
+from convoy_runtime.engine.config import AgentSettings
+from convoy_runtime.engine.errors import ConvoyError
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import LaserScan, MapCorrection, Path, Pose2D, VelocityCommand, wrap_angle
 
@@ -303,7 +303,7 @@ class LeaderRole:
         if ls.source == "course" and settings.role == "leader":
             # The course belongs to the configured leader. A follower that ends up at the
             # head of a column (a split) holds where it stands, or takes velocity commands.
-            from convoy_runtime.course import load_course
+            from convoy_runtime.engine.course import load_course
 
             self.course = load_course(ls.course)
         bus.subscribe(robot_key(settings.fleet, settings.robot_id, "cmd"), VelocityCommand,

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import serial
 
-from convoy_runtime.errors import DeviceError
+from convoy_runtime.engine.errors import DeviceError
 from protocols import scip
 from protocols.errors import DecodeError
 

@@ -38,9 +38,9 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, settings
 
-from convoy_runtime.bus.memory import MemoryNetwork
-from convoy_runtime.config import ZenohSettings
-from convoy_runtime.proc import die_with_parent
+from convoy_runtime.engine.bus.memory import MemoryNetwork
+from convoy_runtime.engine.config import ZenohSettings
+from convoy_runtime.engine.proc import die_with_parent
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 """The repository root (so subprocesses import this checkout, installed or not)."""

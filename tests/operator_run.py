@@ -86,7 +86,7 @@ def shared_live_run(root: Path) -> LiveRun:
         assert found is not None, world_toml.read_text()
         endpoint = found.group(0)
         port = int(endpoint.rsplit(":", 1)[1])
-        from convoy_runtime.proc import wait_for_port
+        from convoy_runtime.engine.proc import wait_for_port
 
         assert wait_for_port("127.0.0.1", port, timeout_s=20), "the demo's router is not up"
         recorder = subprocess.Popen(_cli("record", str(mcap), "--connect", endpoint),

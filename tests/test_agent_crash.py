@@ -15,9 +15,9 @@ from typing import Any
 
 import pytest
 
-from convoy_runtime.bus.memory import MemoryBus, MemoryNetwork
-from convoy_runtime.config import AgentSettings
-from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
+from convoy_runtime.engine.bus.memory import MemoryBus, MemoryNetwork
+from convoy_runtime.engine.config import AgentSettings
+from convoy_runtime.tools.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
     Column,

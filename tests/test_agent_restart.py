@@ -16,9 +16,9 @@ from typing import Any
 import pytest
 from typer.testing import CliRunner
 
-from convoy_runtime.bus.memory import MemoryBus, MemoryNetwork
-from convoy_runtime.config import AgentSettings
-from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
+from convoy_runtime.engine.bus.memory import MemoryBus, MemoryNetwork
+from convoy_runtime.engine.config import AgentSettings
+from convoy_runtime.tools.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from protocols.keys import robot_key
 from protocols.messages import Pose2D, PoseEstimate, RobotState, RobotStatus, VelocityCommand
 from robots.pose_store import (
@@ -229,7 +229,7 @@ def test_an_agent_restarted_after_a_crash_resumes_from_its_last_pose(tmp_path: P
 
 def test_a_stale_stored_pose_leaves_the_robot_ready_until_the_operator_sets_it(
         tmp_path: Path) -> None:
-    from convoy_runtime.operator.commands import send_pose
+    from convoy_runtime.tools.operator.commands import send_pose
 
     state = tmp_path / "state"
     PoseStore(state / "r1.pose.json")._write(StoredPose(
@@ -271,7 +271,7 @@ def test_a_stale_stored_pose_leaves_the_robot_ready_until_the_operator_sets_it(
 
 
 def test_a_pose_order_to_a_moving_robot_or_to_all_is_ignored(tmp_path: Path) -> None:
-    from convoy_runtime.operator.commands import send_pose
+    from convoy_runtime.tools.operator.commands import send_pose
     from protocols.keys import fleet_key
     from protocols.messages import OperatorAction, OperatorCommand
 

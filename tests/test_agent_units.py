@@ -12,9 +12,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from convoy_runtime.clock import ClockMap
-from convoy_runtime.course import course_names, load_course
-from convoy_runtime.errors import ConfigError
+from convoy_runtime.engine.clock import ClockMap
+from convoy_runtime.engine.course import course_names, load_course
+from convoy_runtime.engine.errors import ConfigError
 from protocols.messages import Pose2D
 from robots.agent import compose
 
@@ -80,7 +80,7 @@ def test_course_errors_name_the_problem(tmp_path: Path) -> None:
 
 
 def test_a_lockstep_scenario_file_is_a_course() -> None:
-    course = load_course(REPO / "convoy_runtime" / "sim" / "scenarios" / "corner.toml")
+    course = load_course(REPO / "convoy_runtime" / "tools" / "sim" / "scenarios" / "corner.toml")
     assert course.duration_s > 0
 
 
@@ -98,7 +98,7 @@ def test_agent_runs_without_numpy() -> None:
         sys.argv = ["convoy agent", "--help"]
         import robots.agent, robots.arduino, robots.urg, robots.follower, robots.leader
         import protocols.codec, protocols.arduino_link, protocols.scip
-        import convoy_runtime.control, convoy_runtime.safety, convoy_runtime.bus
+        import convoy_runtime.engine.control, convoy_runtime.engine.safety, convoy_runtime.engine.bus
         try:
             robots.agent.main(["--help"])
         except SystemExit as exc:
@@ -122,7 +122,7 @@ def test_agent_bad_config_exits_2(tmp_path: Path) -> None:
 
 
 def test_agent_missing_device_exits_3(tmp_path: Path) -> None:
-    from convoy_runtime.proc import free_tcp_port
+    from convoy_runtime.engine.proc import free_tcp_port
 
     cfg = tmp_path / "r1.toml"
     port = free_tcp_port()

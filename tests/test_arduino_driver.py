@@ -11,8 +11,8 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
-from convoy_runtime.errors import DeviceError
-from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
+from convoy_runtime.engine.errors import DeviceError
+from convoy_runtime.tools.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from protocols.arduino_link import FrameDecoder, FrameType, Hello, Telemetry
 from robots.arduino import ArduinoLink, LinkState
 

@@ -8,7 +8,7 @@ import math
 import pytest
 from typer.testing import CliRunner
 
-from convoy_runtime.bench import bus as bench
+from convoy_runtime.tools.bench import bus as bench
 from protocols import messages as m
 from protocols.codec import decode, encode
 

@@ -12,9 +12,9 @@ import time
 
 import pytest
 
-from convoy_runtime.bus.memory import MemoryBus, MemoryNetwork
-from convoy_runtime.config import AgentSettings
-from convoy_runtime.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
+from convoy_runtime.engine.bus.memory import MemoryBus, MemoryNetwork
+from convoy_runtime.engine.config import AgentSettings
+from convoy_runtime.tools.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from protocols.arduino_link import Arm, SetWheels, encode_frame
 from protocols.keys import robot_key
 from protocols.messages import RobotState, RobotStatus, VelocityCommand

@@ -15,9 +15,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from convoy_runtime.bus.memory import MemoryBus, MemoryNetwork
-from convoy_runtime.config import AgentSettings
-from convoy_runtime.topology import nearest_on_path
+from convoy_runtime.engine.bus.memory import MemoryBus, MemoryNetwork
+from convoy_runtime.engine.config import AgentSettings
+from convoy_runtime.engine.topology import nearest_on_path
 from protocols import messages as m
 from protocols.codec import decode
 from protocols.errors import DecodeError

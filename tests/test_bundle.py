@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.bundle import (
+from convoy_runtime.tools.bundle import (
     FORBIDDEN,
     TARGETS,
     BundleError,
@@ -101,7 +101,7 @@ def test_bundle_armv7l_from_pypi(tmp_path: Path) -> None:
 
 def test_missing_wheel_names_the_package(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """pip finding no armv7l wheel becomes a BundleError naming the package."""
-    import convoy_runtime.bundle as bundle_mod
+    import convoy_runtime.tools.bundle as bundle_mod
 
     def fake_run(argv: list[str], *, timeout_s: float, what: str) -> object:
         return subprocess.CompletedProcess(argv, 1, "", (

@@ -7,8 +7,8 @@ import time
 
 import pytest
 
-from convoy_runtime.bus import LatestChannel, MemoryBus, MemoryNetwork, Received, RingChannel
-from convoy_runtime.bus.base import parse_parameters
+from convoy_runtime.engine.bus import LatestChannel, MemoryBus, MemoryNetwork, Received, RingChannel
+from convoy_runtime.engine.bus.base import parse_parameters
 from protocols import keys
 from protocols.codec import encode
 from protocols.errors import DecodeError

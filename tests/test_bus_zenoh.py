@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.bus import Received
-from convoy_runtime.bus.zenoh_bus import ZenohBus
-from convoy_runtime.config import ZenohSettings
-from convoy_runtime.errors import BusError
+from convoy_runtime.engine.bus import Received
+from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+from convoy_runtime.engine.config import ZenohSettings
+from convoy_runtime.engine.errors import BusError
 from protocols import keys
 from protocols.messages import LaserScan, Pose2D, PoseEstimate, VelocityCommand
 from tests.conftest import (
@@ -148,8 +148,8 @@ def test_presence_history_reports_tokens_already_there(pair: tuple[ZenohBus, Zen
 
 _TOKEN_CLIENT = """
 import sys, time
-from convoy_runtime.bus.zenoh_bus import ZenohBus
-from convoy_runtime.config import ZenohSettings
+from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+from convoy_runtime.engine.config import ZenohSettings
 bus = ZenohBus(ZenohSettings(connect=[sys.argv[1]], lease_ms=1000), node_id="victim")
 bus.declare_token(sys.argv[2])
 print("ready", flush=True)

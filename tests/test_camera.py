@@ -21,18 +21,18 @@ from hypothesis import strategies as st
 from PIL import Image as PilImage
 from pydantic import ValidationError
 
-from convoy_runtime.bench.camera import run_camera_bench
-from convoy_runtime.bus import MemoryBus, MemoryNetwork, Received
-from convoy_runtime.config import AgentSettings, CameraSettings
-from convoy_runtime.sim.virtual_camera import (
+from convoy_runtime.engine.bus import MemoryBus, MemoryNetwork, Received
+from convoy_runtime.engine.config import AgentSettings, CameraSettings
+from convoy_runtime.tools.bench.camera import run_camera_bench
+from convoy_runtime.tools.sim.virtual_camera import (
     CEILING_RGB,
     FLOOR_RGB,
     CameraRenderer,
     VirtualCameraServer,
     encode_jpeg,
 )
-from convoy_runtime.sim.world import WorldRunner
-from convoy_runtime.sim.world_config import WorldSettings
+from convoy_runtime.tools.sim.world import WorldRunner
+from convoy_runtime.tools.sim.world_config import WorldSettings
 from protocols import camera_link
 from protocols.codec import decode, encode
 from protocols.errors import DecodeError
@@ -549,7 +549,7 @@ def test_viz_advertises_each_robots_camera_and_sends_its_frames() -> None:
     from websockets.sync.client import connect
     from websockets.typing import Subprotocol
 
-    from convoy_runtime.operator.viz import camera_topic, start_viz
+    from convoy_runtime.tools.operator.viz import camera_topic, start_viz
     from tests.test_viz import MESSAGE_DATA, SUBPROTOCOLS, _recv, _unknown_channel
 
     net = MemoryNetwork()
@@ -604,7 +604,7 @@ def test_viz_advertises_each_robots_camera_and_sends_its_frames() -> None:
 def test_record_writes_camera_frames_with_their_binary_schema(tmp_path: Path) -> None:
     from mcap.reader import make_reader
 
-    from convoy_runtime.operator.record import BINARY_ENCODING, McapRecorder, read_recording
+    from convoy_runtime.tools.operator.record import BINARY_ENCODING, McapRecorder, read_recording
 
     path = tmp_path / "cam.mcap"
     recorder = McapRecorder(path, fleet=FLEET)

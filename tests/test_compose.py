@@ -28,7 +28,7 @@ import pytest
 
 yaml = pytest.importorskip("yaml", reason="PyYAML (test extra) parses the compose file")
 
-from convoy_runtime.proc import ProcessGroup, free_tcp_port  # noqa: E402
+from convoy_runtime.engine.proc import ProcessGroup, free_tcp_port  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 COMPOSE = REPO / "docker" / "docker-compose.yml"
@@ -296,8 +296,8 @@ def test_compose_file_is_consistent() -> None:
 @pytest.mark.integration
 @pytest.mark.timeout(240)
 def test_compose_fleet_forms_and_moves(tmp_path: Path) -> None:
-    from convoy_runtime.bus.zenoh_bus import ZenohBus
-    from convoy_runtime.config import ZenohSettings
+    from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+    from convoy_runtime.engine.config import ZenohSettings
     from protocols.keys import fleet_key
     from protocols.messages import GroundTruth, OccupancyGrid
 

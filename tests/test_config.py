@@ -10,14 +10,14 @@ import pytest
 from typer.testing import CliRunner
 
 from convoy_runtime.cli.main import app
-from convoy_runtime.config import (
+from convoy_runtime.engine.config import (
     AgentSettings,
     ProcessSettings,
     RouterSettings,
     dump_default_toml,
     load_settings,
 )
-from convoy_runtime.errors import ConfigError
+from convoy_runtime.engine.errors import ConfigError
 
 pytestmark = pytest.mark.timeout(60)
 

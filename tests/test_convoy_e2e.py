@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.launch import ROBOT_RADIUS_M, Fleet, FleetOptions, plan_fleet
-from convoy_runtime.report import build_report
+from convoy_runtime.tools.launch import ROBOT_RADIUS_M, Fleet, FleetOptions, plan_fleet
+from convoy_runtime.tools.report import build_report
 from protocols.keys import robot_wildcard
 from protocols.messages import PoseEstimate
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from convoy_runtime.demo import _phase
-from convoy_runtime.launch import FleetView
-from convoy_runtime.report import Track
+from convoy_runtime.tools.demo import _phase
+from convoy_runtime.tools.launch import FleetView
+from convoy_runtime.tools.report import Track
 from protocols.messages import RobotState, RobotStatus, Role
 
 pytestmark = pytest.mark.timeout(20)

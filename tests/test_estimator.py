@@ -7,7 +7,7 @@ import random
 
 import pytest
 
-from convoy_runtime.control.estimator import PoseEkf
+from convoy_runtime.engine.control.estimator import PoseEkf
 
 pytestmark = pytest.mark.timeout(20)
 

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.config import AgentSettings, load_settings
-from convoy_runtime.explore import ExploreOptions, run_explore
-from convoy_runtime.launch import plan_fleet
-from convoy_runtime.report import Track, build_report
-from convoy_runtime.sim.world_config import WorldSettings
+from convoy_runtime.engine.config import AgentSettings, load_settings
+from convoy_runtime.tools.explore import ExploreOptions, run_explore
+from convoy_runtime.tools.launch import plan_fleet
+from convoy_runtime.tools.report import Track, build_report
+from convoy_runtime.tools.sim.world_config import WorldSettings
 from offboard.settings import OffboardSettings
 
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import pytest
 
-from convoy_runtime.bench.faults import (
+from convoy_runtime.tools.bench.faults import (
     FAULTS_BY_NAME,
     TARGET_MIN_GAP_M,
     TARGET_PLANNER_LOSS_S,
@@ -28,7 +28,7 @@ from convoy_runtime.bench.faults import (
     OffboardFaultConvoy,
     run_fault,
 )
-from convoy_runtime.sim.fault_proxy import FaultProxy, ProxyMode
+from convoy_runtime.tools.sim.fault_proxy import FaultProxy, ProxyMode
 
 pytestmark = pytest.mark.integration
 

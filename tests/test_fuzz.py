@@ -18,9 +18,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from convoy_runtime.bench.bus import sample_messages
-from convoy_runtime.config import AgentSettings, load_settings
-from convoy_runtime.errors import ConfigError
+from convoy_runtime.engine.config import AgentSettings, load_settings
+from convoy_runtime.engine.errors import ConfigError
+from convoy_runtime.tools.bench.bus import sample_messages
 from protocols import scip
 from protocols.arduino_link import FrameDecoder, Telemetry, encode_frame
 from protocols.codec import decode, encode
@@ -249,7 +249,7 @@ def test_config_refuses_bad_values_for_real_keys(tmp_path: Path,
 @pytest.mark.integration
 @pytest.mark.timeout(150)
 def test_running_convoy_refuses_garbage_and_keeps_tracking(tmp_path: Path) -> None:
-    from convoy_runtime.bench.faults import FLEET, FaultConvoy
+    from convoy_runtime.tools.bench.faults import FLEET, FaultConvoy
     from protocols.keys import fleet_key, robot_key
     from protocols.messages import RobotState
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from convoy_runtime.control.guard import GuardLimits, SafetyGuard
+from convoy_runtime.engine.control.guard import GuardLimits, SafetyGuard
 
 pytestmark = pytest.mark.timeout(20)
 

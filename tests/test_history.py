@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from convoy_runtime.control.history import Coverage, PoseHistory, wrap_angle
+from convoy_runtime.engine.control.history import Coverage, PoseHistory, wrap_angle
 
 pytestmark = pytest.mark.timeout(20)
 

@@ -6,11 +6,11 @@ import math
 
 import pytest
 
-from convoy_runtime.bench.control import steady_state_radii
-from convoy_runtime.control import CONTROLLER_NAMES, FollowerInputs, make_controller
-from convoy_runtime.control.history import Coverage
-from convoy_runtime.errors import ConfigError
-from convoy_runtime.sim.scenario import load_scenario
+from convoy_runtime.engine.control import CONTROLLER_NAMES, FollowerInputs, make_controller
+from convoy_runtime.engine.control.history import Coverage
+from convoy_runtime.engine.errors import ConfigError
+from convoy_runtime.tools.bench.control import steady_state_radii
+from convoy_runtime.tools.sim.scenario import load_scenario
 
 pytestmark = pytest.mark.timeout(20)
 
@@ -82,7 +82,7 @@ def test_paper_steady_state_radius_matches_formula() -> None:
 def _straight(ctrl, *, y_ref: float | None = None, n: int = 200) -> None:
     """A predecessor driving +x at 0.2 m/s along y = 0, up to t = 0; with ``y_ref`` each sample
     also carries a reference on the line y = y_ref."""
-    from convoy_runtime.control import PathPoint
+    from convoy_runtime.engine.control import PathPoint
 
     for k in range(-n, 1):
         t = k * 0.02
@@ -150,7 +150,7 @@ def test_the_reference_a_step_hands_down() -> None:
 
 def test_the_guard_measures_to_the_predecessor_not_its_reference() -> None:
     """References 3 m ahead of a predecessor that stands 0.32 m in front: the guard slows."""
-    from convoy_runtime.control import PathPoint
+    from convoy_runtime.engine.control import PathPoint
 
     ctrl = make_controller("default", delay_s=2.0, safety_distance_m=0.3, v_max_mps=0.3,
                            a_max_mps2=10.0)

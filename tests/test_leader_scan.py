@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import pytest
 
-from convoy_runtime.bus import MemoryBus, MemoryNetwork, Received
-from convoy_runtime.config import AgentSettings
-from convoy_runtime.sim.virtual_urg import VirtualUrg, VirtualUrgServer, square_room_ranges
+from convoy_runtime.engine.bus import MemoryBus, MemoryNetwork, Received
+from convoy_runtime.engine.config import AgentSettings
+from convoy_runtime.tools.sim.virtual_urg import VirtualUrg, VirtualUrgServer, square_room_ranges
 from protocols.keys import robot_key
 from protocols.messages import LaserScan, Pose2D, VelocityCommand
 from robots.leader import CorrectionBlender, LeaderRole, PathTracker, obstacle_ahead

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from convoy_runtime.errors import ConfigError
-from convoy_runtime.sim.lockstep import leader_commands, run_lockstep
-from convoy_runtime.sim.scenario import load_scenario, scenario_names
+from convoy_runtime.engine.errors import ConfigError
+from convoy_runtime.tools.sim.lockstep import leader_commands, run_lockstep
+from convoy_runtime.tools.sim.scenario import load_scenario, scenario_names
 
 pytestmark = pytest.mark.timeout(20)
 
@@ -77,7 +77,7 @@ def test_guard_keeps_distance_when_leader_stops() -> None:
 
 
 def test_localisation_biases_accumulate(tmp_path: Path) -> None:
-    from convoy_runtime.bench.localization import run_localization_bench
+    from convoy_runtime.tools.bench.localization import run_localization_bench
 
     base = (Path(load_scenario.__code__.co_filename).with_name("scenarios") / "s-bend.toml")
     text = base.read_text()
@@ -97,7 +97,7 @@ def test_handed_down_references_stop_noise_adding_up() -> None:
     """figure8-noisy with 6 followers: tracking the predecessor's poses, every robot passes its
     own actuation noise to all behind it (RMS grows like sqrt(i)); tracking the references
     handed down the column (the default), the last robot is no worse than the first."""
-    from convoy_runtime.bench.control import evaluate
+    from convoy_runtime.tools.bench.control import evaluate
 
     sc = load_scenario("figure8-noisy").model_copy(update={"followers": 6})
     rms = {}
@@ -110,7 +110,7 @@ def test_handed_down_references_stop_noise_adding_up() -> None:
 
 
 def test_gamma_over_seeds_counts_every_link() -> None:
-    from convoy_runtime.bench.control import gamma_over_seeds
+    from convoy_runtime.tools.bench.control import gamma_over_seeds
 
     sc = load_scenario("figure8-noisy").model_copy(update={"followers": 3})
     sc = sc.model_copy(update={"leader": [s.model_copy(update={"duration_s": 10.0})
@@ -129,7 +129,7 @@ def test_followers_held_back_by_the_guard_stay_on_the_corner() -> None:
     between centres leaves the guard's speed ramp no room, so it holds the followers back and
     they run behind their time gap. The default law keeps them on the leader's path anyway;
     aiming at the scheduled point instead cuts the corner by decimetres."""
-    from convoy_runtime.bench.control import evaluate
+    from convoy_runtime.tools.bench.control import evaluate
 
     sc = load_scenario("corner")
     worst = {}
@@ -144,7 +144,7 @@ def test_followers_held_back_by_the_guard_stay_on_the_corner() -> None:
 def test_followers_held_back_hand_down_the_path_not_their_deviations() -> None:
     """Held back, each follower hands down the path point abreast of it, so its own error
     does not reach the robots behind: on corner none of them does worse than the first."""
-    from convoy_runtime.bench.control import evaluate
+    from convoy_runtime.tools.bench.control import evaluate
 
     robots = evaluate(run_lockstep(load_scenario("corner"), "default"))["robots"]
     first, *rest = [r["cross_track_max_m"] for r in robots]
@@ -152,7 +152,7 @@ def test_followers_held_back_hand_down_the_path_not_their_deviations() -> None:
 
 
 def test_bodies_set_the_guard_the_gaps_and_the_corridor(tmp_path: Path) -> None:
-    from convoy_runtime.bench.control import evaluate
+    from convoy_runtime.tools.bench.control import evaluate
 
     sc = load_scenario("stop-and-go")
     assert sc.guard_distance_m == pytest.approx(0.35)

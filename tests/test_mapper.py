@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from convoy_runtime.bench.mapper import noisy_odometry, run_mapper_bench_log
+from convoy_runtime.tools.bench.mapper import noisy_odometry, run_mapper_bench_log
 from offboard.grid import OccupancyGrid
 from offboard.mapper import Mapper, MapperConfig, MapperError, scan_to_points_xy
 from offboard.metrics import (

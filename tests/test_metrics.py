@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from convoy_runtime.sim.metrics import (
+from convoy_runtime.tools.sim.metrics import (
     PathReference,
     circle_radius_m,
     gap_series_m,

@@ -32,7 +32,7 @@ from typing import Any
 
 import pytest
 
-from convoy_runtime.proc import ProcessGroup
+from convoy_runtime.engine.proc import ProcessGroup
 
 pytestmark = [pytest.mark.netns, pytest.mark.integration]
 
@@ -212,8 +212,8 @@ def _wait(predicate: Any, timeout_s: float, what: str, lab: Lab) -> None:
 
 @pytest.mark.timeout(300)
 def test_convoy_across_hosts_survives_a_pulled_link(lab: Lab) -> None:
-    from convoy_runtime.bus.zenoh_bus import ZenohBus
-    from convoy_runtime.config import ZenohSettings
+    from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+    from convoy_runtime.engine.config import ZenohSettings
     from protocols.keys import fleet_key, robot_wildcard
     from protocols.messages import GroundTruth, OperatorAction, OperatorCommand, RobotStatus
 

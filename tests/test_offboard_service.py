@@ -14,11 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.bus import Received
-from convoy_runtime.bus.zenoh_bus import ZenohBus
-from convoy_runtime.config import AgentSettings
-from convoy_runtime.sim.raycast import cast_rays
-from convoy_runtime.sim.world_map import load_map, shipped_maps
+from convoy_runtime.engine.bus import Received
+from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+from convoy_runtime.engine.config import AgentSettings
+from convoy_runtime.tools.sim.raycast import cast_rays
+from convoy_runtime.tools.sim.world_map import load_map, shipped_maps
 from offboard.service import OffboardService
 from offboard.settings import OffboardSettings
 from protocols import scip

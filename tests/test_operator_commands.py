@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.bus import MemoryBus, MemoryNetwork, Received
-from convoy_runtime.operator import OperatorError
-from convoy_runtime.operator.commands import (
+from convoy_runtime.engine.bus import MemoryBus, MemoryNetwork, Received
+from convoy_runtime.tools.operator import OperatorError
+from convoy_runtime.tools.operator.commands import (
     goals_by_name,
     goals_from_xy,
     send_goals,

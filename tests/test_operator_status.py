@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 from rich.console import Console
 
-from convoy_runtime.bus import MemoryBus, MemoryNetwork
-from convoy_runtime.operator.status import (
+from convoy_runtime.engine.bus import MemoryBus, MemoryNetwork
+from convoy_runtime.tools.operator.status import (
     StatusBoard,
     render_table,
     snapshot_json,

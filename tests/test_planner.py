@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from convoy_runtime.bench.planner import make_obstacle_map, run_planner_bench
+from convoy_runtime.tools.bench.planner import make_obstacle_map, run_planner_bench
 from offboard.grid import GridExport, OccupancyGrid
 from offboard.planner import Planner, PlannerConfig, PlanStatus, is_path_blocked
 

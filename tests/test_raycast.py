@@ -7,7 +7,7 @@ import random
 
 import pytest
 
-from convoy_runtime.sim.raycast import cast_rays, numpy_available
+from convoy_runtime.tools.sim.raycast import cast_rays, numpy_available
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -12,11 +12,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from convoy_runtime.bus import MemoryBus, Subscription
-from convoy_runtime.bus.zenoh_bus import ZenohBus
-from convoy_runtime.config import ZenohSettings
-from convoy_runtime.operator import OperatorError, RecordingError
-from convoy_runtime.operator.record import (
+from convoy_runtime.engine.bus import MemoryBus, Subscription
+from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+from convoy_runtime.engine.config import ZenohSettings
+from convoy_runtime.tools.operator import OperatorError, RecordingError
+from convoy_runtime.tools.operator.record import (
     BINARY_ENCODING,
     McapRecorder,
     attach,
@@ -24,8 +24,8 @@ from convoy_runtime.operator.record import (
     recording_info,
     sender_header,
 )
-from convoy_runtime.operator.replay import replay
-from convoy_runtime.operator.status import StatusBoard
+from convoy_runtime.tools.operator.replay import replay
+from convoy_runtime.tools.operator.status import StatusBoard
 from protocols.codec import encode
 from protocols.keys import robot_key
 from protocols.messages import LaserScan, Pose2D, PoseEstimate

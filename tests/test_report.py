@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.operator import RecordingError
-from convoy_runtime.operator.record import McapRecorder
-from convoy_runtime.report import localization_errors, report_recording
+from convoy_runtime.tools.operator import RecordingError
+from convoy_runtime.tools.operator.record import McapRecorder
+from convoy_runtime.tools.report import localization_errors, report_recording
 from protocols.codec import encode
 from protocols.keys import fleet_key, robot_key, sim_truth_key
 from protocols.messages import (
@@ -89,7 +89,7 @@ def test_synthetic_recording_gives_every_figure(tmp_path: Path) -> None:
 
 
 def test_localization_error_is_zero_for_a_perfect_estimate() -> None:
-    from convoy_runtime.report import Track
+    from convoy_runtime.tools.report import Track
 
     truth = Track("r", [0.0, 1.0, 2.0], [0.0, 1.0, 2.0], [0.0, 0.0, 0.0], [0.0] * 3, [1.0] * 3)
     est = Track("r", [0.5, 1.5, 3.0], [0.5, 1.5, 9.0], [0.0, 0.0, 0.0], [0.0] * 3, [1.0] * 3)

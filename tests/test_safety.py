@@ -1,4 +1,4 @@
-"""The safety state machine, transition by transition (the table of convoy_runtime/safety.py)."""
+"""The safety state machine, transition by transition (the table of convoy_runtime/engine/safety.py)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from convoy_runtime.safety import SafetyInputs, SafetyLimits, SafetySupervisor
+from convoy_runtime.engine.safety import SafetyInputs, SafetyLimits, SafetySupervisor
 from protocols.messages import RobotState as S
 
 OK = SafetyInputs(arduino_ok=True, predecessor_age_s=0.05)

@@ -23,12 +23,12 @@ import zenoh
 from typer.testing import CliRunner
 
 import convoy_runtime.cli.security  # noqa: F401  (registers `convoy certs` on the app)
-from convoy_runtime.bus.zenoh_bus import ZenohBus
 from convoy_runtime.cli.main import app
-from convoy_runtime.config import AgentSettings, RouterSettings, ZenohSettings, load_settings
-from convoy_runtime.errors import BusError
-from convoy_runtime.proc import die_with_parent
-from convoy_runtime.security import (
+from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+from convoy_runtime.engine.config import AgentSettings, RouterSettings, ZenohSettings, load_settings
+from convoy_runtime.engine.errors import BusError
+from convoy_runtime.engine.proc import die_with_parent
+from convoy_runtime.tools.security import (
     CA_CERT_FILE,
     Role,
     SecurityError,

@@ -9,16 +9,11 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.bus import Received
-from convoy_runtime.bus.memory import MemoryBus, MemoryNetwork
-from convoy_runtime.config import AgentSettings
-from convoy_runtime.control.history import PoseHistory
-from convoy_runtime.sim.topology_lockstep import (
-    TOPOLOGY_SCENARIOS,
-    evaluate_topology,
-    run_topology_lockstep,
-)
-from convoy_runtime.topology import (
+from convoy_runtime.engine.bus import Received
+from convoy_runtime.engine.bus.memory import MemoryBus, MemoryNetwork
+from convoy_runtime.engine.config import AgentSettings
+from convoy_runtime.engine.control.history import PoseHistory
+from convoy_runtime.engine.topology import (
     OUT,
     TRANSITIONS,
     Manoeuvre,
@@ -29,6 +24,11 @@ from convoy_runtime.topology import (
     join_ready,
     measure_on_path,
     nearest_on_path,
+)
+from convoy_runtime.tools.sim.topology_lockstep import (
+    TOPOLOGY_SCENARIOS,
+    evaluate_topology,
+    run_topology_lockstep,
 )
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (

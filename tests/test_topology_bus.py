@@ -13,12 +13,12 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.bus.zenoh_bus import ZenohBus
 from convoy_runtime.cli.topology import request_and_wait
-from convoy_runtime.config import ZenohSettings
-from convoy_runtime.demo import DemoOptions, plan_demo
-from convoy_runtime.proc import ProcessGroup, python_command, wait_for_port
-from convoy_runtime.topology import OUT, TopologyManager
+from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+from convoy_runtime.engine.config import ZenohSettings
+from convoy_runtime.engine.proc import ProcessGroup, python_command, wait_for_port
+from convoy_runtime.engine.topology import OUT, TopologyManager
+from convoy_runtime.tools.demo import DemoOptions, plan_demo
 from protocols.keys import fleet_key, robot_wildcard
 from protocols.messages import RobotStatus, Role, TopologyOp, TopologyRequest
 

@@ -10,8 +10,8 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
-from convoy_runtime.errors import DeviceError
-from convoy_runtime.sim.virtual_urg import VirtualUrg, VirtualUrgServer, square_room_ranges
+from convoy_runtime.engine.errors import DeviceError
+from convoy_runtime.tools.sim.virtual_urg import VirtualUrg, VirtualUrgServer, square_room_ranges
 from protocols import scip
 from robots.urg import NO_RETURN_M, UrgDriver, UrgScan
 

@@ -11,8 +11,8 @@ from typing import Any
 import pytest
 from websockets.sync.client import connect
 
-from convoy_runtime.bus import MemoryBus, MemoryNetwork
-from convoy_runtime.operator.viz import TOPICS, start_viz
+from convoy_runtime.engine.bus import MemoryBus, MemoryNetwork
+from convoy_runtime.tools.operator.viz import TOPICS, start_viz
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
     Column,
@@ -136,7 +136,7 @@ def test_channels_are_advertised_and_messages_arrive(tmp_path: Path) -> None:
 def test_a_taken_port_is_an_error_that_names_it() -> None:
     import socket
 
-    from convoy_runtime.operator.viz import VizError
+    from convoy_runtime.tools.operator.viz import VizError
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

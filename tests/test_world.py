@@ -7,11 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.config import load_settings
-from convoy_runtime.errors import ConfigError
-from convoy_runtime.sim.world import RobotParams, World
-from convoy_runtime.sim.world_config import WorldSettings
-from convoy_runtime.sim.world_map import Segment, WorldMap, load_map, shipped_maps
+from convoy_runtime.engine.config import load_settings
+from convoy_runtime.engine.errors import ConfigError
+from convoy_runtime.tools.sim.world import RobotParams, World
+from convoy_runtime.tools.sim.world_config import WorldSettings
+from convoy_runtime.tools.sim.world_map import Segment, WorldMap, load_map, shipped_maps
 from protocols.messages import SimEventKind
 
 pytestmark = pytest.mark.timeout(60)

@@ -13,8 +13,8 @@ from typing import Annotated
 
 import typer
 
-from convoy_runtime.cli.main import RUN, app, bench_app, fail, setup_logging
-from convoy_runtime.errors import ConvoyError
+from convoy_runtime.cli.app import RUN, app, bench_app, fail, setup_logging
+from convoy_runtime.engine.errors import ConvoyError
 
 
 @app.command(
@@ -40,10 +40,10 @@ def world(
 
     Example: convoy world --config world.toml   (convoy config dump --role world > world.toml)
     """
-    from convoy_runtime.config import load_settings
-    from convoy_runtime.proc import install_stop_signals
-    from convoy_runtime.sim.world import run_world
-    from convoy_runtime.sim.world_config import WorldSettings
+    from convoy_runtime.engine.config import load_settings
+    from convoy_runtime.engine.proc import install_stop_signals
+    from convoy_runtime.tools.sim.world import run_world
+    from convoy_runtime.tools.sim.world_config import WorldSettings
 
     try:
         settings = load_settings(WorldSettings, config)
@@ -106,8 +106,8 @@ def demo(
 
       convoy demo --explore        # map the unknown room, pass goals A-D
     """
-    from convoy_runtime.demo import DemoOptions, demo_ok, run_demo
-    from convoy_runtime.proc import install_stop_signals
+    from convoy_runtime.engine.proc import install_stop_signals
+    from convoy_runtime.tools.demo import DemoOptions, demo_ok, run_demo
 
     setup_logging("WARNING")
     stop = threading.Event()
@@ -122,7 +122,7 @@ def demo(
                        course="lab-loop" if topology else "lab")
     try:
         if explore:
-            from convoy_runtime.explore import ExploreOptions, run_explore
+            from convoy_runtime.tools.explore import ExploreOptions, run_explore
 
             report = run_explore(ExploreOptions(
                 followers=followers, out_dir=out, seed=seed, controller=controller,
@@ -145,7 +145,7 @@ def bench_bus(
 
     Example: convoy bench bus --json
     """
-    from convoy_runtime.bench.bus import print_bus_bench, run_bus_bench
+    from convoy_runtime.tools.bench.bus import print_bus_bench, run_bus_bench
 
     result = run_bus_bench(samples=samples)
     if as_json:
@@ -189,7 +189,7 @@ def bench_control(
 
       convoy bench control --scenario my-course.toml --controller paper --json --plot out.png
     """
-    from convoy_runtime.bench.control import main as control_main
+    from convoy_runtime.tools.bench.control import main as control_main
 
     if follows not in (None, "path", "pose"):
         fail(f"--follows must be path or pose, not {follows!r}")
@@ -216,7 +216,7 @@ def bench_localization(
 
     Example: convoy bench localization --followers 10 --error-bound 0.1 --plot fig4.png
     """
-    from convoy_runtime.bench.localization import main as loc_main
+    from convoy_runtime.tools.bench.localization import main as loc_main
 
     loc_main(followers, error_bound, seed, as_json=as_json, plot=plot)
 
@@ -242,7 +242,7 @@ def bench_camera(
     """
     from rich.progress import Progress
 
-    from convoy_runtime.bench.camera import print_camera_bench, run_camera_bench
+    from convoy_runtime.tools.bench.camera import print_camera_bench, run_camera_bench
 
     if rate_hz is not None and rate_hz <= 0:
         fail(f"--rate-hz must be positive, not {rate_hz}")
@@ -268,7 +268,7 @@ def bench_agent(
     """
     from rich.progress import Progress
 
-    from convoy_runtime.bench.agent import print_agent_bench, run_agent_bench
+    from convoy_runtime.tools.bench.agent import print_agent_bench, run_agent_bench
 
     try:
         with Progress(transient=True, disable=as_json) as progress:

@@ -1,6 +1,6 @@
 """Deployment commands: ``convoy bundle`` and ``convoy health``.
 
-``bundle`` builds the offline wheelhouse for the robots (:mod:`convoy_runtime.bundle`).
+``bundle`` builds the offline wheelhouse for the robots (:mod:`convoy_runtime.tools.bundle`).
 ``health`` is the container healthcheck: it looks for liveliness tokens through the router and
 for listening TCP ports without ever connecting to them (a connection to a virtual Arduino's
 port would take it over and reset it).
@@ -13,8 +13,8 @@ from typing import Annotated
 
 import typer
 
-from convoy_runtime.cli.main import SETUP, app, fail
-from convoy_runtime.errors import ConvoyError
+from convoy_runtime.cli.app import SETUP, app, fail
+from convoy_runtime.engine.errors import ConvoyError
 
 
 @app.command(rich_help_panel=SETUP)
@@ -35,7 +35,7 @@ def bundle(
 
     Example: convoy bundle --platform linux_armv7l --out convoy-pi
     """
-    from convoy_runtime.bundle import build_bundle
+    from convoy_runtime.tools.bundle import build_bundle
 
     try:
         result = build_bundle(out, platform=platform, python=python, source=source,
@@ -91,8 +91,8 @@ def health(
         open_ports = _listening_ports()
         missing += [f"port {p} not listening" for p in listening if p not in open_ports]
     if alive:
-        from convoy_runtime.bus.zenoh_bus import ZenohBus
-        from convoy_runtime.config import ProcessSettings, load_settings
+        from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+        from convoy_runtime.engine.config import ProcessSettings, load_settings
         from protocols.keys import fleet_key, robot_key
 
         try:

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from convoy_runtime.cli.main import bench_app, fail, setup_logging
+from convoy_runtime.cli.app import bench_app, fail, setup_logging
 
 
 @bench_app.command("faults")
@@ -39,7 +39,11 @@ def bench_faults(
 
       convoy bench faults --fault router_restart --fault link_blackhole --out /tmp/faults
     """
-    from convoy_runtime.bench.faults import FAULTS_BY_NAME, print_faults_bench, run_faults_bench
+    from convoy_runtime.tools.bench.faults import (
+        FAULTS_BY_NAME,
+        print_faults_bench,
+        run_faults_bench,
+    )
 
     unknown = [name for name in fault or () if name not in FAULTS_BY_NAME]
     if unknown:

@@ -16,7 +16,7 @@ from typing import Annotated, Any, NoReturn
 import typer
 
 from convoy_runtime import __version__
-from convoy_runtime.errors import ConvoyError
+from convoy_runtime.engine.errors import ConvoyError
 
 app = typer.Typer(
     name="convoy",
@@ -85,14 +85,14 @@ _ROLES = ("leader", "follower", "router", "world", "offboard")
 
 
 def _settings_class(role: str) -> type[Any]:
-    from convoy_runtime import config
+    from convoy_runtime.engine import config
 
     if role in ("leader", "follower"):
         return config.AgentSettings
     if role == "router":
         return config.RouterSettings
     if role == "world":
-        from convoy_runtime.sim.world_config import WorldSettings
+        from convoy_runtime.tools.sim.world_config import WorldSettings
 
         return WorldSettings
     if role == "offboard":
@@ -129,7 +129,7 @@ def config_check(
 
     Example: convoy config check robots/examples/r1.toml
     """
-    from convoy_runtime.config import load_settings
+    from convoy_runtime.engine.config import load_settings
 
     chosen = role or _guess_role(file)
     try:
@@ -147,7 +147,7 @@ def config_dump(
 
     Example: convoy config dump --role leader > r0.toml
     """
-    from convoy_runtime.config import dump_default_toml
+    from convoy_runtime.engine.config import dump_default_toml
 
     overrides: dict[str, object] = {}
     if role == "leader":
@@ -180,13 +180,13 @@ def doctor(
 
     Example: convoy doctor --endpoint tcp/192.168.1.10:7447
     """
-    from convoy_runtime.doctor import run_doctor
+    from convoy_runtime.tools.doctor import run_doctor
 
     report = run_doctor(endpoint=endpoint, timeout_s=timeout_s)
     if as_json:
         typer.echo(json.dumps(report, indent=2))
     else:
-        from convoy_runtime.doctor import print_doctor
+        from convoy_runtime.tools.doctor import print_doctor
 
         print_doctor(report)
     if not report["ok"]:
@@ -210,8 +210,8 @@ def router(
 
     Example: convoy router --listen tcp/0.0.0.0:7447
     """
-    from convoy_runtime.config import RouterSettings, load_settings
-    from convoy_runtime.router import run_router
+    from convoy_runtime.engine.config import RouterSettings, load_settings
+    from convoy_runtime.tools.router import run_router
 
     try:
         settings = load_settings(RouterSettings, config)
@@ -221,7 +221,7 @@ def router(
             )
         setup_logging(settings.log_level)
         stop = threading.Event()
-        from convoy_runtime.proc import install_stop_signals
+        from convoy_runtime.engine.proc import install_stop_signals
 
         install_stop_signals(stop)
         run_router(settings, stop=stop)
@@ -259,6 +259,6 @@ def _register_optional_commands() -> None:
 if __name__ == "__main__":
     # Run the importable module's app (not this __main__ copy), so that the commands
     # registered by convoy_runtime.cli.commands are on it.
-    from convoy_runtime.cli.main import main as _main
+    from convoy_runtime.cli.app import main as _main
 
     _main()

@@ -14,8 +14,8 @@ from typing import Annotated
 
 import typer
 
-from convoy_runtime.cli.main import RUN, app, bench_app, fail, setup_logging
-from convoy_runtime.errors import ConvoyError
+from convoy_runtime.cli.app import RUN, app, bench_app, fail, setup_logging
+from convoy_runtime.engine.errors import ConvoyError
 
 
 @app.command(rich_help_panel=RUN)
@@ -32,8 +32,8 @@ def offboard(
 
     Example: convoy offboard --config offboard.toml   (convoy config dump --role offboard)
     """
-    from convoy_runtime.config import load_settings
-    from convoy_runtime.proc import install_stop_signals
+    from convoy_runtime.engine.config import load_settings
+    from convoy_runtime.engine.proc import install_stop_signals
     from offboard.settings import OffboardSettings
 
     try:
@@ -82,11 +82,11 @@ def bench_mapper(
         fail("give exactly one of --log FILE or --sim")
     try:
         if sim:
-            from convoy_runtime.bench.mapper_sim import run_mapper_bench_sim
+            from convoy_runtime.tools.bench.mapper_sim import run_mapper_bench_sim
 
             figures = run_mapper_bench_sim(seed=seed)
         else:
-            from convoy_runtime.bench.mapper import run_mapper_bench_log
+            from convoy_runtime.tools.bench.mapper import run_mapper_bench_log
 
             assert log is not None
             figures = run_mapper_bench_log(
@@ -110,7 +110,7 @@ def bench_planner(
 
     Example: convoy bench planner --json
     """
-    from convoy_runtime.bench.planner import run_planner_bench
+    from convoy_runtime.tools.bench.planner import run_planner_bench
 
     _print(dict(run_planner_bench(seed=seed, n_plans=plans)), as_json, "planner")
 

@@ -3,7 +3,7 @@
 
 Every command connects to the local router ``tcp/127.0.0.1:7447`` unless given ``--connect
 ENDPOINT`` or ``--config FILE`` (a ProcessSettings TOML), shows progress while it runs and
-ends with one summary line. Implementations live in :mod:`convoy_runtime.operator`, imported
+ends with one summary line. Implementations live in :mod:`convoy_runtime.tools.operator`, imported
 inside each command.
 """
 
@@ -16,12 +16,12 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from convoy_runtime.cli.main import OPERATE, app, fail, setup_logging
-from convoy_runtime.errors import ConvoyError
+from convoy_runtime.cli.app import OPERATE, app, fail, setup_logging
+from convoy_runtime.engine.errors import ConvoyError
 
 if TYPE_CHECKING:
-    from convoy_runtime.bus.zenoh_bus import ZenohBus
-    from convoy_runtime.config import ProcessSettings
+    from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+    from convoy_runtime.engine.config import ProcessSettings
 
 ConnectOpt = Annotated[
     str | None, typer.Option("--connect", help="Router endpoint (default tcp/127.0.0.1:7447).")
@@ -36,7 +36,7 @@ FleetOpt = Annotated[
 
 def _connect(config: Path | None, connect: str | None, fleet: str | None,
              node_id: str) -> tuple[ProcessSettings, ZenohBus]:
-    from convoy_runtime.operator import load_operator_settings, open_operator_bus
+    from convoy_runtime.tools.operator import load_operator_settings, open_operator_bus
 
     setup_logging("WARNING")
     try:
@@ -54,7 +54,7 @@ def _console(stderr: bool = False) -> Any:
 
 
 def _stop_on_signals() -> threading.Event:
-    from convoy_runtime.proc import install_stop_signals
+    from convoy_runtime.engine.proc import install_stop_signals
 
     stop = threading.Event()
     install_stop_signals(stop)
@@ -89,7 +89,7 @@ def status(
 
       convoy status --robot r0 --robot r1 --json     # exit 1 if r0 or r1 is absent
     """
-    from convoy_runtime.operator.status import (
+    from convoy_runtime.tools.operator.status import (
         StatusBoard,
         render_table,
         snapshot_json,
@@ -156,8 +156,8 @@ def record(
     """
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from convoy_runtime.operator.record import format_bytes
-    from convoy_runtime.operator.record import record as run_record
+    from convoy_runtime.tools.operator.record import format_bytes
+    from convoy_runtime.tools.operator.record import record as run_record
 
     settings, bus = _connect(config, connect, fleet, "operator-record")
     stop = _stop_on_signals()
@@ -207,8 +207,8 @@ def replay(
     """
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from convoy_runtime.operator.record import format_bytes, recording_info
-    from convoy_runtime.operator.replay import replay as run_replay
+    from convoy_runtime.tools.operator.record import format_bytes, recording_info
+    from convoy_runtime.tools.operator.replay import replay as run_replay
 
     try:
         info = recording_info(path)
@@ -261,7 +261,7 @@ def viz(
 
       convoy viz --port 8766 --mcap view.mcap --fleet lab
     """
-    from convoy_runtime.operator.viz import start_viz
+    from convoy_runtime.tools.operator.viz import start_viz
 
     settings, bus = _connect(config, connect, fleet, "operator-viz")
     stop = _stop_on_signals()
@@ -298,7 +298,7 @@ def report(
 
     Example: convoy report run.mcap --out report/
     """
-    from convoy_runtime.report import report_recording
+    from convoy_runtime.tools.report import report_recording
 
     console = _console()
     try:
@@ -319,7 +319,7 @@ def report(
 
 def _order(action_name: str, robots: list[str] | None, fleet: str | None, connect: str | None,
            config: Path | None, reason: str, timeout_s: float) -> None:
-    from convoy_runtime.operator.commands import send_order
+    from convoy_runtime.tools.operator.commands import send_order
     from protocols.messages import OperatorAction
 
     action = OperatorAction(action_name)
@@ -437,7 +437,7 @@ def pose(
     """
     import math
 
-    from convoy_runtime.operator.commands import send_pose
+    from convoy_runtime.tools.operator.commands import send_pose
     from protocols.messages import POSITION_LIMIT_M, Pose2D, wrap_angle
 
     if start == (xy is not None):
@@ -504,7 +504,7 @@ def goal(
 
       convoy goal --xy 1.0,2.0 --xy 3.5,0.5
     """
-    from convoy_runtime.operator.commands import goals_by_name, goals_from_xy, send_goals
+    from convoy_runtime.tools.operator.commands import goals_by_name, goals_from_xy, send_goals
 
     if bool(names) == bool(xy):
         fail("give goal names (convoy goal A B) or --xy X,Y points, one of the two")

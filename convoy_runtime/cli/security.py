@@ -11,8 +11,8 @@ from typing import Annotated
 
 import typer
 
-from convoy_runtime.cli.main import SETUP, app, fail
-from convoy_runtime.errors import ConvoyError
+from convoy_runtime.cli.app import SETUP, app, fail
+from convoy_runtime.engine.errors import ConvoyError
 
 certs_app = typer.Typer(
     help=(
@@ -46,7 +46,7 @@ def certs_init(
 
     Example: convoy certs init --dir certs --fleet lab
     """
-    from convoy_runtime.security import init_ca
+    from convoy_runtime.tools.security import init_ca
 
     try:
         path = init_ca(directory, fleet=fleet, days=days, force=force)
@@ -73,7 +73,7 @@ def certs_issue(
 
     Example: convoy certs issue router --role router --host 192.168.1.10 --host convoy-laptop
     """
-    from convoy_runtime.security import Role, issue_cert
+    from convoy_runtime.tools.security import Role, issue_cert
 
     try:
         chosen = Role(role)
@@ -107,7 +107,7 @@ def certs_acl(
 
     Example: convoy certs acl --fleet lab --robots r0,r1,r2,r3,r4 --operators laptop
     """
-    from convoy_runtime.security import build_acl, write_acl
+    from convoy_runtime.tools.security import build_acl, write_acl
 
     try:
         acl = build_acl(fleet, _names(robots), offboard=_names(offboard),
@@ -128,7 +128,7 @@ def certs_list(
 
     Example: convoy certs list --dir certs
     """
-    from convoy_runtime.security import list_certs
+    from convoy_runtime.tools.security import list_certs
 
     if not directory.is_dir():
         fail(f"{directory} is not a directory")

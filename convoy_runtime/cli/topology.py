@@ -2,7 +2,7 @@
 ``convoy bench topology``.
 
 An operation is checked locally first, on the topology the command reads from the bus, with
-the manager's own state machine (:class:`convoy_runtime.topology.TopologyCore`): an operation
+the manager's own state machine (:class:`convoy_runtime.engine.topology.TopologyCore`): an operation
 that does not apply fails at once with the reason. Otherwise the command publishes a
 :class:`TopologyRequest` to ``topology/request`` and waits until the authority publishes the
 columns it predicted (exit 1 if it does not within ``--timeout``).
@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from convoy_runtime.cli.main import OPERATE, RUN, app, bench_app, fail, setup_logging
-from convoy_runtime.errors import ConvoyError
+from convoy_runtime.cli.app import OPERATE, RUN, app, bench_app, fail, setup_logging
+from convoy_runtime.engine.errors import ConvoyError
 
 if TYPE_CHECKING:
     from protocols.messages import ConvoyTopology, TopologyRequest
@@ -42,7 +42,7 @@ TimeoutOpt = Annotated[
 
 
 def _bus(config: Path | None, connect: str | None, fleet: str | None) -> tuple[str, Any]:
-    from convoy_runtime.operator import load_operator_settings, open_operator_bus
+    from convoy_runtime.tools.operator import load_operator_settings, open_operator_bus
 
     setup_logging("WARNING")
     try:
@@ -74,7 +74,7 @@ def request_and_wait(bus: Any, fleet: str, req: TopologyRequest, *, timeout_s: f
         TopologyError: no topology on the bus, the operation does not apply, or the authority
             did not publish the result within ``timeout_s``.
     """
-    from convoy_runtime.topology import TopologyCore, TopologyError
+    from convoy_runtime.engine.topology import TopologyCore, TopologyError
     from protocols.keys import fleet_key
     from protocols.messages import ConvoyTopology
 
@@ -115,7 +115,7 @@ def _columns_text(topo: ConvoyTopology) -> str:
 
 def _run(req_fn: Any, config: Path | None, connect: str | None, fleet: str | None,
          timeout_s: float) -> None:
-    from convoy_runtime.topology import TopologyError
+    from convoy_runtime.engine.topology import TopologyError
 
     fleet_id, bus = _bus(config, connect, fleet)
     try:
@@ -255,8 +255,8 @@ def topology_serve(
 
     Example: convoy topology serve --robots r0,r1,r2,r3 --connect tcp/192.168.1.10:7447
     """
-    from convoy_runtime.proc import install_stop_signals
-    from convoy_runtime.topology import TopologyManager
+    from convoy_runtime.engine.proc import install_stop_signals
+    from convoy_runtime.engine.topology import TopologyManager
 
     fleet_id, bus = _bus(config, connect, fleet)
     setup_logging("INFO")
@@ -286,7 +286,7 @@ def bench_topology(
 
     Example: convoy bench topology --scenario leave-middle --json
     """
-    from convoy_runtime.bench.topology import main as topology_main
+    from convoy_runtime.tools.bench.topology import main as topology_main
 
     try:
         results = topology_main(scenario, as_json=as_json)

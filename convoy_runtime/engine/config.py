@@ -1,0 +1,560 @@
+"""Configuration: one TOML file per process, overridden by ``CONVOY_`` environment variables.
+
+Precedence (highest first): environment, file, defaults. Nested keys use ``__`` in the
+environment: ``CONVOY_ZENOH__CONNECT='["tcp/10.0.0.1:7447"]'`` overrides ``[zenoh] connect``,
+``CONVOY_CONTROL__K1=0.8`` overrides ``[control] k1``. Lists and tables in the environment are
+JSON.
+
+Unknown keys and bad values are errors: :class:`ConfigError` names the key, the value and
+where it came from (the file, or the environment variable).
+
+::
+
+    settings = load_settings(AgentSettings, Path("r1.toml"))
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Annotated, Any, Literal, TypeVar
+
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+)
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    SettingsError,
+)
+
+from convoy_runtime.engine.errors import ConfigError
+from protocols.errors import KeySpaceError
+from protocols.keys import validate_id
+
+ENV_PREFIX = "CONVOY_"
+ENV_DELIMITER = "__"
+
+
+def _id_validator(what: str) -> AfterValidator:
+    def check(value: str) -> str:
+        try:
+            return validate_id(value, what=what)
+        except KeySpaceError as exc:
+            raise ValueError(str(exc)) from None
+
+    return AfterValidator(check)
+
+
+FleetId = Annotated[str, _id_validator("fleet id")]
+"""A fleet id as the key space allows it (``protocols.keys.validate_id``)."""
+RobotId = Annotated[str, _id_validator("robot id")]
+"""A robot id as the key space allows it (not a reserved fleet-level name)."""
+
+
+class Section(BaseModel):
+    """Base of every config section: unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid", validate_default=True)
+
+
+def _endpoint(value: str) -> str:
+    proto, sep, rest = value.partition("/")
+    if not sep or proto not in {"tcp", "udp", "tls", "quic", "ws", "unixsock-stream"} or not rest:
+        raise ValueError(
+            f"{value!r} is not a Zenoh endpoint such as 'tcp/127.0.0.1:7447' or "
+            "'tls/router.local:7447'"
+        )
+    return value
+
+
+Endpoint = Annotated[str, Field(min_length=5)]
+
+
+class TlsSettings(Section):
+    """Mutual TLS with the fleet CA (``convoy certs init`` / ``convoy certs issue NAME``)."""
+
+    enabled: bool = Field(False, description="Use mutual TLS on every link (secure mode).")
+    ca_file: Path = Field(Path("certs/ca.pem"), description="The fleet CA certificate.")
+    cert_file: Path = Field(Path("certs/node.pem"), description="This node's certificate.")
+    key_file: Path = Field(Path("certs/node.key"), description="This node's private key.")
+    verify_name_on_connect: bool = Field(
+        False, description="Check the router certificate's name against the endpoint host."
+    )
+
+
+class ZenohSettings(Section):
+    """How this process joins the Zenoh network."""
+
+    mode: Literal["client", "peer", "router"] = Field(
+        "client", description="Robots and tools are clients of the router."
+    )
+    connect: list[Endpoint] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"],
+        description="Router endpoints to connect to, e.g. 'tcp/192.168.1.10:7447'.",
+    )
+    listen: list[Endpoint] = Field(
+        default_factory=list, description="Endpoints to listen on (routers: 'tcp/0.0.0.0:7447')."
+    )
+    multicast_scouting: bool = Field(
+        False, description="Find peers by UDP multicast (off: explicit endpoints only)."
+    )
+    lease_ms: int = Field(1000, ge=100, le=60000, description="Link lease: a silent peer is "
+                          "declared gone after this long.")
+    keep_alive: int = Field(4, ge=1, le=20, description="Keep-alive messages per lease.")
+    connect_timeout_ms: int = Field(
+        -1, ge=-1,
+        description="How long a client waits for the router at start (-1: until it answers, "
+        "retrying every 2 s; SIGTERM still stops the wait).",
+    )
+    exit_on_connect_failure: bool = Field(
+        False, description="Tools: fail at start (after one attempt) instead of waiting "
+        "for an unreachable router.",
+    )
+    tls: TlsSettings = Field(default_factory=TlsSettings)
+    access_control_file: Path | None = Field(
+        None, description="Routers only: JSON access-control rules (see 'convoy certs acl')."
+    )
+    extra: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Raw Zenoh config entries, path → value, for what the other keys lack.",
+    )
+
+    @field_validator("connect", "listen")
+    @classmethod
+    def _endpoints(cls, values: list[str]) -> list[str]:
+        return [_endpoint(v) for v in values]
+
+
+class GeometrySettings(Section):
+    """The robot's body, wheels and limits."""
+
+    wheel_radius_m: float = Field(0.033, gt=0, description="Driven wheel radius.")
+    wheel_base_m: float = Field(0.16, gt=0, description="Distance between the driven wheels.")
+    ticks_per_rev: int = Field(1440, gt=0, description="Encoder counts per wheel revolution.")
+    radius_m: float = Field(0.1, gt=0, description="Radius of the circle enclosing the body.")
+    max_v_mps: float = Field(0.3, gt=0, le=1.0, description="Forward speed limit.")
+    max_omega_radps: float = Field(2.0, gt=0, le=6.0, description="Yaw-rate limit.")
+    max_accel_mps2: float = Field(0.5, gt=0, description="Forward acceleration limit.")
+    max_alpha_radps2: float = Field(6.0, gt=0, description="Yaw acceleration limit.")
+
+
+class SerialSettings(Section):
+    """The Arduino's serial link (any pyserial URL)."""
+
+    port: str = Field(
+        "socket://127.0.0.1:7101",
+        description="'/dev/convoy-arduino' on a robot, 'socket://HOST:PORT' in simulation.",
+    )
+    baudrate: int = Field(115200, gt=0, description="Serial speed (ignored for socket://).")
+    hello_timeout_s: float = Field(5.0, gt=0, description="How long to wait for the boot HELLO.")
+
+
+class LidarSettings(Section):
+    """The leader's Hokuyo URG-04LX (leave ``port`` empty on robots without one)."""
+
+    port: str = Field("", description="'/dev/convoy-lidar', 'socket://HOST:PORT', or '' (none).")
+    baudrate: int = Field(115200, gt=0, description="Serial speed (ignored for socket://).")
+    mount_x_m: float = Field(0.05, description="Scanner position ahead of the wheel axle.")
+    scan_latency_s: float = Field(
+        0.1, ge=0, le=1.0,
+        description="From a scan's measurement to its arrival (one scan period on a URG-04LX); "
+        "the odometry pose sent with the scan is taken this far back.",
+    )
+
+
+class ControlSettings(Section):
+    """The follower's control law (see ``convoy bench control``)."""
+
+    controller: str = Field(
+        "default", description="'default' (tracking law), 'paper' (law (5)) or 'direct'."
+    )
+    follows: Literal["path", "pose"] | None = Field(
+        None, description="What the law tracks: 'path' (the reference points the robot ahead "
+        "hands down, the leader's path) or 'pose' (its poses); unset: the law's own choice "
+        "(path for 'default', pose for 'paper' and 'direct').",
+    )
+    k1: float = Field(1.0, gt=0, description="Gain on the along-track error (paper's k1).")
+    k2: float = Field(1.0, gt=0, description="Gain on the heading error (paper's k2).")
+    delay_s: float = Field(2.0, gt=0, le=60, description="The time delay T behind the robot ahead.")
+    safety_distance_m: float = Field(
+        0.15, ge=0, description="Never closer than this to the robot ahead (body to body)."
+    )
+    rate_hz: float = Field(20.0, gt=0, le=200, description="Control loop rate.")
+    history_s: float = Field(30.0, gt=0, description="How much predecessor history to keep.")
+
+
+class SafetySettings(Section):
+    """Bounds of the safety chain (README, "Safety and security")."""
+
+    cmd_ttl_ms: int = Field(
+        250, ge=20, le=300,
+        description="TTL of each SET_WHEELS frame: the board stops this long after the last "
+        "(≤ 300 ms with the board's 10 ms step).",
+    )
+    loop_stall_s: float = Field(0.2, gt=0, description="A control loop late by this stops.")
+    stall_recover_s: float = Field(
+        1.0, ge=0,
+        description="A stall of the loop at most this late, or a trip of the board's watchdog, "
+        "with no other fault and none in the last 10 s, goes on by itself through READY; "
+        "anything else latches HOLD (below loop_stall_s, e.g. 0: every stall and trip latches).",
+    )
+    predecessor_degraded_s: float = Field(
+        0.5, gt=0, description="Predecessor data this old: widen the gap and slow down."
+    )
+    predecessor_hold_s: float = Field(
+        1.5, gt=0, description="Predecessor data this old: controlled stop, HOLD (latched)."
+    )
+    planner_silent_s: float = Field(2.0, gt=0, description="Leader: no plan/commands → HOLD.")
+    scan_stale_s: float = Field(2.0, gt=0, description="Leader: latest scan this old → stop.")
+    decel_mps2: float = Field(0.5, gt=0, description="Deceleration of a controlled stop.")
+
+
+class LeaderSettings(Section):
+    """Where the leader's motion comes from."""
+
+    source: Literal["course", "bus", "planner"] = Field(
+        "course",
+        description="'course': a scripted velocity profile; 'bus': velocity commands on its "
+        "cmd key; 'planner': track the offboard planner's path.",
+    )
+    course: str = Field(
+        "lab", description="A course name shipped with the project, or a path to a TOML file."
+    )
+    start_delay_s: float = Field(
+        3.0, ge=0, description="Wait this long after the convoy is ready before moving."
+    )
+    cruise_mps: float = Field(0.2, gt=0, description="'planner': speed along the path.")
+    lookahead_m: float = Field(
+        0.35, gt=0, description="'planner': pure-pursuit lookahead distance along the path."
+    )
+    plan_slow_s: float = Field(
+        0.8, gt=0, description="'planner': a plan this old makes the leader slow down..."
+    )
+    plan_stop_s: float = Field(
+        1.5, gt=0, description="...and this old, stop (before the supervisor's HOLD)."
+    )
+    correction_blend_s: float = Field(
+        1.0, ge=0, description="A new map correction is blended into the pose over this long."
+    )
+    obstacle_margin_m: float = Field(
+        0.1, ge=0, description="Stop when a scan return ahead is within v²/(2a) + this."
+    )
+    corridor_margin_m: float = Field(
+        0.03, ge=0, description="Half-width of the checked corridor: body radius + this."
+    )
+
+
+class InitialPoseSettings(Section):
+    """Where the robot stands at start, in the shared map frame (the leader's start is 0,0,0
+    by convention). Followers dead-reckon from here."""
+
+    x_m: float = Field(0.0, description="Start position x.")
+    y_m: float = Field(0.0, description="Start position y.")
+    yaw_rad: float = Field(0.0, description="Start heading (counter-clockwise from +x).")
+
+
+class StateSettings(Section):
+    """Where the agent keeps its last pose, so that a restart mid-run resumes from it
+    (``robots/pose_store.py``, ``docs/safety.md``)."""
+
+    dir: Path | None = Field(
+        None, description="Directory of the state file <robot>.pose.json; unset: no file, and "
+        "every start is a fresh start from initial_pose (simulations, tests)."
+    )
+    resume_window_s: float = Field(
+        60.0, gt=0, le=3600, description="A moving robot's stored pose is resumed from only "
+        "when saved this recently (by the same boot); an older one leaves the pose unknown."
+    )
+
+
+class PublishSettings(Section):
+    """Rates of what the agent publishes."""
+
+    pose_rate_hz: float = Field(20.0, ge=1, le=100, description="PoseEstimate and Odometry.")
+    status_rate_hz: float = Field(2.0, ge=0.1, le=20, description="RobotStatus.")
+
+
+CAMERA_SOURCE_PREFIXES = ("picamera2", "v4l2:", "tcp://")
+"""What a ``[camera] source`` may start with (``robots/camera.py`` opens it)."""
+
+
+class CameraSettings(Section):
+    """The on-board camera (the paper's ``raspicam_node`` on the last follower); extra
+    ``camera`` for picamera2 / OpenCV."""
+
+    source: str = Field(
+        "",
+        description="'' (no camera), 'picamera2' (Pi camera), 'v4l2:/dev/video0' (or a V4L2 "
+        "index or any URL OpenCV opens), 'tcp://HOST:PORT' (the world's simulated camera).",
+    )
+    rate_hz: float = Field(2.0, gt=0, le=30, description="Frames published per second.")
+    width: int = Field(320, ge=16, le=4096, description="Image width in pixels.")
+    height: int = Field(240, ge=16, le=4096, description="Image height in pixels.")
+    quality: int = Field(70, ge=1, le=95, description="JPEG quality (re-encoded sources).")
+    timeout_s: float = Field(
+        2.0, gt=0, le=30, description="A grab that takes longer than this is an error."
+    )
+    reconnect_s: float = Field(
+        2.0, gt=0, le=60, description="Wait this long before reopening a failed camera."
+    )
+
+    @field_validator("source")
+    @classmethod
+    def _source(cls, value: str) -> str:
+        if value and not value.startswith(CAMERA_SOURCE_PREFIXES):
+            raise ValueError(
+                f"{value!r} is not a camera source: use '', 'picamera2', 'v4l2:/dev/video0' "
+                "or 'tcp://HOST:PORT'"
+            )
+        return value
+
+
+class ProcessSettings(BaseSettings):
+    """Settings every process shares: the fleet it belongs to, its Zenoh link, logging."""
+
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX,
+        env_nested_delimiter=ENV_DELIMITER,
+        extra="forbid",
+        validate_default=True,
+        case_sensitive=False,
+    )
+
+    fleet: FleetId = Field("demo", description="Fleet id: the <fleet> chunk of every key.")
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(
+        "INFO", description="Logging threshold (logs go to stderr, one line per event)."
+    )
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        # load_settings passes the TOML file's content as init values; the environment must
+        # beat the file, so it comes first.
+        return (env_settings, init_settings)
+
+
+class AgentSettings(ProcessSettings):
+    """A robot agent (``convoy agent --config r1.toml``)."""
+
+    robot_id: RobotId = Field("r0", description="This robot's id: the <robot> chunk of its keys.")
+    role: Literal["leader", "follower"] = Field(
+        "follower", description="Leads the convoy, or follows the robot ahead."
+    )
+    serial: SerialSettings = Field(default_factory=SerialSettings)
+    lidar: LidarSettings = Field(default_factory=LidarSettings)
+    geometry: GeometrySettings = Field(default_factory=GeometrySettings)
+    control: ControlSettings = Field(default_factory=ControlSettings)
+    safety: SafetySettings = Field(default_factory=SafetySettings)
+    leader: LeaderSettings = Field(default_factory=LeaderSettings)
+    publish: PublishSettings = Field(default_factory=PublishSettings)
+    initial_pose: InitialPoseSettings = Field(default_factory=InitialPoseSettings)
+    state: StateSettings = Field(default_factory=StateSettings)
+    camera: CameraSettings = Field(default_factory=CameraSettings)
+
+
+class RouterSettings(ProcessSettings):
+    """The Zenoh router (``convoy router``)."""
+
+    zenoh: ZenohSettings = Field(
+        default_factory=lambda: ZenohSettings(
+            mode="router", connect=[], listen=["tcp/127.0.0.1:7447"]
+        )
+    )
+
+
+S = TypeVar("S", bound=ProcessSettings)
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except OSError as exc:
+        raise ConfigError(f"config file {path} cannot be read: {exc.strerror}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+
+
+def _env_name(loc: tuple[Any, ...]) -> str:
+    return ENV_PREFIX + ENV_DELIMITER.join(str(p).upper() for p in loc)
+
+
+def _describe(exc: ValidationError, path: Path | None, environ: Mapping[str, str]) -> str:
+    lines = []
+    for err in exc.errors():
+        loc = tuple(err.get("loc", ()))
+        key = ".".join(str(p) for p in loc) or "(root)"
+        env_names = [_env_name(loc[:n]) for n in range(len(loc), 0, -1)]
+        source = next((f"environment variable {n}" for n in env_names
+                       if n in environ or n.lower() in environ), None)
+        if source is None:
+            source = f"file {path}" if path is not None else "defaults"
+        value = err.get("input")
+        shown = "" if err["type"] == "missing" else f" = {value!r}"
+        if err["type"] == "extra_forbidden":
+            lines.append(f"unknown key '{key}' in {source}")
+        else:
+            lines.append(f"'{key}'{shown} in {source}: {err['msg']}")
+    return "invalid configuration:\n  " + "\n  ".join(lines)
+
+
+def load_settings(cls: type[S], path: Path | str | None = None) -> S:
+    """Load ``cls`` from the TOML file ``path`` (optional) and the ``CONVOY_`` environment.
+
+    Raises:
+        ConfigError: the file is missing or not TOML, a key is unknown, or a value is invalid;
+            the message names each offending key, its value and its source.
+    """
+    file_path = Path(path) if path is not None else None
+    data = _read_toml(file_path) if file_path is not None else {}
+    try:
+        return cls(**data)
+    except ValidationError as exc:
+        raise ConfigError(_describe(exc, file_path, os.environ)) from None
+    except SettingsError as exc:
+        names = sorted(n for n in os.environ if n.upper().startswith(ENV_PREFIX))
+        raise ConfigError(
+            f"invalid configuration in the environment ({', '.join(names) or 'none set'}): "
+            f"{exc.__cause__ or exc}; lists and tables must be JSON, e.g. "
+            "CONVOY_ZENOH__CONNECT='[\"tcp/192.168.1.10:7447\"]'"
+        ) from None
+
+
+def dump_default_toml(
+    cls: type[BaseModel], *, header: str = "", overrides: Mapping[str, Any] | None = None
+) -> str:
+    """A commented TOML file of the defaults of ``cls`` (``convoy config dump``).
+
+    ``overrides`` (nested dict) changes some defaults, e.g. ``{"role": "leader"}``. The
+    environment is not read: the dump shows what a file would hold.
+    """
+    out: list[str] = []
+    if header:
+        out.extend(f"# {line}".rstrip() for line in header.splitlines())
+        out.append("")
+    instance = _without_environment(cls).model_validate(dict(overrides or {}))
+    _dump_section(instance, [], out)
+    return "\n".join(out).rstrip() + "\n"
+
+
+def _without_environment(cls: type[BaseModel]) -> type[BaseModel]:
+    """``cls`` reading only the values it is given: a dump shows what a file would hold."""
+    if not issubclass(cls, BaseSettings):
+        return cls
+
+    class FileOnly(cls):  # type: ignore[valid-type,misc]
+        @classmethod
+        def settings_customise_sources(cls, settings_cls: type[BaseSettings],
+                                       init_settings: PydanticBaseSettingsSource,
+                                       *_others: PydanticBaseSettingsSource,
+                                       **_named: PydanticBaseSettingsSource,
+                                       ) -> tuple[PydanticBaseSettingsSource, ...]:
+            return (init_settings,)
+
+    FileOnly.__doc__ = cls.__doc__
+    return FileOnly
+
+
+def _dump_section(model: BaseModel, path: list[str], out: list[str], *,
+                  array: bool = False) -> None:
+    fields = type(model).model_fields
+
+    def kind(name: str) -> str:
+        value = getattr(model, name)
+        if isinstance(value, BaseModel):
+            return "table"
+        if isinstance(value, list) and value and all(isinstance(v, BaseModel) for v in value):
+            return "array"
+        return "scalar"
+
+    if path:
+        doc = (type(model).__doc__ or "").strip().splitlines()
+        out.append("")
+        if doc:
+            out.append(f"# {doc[0]}")
+        out.append(f"[[{'.'.join(path)}]]" if array else f"[{'.'.join(path)}]")
+    for name, info in fields.items():
+        if kind(name) != "scalar":
+            continue
+        value = getattr(model, name)
+        if info.description:
+            out.append(f"# {info.description}")
+        if value is None:
+            out.append(f"# {name} =")
+        else:
+            out.append(f"{name} = {_toml_value(value)}")
+    for name in fields:
+        if kind(name) == "table":
+            _dump_section(getattr(model, name), [*path, name], out)
+        elif kind(name) == "array":
+            for item in getattr(model, name):
+                _dump_section(item, [*path, name], out, array=True)
+
+
+def to_toml(data: Mapping[str, Any]) -> str:
+    """Write a plain nested dict as TOML: dicts become tables, lists of dicts arrays of tables.
+
+    Used to write the config files a launcher generates (demo, tests); the result is checked
+    by parsing it back.
+    """
+    out: list[str] = []
+    _write_table(data, [], out)
+    text = "\n".join(out).strip() + "\n"
+    tomllib.loads(text)
+    return text
+
+
+def _write_table(data: Mapping[str, Any], path: list[str], out: list[str]) -> None:
+    def is_tables(v: Any) -> bool:
+        return isinstance(v, list) and bool(v) and all(isinstance(i, Mapping) for i in v)
+
+    for key, value in data.items():
+        if not isinstance(value, Mapping) and not is_tables(value):
+            out.append(f"{key} = {_toml_value(value)}")
+    for key, value in data.items():
+        if isinstance(value, Mapping):
+            out.extend(["", f"[{'.'.join([*path, key])}]"])
+            _write_table(value, [*path, key], out)
+        elif is_tables(value):
+            for item in value:
+                out.extend(["", f"[[{'.'.join([*path, key])}]]"])
+                _write_table(item, [*path, key], out)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else ("inf" if value > 0 else "-inf")
+    if isinstance(value, Path):
+        return _toml_value(str(value))
+    if isinstance(value, str):
+        escaped = value.replace("\\", "\\\\").replace('"', '\\"')
+        return f'"{escaped}"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
+    raise TypeError(f"cannot write {type(value).__name__} as TOML")

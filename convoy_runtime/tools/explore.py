@@ -1,0 +1,321 @@
+"""``convoy demo --explore``: the paper's experiment A with the convoy behind the leader.
+
+The fleet comes from the shared launcher (:mod:`convoy_runtime.tools.launch`): router, world (the
+unknown ``room`` map; the leader carries a virtual URG-04LX), the offboard service (mapper +
+planner) and one agent per robot, as separate processes on loopback. The leader's source is
+``planner``: it tracks the offboard path while the operator's goals A, B, C, D (the map's
+``[[goal]]`` entries) are sent once the convoy is up; the followers keep the convoy behind it.
+The run ends when every goal is reported reached or unreachable (or at the time cap). It
+writes, in the output folder, ``report.json`` (the convoy report plus ``goals_reached``,
+``goal_events``, ``map_distance_errors``, ``mapper``) and ``map.png``: the last occupancy grid
+with every robot's ground-truth path and the goals, like the paper's Fig. 8.
+
+Entry point: :func:`run_explore` (``convoy demo --explore`` calls it).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from convoy_runtime.tools.demo import _progress_line, _table
+from convoy_runtime.tools.launch import ROBOT_RADIUS_M, Fleet, FleetOptions, FleetView, plan_fleet
+from convoy_runtime.tools.report import Track, build_report, write_report
+from convoy_runtime.tools.sim.world_map import WorldMap, load_map, shipped_maps
+from protocols.keys import fleet_key, robot_key
+from protocols.messages import (
+    GoalList,
+    GoalState,
+    GoalStatus,
+    OccupancyGrid,
+    PoseEstimate,
+    RobotState,
+)
+
+__all__ = ["ExploreOptions", "map_distance_errors", "plot_map", "run_explore"]
+
+log = logging.getLogger(__name__)
+
+_SETTLED_S = 4.0
+"""After the last goal is settled the convoy keeps running this long (the followers close up)."""
+
+
+@dataclass
+class ExploreOptions:
+    """What ``convoy demo --explore`` runs."""
+
+    followers: int = 4
+    out_dir: Path | None = None
+    fleet: str = "demo"
+    map_name: str = "room"
+    goals: tuple[str, ...] = ("A", "B", "C", "D")
+    start_xy_m: tuple[float, float] = (2.4, 0.6)
+    spacing_m: float = 0.45
+    delay_s: float = 2.0
+    cruise_mps: float = 0.2
+    controller: str = "default"
+    seed: int = 0
+    max_duration_s: float = 170.0
+    headless: bool = True
+    """No live table; a progress line every 5 s."""
+
+    def fleet_options(self) -> FleetOptions:
+        """The fleet this demo starts: the leader with a scanner tracking the planner, the
+        offboard service, the followers behind on a straight line."""
+        return FleetOptions(
+            followers=self.followers, controller=self.controller, delay_s=self.delay_s,
+            fleet=self.fleet, seed=self.seed, map_file=self.map_name,
+            start_x_m=self.start_xy_m[0], start_y_m=self.start_xy_m[1],
+            spacing_m=self.spacing_m, lidar=True, offboard=True,
+            robot_overrides={"r0": {"leader": {"source": "planner",
+                                               "cruise_mps": self.cruise_mps}}})
+
+
+@dataclass
+class _GoalView:
+    """What explore watches beyond the fleet view: goal status, the map, the leader's
+    estimate against its ground truth (updated from transport threads)."""
+
+    fleet: FleetView
+    leader: str
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    goal_events: list[tuple[str, str, str]] = field(default_factory=list)
+    """(goal name, state, reason) in arrival order."""
+    grid: OccupancyGrid | None = None
+    pose_errors_m: list[float] = field(default_factory=list)
+
+    def on_goal(self, rec: Any) -> None:
+        m: GoalStatus = rec.msg
+        with self.lock:
+            self.goal_events.append((m.goal_name, m.state.value, m.reason))
+
+    def on_grid(self, rec: Any) -> None:
+        with self.lock:
+            self.grid = rec.msg
+
+    def on_leader_pose(self, rec: Any) -> None:
+        m: PoseEstimate = rec.msg
+        with self.fleet.lock:
+            track = self.fleet.tracks.get(self.leader)
+            truth = (track.x_m[-1], track.y_m[-1]) if track and track.t_s else None
+        if truth is None:
+            return
+        with self.lock:
+            self.pose_errors_m.append(math.hypot(m.pose.x_m - truth[0], m.pose.y_m - truth[1]))
+
+    def settled(self) -> set[str]:
+        """Goals reported reached or unreachable."""
+        final = (GoalState.REACHED.value, GoalState.UNREACHABLE.value)
+        with self.lock:
+            return {name for name, state, _ in self.goal_events if state in final}
+
+
+def _grid_arrays(grid: OccupancyGrid) -> Any:
+    import numpy as np
+
+    return np.frombuffer(grid.cells, dtype=np.int8).reshape(grid.height, grid.width)
+
+
+def map_distance_errors(grid: OccupancyGrid, world_map: WorldMap) -> dict[str, dict[str, Any]]:
+    """The map's ``[[measure]]`` segments measured on ``grid`` against their true lengths.
+
+    Returns name → ``{true_m, measured_m, error_m, error_pct}`` (None where a wall was not
+    found along the segment).
+    """
+    import numpy as np
+
+    from offboard.grid import OccupancyGrid as LogOddsGrid
+
+    data = _grid_arrays(grid).astype(np.float32)
+    known = data >= 0
+    p = np.clip(data / 100.0, 0.01, 0.99)
+    grid_core = LogOddsGrid(resolution_m=grid.resolution_m, initial_size_m=grid.resolution_m)
+    grid_core.origin_xy_m = (grid.origin_x_m, grid.origin_y_m)
+    grid_core.log_odds = np.where(known, np.log(p / (1.0 - p)), 0.0).astype(np.float32)
+    grid_core.known = known
+    out: dict[str, dict[str, Any]] = {}
+    for m in world_map.measures:
+        measured = grid_core.measure_distance_m((m.x1_m, m.y1_m), (m.x2_m, m.y2_m))
+        if measured is None:
+            out[m.name] = {"true_m": m.true_length_m, "measured_m": None, "error_m": None,
+                           "error_pct": None}
+            continue
+        err = measured - m.true_length_m
+        out[m.name] = {"true_m": m.true_length_m, "measured_m": round(measured, 4),
+                       "error_m": round(err, 4),
+                       "error_pct": round(100.0 * abs(err) / m.true_length_m, 3)}
+    return out
+
+
+def plot_map(grid: OccupancyGrid | None, tracks: dict[str, Track], order: list[str],
+             world_map: WorldMap, goals: list[str], reached: list[str], path: Path) -> Path:
+    """The grid (grey unknown, white free, black occupied), every robot's path and the goals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7.5, 6.5), dpi=110)
+    if grid is not None and grid.width and grid.height:
+        data = _grid_arrays(grid).astype(np.float32)
+        shade = np.where(data < 0, 0.75, 1.0 - data / 100.0)
+        extent = (grid.origin_x_m, grid.origin_x_m + grid.width * grid.resolution_m,
+                  grid.origin_y_m, grid.origin_y_m + grid.height * grid.resolution_m)
+        ax.imshow(shade, origin="lower", extent=extent, cmap="gray", vmin=0.0, vmax=1.0,
+                  interpolation="nearest")
+    for i, rid in enumerate(order):
+        track = tracks.get(rid)
+        if track is None or not track.t_s:
+            continue
+        ax.plot(track.x_m, track.y_m, lw=2.0 if i == 0 else 1.0,
+                label=f"{rid} ({'leader' if i == 0 else 'follower'})")
+    for name in goals:
+        g = world_map.goal(name)
+        ok = name in reached
+        ax.plot(g.x_m, g.y_m, marker="*", ms=14, color="tab:green" if ok else "tab:red")
+        ax.annotate(name, (g.x_m, g.y_m), xytext=(6, 6), textcoords="offset points",
+                    fontsize=12, weight="bold")
+    bounds = world_map.bounds_m()
+    if bounds is not None:
+        ax.set_xlim(bounds[0] - 0.5, bounds[2] + 0.5)
+        ax.set_ylim(bounds[1] - 0.5, bounds[3] + 0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("Explore: map built by the leader, paths of the convoy, goals")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any]:
+    """Run the explore demo until every goal is settled, the cap, or ``stop``; returns the
+    report (also written as ``report.json``, with ``map.png``, in the output folder).
+
+    Raises:
+        RuntimeError: a process did not come up (its log is named).
+    """
+    from rich.console import Console
+    from rich.live import Live
+
+    console = Console()
+    out_dir = opts.out_dir or Path.cwd() / f"convoy-explore-{datetime.now():%Y%m%d-%H%M%S}"
+    world_map = load_map(shipped_maps().get(opts.map_name, Path(opts.map_name)))
+    goal_list = GoalList(goals=tuple(world_map.goal(n) for n in opts.goals), sender="operator")
+    plan = plan_fleet(opts.fleet_options(), out_dir)
+    ids = plan.robot_ids
+    console.print(f"[bold]convoy demo --explore[/]: leader + {opts.followers} followers in the "
+                  f"unknown '{world_map.name}', goals {' '.join(opts.goals)}; output in {out_dir}")
+    fleet = Fleet(plan)
+    seen = _GoalView(fleet.view, ids[0])
+    started = time.monotonic()
+    display = None
+    try:
+        fleet.start(stop=stop)
+        f = opts.fleet
+        fleet.bus.subscribe(fleet_key(f, "goal_status"), GoalStatus, seen.on_goal)
+        fleet.bus.subscribe(fleet_key(f, "map"), OccupancyGrid, seen.on_grid)
+        fleet.bus.subscribe(robot_key(f, ids[0], "pose"), PoseEstimate, seen.on_leader_pose)
+        display = None if opts.headless else Live(console=console, refresh_per_second=4)
+        if display is not None:
+            display.start()
+        _drive(opts, fleet, seen, goal_list, display, console, stop, started)
+    finally:
+        if display is not None:
+            display.stop()
+        fleet.close()
+    return _finish(opts, ids, fleet.view, seen, world_map, out_dir, plan.offboard_stats_file,
+                   time.monotonic() - started)
+
+
+def _drive(opts: ExploreOptions, fleet: Fleet, seen: _GoalView, goal_list: GoalList,
+           display: Any, console: Any, stop: threading.Event, started: float) -> None:
+    """Keep the topology published, send the goals once the convoy is up, watch for the end."""
+    ids = fleet.plan.robot_ids
+    ready = {RobotState.READY.value, RobotState.RUNNING.value}
+    goals_sent = False
+    settled_s: float | None = None
+    last_topology = last_print = 0.0
+    while not stop.is_set():
+        now = time.monotonic()
+        if now - last_topology >= 1.0:
+            fleet.publish_topology()
+            last_topology = now
+        dead = fleet.dead()
+        if dead:
+            log.error("process(es) %s exited; see %s", ", ".join(dead), fleet.group.log_dir)
+            return
+        states = fleet.view.states()
+        done = seen.settled()
+        if not goals_sent and len(states) == len(ids) and set(states.values()) <= ready:
+            fleet.bus.publish(fleet_key(opts.fleet, "goals"), goal_list)
+            goals_sent = True
+            log.info("goals sent: %s", " ".join(opts.goals))
+        if goals_sent and set(opts.goals) <= done:
+            settled_s = settled_s or now
+            if now - settled_s > _SETTLED_S:
+                return
+        if now - started > opts.max_duration_s:
+            log.warning("time cap reached")
+            return
+        phase = (f"exploring (settled: {' '.join(sorted(done)) or 'none'})" if goals_sent
+                 else "waiting for the convoy")
+        if display is not None:
+            display.update(_table(fleet.view, ids, now - started, phase))
+        elif now - last_print >= 5.0:
+            console.print(_progress_line(fleet.view, ids, now - started, phase),
+                          highlight=False, soft_wrap=True)
+            last_print = now
+        stop.wait(0.25)
+
+
+def _finish(opts: ExploreOptions, ids: list[str], view: FleetView, seen: _GoalView,
+            world_map: WorldMap, out_dir: Path, stats_path: Path | None,
+            duration_s: float) -> dict[str, Any]:
+    tracks = view.snapshot()
+    with view.lock:
+        collisions = len(view.collisions)
+    with seen.lock:
+        events = list(seen.goal_events)
+        grid = seen.grid
+        errors_m = list(seen.pose_errors_m)
+    reached = [name for name, state, _ in events if state == GoalState.REACHED.value]
+    mapper: dict[str, Any] = {}
+    if stats_path is not None and stats_path.exists():
+        stats = json.loads(stats_path.read_text())
+        mapper = {k: stats[k] for k in ("scans_processed", "scans_skipped", "scans_rejected",
+                                        "corrections_published", "grids_published",
+                                        "plans_published", "replans_blocked")}
+        if stats["scans_processed"]:
+            mapper["mapper_ms_per_scan"] = round(
+                1000.0 * stats["mapper_time_s"] / stats["scans_processed"], 2)
+        mapper["plan_time_max_ms"] = round(1000.0 * stats["plan_time_max_s"], 1)
+    if errors_m:
+        mapper["leader_pose_error_rms_m"] = round(
+            math.sqrt(sum(e * e for e in errors_m) / len(errors_m)), 4)
+        mapper["leader_pose_error_max_m"] = round(max(errors_m), 4)
+    distance_errors = map_distance_errors(grid, world_map) if grid is not None else {}
+    report = build_report(
+        tracks, ids, radius_m=ROBOT_RADIUS_M, collisions=collisions, duration_s=duration_s,
+        extra={"demo": "explore", "map": world_map.name, "fleet": opts.fleet,
+               "delay_s": opts.delay_s, "controller": opts.controller,
+               "goals": list(opts.goals), "goals_reached": reached,
+               "goal_events": [{"goal": n, "state": s, "reason": r} for n, s, r in events],
+               "map_distance_errors": distance_errors, "mapper": mapper},
+    )
+    write_report(report, out_dir)
+    try:
+        plot_map(grid, tracks, ids, world_map, list(opts.goals), reached, out_dir / "map.png")
+    except ImportError:
+        log.warning("matplotlib is not installed: no map.png")
+    return report

@@ -1,0 +1,1165 @@
+"""The world simulator: differential-drive robots on a map, with virtual devices on TCP.
+
+Two layers, as everywhere in the engine:
+
+- :class:`World` is the pure physics core (no sockets, no threads, no clock): robots integrate
+  their wheel speeds through a first-order motor lag with speed and acceleration limits, wheel
+  slip and a per-side wheel radius bias; each wheel keeps a cumulative integer encoder count;
+  robot–robot (disc–disc) and robot–wall (disc–segment, disc–circle) contacts are detected, a
+  robot that would penetrate an obstacle is stopped against it, and each contact *episode* is
+  reported once. ``World.step(dt_s)`` advances it.
+- :class:`WorldRunner` is the shell: it owns a :class:`World`, serves one virtual Arduino (and
+  optionally one virtual URG-04LX and one simulated camera) per robot on TCP, runs the physics in real time on its own
+  thread, publishes ground truth and collision events on the bus and applies fault-injection
+  orders. :func:`run_world` is the ``convoy world`` process.
+
+Frames and units: map frame, metres, radians counter-clockwise from +x; a robot's pose is the
+centre of its wheel axle, which is also the centre of its body disc.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import math
+import os
+import queue
+import random
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from convoy_runtime.engine.bus.base import Bus, Received, Subscription
+from convoy_runtime.engine.config import GeometrySettings
+from convoy_runtime.engine.errors import ConfigError, DeviceError
+from convoy_runtime.tools.sim.raycast import cast_rays
+from convoy_runtime.tools.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
+from convoy_runtime.tools.sim.virtual_camera import CameraRenderer, VirtualCameraServer
+from convoy_runtime.tools.sim.virtual_urg import VirtualUrg, VirtualUrgServer
+from convoy_runtime.tools.sim.world_config import DynamicsSettings, SimRobot, WorldSettings
+from convoy_runtime.tools.sim.world_map import WorldMap, load_map, open_floor
+from protocols import scip
+from protocols.keys import fleet_key, sim_control_key, sim_events_key, sim_truth_key
+from protocols.messages import (
+    GroundTruth,
+    Pose2D,
+    SimAction,
+    SimControl,
+    SimEvent,
+    SimEventKind,
+    Twist2D,
+    wrap_angle,
+)
+
+__all__ = [
+    "Collision",
+    "RobotParams",
+    "RunnerStats",
+    "World",
+    "WorldRunner",
+    "run_world",
+]
+
+log = logging.getLogger(__name__)
+
+_TWO_PI = 2.0 * math.pi
+
+CONTACT_RELEASE_M = 0.005
+"""A contact episode ends only once the bodies are this far apart (hysteresis): a robot that
+jitters against a wall, or is stopped a fraction of a millimetre from it, stays in one episode."""
+
+_CONTACT_BISECTIONS = 12
+"""A move stopped by a wall ends within 2^-12 of it (a sub-step is at most 4 cm: 10 µm)."""
+
+_MAX_SUBSTEP_FRACTION = 0.4
+"""A sub-step moves a body at most this fraction of the smallest robot radius, so a contact is
+always seen before a body could pass through a wall or another robot (no tunnelling)."""
+
+
+# -- physics core ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class RobotParams:
+    """Physical parameters of one simulated robot (SI units).
+
+    ``wheel_radius_m`` is the *nominal* radius the robot's software believes in; the true
+    radii are ``wheel_radius_m * (1 + radius_error_left/right)``.
+    """
+
+    wheel_radius_m: float = 0.033
+    wheel_base_m: float = 0.16
+    ticks_per_rev: int = 1440
+    body_radius_m: float = 0.1
+    motor_time_constant_s: float = 0.05
+    max_wheel_speed_radps: float = 12.0
+    max_wheel_accel_radps2: float = 40.0
+    slip_sigma: float = 0.0
+    slip_correlation_s: float = 0.1
+    radius_error_left: float = 0.0
+    radius_error_right: float = 0.0
+
+    @classmethod
+    def from_settings(cls, geometry: GeometrySettings, dynamics: DynamicsSettings) -> RobotParams:
+        """Parameters from the config sections of a robot."""
+        return cls(
+            wheel_radius_m=geometry.wheel_radius_m,
+            wheel_base_m=geometry.wheel_base_m,
+            ticks_per_rev=geometry.ticks_per_rev,
+            body_radius_m=geometry.radius_m,
+            motor_time_constant_s=dynamics.motor_time_constant_s,
+            max_wheel_speed_radps=dynamics.max_wheel_speed_radps,
+            max_wheel_accel_radps2=dynamics.max_wheel_accel_radps2,
+            slip_sigma=dynamics.slip_sigma,
+            slip_correlation_s=dynamics.slip_correlation_s,
+            radius_error_left=dynamics.radius_error_left,
+            radius_error_right=dynamics.radius_error_right,
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Collision:
+    """The start of one contact episode: ``robots`` touched a wall (one id) or each other (two).
+
+    ``x_m``, ``y_m`` is the contact point, ``sim_time_s`` the simulated time it began.
+    """
+
+    kind: SimEventKind
+    robots: tuple[str, ...]
+    x_m: float
+    y_m: float
+    sim_time_s: float
+
+
+class _Robot:
+    """Mutable state of one robot (slots, plain floats: the step loop is hot)."""
+
+    __slots__ = (
+        "angle_l", "angle_r", "blocked", "distance_m", "id", "omega", "p", "r_left", "r_right",
+        "rng", "setpoint_l", "setpoint_r", "slip_l", "slip_r", "slip_until", "speed_l",
+        "speed_r", "v", "wall_contact", "x", "y", "yaw",
+    )
+
+    def __init__(self, robot_id: str, x: float, y: float, yaw: float, params: RobotParams,
+                 rng: random.Random) -> None:
+        self.id = robot_id
+        self.p = params
+        self.x = x
+        self.y = y
+        self.yaw = wrap_angle(yaw)
+        self.rng = rng
+        self.r_left = params.wheel_radius_m * (1.0 + params.radius_error_left)
+        self.r_right = params.wheel_radius_m * (1.0 + params.radius_error_right)
+        self.setpoint_l = 0.0
+        self.setpoint_r = 0.0
+        self.speed_l = 0.0
+        self.speed_r = 0.0
+        self.angle_l = 0.0
+        self.angle_r = 0.0
+        self.slip_l = 0.0
+        self.slip_r = 0.0
+        self.slip_until = -math.inf
+        self.v = 0.0
+        self.omega = 0.0
+        self.distance_m = 0.0
+        self.blocked = False
+        self.wall_contact = False
+
+
+def _closest_on_segment(
+    px: float, py: float, x1: float, y1: float, dx: float, dy: float, inv_len2: float
+) -> tuple[float, float]:
+    t = ((px - x1) * dx + (py - y1) * dy) * inv_len2
+    t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+    return x1 + t * dx, y1 + t * dy
+
+
+class World:
+    """Differential-drive robots on a static map; pure physics, deterministic for a seed.
+
+    Args:
+        world_map: walls and round obstacles (default: an open floor).
+        seed: seed of the slip noise; each robot draws from its own generator derived from it
+            and its id, so adding a robot does not change the others' noise.
+
+    Not thread-safe: one thread steps it (the :class:`WorldRunner` holds a lock around it).
+    """
+
+    def __init__(self, world_map: WorldMap | None = None, *, seed: int = 0) -> None:
+        self.map = world_map if world_map is not None else open_floor()
+        self._seed = seed
+        # Precomputed per wall: start, direction, 1/|d|², bounding box.
+        self._walls: list[tuple[float, float, float, float, float, float, float, float, float]]
+        self._walls = []
+        for wall in self.map.walls:
+            dx = wall.x2_m - wall.x1_m
+            dy = wall.y2_m - wall.y1_m
+            self._walls.append((
+                wall.x1_m, wall.y1_m, dx, dy, 1.0 / (dx * dx + dy * dy),
+                min(wall.x1_m, wall.x2_m), max(wall.x1_m, wall.x2_m),
+                min(wall.y1_m, wall.y2_m), max(wall.y1_m, wall.y2_m),
+            ))
+        self._circles = [(c.x_m, c.y_m, c.radius_m) for c in self.map.circles]
+        self._robots: dict[str, _Robot] = {}
+        self._order: list[_Robot] = []
+        self._pair_contacts: set[tuple[str, str]] = set()
+        self._min_radius_m = math.inf
+        self.sim_time_s = 0.0
+        """Simulated time since construction (s)."""
+        self.collision_count = 0
+        """Contact episodes begun so far (robot–robot and robot–wall)."""
+        self.steps = 0
+        """Calls of :meth:`step` so far."""
+
+    # -- robots -------------------------------------------------------------------------------
+
+    def add_robot(
+        self, robot_id: str, *, x_m: float, y_m: float, yaw_rad: float = 0.0,
+        params: RobotParams | None = None,
+    ) -> None:
+        """Place a robot, at rest with its encoders at zero.
+
+        Raises:
+            ConfigError: the id is taken, or the robot would overlap a wall, an obstacle or
+                another robot (the message names it and the place).
+        """
+        if robot_id in self._robots:
+            raise ConfigError(f"robot {robot_id!r} is already in the world")
+        params = params if params is not None else RobotParams()
+        rng = random.Random(f"{self._seed}/{robot_id}")
+        robot = _Robot(robot_id, x_m, y_m, yaw_rad, params, rng)
+        if self._wall_penetration(robot.x, robot.y, params.body_radius_m) is not None:
+            raise ConfigError(
+                f"robot {robot_id!r} at ({x_m}, {y_m}) overlaps a wall or obstacle of map "
+                f"{self.map.name!r}"
+            )
+        for other in self._order:
+            gap = math.hypot(other.x - robot.x, other.y - robot.y)
+            if gap < params.body_radius_m + other.p.body_radius_m:
+                raise ConfigError(
+                    f"robot {robot_id!r} at ({x_m}, {y_m}) overlaps robot {other.id!r}"
+                )
+        self._robots[robot_id] = robot
+        self._order.append(robot)
+        self._min_radius_m = min(self._min_radius_m, params.body_radius_m)
+
+    @property
+    def robot_ids(self) -> tuple[str, ...]:
+        """Ids of the robots, in the order they were added."""
+        return tuple(r.id for r in self._order)
+
+    def params(self, robot_id: str) -> RobotParams:
+        """The physical parameters of ``robot_id``."""
+        return self._robot(robot_id).p
+
+    def _robot(self, robot_id: str) -> _Robot:
+        try:
+            return self._robots[robot_id]
+        except KeyError:
+            raise KeyError(f"no robot {robot_id!r} in the world; known: {self.robot_ids}") from None
+
+    def set_wheel_setpoints(self, robot_id: str, left_radps: float, right_radps: float) -> None:
+        """Command the motors of ``robot_id`` (wheel angular speeds, rad/s, forward positive)."""
+        robot = self._robot(robot_id)
+        robot.setpoint_l = float(left_radps)
+        robot.setpoint_r = float(right_radps)
+
+    def pose(self, robot_id: str) -> Pose2D:
+        """True pose of ``robot_id`` (axle centre, map frame)."""
+        robot = self._robot(robot_id)
+        return Pose2D(x_m=robot.x, y_m=robot.y, yaw_rad=robot.yaw)
+
+    def pose_tuple(self, robot_id: str) -> tuple[float, float, float]:
+        """True pose as (x_m, y_m, yaw_rad), without building a message."""
+        robot = self._robot(robot_id)
+        return (robot.x, robot.y, robot.yaw)
+
+    def twist(self, robot_id: str) -> Twist2D:
+        """True body velocity of ``robot_id`` over the last step (m/s, rad/s)."""
+        robot = self._robot(robot_id)
+        return Twist2D(v_mps=robot.v, omega_radps=robot.omega)
+
+    def wheel_speeds_radps(self, robot_id: str) -> tuple[float, float]:
+        """Actual (left, right) wheel angular speeds after the motor lag (rad/s)."""
+        robot = self._robot(robot_id)
+        return (robot.speed_l, robot.speed_r)
+
+    def encoder_counts(self, robot_id: str) -> tuple[int, int]:
+        """Cumulative (left, right) encoder counts: floor of the wheel's turns × ticks_per_rev."""
+        robot = self._robot(robot_id)
+        scale = robot.p.ticks_per_rev / _TWO_PI
+        return (math.floor(robot.angle_l * scale), math.floor(robot.angle_r * scale))
+
+    def distance_m(self, robot_id: str) -> float:
+        """Distance the body of ``robot_id`` travelled over the ground so far (m)."""
+        return self._robot(robot_id).distance_m
+
+    def in_contact(self, robot_id: str) -> bool:
+        """Whether ``robot_id`` is in a contact episode (with a wall or a robot) now."""
+        robot = self._robot(robot_id)
+        return robot.wall_contact or any(robot_id in pair for pair in self._pair_contacts)
+
+    def bodies(self) -> list[tuple[str, float, float, float]]:
+        """(id, x_m, y_m, radius_m) of every robot body, for ray casting."""
+        return [(r.id, r.x, r.y, r.p.body_radius_m) for r in self._order]
+
+    # -- stepping -----------------------------------------------------------------------------
+
+    def step(self, dt_s: float) -> list[Collision]:
+        """Advance the world by ``dt_s`` seconds.
+
+        Returns:
+            The contact episodes that began during this step (usually empty).
+        """
+        if dt_s <= 0.0:
+            return []
+        robots = self._order
+        # Ground travel of each wheel this step (its roll, scaled by its true radius and the
+        # slip), then sub-steps small enough for contacts.
+        travel = []
+        max_move = 0.0
+        for robot in robots:
+            roll_l, roll_r = self._drive(robot, dt_s)
+            d_l = roll_l * robot.r_left * (1.0 + robot.slip_l)
+            d_r = roll_r * robot.r_right * (1.0 + robot.slip_r)
+            travel.append((d_l, d_r))
+            max_move = max(max_move, abs(d_l), abs(d_r))
+        substeps = 1
+        if max_move > 0.0 and self._min_radius_m < math.inf:
+            substeps = max(1, math.ceil(max_move / (_MAX_SUBSTEP_FRACTION * self._min_radius_m)))
+        moved = [0.0] * len(robots)
+        turned = [0.0] * len(robots)
+        for robot in robots:
+            robot.blocked = False
+        wall_hits: dict[str, tuple[float, float]] = {}
+        pair_hits: dict[tuple[str, str], tuple[float, float]] = {}
+        for _ in range(substeps):
+            proposals = []
+            for i, robot in enumerate(robots):
+                d_l, d_r = travel[i]
+                d_l /= substeps
+                d_r /= substeps
+                proposals.append(self._arc(robot, d_l, d_r))
+            self._resolve(proposals, wall_hits, pair_hits)
+            for i, robot in enumerate(robots):
+                nx, ny, nyaw, blocked = proposals[i]
+                moved[i] += math.hypot(nx - robot.x, ny - robot.y)
+                turned[i] += wrap_angle(nyaw - robot.yaw)
+                robot.x, robot.y, robot.yaw = nx, ny, nyaw
+                robot.blocked = robot.blocked or blocked
+        for i, robot in enumerate(robots):
+            sign = 1.0 if (travel[i][0] + travel[i][1]) >= 0.0 else -1.0
+            robot.v = sign * moved[i] / dt_s
+            robot.omega = turned[i] / dt_s
+            robot.distance_m += moved[i]
+        self.sim_time_s += dt_s
+        self.steps += 1
+        events = self._update_contacts(wall_hits, pair_hits)
+        self.collision_count += len(events)
+        return events
+
+    def _drive(self, robot: _Robot, dt_s: float) -> tuple[float, float]:
+        """Motor lag and limits, wheel angles (what the encoders see), slip draws.
+
+        Returns:
+            The (left, right) wheel rotation during the step (rad).
+        """
+        p = robot.p
+        limit = p.max_wheel_speed_radps
+        max_dw = p.max_wheel_accel_radps2 * dt_s
+        # Exact discretisation of the first-order lag: stable for any dt.
+        tau_s = p.motor_time_constant_s
+        gain = 1.0 if tau_s <= 0.0 else -math.expm1(-dt_s / tau_s)
+        rolls = [0.0, 0.0]
+        for side in (0, 1):
+            setpoint = robot.setpoint_l if side == 0 else robot.setpoint_r
+            setpoint = max(-limit, min(limit, setpoint))
+            speed = robot.speed_l if side == 0 else robot.speed_r
+            dw = (setpoint - speed) * gain
+            if -max_dw <= dw <= max_dw:
+                new_speed = speed + dw
+                # Exact integral of the exponential approach over the step.
+                rolls[side] = setpoint * dt_s - dw * tau_s
+            else:
+                # Acceleration-limited: a linear ramp, whose integral is the trapezoid.
+                new_speed = speed + (max_dw if dw > 0.0 else -max_dw)
+                rolls[side] = 0.5 * (speed + new_speed) * dt_s
+            if side == 0:
+                robot.speed_l = new_speed
+            else:
+                robot.speed_r = new_speed
+        robot.angle_l += rolls[0]
+        robot.angle_r += rolls[1]
+        if p.slip_sigma > 0.0 and self.sim_time_s >= robot.slip_until:
+            robot.slip_l = robot.rng.gauss(0.0, p.slip_sigma)
+            robot.slip_r = robot.rng.gauss(0.0, p.slip_sigma)
+            robot.slip_until = self.sim_time_s + p.slip_correlation_s
+        return (rolls[0], rolls[1])
+
+    @staticmethod
+    def _arc(robot: _Robot, d_l: float, d_r: float) -> tuple[float, float, float, bool]:
+        """The pose after the wheels roll d_l and d_r over the ground (exact circular arc)."""
+        d = 0.5 * (d_l + d_r)
+        d_yaw = (d_r - d_l) / robot.p.wheel_base_m
+        yaw = robot.yaw
+        if abs(d_yaw) < 1e-9:
+            mid = yaw + 0.5 * d_yaw
+            nx = robot.x + d * math.cos(mid)
+            ny = robot.y + d * math.sin(mid)
+        else:
+            radius = d / d_yaw
+            nx = robot.x + radius * (math.sin(yaw + d_yaw) - math.sin(yaw))
+            ny = robot.y - radius * (math.cos(yaw + d_yaw) - math.cos(yaw))
+        return (nx, ny, wrap_angle(yaw + d_yaw), False)
+
+    def _wall_penetration(self, x: float, y: float, radius: float) -> tuple[float, float] | None:
+        """The contact point if a disc at (x, y) overlaps a wall or round obstacle, else None."""
+        for x1, y1, dx, dy, inv, xmin, xmax, ymin, ymax in self._walls:
+            if x + radius < xmin or x - radius > xmax or y + radius < ymin or y - radius > ymax:
+                continue
+            cx, cy = _closest_on_segment(x, y, x1, y1, dx, dy, inv)
+            if (cx - x) ** 2 + (cy - y) ** 2 < radius * radius:
+                return (cx, cy)
+        for ox, oy, orad in self._circles:
+            gap = math.hypot(x - ox, y - oy)
+            if gap < radius + orad:
+                scale = orad / gap if gap > 0.0 else 0.0
+                return (ox + (x - ox) * scale, oy + (y - oy) * scale)
+        return None
+
+    def _wall_clearance(self, x: float, y: float, radius: float, within: float) -> bool:
+        """Whether a disc at (x, y) is within ``within`` metres of any wall or obstacle."""
+        reach = radius + within
+        for x1, y1, dx, dy, inv, xmin, xmax, ymin, ymax in self._walls:
+            if x + reach < xmin or x - reach > xmax or y + reach < ymin or y - reach > ymax:
+                continue
+            cx, cy = _closest_on_segment(x, y, x1, y1, dx, dy, inv)
+            if (cx - x) ** 2 + (cy - y) ** 2 < reach * reach:
+                return True
+        return any(math.hypot(x - ox, y - oy) < reach + orad for ox, oy, orad in self._circles)
+
+    def _resolve(
+        self,
+        proposals: list[tuple[float, float, float, bool]],
+        wall_hits: dict[str, tuple[float, float]],
+        pair_hits: dict[tuple[str, str], tuple[float, float]],
+    ) -> None:
+        """Stop every robot whose proposed move would penetrate a wall or another robot.
+
+        A robot stopped by a wall moves up to it; one stopped by another robot keeps its
+        position. Either may still turn on the spot (a disc turning in place never overlaps
+        anything new). Current positions are contact-free and the part of a move kept is too,
+        so the result is always contact-free. Contacts found are recorded in
+        ``wall_hits`` (robot → contact point) and ``pair_hits`` (sorted id pair → point).
+        """
+        robots = self._order
+        for i, robot in enumerate(robots):
+            nx, ny, nyaw, _ = proposals[i]
+            radius = robot.p.body_radius_m
+            hit = self._wall_penetration(nx, ny, radius)
+            if hit is not None:
+                # Up to the wall, not short of it: the largest part of the move that stays
+                # clear (bisection). Stopped a sub-step short instead, a robot pushing on with a
+                # smaller step (a late tick, then an on-time one) would leave the contact's
+                # release distance and hit again: one push, two contact episodes.
+                dx, dy = nx - robot.x, ny - robot.y
+                lo, hi = 0.0, 1.0
+                for _ in range(_CONTACT_BISECTIONS):
+                    mid = 0.5 * (lo + hi)
+                    if self._wall_penetration(robot.x + mid * dx, robot.y + mid * dy,
+                                              radius) is None:
+                        lo = mid
+                    else:
+                        hi = mid
+                proposals[i] = (robot.x + lo * dx, robot.y + lo * dy, nyaw, True)
+                wall_hits.setdefault(robot.id, hit)
+        n = len(robots)
+        changed = n > 1
+        while changed:
+            changed = False
+            for i in range(n):
+                a = robots[i]
+                for j in range(i + 1, n):
+                    b = robots[j]
+                    ax, ay, ayaw, a_stopped = proposals[i]
+                    bx, by, byaw, b_stopped = proposals[j]
+                    reach = a.p.body_radius_m + b.p.body_radius_m
+                    if (ax - bx) ** 2 + (ay - by) ** 2 >= reach * reach:
+                        continue
+                    # Stop whoever moves towards the other; if neither alone does, both.
+                    before = math.hypot(a.x - b.x, a.y - b.y)
+                    stop_a = not a_stopped and math.hypot(ax - b.x, ay - b.y) < before
+                    stop_b = not b_stopped and math.hypot(bx - a.x, by - a.y) < before
+                    if not (stop_a or stop_b):
+                        stop_a, stop_b = not a_stopped, not b_stopped
+                    if stop_a:
+                        proposals[i] = (a.x, a.y, ayaw, True)
+                    if stop_b:
+                        proposals[j] = (b.x, b.y, byaw, True)
+                    share = a.p.body_radius_m / reach
+                    point = (a.x + (b.x - a.x) * share, a.y + (b.y - a.y) * share)
+                    pair_hits.setdefault((a.id, b.id) if a.id < b.id else (b.id, a.id), point)
+                    changed = True
+
+    def _update_contacts(
+        self,
+        wall_hits: dict[str, tuple[float, float]],
+        pair_hits: dict[tuple[str, str], tuple[float, float]],
+    ) -> list[Collision]:
+        """Begin and end contact episodes; return the episodes that began this step.
+
+        An episode begins when a move is stopped by the obstacle and ends once the bodies are
+        :data:`CONTACT_RELEASE_M` apart, so pushing against a wall for a minute is one event.
+        """
+        events: list[Collision] = []
+        now = self.sim_time_s
+        for robot in self._order:
+            hit = wall_hits.get(robot.id)
+            if robot.wall_contact:
+                if hit is None and not self._wall_clearance(
+                    robot.x, robot.y, robot.p.body_radius_m, CONTACT_RELEASE_M
+                ):
+                    robot.wall_contact = False
+            elif hit is not None:
+                robot.wall_contact = True
+                events.append(Collision(SimEventKind.COLLISION_WALL, (robot.id,), hit[0], hit[1], now))
+        for pair in list(self._pair_contacts):
+            if pair in pair_hits:
+                continue
+            a, b = self._robots[pair[0]], self._robots[pair[1]]
+            reach = a.p.body_radius_m + b.p.body_radius_m + CONTACT_RELEASE_M
+            if math.hypot(a.x - b.x, a.y - b.y) >= reach:
+                self._pair_contacts.discard(pair)
+        for pair, point in pair_hits.items():
+            if pair not in self._pair_contacts:
+                self._pair_contacts.add(pair)
+                events.append(Collision(SimEventKind.COLLISION_ROBOT, pair, point[0], point[1], now))
+        return events
+
+
+# -- the shell: devices, real-time loop, bus -------------------------------------------------------
+
+_HISTORY_S = 0.5
+"""How much pose history the lidar keeps, to ray-cast from the pose at the scan's own time."""
+
+
+@dataclass
+class RunnerStats:
+    """Counters of a :class:`WorldRunner` (a snapshot)."""
+
+    steps: int = 0
+    """Physics steps taken."""
+    sim_time_s: float = 0.0
+    """Simulated time (s)."""
+    overruns: int = 0
+    """Ticks that began more than one period late."""
+    max_late_s: float = 0.0
+    """Worst lateness of a tick behind its schedule (s)."""
+    lost_s: float = 0.0
+    """Wall time not simulated because a late step was capped at ``max_step_s`` (s)."""
+    collisions: int = 0
+    """Contact episodes (robot–robot and robot–wall) so far."""
+    truth_published: int = 0
+    """GroundTruth messages published."""
+    controls_applied: int = 0
+    """SimControl orders applied."""
+    controls_rejected: int = 0
+    """SimControl orders refused (unknown robot, device error)."""
+
+
+class _Slot:
+    """One robot's devices and bus publisher."""
+
+    def __init__(self, robot: SimRobot, arduino: VirtualArduino,
+                 server: VirtualArduinoServer, history_len: int) -> None:
+        self.robot = robot
+        self.id = robot.id
+        self.arduino = arduino
+        self.server = server
+        self.plugged = False
+        self.urg: VirtualUrg | None = None
+        self.urg_server: VirtualUrgServer | None = None
+        self.lidar_port = robot.lidar_port
+        self.camera_server: VirtualCameraServer | None = None
+        self.lock = threading.Lock()
+        """Serialises the fault operations on this robot's devices."""
+        self.history: collections.deque[tuple[float, float, float, float]] = collections.deque(
+            maxlen=history_len
+        )
+        """(monotonic_s, x_m, y_m, yaw_rad) after each physics step."""
+
+
+def _pose_at(history: collections.deque[tuple[float, float, float, float]],
+             at_s: float) -> tuple[float, float, float]:
+    """The pose of the newest sample not later than ``at_s`` (the oldest one if all are)."""
+    chosen = history[-1]
+    for sample in reversed(history):
+        chosen = sample
+        if sample[0] <= at_s:
+            break
+    return (chosen[1], chosen[2], chosen[3])
+
+
+class WorldRunner:
+    """The world simulator's shell: a :class:`World`, its virtual devices, the loop and the bus.
+
+    Per robot it serves a virtual Arduino on TCP (``arduino_port``, 0 = a free port) and, when
+    the robot has ``lidar = true``, a virtual URG-04LX whose scans ray-cast the map and the other
+    robots from the robot's true pose at the scan's time. Every physics step it reads each
+    board's wheel setpoints into the world and writes the world's encoder counts back. It
+    publishes :class:`GroundTruth` on ``sim_truth_key`` at ``truth_rate_hz``, a
+    :class:`SimEvent` per contact episode on ``sim_events_key``, holds a liveliness token on
+    ``fleet_key(fleet, "world/alive")`` while running, and applies :class:`SimControl` orders
+    received on ``sim_control_key`` (the same faults are plain methods too).
+
+    Args:
+        settings: the world's configuration.
+        bus: where to publish and subscribe (a :class:`~convoy_runtime.engine.bus.ZenohBus` in the
+            process, a :class:`~convoy_runtime.engine.bus.MemoryBus` in tests). Not closed here.
+        world_map: the map; default: loaded from ``settings.map_file``.
+
+    Raises:
+        ConfigError: the map file is invalid or a robot overlaps a wall or another robot.
+    """
+
+    def __init__(self, settings: WorldSettings, *, bus: Bus,
+                 world_map: WorldMap | None = None) -> None:
+        self.settings = settings
+        self._bus = bus
+        if world_map is None:
+            path = settings.map_path()
+            world_map = load_map(path) if path is not None else open_floor()
+        self.world = World(world_map, seed=settings.seed)
+        self._lock = threading.Lock()
+        self._slots: dict[str, _Slot] = {}
+        history_len = max(4, math.ceil(_HISTORY_S / settings.dt_s) + 2)
+        for index, robot in enumerate(settings.robots):
+            geometry = settings.geometry_of(robot)
+            params = RobotParams.from_settings(geometry, settings.dynamics_of(robot))
+            self.world.add_robot(robot.id, x_m=robot.x_m, y_m=robot.y_m, yaw_rad=robot.yaw_rad,
+                                 params=params)
+            arduino = VirtualArduino(
+                ticks_per_rev=geometry.ticks_per_rev,
+                telemetry_hz=settings.arduino.telemetry_hz,
+                watchdog_ms=settings.arduino.watchdog_ms,
+                # Like an Uno's bootloader after the DTR reset: HELLO comes a little after the
+                # connection, never inside the port-open of the client (pyserial's socket://
+                # open flushes its input, which would swallow an instant HELLO).
+                boot_delay_s=0.3,
+            )
+            server = VirtualArduinoServer(arduino, host=settings.host, port=robot.arduino_port)
+            slot = _Slot(robot, arduino, server, history_len)
+            slot.history.append((time.monotonic(), robot.x_m, robot.y_m, robot.yaw_rad))
+            if robot.lidar:
+                slot.urg = VirtualUrg(
+                    range_fn=self._range_fn(robot.id),
+                    noise_sigma_m=settings.lidar.noise_sigma_m,
+                    dropout_probability=settings.lidar.dropout_probability,
+                    seed=settings.seed * 1000 + index,
+                )
+            self._slots[robot.id] = slot
+        self._segments = [w.as_tuple() for w in world_map.walls]
+        self._obstacles = [c.as_tuple() for c in world_map.circles]
+        self._camera_renderer: CameraRenderer | None = None
+        for robot in settings.robots:
+            if robot.camera:
+                self._slots[robot.id].camera_server = self._camera_server(robot)
+        sensor = scip.DEFAULT_PARAMETERS
+        self._beam_angles_rad = [sensor.step_angle_rad(s)
+                                 for s in range(sensor.first_step, sensor.last_step + 1)]
+        self._max_range_m = sensor.max_range_mm / 1000.0
+        self._stats = RunnerStats()
+        # (monotonic s, lateness s) of the latest late ticks, for late_between().
+        self._late_ticks: collections.deque[tuple[float, float]] = collections.deque(maxlen=1024)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._control_thread: threading.Thread | None = None
+        self._controls: queue.Queue[SimControl] = queue.Queue(maxsize=256)
+        self._declared: list[Subscription] = []
+        self._truth_pubs = {rid: bus.publisher(sim_truth_key(settings.fleet, rid))
+                            for rid in self._slots}
+        self._events_pub = bus.publisher(sim_events_key(settings.fleet))
+        self._started = False
+        self.error: BaseException | None = None
+        """The exception that stopped the physics thread, if one did."""
+
+    # -- lifecycle ------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Bind every device, write the ports file, join the bus and start the physics loop.
+
+        Raises:
+            DeviceError: a port cannot be bound (everything already started is closed again).
+            ConfigError: the ports file cannot be written.
+        """
+        if self._started:
+            return
+        self._started = True
+        try:
+            for slot in self._slots.values():
+                slot.server.start()
+                slot.plugged = True
+                if slot.urg is not None:
+                    slot.urg_server = self._start_urg(slot.urg, slot.lidar_port)
+                    slot.lidar_port = slot.urg_server.port
+                if slot.camera_server is not None:
+                    slot.camera_server.start()
+            if self.settings.ports_file:
+                self._write_ports_file(Path(self.settings.ports_file))
+            fleet = self.settings.fleet
+            self._declared.append(
+                self._bus.subscribe(sim_control_key(fleet), SimControl, self._on_control)
+            )
+            self._publish_event(SimEvent(kind=SimEventKind.STARTED, sender=self._bus.node_id))
+            self._stop.clear()
+            self._control_thread = threading.Thread(
+                target=self._control_loop, name="world-control", daemon=True
+            )
+            self._control_thread.start()
+            self._thread = threading.Thread(target=self._run, name="world-physics", daemon=True)
+            self._thread.start()
+            # Presence last: whoever waits for it finds the ports file and running devices.
+            self._declared.append(self._bus.declare_token(fleet_key(fleet, "world/alive")))
+        except BaseException:
+            self.close()
+            raise
+        log.info("world started: map %r, %d robots, ports %s", self.world.map.name,
+                 len(self._slots), self.ports)
+
+    def close(self) -> None:
+        """Stop the loop and close every device and bus declaration (idempotent)."""
+        self._stop.set()
+        for thread in (self._thread, self._control_thread):
+            if thread is not None:
+                thread.join(timeout=5.0)
+                if thread.is_alive():
+                    log.error("world thread %s did not stop within 5 s", thread.name)
+        self._thread = self._control_thread = None
+        for sub in reversed(self._declared):
+            sub.close()
+        self._declared.clear()
+        for slot in self._slots.values():
+            with slot.lock:
+                slot.server.close()
+                slot.plugged = False
+                if slot.urg_server is not None:
+                    slot.urg_server.close()
+                    slot.urg_server = None
+                if slot.camera_server is not None:
+                    slot.camera_server.close()
+        if self._started:
+            stats = self.stats
+            log.info("world stopped: %.1f s simulated in %d steps, %d overruns, %d collisions",
+                     stats.sim_time_s, stats.steps, stats.overruns, stats.collisions)
+            for rid, slot in self._slots.items():
+                board = slot.arduino.stats
+                if board.watchdog_trips or board.nacks_sent:
+                    log.info("board of %s: %d motor watchdog trips, %d NACKs, %d boots", rid,
+                             board.watchdog_trips, board.nacks_sent, board.boots)
+        self._started = False
+
+    def __enter__(self) -> WorldRunner:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def running(self) -> bool:
+        """The physics thread is alive."""
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- accessors ------------------------------------------------------------------------------
+
+    @property
+    def robot_ids(self) -> tuple[str, ...]:
+        """The simulated robots' ids."""
+        return tuple(self._slots)
+
+    @property
+    def ports(self) -> dict[str, dict[str, int | None]]:
+        """``{robot: {"arduino": port, "lidar": port or None, "camera": port or None}}``
+        (ports bound by ``start``)."""
+        return {
+            rid: {"arduino": slot.server.port,
+                  "lidar": slot.lidar_port if slot.urg is not None else None,
+                  "camera": (slot.camera_server.port
+                             if slot.camera_server is not None and slot.camera_server.listening
+                             else None)}
+            for rid, slot in self._slots.items()
+        }
+
+    @property
+    def stats(self) -> RunnerStats:
+        """A snapshot of the runner's counters."""
+        with self._lock:
+            snapshot = RunnerStats(**self._stats.__dict__)
+            snapshot.collisions = self.world.collision_count
+            snapshot.sim_time_s = self.world.sim_time_s
+            return snapshot
+
+    def late_between(self, t0_s: float, t1_s: float) -> float:
+        """Worst lateness (s) of a tick that began in [t0_s, t1_s] (monotonic s); 0 if none.
+
+        A measurement taken through the world (a board's watchdog trip, a stop) is uncertain
+        by this much on a loaded machine. Only the latest 1024 late ticks are kept.
+        """
+        with self._lock:
+            return max((late for t, late in self._late_ticks if t0_s <= t <= t1_s), default=0.0)
+
+    def truth(self, robot_id: str) -> GroundTruth:
+        """The ground truth of ``robot_id`` now (as it would be published)."""
+        with self._lock:
+            return self._truth_locked(robot_id)
+
+    def arduino(self, robot_id: str) -> VirtualArduino:
+        """The virtual Arduino of ``robot_id`` (for tests and tools)."""
+        return self._slot(robot_id).arduino
+
+    def urg(self, robot_id: str) -> VirtualUrg | None:
+        """The virtual URG of ``robot_id``, or ``None`` if it has no scanner."""
+        return self._slot(robot_id).urg
+
+    def camera_server(self, robot_id: str) -> VirtualCameraServer | None:
+        """The simulated camera server of ``robot_id``, or ``None`` if it has no camera."""
+        return self._slot(robot_id).camera_server
+
+    def plugged(self, robot_id: str) -> bool:
+        """Whether the virtual Arduino of ``robot_id`` is plugged in (its port accepts)."""
+        return self._slot(robot_id).plugged
+
+    def lidar_plugged(self, robot_id: str) -> bool:
+        """Whether the virtual URG of ``robot_id`` is plugged in."""
+        return self._slot(robot_id).urg_server is not None
+
+    def _slot(self, robot_id: str) -> _Slot:
+        try:
+            return self._slots[robot_id]
+        except KeyError:
+            raise KeyError(f"no robot {robot_id!r} in the world; known: {self.robot_ids}") from None
+
+    # -- fault injection --------------------------------------------------------------------------
+
+    def unplug(self, robot_id: str) -> None:
+        """Pull the USB cable of the robot's Arduino: the client's connection closes, the port
+        refuses connections, the unpowered board stops the motors. No-op if already unplugged."""
+        slot = self._slot(robot_id)
+        with slot.lock:
+            if not slot.plugged:
+                return
+            slot.server.close()
+            slot.plugged = False
+        log.info("%s: Arduino unplugged", robot_id)
+
+    def replug(self, robot_id: str) -> None:
+        """Plug the cable back: the same port accepts again; the board boots (new HELLO on
+        connect, disarmed, counters from zero). No-op if plugged.
+
+        Raises:
+            DeviceError: the port has been taken by another program meanwhile.
+        """
+        slot = self._slot(robot_id)
+        with slot.lock:
+            if slot.plugged:
+                return
+            slot.arduino.reset("power_on")
+            slot.server.start()
+            slot.plugged = True
+        log.info("%s: Arduino replugged on port %d", robot_id, slot.server.port)
+
+    def reset_board(self, robot_id: str, cause: str = "external") -> None:
+        """Reset the robot's Arduino while connected: it disarms and sends a new HELLO.
+
+        ``cause`` is reported in HELLO: ``"external"``, ``"watchdog"``, ``"brown_out"`` or
+        ``"power_on"``.
+        """
+        self._slot(robot_id).arduino.reset(cause)
+        log.info("%s: Arduino reset (%s)", robot_id, cause)
+
+    def unplug_lidar(self, robot_id: str) -> None:
+        """Pull the scanner's cable: its connection closes and the port refuses connections.
+
+        Raises:
+            KeyError: the robot has no scanner.
+        """
+        slot = self._lidar_slot(robot_id)
+        with slot.lock:
+            if slot.urg_server is None:
+                return
+            slot.urg_server.close()
+            slot.urg_server = None
+        log.info("%s: lidar unplugged", robot_id)
+
+    def replug_lidar(self, robot_id: str) -> None:
+        """Plug the scanner back on the same port (it powers up with the laser off).
+
+        Raises:
+            KeyError: the robot has no scanner.
+            DeviceError: the port has been taken meanwhile.
+        """
+        slot = self._lidar_slot(robot_id)
+        with slot.lock:
+            if slot.urg_server is not None:
+                return
+            assert slot.urg is not None
+            slot.urg.power_cycle(time.monotonic())
+            slot.urg_server = self._start_urg(slot.urg, slot.lidar_port)
+        log.info("%s: lidar replugged on port %d", robot_id, slot.lidar_port)
+
+    def apply(self, control: SimControl) -> None:
+        """Carry out one :class:`SimControl` order.
+
+        Raises:
+            KeyError: unknown robot, or a lidar order for a robot without a scanner.
+            DeviceError: a replug cannot bind its port.
+        """
+        actions: dict[SimAction, Callable[[str], None]] = {
+            SimAction.UNPLUG: self.unplug,
+            SimAction.REPLUG: self.replug,
+            SimAction.RESET_BOARD: self.reset_board,
+            SimAction.UNPLUG_LIDAR: self.unplug_lidar,
+            SimAction.REPLUG_LIDAR: self.replug_lidar,
+        }
+        actions[control.action](control.robot_id)
+
+    def _lidar_slot(self, robot_id: str) -> _Slot:
+        slot = self._slot(robot_id)
+        if slot.urg is None:
+            raise KeyError(f"robot {robot_id!r} has no lidar")
+        return slot
+
+    def _start_urg(self, urg: VirtualUrg, port: int) -> VirtualUrgServer:
+        # A new server object per plug: it binds the port it is given, so a replugged
+        # scanner comes back at the address the driver knows.
+        server = VirtualUrgServer(urg, host=self.settings.host, port=port)
+        server.start()
+        return server
+
+    # -- bus side -------------------------------------------------------------------------------
+
+    def _on_control(self, received: Received[SimControl]) -> None:
+        # Runs on the transport's thread: closing a server joins a thread, so hand it over.
+        try:
+            self._controls.put_nowait(received.msg)
+        except queue.Full:
+            with self._lock:
+                self._stats.controls_rejected += 1
+            log.warning("sim control queue full: dropped %s", received.msg.action)
+
+    def _control_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                control = self._controls.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                self.apply(control)
+            except (KeyError, DeviceError, ValueError) as exc:
+                with self._lock:
+                    self._stats.controls_rejected += 1
+                log.warning("sim control %s %s refused: %s", control.action, control.robot_id, exc)
+                continue
+            with self._lock:
+                self._stats.controls_applied += 1
+
+    def _publish_event(self, event: SimEvent) -> None:
+        pub = self._events_pub
+        pub.put(event.model_copy(update={"seq": pub.next_seq()}))
+
+    def _truth_locked(self, robot_id: str) -> GroundTruth:
+        return GroundTruth(
+            robot_id=robot_id,
+            pose=self.world.pose(robot_id),
+            twist=self.world.twist(robot_id),
+            sim_time_s=self.world.sim_time_s,
+            sender=self._bus.node_id,
+        )
+
+    def _write_ports_file(self, path: Path) -> None:
+        tmp = path.with_name(path.name + ".tmp")
+        try:
+            tmp.write_text(json.dumps(self.ports, indent=2) + "\n", encoding="utf-8")
+            os.replace(tmp, path)
+        except OSError as exc:
+            raise ConfigError(f"ports_file {path} cannot be written: {exc.strerror}") from None
+
+    # -- lidar ------------------------------------------------------------------------------------
+
+    def _range_fn(self, robot_id: str) -> Callable[[float], list[float]]:
+        """True ranges of the robot's scanner at monotonic time ``at_s`` (the scan's start)."""
+
+        def ranges(at_s: float) -> list[float]:
+            with self._lock:
+                me = self._slots[robot_id]
+                x, y, yaw = _pose_at(me.history, at_s)
+                others = [(*_pose_at(s.history, at_s)[:2], self.world.params(rid).body_radius_m)
+                          for rid, s in self._slots.items() if rid != robot_id]
+            mount = self.settings.lidar.mount_x_m
+            return cast_rays(
+                x + mount * math.cos(yaw), y + mount * math.sin(yaw), yaw,
+                self._beam_angles_rad, self._segments, self._obstacles + others,
+                self._max_range_m,
+            )
+
+        return ranges
+
+    # -- camera -----------------------------------------------------------------------------------
+
+    def _camera_server(self, robot: SimRobot) -> VirtualCameraServer:
+        cam = self.settings.camera
+        if self._camera_renderer is None:
+            # One renderer serves every camera robot: it holds no per-robot state.
+            self._camera_renderer = CameraRenderer.from_settings(cam)
+        renderer = self._camera_renderer
+        robot_id = robot.id
+
+        def render() -> bytes:
+            # The newest poses, read under the lock; the casting and encoding run outside it,
+            # on the camera server's thread, so physics never waits for a picture.
+            with self._lock:
+                x, y, yaw = self._slots[robot_id].history[-1][1:]
+                others = [(*s.history[-1][1:3], self.world.params(rid).body_radius_m)
+                          for rid, s in self._slots.items() if rid != robot_id]
+            return renderer.render_jpeg(
+                x + cam.mount_x_m * math.cos(yaw), y + cam.mount_x_m * math.sin(yaw), yaw,
+                walls=self._segments, obstacles=self._obstacles, robots=others,
+            )
+
+        return VirtualCameraServer(render, host=self.settings.host, port=robot.camera_port,
+                                   rate_hz=cam.rate_hz)
+
+    # -- physics thread ---------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except BaseException as exc:  # a bug: stop the world rather than run it wrong
+            self.error = exc
+            log.exception("world physics loop failed")
+
+    def _loop(self) -> None:
+        settings = self.settings
+        dt_s = settings.dt_s
+        cap_s = settings.max_step_s
+        truth_period_s = 1.0 / settings.truth_rate_hz
+        next_truth_s = 0.0
+        clock = time.monotonic
+        origin_s = clock()
+        last_s = origin_s
+        tick = 0
+        while not self._stop.is_set():
+            if settings.realtime:
+                tick += 1
+                target_s = origin_s + tick * dt_s
+                delay_s = target_s - clock()
+                if delay_s > 0.0 and self._stop.wait(delay_s):
+                    break
+                now_s = clock()
+                late_s = now_s - target_s
+                elapsed_s = now_s - last_s
+                if late_s > dt_s:
+                    # Late: skip the missed ticks (the grid stays, so no drift) and step the
+                    # whole elapsed time at once, up to the cap.
+                    tick = math.floor((now_s - origin_s) / dt_s)
+                    with self._lock:
+                        self._stats.overruns += 1
+                        self._stats.max_late_s = max(self._stats.max_late_s, late_s)
+                        self._late_ticks.append((now_s, late_s))
+                        self._stats.lost_s += max(0.0, elapsed_s - cap_s)
+                step_s = min(elapsed_s, cap_s)
+            else:
+                now_s = clock()
+                step_s = dt_s
+            last_s = now_s
+            events = self._step(step_s, now_s)
+            sim_s = self.world.sim_time_s
+            if sim_s + 1e-9 >= next_truth_s:
+                next_truth_s += truth_period_s
+                if next_truth_s <= sim_s:
+                    next_truth_s = sim_s + truth_period_s
+                self._publish_truths()
+            for event in events:
+                log.warning("collision %s: %s at (%.2f, %.2f)", event.kind.value,
+                            ", ".join(event.robots), event.x_m, event.y_m)
+                self._publish_event(SimEvent(
+                    kind=event.kind, robots=event.robots, x_m=event.x_m, y_m=event.y_m,
+                    sim_time_s=event.sim_time_s, sender=self._bus.node_id,
+                ))
+
+    def _step(self, step_s: float, now_s: float) -> list[Collision]:
+        """One physics step: boards → motors, world, encoders → boards, board time, history."""
+        world = self.world
+        slots = list(self._slots.values())
+        for slot in slots:
+            if slot.plugged:
+                # Commands already in the socket count before the board's clock moves on.
+                slot.server.poll_input()
+        with self._lock:
+            for slot in slots:
+                left, right = slot.arduino.wheel_setpoints_radps if slot.plugged else (0.0, 0.0)
+                world.set_wheel_setpoints(slot.id, left, right)
+            events = world.step(step_s)
+            sim_s = world.sim_time_s
+            for slot in slots:
+                x, y, yaw = world.pose_tuple(slot.id)
+                slot.history.append((now_s, x, y, yaw))
+            self._stats.steps += 1
+        for slot in slots:
+            # Even an unplugged board follows the wheels, so that a replug starts counting
+            # from where the wheels really are.
+            slot.arduino.set_encoder_counts(*world.encoder_counts(slot.id))
+            if slot.plugged:
+                # A served board hands its bytes to the server; anything returned had no
+                # client to go to, like a UART with nothing attached.
+                slot.arduino.step(sim_s)
+        return events
+
+    def _publish_truths(self) -> None:
+        with self._lock:
+            truths = [self._truth_locked(rid) for rid in self._slots]
+            self._stats.truth_published += len(truths)
+        for truth in truths:
+            pub = self._truth_pubs[truth.robot_id]
+            pub.put(truth.model_copy(update={"seq": pub.next_seq()}))
+
+
+def run_world(settings: WorldSettings, *, stop: threading.Event, bus: Bus | None = None) -> None:
+    """The ``convoy world`` process: run the simulated world until ``stop`` is set.
+
+    Opens a Zenoh session from ``settings.zenoh`` unless ``bus`` is given (then that bus is
+    used and left open), starts a :class:`WorldRunner`, and on ``stop`` closes every device
+    server, the bus declarations and the session. The CLI sets ``stop`` on SIGINT/SIGTERM.
+
+    Raises:
+        ConfigError: bad map file or robot placement; ports file not writable.
+        DeviceError: a device port cannot be bound.
+        BusError: the Zenoh session cannot be opened.
+        RuntimeError: the physics loop failed (the cause is chained).
+    """
+    own_bus = bus is None
+    if bus is None:
+        from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+
+        bus = ZenohBus(settings.zenoh, node_id="world")
+    cpu_start_s = time.process_time()
+    wall_start_s = time.monotonic()
+    try:
+        runner = WorldRunner(settings, bus=bus)
+        runner.start()
+        try:
+            while not stop.wait(0.2):
+                if runner.error is not None:
+                    raise RuntimeError("the world's physics loop failed") from runner.error
+        finally:
+            runner.close()
+            wall_s = time.monotonic() - wall_start_s
+            if wall_s > 0:
+                log.info("world used %.1f %% of a core over %.1f s",
+                         100.0 * (time.process_time() - cpu_start_s) / wall_s, wall_s)
+    finally:
+        if own_bus:
+            bus.close()
