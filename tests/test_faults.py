@@ -23,6 +23,7 @@ from convoy_runtime.tools.bench.faults import (
     FAULTS_BY_NAME,
     TARGET_MIN_GAP_M,
     TARGET_PLANNER_LOSS_S,
+    TARGET_POSE_ERROR_M,
     FaultConvoy,
     OffboardFaultConvoy,
     run_fault,
@@ -173,6 +174,22 @@ def test_board_watchdog_reset_mid_run(convoy: FaultConvoy) -> None:
 def test_process_restart_rejoins(convoy: FaultConvoy) -> None:
     _episode(convoy, "process_restart")
     assert convoy.agents["r2"].alive
+
+
+@pytest.mark.timeout(60)
+def test_an_agent_restarted_mid_run_resumes_from_its_stored_pose(convoy: FaultConvoy) -> None:
+    result = _episode(convoy, "agent_restarted")
+    assert convoy.agents["r2"].alive
+    log = (convoy.out_dir / "logs" / f"r2-{convoy._restarts['r2']}.log").read_text()
+    assert "a restart mid-run: resuming from the pose stored" in log
+    assert "pose:unknown" not in result["faults_seen"]["r2"]
+    # It knows where it stands: its statuses' poses are its true ones, within the distance at
+    # which a follower still hands its reference down the column (the controller's
+    # reference_tolerance_m, 0.1 m). The bench's own target is stricter (TARGET_POSE_ERROR_M,
+    # 5 cm) and reports the figure; a restart from the configured pose is off by metres.
+    after = result["pose_error_m"]["after"]
+    assert after is not None and after["max"] <= 2 * TARGET_POSE_ERROR_M, result
+    assert result["cross_track_m"]["after"] is not None
 
 
 @pytest.mark.timeout(40)
