@@ -138,7 +138,7 @@ FLEET_SUBJECTS: dict[str, KeySpec] = {
         KeySpec("topology/request", "fleet", "topology_request", "on demand", QOS_CONTROL,
                 "operator (convoy join / leave / split / merge)", "topology authority"),
         KeySpec("operator", "fleet", "operator", "on demand", QOS_CONTROL,
-                "operator (convoy estop / resume), topology authority (offboard: resume)",
+                "operator (convoy estop / resume / pose), topology authority (offboard: resume_inputs)",
                 "every agent"),
         KeySpec("goals", "fleet", "goals", "on change", QOS_CONTROL, "operator (convoy goal)",
                 "offboard planner"),

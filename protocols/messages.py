@@ -497,6 +497,9 @@ class OperatorAction(StrEnum):
     ESTOP = "estop"
     RESUME = "resume"
     HOLD = "hold"
+    RESUME_INPUTS = "resume_inputs"
+    """The topology authority's resume after a change: clears only a HOLD that an input gone
+    stale latched (rule 6/7a), never an operator's HOLD or ESTOP, whatever arrived first."""
     POSE = "pose"
     """Tell a standing robot where it is (``convoy pose``): ``pose``, or its configured
     initial pose when ``pose`` is None."""

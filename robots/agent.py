@@ -406,10 +406,15 @@ class Agent:
                 self.supervisor.hold(cmd.reason or "operator hold")
             elif cmd.action is OperatorAction.RESUME and self.supervisor.resume():
                 self._estop_sent = False
+            elif (cmd.action is OperatorAction.RESUME_INPUTS
+                  and not self.supervisor.resume_inputs()):
+                # An operator's HOLD or ESTOP (or no HOLD at all): not the authority's to lift.
+                log.info("topology resume ignored in %s", self.supervisor.state.value)
+                return
         log.warning("operator %s (%s)", cmd.action.value, cmd.reason or "no reason given")
         if cmd.action is OperatorAction.ESTOP and self._link is not None:
             self._link.estop()
-        elif cmd.action is OperatorAction.RESUME:
+        elif cmd.action in (OperatorAction.RESUME, OperatorAction.RESUME_INPUTS):
             if self.follower is not None:
                 self.follower.reset_guard()
             if self._link is not None:

@@ -366,3 +366,20 @@ def test_limits_are_checked() -> None:
     with pytest.raises(ValueError):
         SafetyLimits(stall_settle_ticks=0)
 
+
+
+def test_a_topology_resume_never_lifts_an_operator_latch() -> None:
+    """Rule RI: the authority's resume_inputs clears a HOLD a stale input latched, and nothing
+    an operator latched, even when the operator's order came last (the race of a status that
+    still said 'stale HOLD' when the authority decided)."""
+    sup = SafetySupervisor()
+    sup.state = S.HOLD  # latched by rule 6 on stale predecessor data
+    assert sup.resume_inputs() and sup.state is S.READY
+    for order in (sup.estop, sup.hold):
+        sup.state = S.HOLD  # stale HOLD, then the operator's order arrives
+        order("operator")
+        assert not sup.resume_inputs()
+        assert sup.state in (S.HOLD, S.ESTOP)
+        assert sup.resume() and sup.state is S.READY  # only the operator's own resume
+    sup.state = S.ESTOP
+    assert not sup.resume_inputs()

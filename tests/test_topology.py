@@ -279,7 +279,7 @@ def test_manager_resumes_held_robots_whose_target_a_change_replaces() -> None:
         time.sleep(0.1)
         mgr.leave("r2", "clear")  # r3 re-targets to r1; r4 keeps r3
         assert _wait(lambda: bool(ops))
-        assert ops[0].action is OperatorAction.RESUME and ops[0].targets == ("r3",)
+        assert ops[0].action is OperatorAction.RESUME_INPUTS and ops[0].targets == ("r3",)
         # Split in front of r1: it now leads, but its hold is an operator's, so it stays held.
         ops.clear()
         mgr.split("r1")
@@ -414,7 +414,7 @@ def test_lost_robot_holds_until_confirm_then_resumes_only_held_robots() -> None:
         assert mgr.topology().columns[0].robots == ("r0", "r2", "r3")
         assert _wait(lambda: bool(ops))
         # r3 is in ESTOP: an emergency stop is never cleared by the manager.
-        assert ops[0].action is OperatorAction.RESUME and ops[0].targets == ("r2",)
+        assert ops[0].action is OperatorAction.RESUME_INPUTS and ops[0].targets == ("r2",)
     finally:
         mgr.close()
 
@@ -545,7 +545,7 @@ def test_a_change_never_lifts_an_operator_hold_or_an_estop() -> None:
         convoy_b = mgr.split("r2")
         mgr.merge(convoy_b, behind="main")
         assert _wait(lambda: bool(ops))
-        assert [(o.action, o.targets) for o in ops] == [(OperatorAction.RESUME, ("r2",))]
+        assert [(o.action, o.targets) for o in ops] == [(OperatorAction.RESUME_INPUTS, ("r2",))]
     finally:
         mgr.close()
 

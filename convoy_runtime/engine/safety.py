@@ -189,6 +189,8 @@ class SafetySupervisor:
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     state: RobotState = RobotState.BOOT
     latched_reason: str = ""
+    operator_latched: bool = False
+    """The latch is an operator's (ESTOP or HOLD order), which only :meth:`resume` clears."""
     transitions: int = 0
     stall_recoveries: int = 0
     """Short stalls and lone board trips that went on by themselves (rules 3a and 6a)."""
@@ -212,18 +214,31 @@ class SafetySupervisor:
     def estop(self, reason: str = "operator estop") -> None:
         """Operator emergency stop (event E): latched until :meth:`resume`."""
         self._go(RobotState.ESTOP, reason)
+        self.operator_latched = True
 
     def hold(self, reason: str = "operator hold") -> None:
         """Operator hold (event H): latched until :meth:`resume`; ignored in ESTOP."""
         if self.state is not RobotState.ESTOP:
             self._go(RobotState.HOLD, reason)
+            self.operator_latched = True
 
     def resume(self) -> bool:
         """Clear a latched HOLD or ESTOP (event R, back to READY). Returns whether it did."""
         if self.state in (RobotState.HOLD, RobotState.ESTOP):
             self.latched_reason = ""
+            self.operator_latched = False
             self._go(RobotState.READY)
             return True
+        return False
+
+    def resume_inputs(self) -> bool:
+        """Clear a HOLD that only an input gone stale latched (event RI, back to READY).
+
+        The topology authority sends this after a change re-targeted the robot: an operator's
+        HOLD or ESTOP, even one that reached the robot a moment before, stays latched.
+        """
+        if self.state is RobotState.HOLD and not self.operator_latched:
+            return self.resume()
         return False
 
     def _stale_reason(self, inputs: SafetyInputs) -> str:

@@ -885,7 +885,7 @@ class TopologyManager:
                 # Only robots a change left held: an operator's hold or emergency stop, a fault
                 # latch, or a robot whose status is unknown is the operator's to clear.
                 self.bus.publish(self._key("operator"), OperatorCommand(
-                    action=OperatorAction.RESUME, targets=tuple(sorted(held)),
+                    action=OperatorAction.RESUME_INPUTS, targets=tuple(sorted(held)),
                     reason="topology change", sender=self.node_id))
             with self._changed:
                 if self.core.version == self._published_version and not self._stop.is_set():
