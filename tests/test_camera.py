@@ -108,7 +108,7 @@ def test_codec_refuses_truncated_trailing_oversized_and_foreign_frames() -> None
     assert _reason(not_jpeg) == "invalid"
     zero_width = bytearray(wire)
     struct.pack_into("<H", zero_width, body_at + 1, 0)
-    assert _reason(bytes(zero_width)) == "invalid"
+    assert _reason(bytes(zero_width)) == "range:width"  # named by the field it breaks
     wrong_version = bytearray(wire)
     wrong_version[3] = 2
     assert _reason(bytes(wrong_version)) == "version"

@@ -119,6 +119,21 @@ def console(stderr: bool = False) -> Any:
     return Console(stderr=stderr, highlight=False, soft_wrap=True)
 
 
+def load_process_settings(cls: type[Any], config: Path | None) -> Any:
+    """A long-running process's settings from ``config``; a one-line error if they are bad.
+
+    Logging is set up at the file's level, as every process does before it starts.
+    """
+    from convoy_runtime.engine.config import load_settings
+
+    try:
+        settings = load_settings(cls, config)
+    except ConvoyError as exc:
+        fail(str(exc))
+    setup_logging(settings.log_level)
+    return settings
+
+
 def stop_on_signals() -> threading.Event:
     """An event set by SIGINT or SIGTERM."""
     from convoy_runtime.engine.proc import install_stop_signals

@@ -13,7 +13,15 @@ from typing import Annotated
 
 import typer
 
-from convoy_runtime.cli.app import RUN, app, bench_app, fail, setup_logging
+from convoy_runtime.cli.app import (
+    RUN,
+    app,
+    bench_app,
+    fail,
+    load_process_settings,
+    setup_logging,
+    stop_on_signals,
+)
 from convoy_runtime.engine.errors import ConvoyError
 
 
@@ -40,18 +48,11 @@ def world(
 
     Example: convoy world --config world.toml   (convoy config dump --role world > world.toml)
     """
-    from convoy_runtime.engine.config import load_settings
-    from convoy_runtime.engine.proc import install_stop_signals
     from convoy_runtime.tools.sim.world import run_world
     from convoy_runtime.tools.sim.world_config import WorldSettings
 
-    try:
-        settings = load_settings(WorldSettings, config)
-    except ConvoyError as exc:
-        fail(str(exc))
-    setup_logging(settings.log_level)
-    stop = threading.Event()
-    install_stop_signals(stop)
+    settings = load_process_settings(WorldSettings, config)
+    stop = stop_on_signals()
     try:
         run_world(settings, stop=stop)
     except ConvoyError as exc:

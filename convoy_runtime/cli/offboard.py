@@ -8,13 +8,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import threading
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
-from convoy_runtime.cli.app import RUN, app, bench_app, fail, setup_logging
+from convoy_runtime.cli.app import (
+    RUN,
+    app,
+    bench_app,
+    fail,
+    load_process_settings,
+    stop_on_signals,
+)
 from convoy_runtime.engine.errors import ConvoyError
 
 
@@ -32,17 +38,10 @@ def offboard(
 
     Example: convoy offboard --config offboard.toml   (convoy config dump --role offboard)
     """
-    from convoy_runtime.engine.config import load_settings
-    from convoy_runtime.engine.proc import install_stop_signals
     from offboard.settings import OffboardSettings
 
-    try:
-        settings = load_settings(OffboardSettings, config)
-    except ConvoyError as exc:
-        fail(str(exc))
-    setup_logging(settings.log_level)
-    stop = threading.Event()
-    install_stop_signals(stop)
+    settings = load_process_settings(OffboardSettings, config)
+    stop = stop_on_signals()
     try:
         from offboard.service import run_offboard
 

@@ -13,6 +13,7 @@ import contextlib
 import selectors
 import socket
 import threading
+from collections.abc import Callable
 from typing import ClassVar, Self
 
 from convoy_runtime.engine.errors import DeviceError
@@ -160,6 +161,18 @@ class TcpServer:
             return None
         client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         return client
+
+    def _dispatch(self, selector: selectors.BaseSelector, timeout_s: float,
+                  on_accept: Callable[[], None],
+                  on_client: Callable[[selectors.SelectorKey, int], None]) -> None:
+        """One ``select``: accept new connections, drain the wake-up, hand the rest on."""
+        for key, mask in selector.select(timeout=timeout_s):
+            if key.data == "accept":
+                on_accept()
+            elif key.data == "wake":
+                self._drain_wake()
+            else:
+                on_client(key, mask)
 
     def _drain_wake(self) -> None:
         if self._wake_r is not None:

@@ -247,13 +247,8 @@ class VirtualCameraServer(TcpServer):
         next_s = time.monotonic()
         while not self._stop.is_set():
             wait_s = max(0.0, min(0.1, next_s - time.monotonic()))
-            for key, _ in selector.select(timeout=wait_s):
-                if key.data == "accept":
-                    self._accept(selector)
-                elif key.data == "wake":
-                    self._drain_wake()
-                else:
-                    self._read(selector, key.fileobj)  # type: ignore[arg-type]
+            self._dispatch(selector, wait_s, lambda: self._accept(selector),
+                           lambda key, _mask: self._read(selector, key.fileobj))  # type: ignore[arg-type]
             now_s = time.monotonic()
             if now_s < next_s:
                 continue

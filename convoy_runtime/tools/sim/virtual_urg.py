@@ -693,13 +693,8 @@ class VirtualUrgServer(TcpServer):
             now_s = time.monotonic()
             due_s = self._urg.next_event_s()
             wait_s = 0.02 if due_s is None else min(0.02, max(0.0, due_s - now_s))
-            for key, _ in selector.select(timeout=wait_s):
-                if key.data == "accept":
-                    self._accept(selector)
-                elif key.data == "wake":
-                    self._drain_wake()
-                else:
-                    self._read_client(selector)
+            self._dispatch(selector, wait_s, lambda: self._accept(selector),
+                           lambda _key, _mask: self._read_client(selector))
             if self._client is not None:
                 self._send(selector, self._urg.poll(time.monotonic()))
         if self._client is not None:
