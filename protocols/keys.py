@@ -291,6 +291,24 @@ def parse_key(key: str) -> ParsedKey:
     raise KeySpaceError(f"{key!r}: unknown subject {joined!r}")
 
 
+def robot_of(key: str) -> str:
+    """The robot a robot key (or a ``sim/truth/<robot>`` key) is about.
+
+    Raises:
+        KeySpaceError: ``key`` is not in the key space, or is a fleet-level key.
+    """
+    robot = parse_key(key).robot
+    if robot is None:
+        raise KeySpaceError(f"{key!r} is a fleet key: it names no robot")
+    return robot
+
+
+def sim_truth_wildcard(fleet: str) -> str:
+    """A key expression matching the ground truth of every simulated robot of the fleet."""
+    validate_id(fleet, what="fleet id")
+    return _checked(f"{ROOT}/{fleet}/sim/truth/*")
+
+
 def owner_of(key: str) -> str | None:
     """The robot that alone publishes on ``key`` (a robot key of :data:`OWN_SUBJECTS`), or
     None: a fleet key, a key addressed to a robot, or a key outside the key space."""

@@ -41,7 +41,7 @@ from convoy_runtime.engine.safety import (
     SafetyLimits,
     SafetySupervisor,
 )
-from protocols.keys import fleet_key, robot_key
+from protocols.keys import fleet_key, robot_key, robot_of, robot_wildcard
 from protocols.messages import (
     ConvoyTopology,
     MapCorrection,
@@ -342,7 +342,7 @@ class Agent:
         bus.subscribe(fleet_key(self.fleet, "operator"), OperatorCommand, self._on_operator)
         bus.subscribe(self._key("correction"), MapCorrection, self._on_correction)
         bus.serve(self._key("history"), self._on_history_query)
-        bus.watch_presence(f"convoy/@v1/{self.fleet}/*/alive", self._on_presence)
+        bus.watch_presence(robot_wildcard(self.fleet, "alive"), self._on_presence)
 
     # -- callbacks (transport threads: keep short) -------------------------------------------
 
@@ -370,7 +370,7 @@ class Agent:
             self._wake.notify()
 
     def _on_presence(self, key: str, alive: bool) -> None:
-        robot = key.split("/")[3]
+        robot = robot_of(key)
         with self._lock:
             if alive:
                 self._present.add(robot)

@@ -93,7 +93,7 @@ def health(
     if alive:
         from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
         from convoy_runtime.engine.config import ProcessSettings, load_settings
-        from protocols.keys import fleet_key, robot_key
+        from protocols.keys import fleet_key, fleet_wildcard, robot_key
 
         try:
             settings = load_settings(ProcessSettings, config)
@@ -107,7 +107,7 @@ def health(
         except ConvoyError as exc:
             fail(str(exc), code=1)
         try:
-            present = set(bus.present(f"convoy/@v1/{settings.fleet}/**", timeout_s=timeout_s))
+            present = set(bus.present(fleet_wildcard(settings.fleet), timeout_s=timeout_s))
         finally:
             bus.close()
         missing += [f"{key} absent" for key in keys if key not in present]

@@ -40,6 +40,7 @@ from typing import Any
 
 from convoy_runtime.engine.control.history import PoseHistory
 from convoy_runtime.engine.errors import ConvoyError
+from protocols.keys import robot_of
 from protocols.messages import (
     Column,
     ConvoyTopology,
@@ -749,7 +750,7 @@ class TopologyManager:
 
     def _on_settled(self, rec: Any) -> None:
         req: TopologyRequest = rec.msg
-        robot = rec.key.split("/")[3]
+        robot = robot_of(rec.key)
         if req.op is not TopologyOp.SETTLED or req.robot != robot:
             self.rejected += 1
             log.warning("%s's settled key carried %s %s: refused (a robot reports only its "
@@ -768,7 +769,7 @@ class TopologyManager:
             self._status[rec.msg.robot_id] = rec.msg
 
     def _on_presence(self, key: str, alive: bool) -> None:
-        robot = key.split("/")[3]
+        robot = robot_of(key)
         with self._lock:
             if alive:
                 self.core.present.add(robot)

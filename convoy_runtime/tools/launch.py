@@ -35,7 +35,7 @@ from convoy_runtime.engine.proc import (
     wait_for_port,
 )
 from convoy_runtime.tools.report import Track
-from protocols.keys import fleet_key, robot_wildcard, sim_events_key
+from protocols.keys import fleet_key, robot_wildcard, sim_events_key, sim_truth_wildcard
 from protocols.messages import (
     Column,
     ConvoyTopology,
@@ -351,7 +351,7 @@ class Fleet:
             # The launcher publishes the topology: it needs the operator's identity.
             client = secure_settings(plan.certs_dir, "operator", client)
         self.bus = ZenohBus(client, node_id="launcher")
-        self.bus.subscribe(f"convoy/@v1/{fleet}/sim/truth/*", GroundTruth, self.view.on_truth)
+        self.bus.subscribe(sim_truth_wildcard(fleet), GroundTruth, self.view.on_truth)
         self.bus.subscribe(robot_wildcard(fleet, "status"), RobotStatus, self.view.on_status)
         self.bus.subscribe(sim_events_key(fleet), SimEvent, self.view.on_event)
         if self._on_bus is not None:

@@ -339,6 +339,7 @@ def read_recording_data(path: Path) -> RecordingData:
     from convoy_runtime.tools.operator.record import read_recording
     from protocols.codec import decode
     from protocols.errors import DecodeError
+    from protocols.keys import robot_of
     from protocols.messages import MESSAGE_BY_KIND, SimEventKind
 
     data = RecordingData()
@@ -361,7 +362,7 @@ def read_recording_data(path: Path) -> RecordingData:
         if rec.kind in ("truth", "pose"):
             t0_ns = msg.stamp_ns if t0_ns is None else t0_ns
             t_s = (msg.stamp_ns - t0_ns) * 1e-9
-            robot = msg.robot_id if rec.kind == "truth" else rec.key.split("/")[3]
+            robot = msg.robot_id if rec.kind == "truth" else robot_of(rec.key)
             table = data.truth if rec.kind == "truth" else data.estimates
             track = table.setdefault(robot, Track(robot))
             if track.t_s and t_s <= track.t_s[-1]:

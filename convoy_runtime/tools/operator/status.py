@@ -91,7 +91,7 @@ class StatusBoard:
             bus.subscribe(robot_wildcard(fleet, "status"), RobotStatus, self._on_status),
             bus.subscribe(robot_wildcard(fleet, "pose"), PoseEstimate, self._on_pose),
             bus.subscribe(fleet_key(fleet, "topology"), ConvoyTopology, self._on_topology),
-            bus.watch_presence(f"convoy/@v1/{fleet}/*/alive", self._on_presence),
+            bus.watch_presence(robot_wildcard(fleet, "alive"), self._on_presence),
             bus.watch_presence(fleet_key(fleet, "offboard/alive"), self._on_presence),
         ]
 
