@@ -162,8 +162,8 @@ def _capped_squared_distance(occupied: BoolArray, cap: int) -> NDArray[np.intege
     np.minimum(row_d, far, out=row_d)
     # (cap + 1)² + cap² must fit: int32 always does; int16 halves the memory traffic.
     small = 2 * far * far < np.iinfo(np.int16).max
-    row_d2 = np.square(row_d).astype(np.int16 if small else np.int32)
-    d2 = row_d2.copy()
+    row_d2: NDArray[np.integer] = np.square(row_d).astype(np.int16 if small else np.int32)
+    d2: NDArray[np.integer] = row_d2.copy()
     tmp = np.empty_like(row_d2)
     for k in range(1, min(cap, rows - 1) + 1):
         kk = row_d2.dtype.type(k * k)

@@ -291,16 +291,16 @@ def parse_key(key: str) -> ParsedKey:
     raise KeySpaceError(f"{key!r}: unknown subject {joined!r}")
 
 
-def robot_of(key: str) -> str:
-    """The robot a robot key (or a ``sim/truth/<robot>`` key) is about.
+def robot_of(key: str) -> str | None:
+    """The robot a robot key (or a ``sim/truth/<robot>`` key) is about; ``None`` for a fleet
+    key (``world/alive``, ``offboard/alive``, ...) or a key outside the key space.
 
-    Raises:
-        KeySpaceError: ``key`` is not in the key space, or is a fleet-level key.
+    Never raises: it runs in presence callbacks, which see every token under a wildcard.
     """
-    robot = parse_key(key).robot
-    if robot is None:
-        raise KeySpaceError(f"{key!r} is a fleet key: it names no robot")
-    return robot
+    try:
+        return parse_key(key).robot
+    except KeySpaceError:
+        return None
 
 
 def sim_truth_wildcard(fleet: str) -> str:

@@ -371,6 +371,8 @@ class Agent:
 
     def _on_presence(self, key: str, alive: bool) -> None:
         robot = robot_of(key)
+        if robot is None:
+            return  # the world's or the offboard service's token: not a robot
         with self._lock:
             if alive:
                 self._present.add(robot)

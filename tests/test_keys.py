@@ -186,3 +186,12 @@ def test_the_table_lists_every_key_once() -> None:
     assert len(subjects) == len(set(subjects))
     for spec in keys.KEYS:
         assert spec.publisher and spec.subscribers and spec.rate
+
+
+def test_robot_of_names_the_robot_and_never_raises() -> None:
+    assert keys.robot_of(keys.robot_key("lab", "r3", "alive")) == "r3"
+    assert keys.robot_of(keys.sim_truth_key("lab", "r2")) == "r2"
+    # Tokens of the world and the offboard service match a */alive wildcard too.
+    assert keys.robot_of("convoy/@v1/lab/world/alive") is None
+    assert keys.robot_of(keys.fleet_key("lab", "topology")) is None
+    assert keys.robot_of("not/a/key") is None

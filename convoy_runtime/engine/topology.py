@@ -770,6 +770,8 @@ class TopologyManager:
 
     def _on_presence(self, key: str, alive: bool) -> None:
         robot = robot_of(key)
+        if robot is None:
+            return  # the world's or the offboard service's token: not a robot
         with self._lock:
             if alive:
                 self.core.present.add(robot)

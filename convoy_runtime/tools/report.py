@@ -363,6 +363,8 @@ def read_recording_data(path: Path) -> RecordingData:
             t0_ns = msg.stamp_ns if t0_ns is None else t0_ns
             t_s = (msg.stamp_ns - t0_ns) * 1e-9
             robot = msg.robot_id if rec.kind == "truth" else robot_of(rec.key)
+            if robot is None:
+                continue
             table = data.truth if rec.kind == "truth" else data.estimates
             track = table.setdefault(robot, Track(robot))
             if track.t_s and t_s <= track.t_s[-1]:
