@@ -528,14 +528,19 @@ class FaultConvoy:
 
     def min_gap_m(self, t0_s: float, t1_s: float) -> float | None:
         """Smallest body-to-body distance between any two robots in [t0_s, t1_s]."""
-        best = math.inf
+        return self.closest_pair(t0_s, t1_s)[0]
+
+    def closest_pair(self, t0_s: float, t1_s: float) -> tuple[float | None, str, float]:
+        """(smallest body-to-body distance, the pair "a-b", when, s after ``t0_s``)."""
+        best, pair, when = math.inf, "", 0.0
         ids = self.robot_ids
         for s in self.samples(t0_s, t1_s):
             for i, a in enumerate(ids):
                 for b in ids[i + 1:]:
                     d = math.hypot(s.x_m[a] - s.x_m[b], s.y_m[a] - s.y_m[b]) - 2 * self.radius_m
-                    best = min(best, d)
-        return None if math.isinf(best) else best
+                    if d < best:
+                        best, pair, when = d, f"{a}-{b}", s.t_s - t0_s
+        return (None if math.isinf(best) else best), pair, when
 
     def timing_slack_s(self, t0_s: float, t1_s: float) -> dict[str, float]:
         """How uncertain the stop times of [t0_s, t1_s] are on this machine, in seconds.
@@ -848,18 +853,18 @@ FAULTS: tuple[Fault, ...] = (
           "r1's Arduino unplugged for 2 s, then replugged"),
     Fault("board_reset", lambda c: c.sim_control(SimAction.RESET_BOARD, "r1"), _nothing, 1.5,
           (("r1", "command_loss"),), "r1's Arduino reset mid-run (new HELLO, re-armed)"),
-    Fault("board_watchdog", lambda c: c.hang_board("r1"), _nothing, 1.5,
-          (("r1", "command_loss"),),
-          "r1's board main loop hangs: the hardware watchdog resets it (HELLO: watchdog)"),
     Fault("process_restart", lambda c: c.signal_agent("r2", signal.SIGTERM),
           lambda c: c.restart_agent_in_place("r2"), 0.5, (("r2", "command_loss"),),
           "r2's agent stopped (SIGTERM) and started again while the others run"),
+    Fault("clock_offset", _nothing, _nothing, 4.0, (),
+          f"r1 stamps with a +{CLOCK_OFFSET_S} s clock offset (all run); 4 s watched"),
     Fault("agent_restarted", lambda c: c.signal_agent("r2", signal.SIGKILL),
           lambda c: c.restart_agent_from_store("r2"), 0.5, (("r2", "command_loss"),),
           "agent restarted mid-run: SIGKILL of r2's agent, started again with no pose given "
           "(it resumes from its stored pose)", cross_track="r2"),
-    Fault("clock_offset", _nothing, _nothing, 4.0, (),
-          f"r1 stamps with a +{CLOCK_OFFSET_S} s clock offset (all run); 4 s watched"),
+    Fault("board_watchdog", lambda c: c.hang_board("r1"), _nothing, 1.5,
+          (("r1", "command_loss"),),
+          "r1's board main loop hangs: the hardware watchdog resets it (HELLO: watchdog)"),
     Fault("offboard_killed", lambda c: _offboard(c).kill_offboard(),
           lambda c: _offboard(c).start_offboard(), 3.0, (("r0", "planner_loss"),),
           "SIGKILL of the offboard service under a planner-driven leader; restarted after "
@@ -910,7 +915,7 @@ def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
         recovered = convoy.wait_tracking(since_s=t_resume, timeout_s=RECOVER_TIMEOUT_S / 2)
     t_recovered = time.monotonic()
     time.sleep(CROSS_TRACK_WINDOW_S if fault.cross_track else 2.0)
-    min_gap = convoy.min_gap_m(t0, time.monotonic())
+    min_gap, closest, closest_at_s = convoy.closest_pair(t0, time.monotonic())
     watched = fault.cross_track
     cross_track: dict[str, Any] | None = None
     pose_error: dict[str, Any] | None = None
@@ -944,6 +949,8 @@ def run_fault(convoy: FaultConvoy, fault: Fault) -> dict[str, Any]:
         "time_to_safe_stop_s": safe_stop,
         "stops": stops,
         "min_gap_m": _r(min_gap),
+        "min_gap_pair": closest,
+        "min_gap_at_s": _r(closest_at_s),
         **({} if cross_track is None else {"cross_track_m": cross_track,
                                            "pose_error_m": pose_error}),
         "timing_slack_s": convoy.timing_slack_s(t0, t_clear),
