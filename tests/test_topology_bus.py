@@ -122,10 +122,12 @@ def test_join_leave_split_merge_over_the_bus(tmp_path: Path) -> None:
         assert _wait(lambda: shows("r3", pred=None, convoy="main-2")
                      and statuses.get("r3").role is Role.LEADER, 10.0)  # type: ignore[union-attr]
 
-        # merge main-2 behind main: r3 follows r2 again.
+        # merge main-2 behind main: r3 follows r2 again. r3 is JOINING until it reports
+        # SETTLED, and r1 behind it follows r2 meanwhile; like the join above, the robots keep
+        # 0.15 m from every body on the way, which can take them longer than 10 s.
         manager.merge("main-2", behind="main")
         assert _wait(lambda: shows("r3", pred="r2", convoy="main")
-                     and shows("r1", pred="r3", convoy="main"), 10.0), (
+                     and shows("r1", pred="r3", convoy="main"), 30.0), (
             f"merge not taken: {_brief(statuses, ('r1', 'r3'))}; "
             f"r3 {manager.state_of('r3')}; logs in {tmp_path / 'logs'}")
         assert manager.topology().columns[0].robots == ("r0", "r2", "r3", "r1")
