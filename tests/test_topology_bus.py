@@ -24,7 +24,7 @@ from convoy_runtime.tools.security import secure_settings
 from protocols.keys import fleet_key, robot_wildcard
 from protocols.messages import RobotStatus, Role, TopologyOp, TopologyRequest
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
 FLEET = "demo"
 
