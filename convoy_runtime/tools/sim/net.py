@@ -9,6 +9,7 @@ in :meth:`TcpServer._serve` (and, if it needs them, :meth:`TcpServer._on_start` 
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import selectors
 import socket
@@ -39,7 +40,7 @@ def listen_tcp(host: str, port: int, *, backlog: int, what: str) -> socket.socke
     return listener
 
 
-class TcpServer:
+class TcpServer(abc.ABC):
     """A TCP device served on its own thread (the base of the virtual devices and the proxy).
 
     The serving thread runs :meth:`_serve` with a selector on which the listening socket is
@@ -142,15 +143,15 @@ class TcpServer:
 
     # -- for subclasses ---------------------------------------------------------------------
 
-    def _on_start(self) -> None:
+    def _on_start(self) -> None:  # noqa: B027 - an optional hook, empty by default
         """Called by :meth:`start` after binding, before the thread starts."""
 
-    def _on_close(self) -> None:
+    def _on_close(self) -> None:  # noqa: B027 - an optional hook, empty by default
         """Called by :meth:`close` after the thread has ended: close the clients here."""
 
+    @abc.abstractmethod
     def _serve(self, selector: selectors.BaseSelector) -> None:
         """The serving loop; return once :attr:`_stop` is set."""
-        raise NotImplementedError
 
     def _accept_client(self) -> socket.socket | None:
         """The next waiting connection (non-blocking, no delay on sends), or ``None``."""
