@@ -9,7 +9,7 @@ guarded command; the guard also keeps clear of every other robot of the fleet
 
 Topology changes (``docs/topology.md``) reach it through :meth:`FollowerRole.apply_topology`:
 a robot JOINING drives onto its predecessor's path from where it stands (its lateral offset
-and time gap move at bounded rates, :class:`convoy_runtime.engine.topology.Manoeuvre`), a robot whose
+and time gap move at bounded rates, :class:`convoy_runtime.engine.manoeuvre.Manoeuvre`), a robot whose
 predecessor changes closes (or opens) the time gap the same way, a robot LEAVING pulls out to
 the offset the topology gives and stops; the JOINING or LEAVING robot reports SETTLED to the
 authority when its manoeuvre is done. Robot side: no numpy.
@@ -29,7 +29,7 @@ from convoy_runtime.engine.clock import ClockMap
 from convoy_runtime.engine.config import AgentSettings
 from convoy_runtime.engine.control import FollowerInputs, PathPoint
 from convoy_runtime.engine.errors import ConvoyError
-from convoy_runtime.engine.topology import (
+from convoy_runtime.engine.manoeuvre import (
     Manoeuvre,
     join_ready,
     nearest_on_path,

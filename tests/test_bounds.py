@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from convoy_runtime.engine.bus.memory import MemoryBus, MemoryNetwork
 from convoy_runtime.engine.config import AgentSettings
-from convoy_runtime.engine.topology import nearest_on_path
+from convoy_runtime.engine.manoeuvre import nearest_on_path
 from protocols import messages as m
 from protocols.codec import decode
 from protocols.errors import DecodeError
@@ -27,7 +27,7 @@ from tests.conftest import wait_until
 pytestmark = pytest.mark.timeout(300)
 
 # Finite values of every size: the limits and just past them, the extremes of a float64
-# (1e308 overflowed a square at topology.nearest_on_path), subnormals, and anything else.
+# (1e308 overflowed a square at nearest_on_path), subnormals, and anything else.
 LIMITS = (m.POSITION_LIMIT_M, m.SPEED_LIMIT_MPS, m.YAW_RATE_LIMIT_RADPS, m.ANGLE_LIMIT_RAD,
           m.COVARIANCE_LIMIT)
 EXTREMES = [0.0, 5e-324, 1e-300, 1e155, 1e308, 1.7976931348623157e308,

@@ -13,17 +13,19 @@ from convoy_runtime.engine.bus import Received
 from convoy_runtime.engine.bus.memory import MemoryBus, MemoryNetwork
 from convoy_runtime.engine.config import AgentSettings
 from convoy_runtime.engine.control.history import PoseHistory
-from convoy_runtime.engine.topology import (
-    OUT,
-    TRANSITIONS,
+from convoy_runtime.engine.manoeuvre import (
     Manoeuvre,
     ManoeuvreLimits,
-    TopologyCore,
-    TopologyError,
-    TopologyManager,
     join_ready,
     measure_on_path,
     nearest_on_path,
+)
+from convoy_runtime.engine.topology import (
+    OUT,
+    TRANSITIONS,
+    TopologyCore,
+    TopologyError,
+    TopologyManager,
 )
 from convoy_runtime.tools.sim.topology_lockstep import (
     TOPOLOGY_SCENARIOS,

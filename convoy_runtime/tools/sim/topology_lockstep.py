@@ -1,8 +1,8 @@
 """Topology changes in lockstep: join, leave, split and merge on simulated unicycles.
 
 The same classes as on the robots: :class:`~convoy_runtime.engine.topology.TopologyCore` (the
-manager's state machine, stepped on simulated time), :class:`~convoy_runtime.engine.topology.Manoeuvre`
-and :func:`~convoy_runtime.engine.topology.measure_on_path` (how a follower closes a gap or drives
+manager's state machine, stepped on simulated time), :class:`~convoy_runtime.engine.manoeuvre.Manoeuvre`
+and :func:`~convoy_runtime.engine.manoeuvre.measure_on_path` (how a follower closes a gap or drives
 onto / off its predecessor's path) and the guarded :class:`FollowerController` of
 :mod:`convoy_runtime.tools.sim.lockstep`, whose guard sees every robot's broadcast pose (the other
 column after a split, robots standing out of every column). Each follower keeps the history
@@ -27,14 +27,16 @@ import numpy as np
 from convoy_runtime.engine.control.guard import Body
 from convoy_runtime.engine.control.laws import FollowerController, FollowerInputs, PathPoint
 from convoy_runtime.engine.errors import ConfigError
-from convoy_runtime.engine.topology import (
+from convoy_runtime.engine.manoeuvre import (
     Manoeuvre,
     ManoeuvreLimits,
-    TopologyCore,
-    TopologyError,
     measure_on_path,
     pull_out_wait_s,
     shifted_pose,
+)
+from convoy_runtime.engine.topology import (
+    TopologyCore,
+    TopologyError,
 )
 from convoy_runtime.tools.sim.lockstep import build_controller, leader_commands
 from convoy_runtime.tools.sim.metrics import PathReference
