@@ -18,6 +18,9 @@ Conventions (see ``protocols/README.md``):
   (``DecodeError`` reason ``range:<field>``), so that no number that passes can overflow the
   arithmetic of the control core. Stamps are checked against the receiver's clock only where a
   robot acts on them (``docs/safety.md``, bounded inputs): recordings keep their old stamps.
+
+Size: Every model is here on purpose: the wire spec test (tests/test_protocol_spec.py) and the
+codecs read the whole set from this one module.
 """
 
 from __future__ import annotations

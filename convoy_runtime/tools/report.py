@@ -3,6 +3,9 @@
 The demo collects the world's ground truth while it runs and calls :func:`build_report` and
 :func:`plot_trajectories`; a recorded run is reported the same way from its recording. Laptop
 side: numpy (and matplotlib for the figures).
+
+Size: One module for the run's report: metrics, the figures and the page are made from the same
+tracks. The seam if it grows: the figures in a module of their own.
 """
 
 from __future__ import annotations

@@ -25,6 +25,9 @@ default deny, a wildcard put that no allow rule includes is simply dropped.
 Revocation: Zenoh has no certificate revocation list. A node is revoked by removing its name
 from the ACL (``convoy certs acl`` without it) and restarting the router: its certificate still
 completes the TLS handshake, but every message it sends or asks for is denied.
+
+Size: The certificate authority and the access-control list it signs for stay together: the ACL
+is written from the same node roles and key table the certificates name.
 """
 
 from __future__ import annotations

@@ -19,6 +19,10 @@ Rules every implementation keeps:
   robot's own key (``protocols.keys.OWN_SUBJECTS``) the claimed ``sender`` must be that robot
   (else counted as ``<subject>:sender``), and a sample older than one already delivered from
   that robot is dropped (counted as ``<subject>:replay``).
+
+Size: The interface, its channels, its statistics and the sample gate stay in one module: the
+Zenoh and in-memory buses implement the interface against all of them, and a subscription
+applies the gate and the counters on every sample.
 """
 
 from __future__ import annotations

@@ -7,6 +7,9 @@ stands still. This module keeps the samples and answers those lookups in O(log n
 
 Times are seconds on the *predecessor's* clock (the stamps it broadcast), so a clock offset
 between two robots never enters the lookups: the caller maps its own "now" onto that time line.
+
+Size: One class and its lookups: interpolation, path lookup and extrapolation all read the same
+bounded sample arrays, so they stay together.
 """
 
 from __future__ import annotations

@@ -46,6 +46,10 @@ faults keep the course convoy, so their figures do not depend on it.
 Targets (issue "Reliability and security"): safe stop ≤ 1.5 s after predecessor loss,
 ≤ 0.3 s after command loss at the Arduino and ≤ 2 s after the planner's loss (the leader);
 min gap ≥ 0.15 m throughout; every fault recovered.
+
+Size: Long because it holds the fault table, the convoy that runs it and the episode runner; the
+table's entries call the convoy's methods, so they are kept together. The seam if it grows: the
+convoy harness in its own module, the table and the runner here.
 """
 
 from __future__ import annotations

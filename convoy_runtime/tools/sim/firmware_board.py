@@ -17,6 +17,9 @@ physics thread. The world talks to it over a socketpair in small binary messages
 
 The board's state as the host sees it (armed, watchdog tripped, ESTOP, reset cause) is read from
 the frames the firmware sends (HELLO and TELEMETRY), not from inside the AVR.
+
+Size: The host side of the board bridge in one module: building the ELF, running the bridge
+process and the byte protocol with it are one life cycle.
 """
 
 from __future__ import annotations

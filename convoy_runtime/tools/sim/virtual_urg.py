@@ -9,6 +9,9 @@ The scene is injected: ``range_fn(now_s)`` returns the true ranges (m, ``inf`` f
 682 beams from step 44 to step 725; the world simulator ray-casts its walls and robots there
 (see :mod:`convoy_runtime.tools.sim.raycast`). The device adds gaussian range noise, reports ranges
 beyond 5.6 m as an error code, and drops random beams to error codes at a configurable rate.
+
+Size: Long because SCIP 2.0 is: the state machine answers every command a URG-04LX has, in one
+class; the TCP server is short and sits on the shared TcpServer base.
 """
 
 from __future__ import annotations

@@ -15,6 +15,9 @@ Two layers, as everywhere in the engine:
 
 Frames and units: map frame, metres, radians counter-clockwise from +x; a robot's pose is the
 centre of its wheel axle, which is also the centre of its body disc.
+
+Size: Long because it holds the physics (World) and the process that runs it against its devices
+and the bus (WorldRunner). The seam if it grows: WorldRunner in its own module.
 """
 
 from __future__ import annotations
