@@ -173,7 +173,7 @@ def _follower(net: MemoryNetwork) -> tuple[Any, Any, list[tuple[str, BaseExcepti
     follower.apply_topology(m.ConvoyTopology(
         version=1, columns=(m.Column(robots=("r0", "r1")),),
         modes={"r1": m.TopologyMode.JOINING}))
-    assert wait_until(lambda: follower._backfilled, timeout_s=5.0)
+    assert wait_until(lambda: follower.core.backfilled, timeout_s=5.0)
     return follower, bus, crashes
 
 
@@ -210,12 +210,12 @@ def test_no_pose_that_passes_the_models_makes_the_follower_raise(
     now_mono_ns = time.monotonic_ns()
     for k in range(3):
         # Each tick as the agent runs it (measuring on the path, then the law and the guard).
-        follower._next_measure_mono_ns = 0
+        follower.core._next_measure_s = -math.inf
         follower.command(m.Pose2D(x_m=x, y_m=y, yaw_rad=yaw), m.Twist2D(v_mps=v),
                          extra_gap_m=0.1, now_mono_ns=now_mono_ns + k * 50_000_000)
         t_s = follower._clock.to_remote_s(now_mono_ns)
-        if t_s is not None and len(follower._controller.history) >= 1:
-            nearest_on_path(follower._controller.history, x, y, t_s)
+        if t_s is not None and len(follower.core.controller.history) >= 1:
+            nearest_on_path(follower.core.controller.history, x, y, t_s)
     assert not crashes
     follower.close()
     sender.close()
@@ -237,7 +237,7 @@ def test_the_reproduced_crash_is_rejected_and_counted() -> None:
     # predecessor's, and the guard's view of every robot body).
     snap = bus.stats.snapshot()
     assert set(snap) == {"pose:range:x_m"} and snap["pose:range:x_m"] >= 1
-    follower._next_measure_mono_ns = 0
+    follower.core._next_measure_s = -math.inf
     follower.command(m.Pose2D(x_m=-1.0), m.Twist2D(), extra_gap_m=0.0,
                      now_mono_ns=time.monotonic_ns())
     assert not crashes

@@ -19,7 +19,7 @@ __all__ = [
     "NEAREST_MAX_STEPS",
     "Manoeuvre",
     "ManoeuvreLimits",
-    "PathPoint",
+    "PathPosition",
     "join_ready",
     "measure_on_path",
     "nearest_on_path",
@@ -134,7 +134,7 @@ def measure_on_path(history: PoseHistory, x_m: float, y_m: float, t_s: float, *,
 
 
 @dataclass(frozen=True, slots=True)
-class PathPoint:
+class PathPosition:
     """Where a robot stands relative to its predecessor's stored path (:func:`nearest_on_path`)."""
 
     delay_s: float
@@ -154,7 +154,7 @@ others) is searched with a coarser step."""
 
 
 def nearest_on_path(history: PoseHistory, x_m: float, y_m: float, t_s: float, *,
-                    step_s: float = 0.05) -> PathPoint | None:
+                    step_s: float = 0.05) -> PathPosition | None:
     """The point of the predecessor's stored path nearest (x_m, y_m), searched every
     ``step_s`` of its history (coarser past :data:`NEAREST_MAX_STEPS` points), with the gap
     and offset of :func:`measure_on_path`."""
@@ -174,10 +174,10 @@ def nearest_on_path(history: PoseHistory, x_m: float, y_m: float, t_s: float, *,
     p = history.at(best_t)
     offset = -math.sin(p.yaw_rad) * (x_m - p.x_m) + math.cos(p.yaw_rad) * (y_m - p.y_m)
     delay = max(0.0, history.moving_time_at(t_s) - history.moving_time_at(best_t))
-    return PathPoint(delay, offset, math.sqrt(best_d2), best_k == 0)
+    return PathPosition(delay, offset, math.sqrt(best_d2), best_k == 0)
 
 
-def join_ready(point: PathPoint | None, *, reach_m: float, min_delay_s: float) -> bool:
+def join_ready(point: PathPosition | None, *, reach_m: float, min_delay_s: float) -> bool:
     """Whether a follower may start onto its (new) predecessor's path from ``point``.
 
     It may when the stored path passes within ``reach_m`` of it (so it drives along that path

@@ -406,6 +406,12 @@ class FollowerController:
         return x + ds * math.cos(yaw), y + ds * math.sin(yaw)
 
     @property
+    def newest_sample(self) -> tuple[float, float, float, float, float] | None:
+        """The predecessor's newest sample given to :meth:`add`: ``(t_s, x_m, y_m, yaw_rad,
+        v_mps)`` (its pose, whatever the history stores); None before the first."""
+        return self._pred
+
+    @property
     def name(self) -> str:
         """The law's registry name."""
         return self.law.name

@@ -1,8 +1,8 @@
 """Lockstep harness: the agent's controller classes against simulated unicycle robots.
 
 No Zenoh, no threads, no wall clock in the logic: one loop steps a leader that drives the scenario's velocity
-profile and N followers, each running the very :class:`~convoy_runtime.engine.control.FollowerController`
-the robot agent runs (history, law, guard), against unicycle robots with a first-order
+profile and N followers, each stepping the very :class:`~convoy_runtime.engine.follower.FollowerCore`
+the robot agent steps (history, law, guard, manoeuvre), against unicycle robots with a first-order
 actuation lag, speed / yaw-rate / acceleration limits and actuation noise. Each robot broadcasts
 its pose (ground truth plus the scenario's broadcast noise) to its follower at ``pose_rate_hz``,
 with the reference its law steered to at its latest control tick, stamped with that tick's time
@@ -29,15 +29,11 @@ from typing import Any
 import numpy as np
 
 from convoy_runtime.engine.control.guard import Body
-from convoy_runtime.engine.control.laws import (
-    FollowerController,
-    FollowerInputs,
-    PathPoint,
-    make_controller,
-)
+from convoy_runtime.engine.control.laws import PathPoint
+from convoy_runtime.engine.follower import ControllerSpec, FollowerCore, FollowerTick
 from convoy_runtime.tools.sim.scenario import Scenario, Segment
 
-__all__ = ["LockstepResult", "build_controller", "leader_commands", "nominal_path", "run_lockstep"]
+__all__ = ["LockstepResult", "controller_spec", "leader_commands", "nominal_path", "run_lockstep"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,25 +133,23 @@ def nominal_path(scenario: Scenario, step_m: float = 0.01) -> np.ndarray:
     return np.asarray(pts, dtype=float)
 
 
-def build_controller(scenario: Scenario, controller: str, **overrides: Any) -> FollowerController:
-    """A follower controller for a scenario: its T, safety distance and limits, the
-    scenario's per-controller parameters, then ``overrides``."""
+def controller_spec(scenario: Scenario, controller: str) -> ControllerSpec:
+    """The follower controller of a scenario: its T, safety distance and limits, and the
+    scenario's per-controller parameters."""
     lim = scenario.limits
-    params: dict[str, Any] = {
-        "delay_s": scenario.delay_s,
-        "safety_distance_m": scenario.guard_distance_m,
-        "v_max_mps": lim.v_max_mps,
-        "omega_max_radps": lim.omega_max_radps,
-        "a_max_mps2": lim.a_max_mps2,
-        "alpha_max_radps2": lim.alpha_max_radps2,
-        "allow_reverse": lim.allow_reverse,
-    }
-    if controller == "default":
+    return ControllerSpec(
+        controller=controller,
+        delay_s=scenario.delay_s,
+        guard_distance_m=scenario.guard_distance_m,
+        v_max_mps=lim.v_max_mps,
+        omega_max_radps=lim.omega_max_radps,
+        a_max_mps2=lim.a_max_mps2,
+        alpha_max_radps2=lim.alpha_max_radps2,
+        allow_reverse=lim.allow_reverse,
         # Read the feed-forward one actuation lag plus one control period ahead.
-        params["preview_s"] = lim.lag_s + 1.0 / scenario.control_rate_hz
-    params.update(scenario.controllers.get(controller, {}))
-    params.update(overrides)
-    return make_controller(controller, **params)
+        preview_s=lim.lag_s + 1.0 / scenario.control_rate_hz,
+        params=scenario.controllers.get(controller, {}),
+    )
 
 
 def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> LockstepResult:
@@ -203,19 +197,19 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
     cmd_v = list(vs)
     cmd_w = [0.0] * n_robots
 
-    followers = [(i, build_controller(scenario, controller, **overrides))
-                 for i in range(n_robots) if pred[i] >= 0]
-    controllers = [ctrl for _, ctrl in followers]
+    spec = controller_spec(scenario, controller)
+    followers = [(i, FollowerCore(spec, **overrides)) for i in range(n_robots) if pred[i] >= 0]
+    controllers = [core.controller for _, core in followers]
     # Each follower starts with its predecessor's straight pre-history (T plus margin of it).
     pre_s = scenario.delay_s + 2.0
     pre_steps = round(pre_s * scenario.pose_rate_hz)
-    for i, ctrl in followers:
+    for i, core in followers:
         j = pred[i]
         cj, sj = math.cos(yaws[j]), math.sin(yaws[j])
         for k in range(-pre_steps, 0):
             t_k = k / scenario.pose_rate_hz
-            ctrl.add(t_k, xs[j] + vs[j] * t_k * cj, ys[j] + vs[j] * t_k * sj, yaws[j], vs[j], 0.0)
-        ctrl.guard.reset(v_mps=vs[i])
+            core.add(t_k, xs[j] + vs[j] * t_k * cj, ys[j] + vs[j] * t_k * sj, yaws[j], vs[j], 0.0)
+        core.reset_guard(vs[i])
 
     def draws(sigma: float, rows: int) -> list[list[float]] | None:
         if sigma <= 0.0:
@@ -278,21 +272,21 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
                 for j in robots
             ]
             bcast_t = t
-            for i, ctrl in followers:
+            for i, core in followers:
                 j = pred[i]
-                ctrl.add(t, *bcast[j][:5], refs[j], ref_t[j])
+                core.add(t, *bcast[j][:5], refs[j], ref_t[j])
         if k % ctrl_every == 0:
             c0 = clock()
             age = t - bcast_t
             seen = bcast if age <= 0.0 else [b._replace(age_s=age) for b in bcast]
-            for i, ctrl in followers:
-                cmd = ctrl.step(FollowerInputs(xs[i], ys[i], yaws[i], vs[i], ws[i]), t,
-                                bodies=seen[:i] + seen[i + 1:])
-                refs[i] = cmd.reference
+            for i, core in followers:
+                out = core.step(FollowerTick(xs[i], ys[i], yaws[i], vs[i], ws[i], t, t,
+                                             seen[:i] + seen[i + 1:]))
+                refs[i] = out.reference
                 ref_t[i] = t
-                cmd_v[i] = cmd.v_mps
-                cmd_w[i] = cmd.omega_radps
-                held += cmd.gap_limited
+                cmd_v[i] = out.v_mps
+                cmd_w[i] = out.omega_radps
+                held += out.held
             control_s += clock() - c0
             control_calls += len(followers)
         for i, v_prof, w_prof in leaders:

@@ -1,14 +1,14 @@
 """Topology changes in lockstep: join, leave, split and merge on simulated unicycles.
 
 The same classes as on the robots: :class:`~convoy_runtime.engine.topology.TopologyCore` (the
-manager's state machine, stepped on simulated time), :class:`~convoy_runtime.engine.manoeuvre.Manoeuvre`
-and :func:`~convoy_runtime.engine.manoeuvre.measure_on_path` (how a follower closes a gap or drives
-onto / off its predecessor's path) and the guarded :class:`FollowerController` of
-:mod:`convoy_runtime.tools.sim.lockstep`, whose guard sees every robot's broadcast pose (the other
-column after a split, robots standing out of every column). Each follower keeps the history
-of whichever robot the topology makes its target; on a re-target it is backfilled with that
-robot's past, as the agent's ``history`` query does. A robot at the head of a column that is not the original
-leader holds (brakes to a stop and stands); a robot out of every column stands still.
+manager's state machine, stepped on simulated time) and, for every robot but the original
+leader, the agent's :class:`~convoy_runtime.engine.follower.FollowerCore` (the law under the
+guard, the manoeuvres of a join, a re-target or a pull-out, the reference handed down, the
+SETTLED report), whose guard sees every robot's broadcast pose (the other column after a
+split, robots standing out of every column). Each core is fed the broadcasts of whichever
+robot the topology makes its target; on a re-target it is backfilled with that robot's past,
+as the agent's ``history`` query does. A robot at the head of a column that is not the
+original leader holds (brakes to a stop and stands); a robot out of every column stands still.
 
 Scenarios (:data:`TOPOLOGY_SCENARIOS`): ``join-tail``, ``leave-middle``, ``split``, ``merge``.
 :func:`evaluate_topology` gives the issue's figures: time to re-form, largest cross-track
@@ -25,23 +25,17 @@ from typing import Any
 import numpy as np
 
 from convoy_runtime.engine.control.guard import Body
-from convoy_runtime.engine.control.laws import FollowerController, FollowerInputs, PathPoint
+from convoy_runtime.engine.control.laws import PathPoint
 from convoy_runtime.engine.errors import ConfigError
-from convoy_runtime.engine.manoeuvre import (
-    Manoeuvre,
-    ManoeuvreLimits,
-    measure_on_path,
-    pull_out_wait_s,
-    shifted_pose,
-)
+from convoy_runtime.engine.follower import FollowerCore, FollowerTick
+from convoy_runtime.engine.manoeuvre import ManoeuvreLimits
 from convoy_runtime.engine.topology import (
     TopologyCore,
     TopologyError,
 )
-from convoy_runtime.tools.sim.lockstep import build_controller, leader_commands
+from convoy_runtime.tools.sim.lockstep import controller_spec, leader_commands
 from convoy_runtime.tools.sim.metrics import PathReference
 from convoy_runtime.tools.sim.scenario import Scenario
-from protocols.messages import TopologyMode
 
 __all__ = [
     "ROBOT_RADIUS_M",
@@ -130,14 +124,6 @@ TOPOLOGY_SCENARIOS: dict[str, TopologyScenario] = {
 """The shipped topology scenarios by name."""
 
 
-@dataclass
-class _Follower:
-    ctrl: FollowerController
-    target: int
-    man: Manoeuvre
-    stop_v_mps: float | None = None
-
-
 @dataclass(frozen=True)
 class TopologyResult:
     """Ground truth of a topology run: arrays ``[robot, step]`` as in LockstepResult."""
@@ -176,7 +162,6 @@ def run_topology_lockstep(name: str, *, limits: ManoeuvreLimits | None = None
     n_steps = len(v_lead)
     pose_every = round(1.0 / (sc.pose_rate_hz * dt))
     ctrl_every = round(1.0 / (sc.control_rate_hz * dt))
-    ctrl_dt = ctrl_every * dt
     spacing = sc.spacing_m
     v0 = sc.initial_speed_mps
 
@@ -195,8 +180,8 @@ def run_topology_lockstep(name: str, *, limits: ManoeuvreLimits | None = None
 
     core = TopologyCore({"main": ids[:n_col]})
     index = {rid: i for i, rid in enumerate(ids)}
-    followers: dict[int, _Follower] = {}
     pre_steps = round((sc.delay_s + 2.0) * sc.pose_rate_hz)
+    backfill_s = 3.0 * sc.delay_s + 30.0
 
     def sample(j: int, k: int) -> tuple[float, float, float, float, float, float]:
         """Robot j's state after step k; before t = 0 the straight pre-history."""
@@ -209,8 +194,8 @@ def run_topology_lockstep(name: str, *, limits: ManoeuvreLimits | None = None
     # Each robot's law reference at each control tick it ran (what its pose carried).
     refs: list[list[PathPoint | None]] = [[None] * (n_steps + 1) for _ in range(n)]
 
-    def feed(ctrl: FollowerController, j: int, kk: int, k_now: int) -> None:
-        """Robot j's pose of step kk into ``ctrl``, with the reference of its latest control
+    def feed(f: FollowerCore, j: int, kk: int, k_now: int) -> None:
+        """Robot j's pose of step kk into ``f``, with the reference of its latest control
         tick by then (at kk = k_now this step's control has not run yet)."""
         ref = None
         ref_t = None
@@ -221,23 +206,33 @@ def run_topology_lockstep(name: str, *, limits: ManoeuvreLimits | None = None
             if kr >= 0:
                 ref = refs[j][kr]
                 ref_t = kr * dt
-        ctrl.add(*sample(j, kk), ref, ref_t)
+        f.add(*sample(j, kk), ref, ref_t)
 
-    def new_follower(j: int, target: int, k: int, backfill_s: float) -> _Follower:
-        ctrl = build_controller(sc, "default")
+    # Every robot but the original leader runs the agent's follower core; ``target`` says
+    # whom each one follows now (None: it holds or stands).
+    spec = controller_spec(sc, "default")
+    cores = {j: FollowerCore(spec, limits=limits) for j in range(1, n)}
+    target: dict[int, int | None] = dict.fromkeys(cores)
+
+    def retarget(j: int, tj: int | None, k: int) -> None:
+        """Point robot j's core at robot tj and backfill it with tj's past, as the agent's
+        ``history`` query does (the column's robots have the straight pre-history)."""
+        f = cores[j]
+        target[j] = tj
+        f.retarget(None if tj is None else ids[tj])
+        if tj is None:
+            hold_v[j] = vs[j]
+            return
         first = k - round(backfill_s / dt)
-        if j >= n_col or target >= n_col:
+        if k == 0:
+            first = -pre_steps * pose_every
+        if j >= n_col or tj >= n_col:
             first = max(first, 0)
-        for kk in range(first - first % pose_every, k + 1, pose_every):
-            feed(ctrl, target, kk, k)
-        ctrl.guard.reset(v_mps=vs[j], omega_radps=ws[j])
-        return _Follower(ctrl, target, Manoeuvre(delay_s=sc.delay_s, limits=limits))
-
-    for i in range(1, n_col):
-        f = new_follower(i, i - 1, 0, 0.0)
-        for j in range(-pre_steps, 0):
-            f.ctrl.add(*sample(i - 1, j * pose_every))
-        followers[i] = f
+        # Newest first, as the agent inserts its backfill.
+        newest = k - k % pose_every
+        for kk in range(newest, first - 1, -pose_every):
+            feed(f, tj, kk, k)
+        f.backfilled = True
 
     seen_version = -1
     ops = sorted(ts.ops, key=lambda o: o[0])
@@ -246,32 +241,13 @@ def run_topology_lockstep(name: str, *, limits: ManoeuvreLimits | None = None
 
     def apply_topology(k: int) -> None:
         topo = core.snapshot()
-        for j, rid in enumerate(ids):
+        for j, f in cores.items():
+            rid = ids[j]
             found = topo.locate(rid)
-            target, skipped = topo.target_of(rid)
-            mode = topo.mode_of(rid)
-            f = followers.get(j)
-            if found is None or target is None:
-                if f is not None:
-                    del followers[j]
-                    hold_v[j] = vs[j]
-                continue
-            tj = index[target]
-            if f is None or f.target != tj:
-                had = f is not None or mode is TopologyMode.JOINING
-                old_man = f.man if f is not None else None
-                f = new_follower(j, tj, k, 3.0 * sc.delay_s + 30.0)
-                followers[j] = f
-                if had:
-                    found_gap = measure_on_path(f.ctrl.history, xs[j], ys[j], k * dt)
-                    if found_gap is not None:
-                        f.man.start(delay_s=found_gap[0], offset_m=found_gap[1],
-                                    hold_s=pull_out_wait_s(topo, rid, f.man.limits))
-                elif old_man is not None:
-                    f.man = old_man
-            leaving = mode is TopologyMode.LEAVING
-            f.man.aim(gaps=skipped + 1,
-                      offset_m=topo.pull_out_m.get(rid, 0.0) if leaving else 0.0, stop=leaving)
+            tid = f.apply_topology(topo, rid)
+            tj = None if found is None or tid is None else index[tid]
+            if tj != target[j]:
+                retarget(j, tj, k)
 
     for k in range(n_steps):
         t = k * dt
@@ -293,46 +269,30 @@ def run_topology_lockstep(name: str, *, limits: ManoeuvreLimits | None = None
             apply_topology(k)
             seen_version = core.version
         if k % pose_every == 0:
-            for f in followers.values():
-                feed(f.ctrl, f.target, k, k)
+            for j, tj in target.items():
+                if tj is not None:
+                    feed(cores[j], tj, k, k)
         if k % ctrl_every == 0:
             # Every robot's newest broadcast pose (standing ones and other columns too): the
             # bodies each follower's guard keeps clear of.
             kp = k - k % pose_every
             bodies = [Body(*sample(i, kp)[1:6], age_s=(k - kp) * dt) for i in range(n)]
-            for j, f in list(followers.items()):
-                man = f.man
-                man.step(ctrl_dt)
-                f.ctrl.law.delay_s = max(man.delay_s, 1e-3)
-                tj = f.target
-                dx, dy = xs[tj] - xs[j], ys[tj] - ys[j]
-                ahead = dx * math.cos(yaws[j]) + dy * math.sin(yaws[j]) > 0.0
-                gap = math.hypot(dx, dy) if ahead else None
-                x, y, yaw = shifted_pose(xs[j], ys[j], yaws[j], man.offset_m)
-                cmd = f.ctrl.step(FollowerInputs(x, y, yaw, vs[j], ws[j], gap), t,
-                                  bodies=bodies[:j] + bodies[j + 1:], pose=(xs[j], ys[j], yaws[j]))
-                v, w = cmd.v_mps, cmd.omega_radps
-                # The law saw the shifted pose: the robot itself must be on the point.
-                refs[j][k] = f.ctrl.near(cmd.reference, xs[j], ys[j])
-                if man.stop and man.in_place:
-                    prev = vs[j] if f.stop_v_mps is None else f.stop_v_mps
-                    f.stop_v_mps = max(0.0, prev - man.limits.decel_mps2 * ctrl_dt)
-                    w = w * f.stop_v_mps / v if v > 1e-6 else 0.0
-                    v = min(v, f.stop_v_mps)
-                cmd_v[j], cmd_w[j] = v, w
-                rid = ids[j]
-                state = core.state_of(rid)
-                if not man.in_place and busy:
+            for j, tj in target.items():
+                if tj is None:
+                    continue
+                f = cores[j]
+                out = f.step(FollowerTick(xs[j], ys[j], yaws[j], vs[j], ws[j], t, t,
+                                          bodies[:j] + bodies[j + 1:]))
+                refs[j][k] = out.reference
+                cmd_v[j], cmd_w[j] = out.v_mps, out.omega_radps
+                if busy and (f.waiting or not f.manoeuvre.in_place):
                     busy[-1][1] = t
-                done = (state == TopologyMode.JOINING.value and man.in_place) or (
-                    state == TopologyMode.LEAVING.value and man.in_place
-                    and abs(vs[j]) < man.limits.stopped_mps)
-                if done:
-                    core.settled(rid, core.version)
+                if out.settled:
+                    core.settled(ids[j], f.topology_version)
                     if busy:
                         busy[-1][1] = t
         for j in range(n):
-            if j in followers:
+            if target.get(j) is not None:
                 continue
             if j == 0:
                 cmd_v[j], cmd_w[j] = v_lead[k], w_lead[k]
