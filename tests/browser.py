@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tests.conftest import start_process
+
 CHROMIUM_FLAGS = (
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -66,10 +68,10 @@ class Browser:
     def __init__(self, executable: str, *, timeout_s: float = 30.0) -> None:
         self.timeout_s = timeout_s
         self._profile = Path(tempfile.mkdtemp(prefix="convoy-chromium-"))
-        self._proc = subprocess.Popen(
+        # Its own session: Chromium starts helper processes, stopped with it as a group.
+        self._proc = start_process(
             [executable, *CHROMIUM_FLAGS, f"--user-data-dir={self._profile}", "about:blank"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-            start_new_session=True)
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         self._ws: Any = None
         self._stack = contextlib.ExitStack()
         self._next_id = 0

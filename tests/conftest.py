@@ -10,6 +10,12 @@ What is here, and how to use it:
   Function-scoped: each test gets its own router, so tests never see each other's traffic.
 - :func:`start_router` / :func:`stop_router` — the same as plain functions, for a test that
   must stop the router itself (e.g. to check its exit code).
+- ``processes`` fixture (:class:`ProcessGroup`) — how a test starts any other child process
+  (an agent, the offboard service, a router with its own config): ``processes.start(argv,
+  log_path=...)`` runs it with this checkout's environment, dying with the test process;
+  every one still running is stopped at teardown (SIGTERM, SIGKILL after a grace).
+  :func:`start_process` / :func:`stop_process` are the same as plain functions, for
+  module-scoped runs; every child process of the suite is started and stopped by these two.
 - :func:`zenoh_settings` — ``ZenohSettings`` of a client connected to a router; the
   ``zenoh_client_settings`` fixture is the same for the ``router`` fixture.
 - ``memory_network`` fixture — a fresh :class:`MemoryNetwork`; make several ``MemoryBus`` on it
@@ -34,6 +40,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -119,6 +126,69 @@ class RouterProcess:
             return ""
 
 
+def start_process(argv: list[str], *, log_path: Path | None = None,
+                  env: dict[str, str] | None = None, cwd: Path = REPO_ROOT,
+                  **popen_kw: Any) -> subprocess.Popen[Any]:
+    """Start a child process of a test: stdin closed, stdout and stderr to ``log_path`` (or
+    as ``popen_kw`` say), :func:`subprocess_env` unless ``env`` is given, and killed if the
+    test process dies (``PR_SET_PDEATHSIG``)."""
+    popen_kw.setdefault("stdin", subprocess.DEVNULL)
+    popen_kw.setdefault("preexec_fn", die_with_parent)
+    if log_path is None:
+        return subprocess.Popen(argv, env=subprocess_env() if env is None else env, cwd=cwd,
+                                **popen_kw)
+    with log_path.open("ab") as log_file:
+        return subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT,
+                                env=subprocess_env() if env is None else env, cwd=cwd,
+                                **popen_kw)
+
+
+def stop_process(popen: subprocess.Popen[Any], *, grace_s: float = ROUTER_STOP_GRACE_S,
+                 sig: int = signal.SIGTERM) -> int:
+    """Send ``sig`` (SIGTERM), SIGKILL after ``grace_s``; return the exit code."""
+    if popen.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            popen.send_signal(sig)
+        try:
+            popen.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                popen.kill()
+            popen.wait(timeout=5.0)
+    return int(popen.returncode)
+
+
+class ProcessGroup:
+    """The child processes one test started; :meth:`close` stops those still running."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self._children: list[subprocess.Popen[Any]] = []
+
+    def start(self, argv: list[str], *, log_path: Path | None = None,
+              **kw: Any) -> subprocess.Popen[Any]:
+        """:func:`start_process`, remembered for the teardown."""
+        popen = start_process(argv, log_path=log_path, **kw)
+        self._children.append(popen)
+        return popen
+
+    def close(self) -> None:
+        """Stop every child still running (in reverse start order)."""
+        for popen in reversed(self._children):
+            stop_process(popen)
+
+
+@pytest.fixture
+def processes(tmp_path: Path) -> Iterator[ProcessGroup]:
+    """Start child processes with ``processes.start(argv, log_path=...)``; all are stopped
+    after the test."""
+    group = ProcessGroup(tmp_path)
+    try:
+        yield group
+    finally:
+        group.close()
+
+
 def _up_or_exited(proc: RouterProcess) -> bool:
     return _port_accepts(proc.port) or proc.popen.poll() is not None
 
@@ -134,16 +204,9 @@ def start_router(log_dir: Path, *, timeout_s: float = ROUTER_START_TIMEOUT_S) ->
         port = free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
         log_path = log_dir / f"router-{port}-{attempt}.log"
-        with log_path.open("wb") as log_file:
-            popen = subprocess.Popen(
-                [sys.executable, "-m", "convoy_runtime.cli.main", "router", "--listen", endpoint],
-                stdin=subprocess.DEVNULL,
-                stdout=log_file,
-                stderr=subprocess.STDOUT,
-                env=subprocess_env(),
-                cwd=REPO_ROOT,
-                preexec_fn=die_with_parent,
-            )
+        popen = start_process(
+            [sys.executable, "-m", "convoy_runtime.cli.main", "router", "--listen", endpoint],
+            log_path=log_path)
         proc = RouterProcess(port=port, endpoint=endpoint, popen=popen, log_path=log_path)
         up = wait_until(partial(_up_or_exited, proc), timeout_s=timeout_s, poll_s=0.05)
         if up and popen.poll() is None:
@@ -155,16 +218,7 @@ def start_router(log_dir: Path, *, timeout_s: float = ROUTER_START_TIMEOUT_S) ->
 
 def stop_router(proc: RouterProcess, *, grace_s: float = ROUTER_STOP_GRACE_S) -> int:
     """SIGTERM the router, SIGKILL it after ``grace_s``; return its exit code."""
-    if proc.popen.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            proc.popen.send_signal(signal.SIGTERM)
-        try:
-            proc.popen.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                proc.popen.kill()
-            proc.popen.wait(timeout=5.0)
-    return int(proc.popen.returncode)
+    return stop_process(proc.popen, grace_s=grace_s)
 
 
 @pytest.fixture

@@ -9,7 +9,6 @@ the whole test session, so every operator test module reuses the same run.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import re
 import signal
@@ -20,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tests.conftest import REPO_ROOT, subprocess_env, wait_until
+from tests.conftest import REPO_ROOT, start_process, stop_process, subprocess_env, wait_until
 
 DEMO_DURATION_S = 14.0
 FOLLOWERS = 2
@@ -60,32 +59,18 @@ def _run(argv: list[str], timeout_s: float) -> subprocess.CompletedProcess[str]:
                           check=False)
 
 
-def _stop(popen: subprocess.Popen[Any], sig: int = signal.SIGTERM) -> None:
-    if popen.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            popen.send_signal(sig)
-        try:
-            popen.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            popen.kill()
-            popen.wait(timeout=5)
-
-
 def shared_live_run(root: Path) -> LiveRun:
     """The session's recorded demo run (made on first call, in ``root``)."""
     if "run" in _CACHE:
         return _CACHE["run"]
     out_dir = root / "demo"
     mcap = root / "run.mcap"
-    env = subprocess_env()
     root.mkdir(parents=True, exist_ok=True)
-    demo_out = (root / "demo.stdout").open("w")
-    demo = subprocess.Popen(
-        _cli("demo", "--headless", "--record", "--followers", str(FOLLOWERS), "--duration",
-             str(DEMO_DURATION_S), "--out", str(out_dir)),
-        stdout=demo_out, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-        env=env, cwd=REPO_ROOT)
-    demo_out.close()
+    with (root / "demo.stdout").open("w") as demo_out:
+        demo = start_process(
+            _cli("demo", "--headless", "--record", "--followers", str(FOLLOWERS), "--duration",
+                 str(DEMO_DURATION_S), "--out", str(out_dir)),
+            stdout=demo_out, stderr=subprocess.DEVNULL)
     recorder = None
     try:
         printed = root / "demo.stdout"
@@ -102,10 +87,8 @@ def shared_live_run(root: Path) -> LiveRun:
         from convoy_runtime.engine.proc import wait_for_port
 
         assert wait_for_port("127.0.0.1", port, timeout_s=20), "the demo's router is not up"
-        recorder = subprocess.Popen(_cli("record", str(mcap), "--connect", endpoint),
-                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                    stdin=subprocess.DEVNULL, text=True, env=env,
-                                    cwd=REPO_ROOT)
+        recorder = start_process(_cli("record", str(mcap), "--connect", endpoint),
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         robot_args = [a for r in ROBOTS for a in ("--robot", r)]
         status: dict[str, Any] = {}
         status_rc = -1
@@ -122,17 +105,17 @@ def shared_live_run(root: Path) -> LiveRun:
         absent = _run(_cli("status", "--connect", endpoint, "--robot", "ghost", "--wait", "0.5"),
                       30)
         demo.wait(timeout=DEMO_DURATION_S + 60)
-        _stop(recorder, signal.SIGINT)
+        stop_process(recorder, grace_s=10.0, sig=signal.SIGINT)
         record_stdout = recorder.stdout.read() if recorder.stdout else ""
         run = LiveRun(out_dir, mcap, endpoint, first_line, configured.group(0), status,
                       status_rc, absent.returncode, absent.stderr, recorder.returncode,
                       record_stdout)
     finally:
         if recorder is not None:
-            _stop(recorder, signal.SIGINT)
+            stop_process(recorder, grace_s=10.0, sig=signal.SIGINT)
             for stream in (recorder.stdout, recorder.stderr):
                 if stream is not None:
                     stream.close()
-        _stop(demo)
+        stop_process(demo, grace_s=10.0)
     _CACHE["run"] = run
     return run

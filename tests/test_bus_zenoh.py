@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
 import sys
 import threading
 import time
@@ -18,12 +17,11 @@ from convoy_runtime.engine.errors import BusError
 from protocols import keys
 from protocols.messages import LaserScan, Pose2D, PoseEstimate, VelocityCommand
 from tests.conftest import (
-    REPO_ROOT,
+    ProcessGroup,
     RouterProcess,
     free_port,
     start_router,
     stop_router,
-    subprocess_env,
     wait_until,
     zenoh_settings,
 )
@@ -159,15 +157,13 @@ time.sleep(60)
 """
 
 
-def test_liveliness_leave_when_the_process_is_killed(router: RouterProcess) -> None:
+def test_liveliness_leave_when_the_process_is_killed(router: RouterProcess,
+                                                     processes: ProcessGroup) -> None:
     key = keys.robot_key(FLEET, "victim", "alive")
     lease_s = 1.0
     watcher = ZenohBus(zenoh_settings(router), node_id="watcher")
-    child = subprocess.Popen(
-        [sys.executable, "-c", _TOKEN_CLIENT, router.endpoint, key],
-        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-        env=subprocess_env(), cwd=REPO_ROOT,
-    )
+    child = processes.start([sys.executable, "-c", _TOKEN_CLIENT, router.endpoint, key],
+                            log_path=processes.log_dir / "victim.log")
     try:
         events: list[tuple[str, bool]] = []
         watcher.watch_presence(key, lambda k, alive: events.append((k, alive)))
@@ -180,11 +176,6 @@ def test_liveliness_leave_when_the_process_is_killed(router: RouterProcess) -> N
         )
         assert time.monotonic() - killed_at <= lease_s + 3.0
     finally:
-        if child.poll() is None:
-            child.kill()
-            child.wait(timeout=5.0)
-        if child.stdout is not None:
-            child.stdout.close()
         watcher.close()
 
 

@@ -37,8 +37,10 @@ def convoy_run(tmp_path_factory: pytest.TempPathFactory):
         assert fleet.wait_for(lambda: fleet.view.states().get("r0") == "RUNNING"
                               and len(fleet.view.states()) == 3, timeout_s=40.0), (
             f"convoy did not start: {fleet.view.states()}; logs in {out / 'logs'}")
-        # Drive ~22 s of the course: a straight, a 90° left turn, a straight and the stop.
-        fleet.wait_for(lambda: False, timeout_s=22.0)
+        # Drive the course until the last follower is round the first 90° left turn and the
+        # leader has driven the straight after it (2.3 m to the course's first stop).
+        assert fleet.wait_for(lambda: _turned_and_driven(fleet, ids), timeout_s=60.0), (
+            f"the column did not get round the first turn; logs in {out / 'logs'}")
         driving_poses = list(poses)
         moving = {rid: fleet.view.speed(rid) for rid in ids}
         tracks_before = fleet.view.snapshot()
@@ -63,6 +65,22 @@ def convoy_run(tmp_path_factory: pytest.TempPathFactory):
         }
     finally:
         fleet.close()
+
+
+TURNED_RAD = 1.45
+"""Heading past which a robot is round the course's first 90° left turn."""
+LEADER_DRIVEN_M = 2.2
+"""Distance the leader drives before the course's first stop is 2.3 m."""
+
+
+def _turned_and_driven(fleet: Fleet, ids: list[str]) -> bool:
+    tracks = fleet.view.snapshot()
+    last, lead = tracks.get(ids[-1]), tracks.get(ids[0])
+    if last is None or lead is None or not last.yaw_rad:
+        return False
+    driven = sum(math.hypot(x1 - x0, y1 - y0) for x0, y0, x1, y1 in
+                 zip(lead.x_m, lead.y_m, lead.x_m[1:], lead.y_m[1:], strict=False))
+    return last.yaw_rad[-1] >= TURNED_RAD and driven >= LEADER_DRIVEN_M
 
 
 def test_followers_track_the_leaders_path(convoy_run) -> None:

@@ -10,7 +10,6 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
@@ -36,7 +35,7 @@ from protocols.messages import (
 )
 from protocols.messages import Path as PlanPath
 from robots.leader import LeaderRole
-from tests.conftest import REPO_ROOT, RouterProcess, subprocess_env, wait_until, zenoh_settings
+from tests.conftest import ProcessGroup, RouterProcess, wait_until, zenoh_settings
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
 
@@ -159,20 +158,17 @@ def test_scans_become_a_grid_corrections_and_plans(router: RouterProcess,
     assert stats.scans_processed >= 5 and stats.scans_rejected == 0
 
 
-def _start_offboard(router: RouterProcess, tmp_path: Path) -> subprocess.Popen[bytes]:
-    cfg = tmp_path / "offboard.toml"
+def _start_offboard(router: RouterProcess, processes: ProcessGroup) -> subprocess.Popen[bytes]:
+    cfg = processes.log_dir / "offboard.toml"
     cfg.write_text(f'fleet = "{FLEET}"\nleader = "r0"\n\n[zenoh]\nconnect = ["{router.endpoint}"]\n')
-    log = (tmp_path / "offboard.log").open("wb")
-    return subprocess.Popen(
+    return processes.start(
         [sys.executable, "-m", "convoy_runtime.cli.main", "offboard", "--config", str(cfg)],
-        stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=subprocess_env(),
-        cwd=REPO_ROOT,
-    )
+        log_path=processes.log_dir / "offboard.log")
 
 
 def test_leader_stops_within_2_s_when_the_planner_dies(router: RouterProcess,
-                                                       tmp_path: Path) -> None:
-    proc = _start_offboard(router, tmp_path)
+                                                       processes: ProcessGroup) -> None:
+    proc = _start_offboard(router, processes)
     bus = ZenohBus(zenoh_settings(router), node_id="r0")
     try:
         settings = AgentSettings.model_validate({
@@ -208,14 +204,12 @@ def test_leader_stops_within_2_s_when_the_planner_dies(router: RouterProcess,
         assert age is not None and age < 1.0, age
         assert leader.command(pose, now_mono_ns=killed_ns + 2_000_000_000) == (0.0, 0.0)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=5.0)
         bus.close()
 
 
-def test_service_shuts_down_cleanly_on_sigterm(router: RouterProcess, tmp_path: Path) -> None:
-    proc = _start_offboard(router, tmp_path)
+def test_service_shuts_down_cleanly_on_sigterm(router: RouterProcess,
+                                               processes: ProcessGroup) -> None:
+    proc = _start_offboard(router, processes)
     bus = ZenohBus(zenoh_settings(router), node_id="probe")
     try:
         assert wait_until(lambda: bool(bus.present(fleet_key(FLEET, "offboard/alive"),
@@ -225,7 +219,4 @@ def test_service_shuts_down_cleanly_on_sigterm(router: RouterProcess, tmp_path: 
         assert wait_until(lambda: not bus.present(fleet_key(FLEET, "offboard/alive"),
                                                   timeout_s=0.5), timeout_s=5.0)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=5.0)
         bus.close()

@@ -26,6 +26,7 @@ import pytest
 
 from convoy_runtime.tools.launch import Fleet, FleetOptions, plan_fleet
 from tests import armhf
+from tests.conftest import start_process, stop_process
 
 pytestmark = [pytest.mark.slow, pytest.mark.integration, pytest.mark.timeout(3000)]
 
@@ -133,18 +134,17 @@ def test_a_follower_on_an_emulated_pi_follows_a_leader_on_this_host(
                 assert json.loads(doctor.stdout)["router"]["zenoh"] is True
 
                 t = time.monotonic()
-                with log_path.open("wb") as log_file:
-                    # As the unit runs it: /opt/convoy/venv/bin/convoy agent, user convoy.
-                    # A Pi runs its agent alone; here the emulated one shares two cores with
-                    # the host side of the fleet (and whatever else runs), so it gets their
-                    # priority back (nice -10), as a dedicated CPU would give it.
-                    agent = subprocess.Popen(
-                        ["nice", "-n", "-10", *pi.command(
-                            ["/opt/convoy/venv/bin/convoy", "agent", "--config",
-                             "/etc/convoy/robot.toml"],
-                            env={"QEMU_CPU": "cortex-a7", "PYTHONUNBUFFERED": "1"},
-                            user="convoy")],
-                        stdout=log_file, stderr=subprocess.STDOUT)
+                # As the unit runs it: /opt/convoy/venv/bin/convoy agent, user convoy.
+                # A Pi runs its agent alone; here the emulated one shares two cores with
+                # the host side of the fleet (and whatever else runs), so it gets their
+                # priority back (nice -10), as a dedicated CPU would give it.
+                agent = start_process(
+                    ["nice", "-n", "-10", *pi.command(
+                        ["/opt/convoy/venv/bin/convoy", "agent", "--config",
+                         "/etc/convoy/robot.toml"],
+                        env={"QEMU_CPU": "cortex-a7", "PYTHONUNBUFFERED": "1"},
+                        user="convoy")],
+                    log_path=log_path)
                 assert fleet.wait_for(lambda: fleet.view.states().get("r1") == "RUNNING"
                                       or agent.poll() is not None, timeout_s=600), (
                     f"r1 did not start: {fleet.view.states()}\n{log_path.read_text()}")
@@ -187,9 +187,8 @@ def test_a_follower_on_an_emulated_pi_follows_a_leader_on_this_host(
                 lap("sigterm_exit", t)
                 assert code == 0, log_path.read_text()
             finally:
-                if agent is not None and agent.poll() is None:
-                    agent.kill()
-                    agent.wait(timeout=30)
+                if agent is not None:
+                    stop_process(agent, grace_s=30.0)
                 fleet.close()
 
             # The emulation's slowdown on a fixed loop, next to the agent's emulated CPU.

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import stat
-import subprocess
 import sys
 import threading
 import time
@@ -27,7 +26,6 @@ from convoy_runtime.cli.main import app
 from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
 from convoy_runtime.engine.config import AgentSettings, RouterSettings, ZenohSettings, load_settings
 from convoy_runtime.engine.errors import BusError
-from convoy_runtime.engine.proc import die_with_parent
 from convoy_runtime.tools.security import (
     CA_CERT_FILE,
     Role,
@@ -51,8 +49,8 @@ from tests.conftest import (
     REPO_ROOT,
     RouterProcess,
     free_port,
+    start_process,
     stop_router,
-    subprocess_env,
     wait_until,
 )
 
@@ -369,12 +367,9 @@ def _start_secure_router(tmp: Path, certs: Path) -> RouterProcess:
                                           [f"tcp/127.0.0.1:{port}"], world=["world"])
         config = write_router_config(settings, tmp / f"router-{attempt}.toml")
         log_path = tmp / f"router-{port}.log"
-        with log_path.open("wb") as log_file:
-            popen = subprocess.Popen(
-                [sys.executable, "-m", "convoy_runtime.cli", "router", "--config", str(config)],
-                stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
-                env=subprocess_env(), cwd=REPO_ROOT, preexec_fn=die_with_parent,
-            )
+        popen = start_process(
+            [sys.executable, "-m", "convoy_runtime.cli", "router", "--config", str(config)],
+            log_path=log_path)
         proc = RouterProcess(port=port, endpoint=f"tls/127.0.0.1:{port}", popen=popen,
                              log_path=log_path)
         up = wait_until(lambda p=proc: "router listening" in p.log_text()

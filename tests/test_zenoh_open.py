@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import signal
 import subprocess
 import sys
 import textwrap
@@ -24,7 +23,14 @@ from convoy_runtime.engine.bus.zenoh_bus import (
 )
 from convoy_runtime.engine.config import ZenohSettings
 from convoy_runtime.engine.errors import BusError
-from tests.conftest import REPO_ROOT, free_port, subprocess_env, wait_until
+from tests.conftest import (
+    REPO_ROOT,
+    ProcessGroup,
+    free_port,
+    stop_process,
+    subprocess_env,
+    wait_until,
+)
 
 NO_ROUTER = ("Unable to connect to any of [Single(tcp/127.0.0.1:9)]. Timeout! at "
              "/root/.cargo/git/checkouts/zenoh-9c599d5ef3e0480e/cc83980/zenoh/src/net/runtime/"
@@ -144,7 +150,8 @@ def test_convoy_status_without_router_says_endpoint_and_cause_in_one_line() -> N
 
 @pytest.mark.integration
 @pytest.mark.timeout(90)
-def test_agent_waiting_for_its_router_exits_0_on_sigterm(tmp_path: Path) -> None:
+def test_agent_waiting_for_its_router_exits_0_on_sigterm(tmp_path: Path,
+                                                         processes: ProcessGroup) -> None:
     """The robot's service stops cleanly (exit 0) while it still waits for the laptop."""
     from convoy_runtime.tools.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 
@@ -160,20 +167,14 @@ def test_agent_waiting_for_its_router_exits_0_on_sigterm(tmp_path: Path) -> None
         hello_timeout_s = 20.0
     """))
     log_path = tmp_path / "agent.log"
-    with log_path.open("wb") as log_file:
-        agent = subprocess.Popen([sys.executable, "-m", "robots.agent", "--config", str(cfg)],
-                                 stdout=log_file, stderr=subprocess.STDOUT, cwd=REPO_ROOT,
-                                 env=subprocess_env())
+    agent = processes.start([sys.executable, "-m", "robots.agent", "--config", str(cfg)],
+                            log_path=log_path)
     try:
         assert wait_until(lambda: "no Zenoh router" in log_path.read_text()
                           or agent.poll() is not None, timeout_s=40), log_path.read_text()
-        time.sleep(2.5)  # a few attempts
-        agent.send_signal(signal.SIGTERM)
-        code = agent.wait(timeout=15)
+        time.sleep(2.5)  # time for a few attempts, which log nothing more
+        code = stop_process(agent, grace_s=15.0)
     finally:
-        if agent.poll() is None:
-            agent.kill()
-            agent.wait(timeout=10)
         board.close()
     text = log_path.read_text()
     assert code == 0, text
