@@ -291,7 +291,7 @@ class FollowerCore:
         newest = ctrl.newest_sample
         if tick.t_s is None or newest is None:
             v, w = self._brake(tick, dt_s)
-            return FollowerStep(v, w, None, None, False, False)
+            return FollowerStep(v, w, reference=None, gap_m=None, held=False, settled=False)
         t_pred = tick.t_s
         if self._fresh_guard:
             ctrl.guard.reset(v_mps=tick.v_mps, omega_radps=tick.omega_radps)
@@ -309,7 +309,7 @@ class FollowerCore:
             # Not on the new predecessor's path yet: stand (and measure again) until it is.
             ctrl.guard.reset(v_mps=max(0.0, tick.v_mps), omega_radps=tick.omega_radps)
             v, w = self._brake(tick, dt_s)
-            return FollowerStep(v, w, None, centre_m, False, False)
+            return FollowerStep(v, w, reference=None, gap_m=centre_m, held=False, settled=False)
         if man.hold_s or man.delay_s != man.target_delay_s or (
                 man.offset_m != man.target_offset_m):
             man.step(dt_s)
@@ -333,7 +333,8 @@ class FollowerCore:
         if man.stop:
             v, w = self._leave(tick, t_pred, dt_s, v, w, cmd.v_mps)
         settled = self.mode in _MOVING and self._settled_due(tick)
-        return FollowerStep(v, w, ref, centre_m, cmd.gap_limited, settled)
+        return FollowerStep(v, w, reference=ref, gap_m=centre_m, held=cmd.gap_limited,
+                            settled=settled)
 
     def _brake(self, tick: FollowerTick, dt_s: float) -> tuple[float, float]:
         """The robot's speed ramped down at the guard's deceleration (nothing to track yet)."""

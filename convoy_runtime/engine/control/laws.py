@@ -435,7 +435,8 @@ class FollowerController:
         newest_t_s = history.newest_t_s
         if newest_t_s is None:
             out = self.guard.apply(0.0, 0.0, t_s=t_s, gap_m=None, data_age_s=math.inf)
-            return FollowerCommand(out.v_mps, 0.0, out.gap_limited, True, Coverage.EMPTY, 0.0, 0.0)
+            return FollowerCommand(out.v_mps, 0.0, gap_limited=out.gap_limited, stale=True,
+                                   coverage=Coverage.EMPTY, raw_v_mps=0.0, raw_omega_radps=0.0)
         v_raw, w_raw, coverage, reference, abreast = self.law.command(history, inputs, t_s)
         gap_m = inputs.gap_m
         if gap_m is None:
@@ -456,8 +457,9 @@ class FollowerController:
             # A point the robot was asked to reach but is held back from is not its path.
             reference = None
         return FollowerCommand(
-            out.v_mps, out.omega_radps, held, out.stale, coverage, v_raw, w_raw,
-            self.near(reference, inputs.x_m, inputs.y_m),
+            out.v_mps, out.omega_radps, gap_limited=held, stale=out.stale, coverage=coverage,
+            raw_v_mps=v_raw, raw_omega_radps=w_raw,
+            reference=self.near(reference, inputs.x_m, inputs.y_m),
         )
 
 
