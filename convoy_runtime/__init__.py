@@ -1,6 +1,6 @@
 """convoy-runtime: a Zenoh-based runtime for a convoy of small wheeled robots.
 
-The packages, bottom to top (each imports only those below it; ``tests/test_layers.py``):
+The packages, bottom to top (each imports only those below it; ``tests/repo/test_layers.py``):
 
 - :mod:`protocols`: the wire (messages, key space, codecs of the Arduino and scanner links);
 - :mod:`convoy_runtime.engine`: what every process imports (bus, config, control, safety,

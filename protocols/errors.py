@@ -1,7 +1,7 @@
 """The root of the project's error tree, here because every layer imports ``protocols``.
 
 The whole tree, with where each class lives, is written down once, in ``docs/architecture.md``
-("Errors"); ``tests/test_error_tree.py`` keeps that page equal to the code.
+("Errors"); ``tests/repo/test_error_tree.py`` keeps that page equal to the code.
 """
 
 from __future__ import annotations

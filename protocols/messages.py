@@ -19,7 +19,7 @@ Conventions (see ``protocols/README.md``):
   arithmetic of the control core. Stamps are checked against the receiver's clock only where a
   robot acts on them (``docs/safety.md``, bounded inputs): recordings keep their old stamps.
 
-Size: Every model is here on purpose: the wire spec test (tests/test_protocol_spec.py) and the
+Size: Every model is here on purpose: the wire spec test (tests/protocols/test_protocol_spec.py) and the
 codecs read the whole set from this one module.
 """
 

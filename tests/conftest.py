@@ -249,3 +249,13 @@ def zenoh_client_settings(router: RouterProcess) -> ZenohSettings:
 def memory_network() -> MemoryNetwork:
     """A fresh in-memory network: ``MemoryBus(node_id, memory_network)`` nodes see each other."""
     return MemoryNetwork()
+
+
+INTEGRATION_DIR = Path(__file__).resolve().parent / "integration"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Every test of ``tests/integration/`` carries the ``integration`` marker."""
+    for item in items:
+        if INTEGRATION_DIR in Path(item.path).parents:
+            item.add_marker(pytest.mark.integration)

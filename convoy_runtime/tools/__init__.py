@@ -2,5 +2,5 @@
 
 They stand above ``robots`` and ``offboard`` (a demo starts agents and the offboard service, a
 benchmark steps their code) and run on the laptop or in CI, never on a robot. Only
-:mod:`convoy_runtime.cli` stands above them (``tests/test_layers.py``).
+:mod:`convoy_runtime.cli` stands above them (``tests/repo/test_layers.py``).
 """

@@ -1,0 +1,1 @@
+"""Tests of whole processes: routers, agents, fleets, firmware in simavr, an armhf userland."""

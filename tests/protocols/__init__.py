@@ -1,0 +1,1 @@
+"""Tests of the wire: message models, codecs, keys, the Arduino link and SCIP frames."""

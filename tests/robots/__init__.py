@@ -1,0 +1,1 @@
+"""Tests of the agent and its drivers, against virtual devices in this process."""
