@@ -155,25 +155,32 @@ class Mapper:
 
     def __init__(self, config: MapperConfig | None = None) -> None:
         try:
-            from kiss_icp.pybind import kiss_icp_pybind as kiss
+            from kiss_icp.config import KISSConfig
+            from kiss_icp.mapping import VoxelHashMap
+            from kiss_icp.registration import Registration
+            from kiss_icp.threshold import AdaptiveThreshold
+            from kiss_icp.voxelization import voxel_down_sample
         except ImportError as exc:
             raise MapperError(
                 "the mapper needs kiss-icp: pip install 'convoy-runtime[offboard]'"
             ) from exc
         self.config = config or MapperConfig()
         cfg = self.config
-        self._kiss = kiss
+        self._voxel_map = VoxelHashMap
+        self._thin = voxel_down_sample
         radius_m = cfg.local_map_radius_m or 2.0 * cfg.max_range_m
-        self._fine_map = kiss._VoxelHashMap(cfg.voxel_size_m, radius_m, cfg.max_points_per_voxel)
+        self._fine_map = VoxelHashMap(cfg.voxel_size_m, radius_m, cfg.max_points_per_voxel)
         self._coarse_map = (
-            kiss._VoxelHashMap(cfg.coarse_voxel_size_m, radius_m, cfg.max_points_per_voxel)
+            VoxelHashMap(cfg.coarse_voxel_size_m, radius_m, cfg.max_points_per_voxel)
             if cfg.coarse_voxel_size_m is not None
             else None
         )
-        self._icp = kiss._Registration(cfg.max_iterations, cfg.convergence, cfg.max_threads)
-        self._threshold = kiss._AdaptiveThreshold(
-            cfg.initial_threshold_m, cfg.min_motion_m, cfg.threshold_range_m or cfg.max_range_m
-        )
+        self._icp = Registration(cfg.max_iterations, cfg.convergence, cfg.max_threads)
+        kiss_cfg = KISSConfig()
+        kiss_cfg.data.max_range = cfg.threshold_range_m or cfg.max_range_m
+        kiss_cfg.adaptive_threshold.initial_threshold = cfg.initial_threshold_m
+        kiss_cfg.adaptive_threshold.min_motion_th = cfg.min_motion_m
+        self._threshold = AdaptiveThreshold(kiss_cfg)
         self._last_pose: FloatArray | None = None
         self._last_odom: FloatArray | None = None
         self.scans_processed = 0
@@ -188,19 +195,31 @@ class Mapper:
 
     def map_points_xy(self) -> FloatArray:
         """The fine local map's points, ``(N, 2)`` in the map frame (metres)."""
-        pts = np.asarray(self._fine_map._point_cloud())
+        pts = self._fine_map.point_cloud()
         return pts[:, :2] if pts.size else np.zeros((0, 2))
 
     def _downsample(self, points: FloatArray, voxel_m: float) -> FloatArray:
-        return np.asarray(
-            self._kiss._voxel_down_sample(self._kiss._Vector3dVector(points), voxel_m)
-        )
+        return np.asarray(self._thin(points, voxel_m))
+
+    def downsample(self, points: FloatArray, voxel_m: float) -> FloatArray:
+        """``(N, 3)`` points thinned to one per ``voxel_m`` voxel (kiss-icp's voxel grid)."""
+        return self._downsample(np.asarray(points, dtype=np.float64), voxel_m)
+
+    def align_to_points(self, source: FloatArray, target: FloatArray, guess: FloatArray, *,
+                        voxel_m: float, threshold_m: float) -> FloatArray:
+        """Register ``source`` (``(N, 3)``, its own frame) onto ``target`` (``(M, 3)``, the
+        reference frame) from ``guess`` (x, y, yaw) with this mapper's ICP, both thinned to
+        ``voxel_m``; returns the registered (x, y, yaw). ``threshold_m`` sets the
+        correspondence distance and the robust kernel, as in :meth:`process`."""
+        vmap = self._voxel_map(voxel_m, 1e6, self.config.max_points_per_voxel)
+        vmap.update(np.asarray(target, dtype=np.float64), np.eye(4))
+        return self._align(self.downsample(source, voxel_m), vmap, guess, threshold_m)
 
     def _align(
         self, source: FloatArray, voxel_map: object, guess: FloatArray, threshold_m: float
     ) -> FloatArray:
-        m = self._icp._align_points_to_map(
-            points=self._kiss._Vector3dVector(source),
+        m = self._icp.align_points_to_map(
+            points=source,
             voxel_map=voxel_map,
             initial_guess=_to_matrix(guess),
             max_correspondance_distance=3.0 * threshold_m,
@@ -244,7 +263,7 @@ class Mapper:
             guess = odom.copy()
         else:
             guess = se2_compose(self._last_pose, se2_between(self._last_odom, odom))
-        adaptive_m = float(self._threshold._compute_threshold())
+        adaptive_m = float(self._threshold.get_threshold())
         threshold_m = cfg.fixed_threshold_m or adaptive_m
         registered = False
         pose = guess
@@ -256,13 +275,13 @@ class Mapper:
             pose = self._align(source, self._fine_map, pose, threshold_m)
             registered = True
             deviation = se2_between(guess, pose)
-            self._threshold._update_model_deviation(_to_matrix(deviation))
+            self._threshold.update_model_deviation(_to_matrix(deviation))
         pose_m = _to_matrix(pose)
         if len(fine_frame):
-            self._fine_map._update(self._kiss._Vector3dVector(fine_frame), pose_m)
+            self._fine_map.update(fine_frame, pose_m)
             if self._coarse_map is not None and cfg.coarse_voxel_size_m is not None:
                 coarse_frame = self._downsample(fine_frame, 0.5 * cfg.coarse_voxel_size_m)
-                self._coarse_map._update(self._kiss._Vector3dVector(coarse_frame), pose_m)
+                self._coarse_map.update(coarse_frame, pose_m)
         self._last_pose = pose
         self._last_odom = odom
         self.scans_processed += 1

@@ -43,7 +43,7 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from offboard.mapper import Mapper, MapperConfig, MapperError, MapperResult, _to_matrix, _to_se2
+from offboard.mapper import Mapper, MapperConfig, MapperError, MapperResult
 from offboard.metrics import se2_between, se2_compose, se2_inverse, wrap_angle_rad
 
 __all__ = [
@@ -369,7 +369,7 @@ class PoseGraphMapper:
     def _verify(self, j: int, k: int) -> FloatArray | None:
         """The relative pose j → k registered from submaps, or None if the check fails."""
         cfg, mcfg = self.graph_config, self.config
-        kiss = self.front._kiss
+        front = self.front
         half = 0.5 * cfg.loop_submap_m
         tj, tk = self.keyframes[j].travel_m, self.keyframes[k].travel_m
         target = self._submap(j, tj - half, tj + half)
@@ -381,23 +381,14 @@ class PoseGraphMapper:
         t3[:, :2] = target
         s3 = np.zeros((len(source), 3))
         s3[:, :2] = source
-        s3 = np.asarray(kiss._voxel_down_sample(kiss._Vector3dVector(s3), 0.5 * mcfg.voxel_size_m))
+        s3 = front.downsample(s3, 0.5 * mcfg.voxel_size_m)
         pose = guess
         steps: list[tuple[float, float]] = []
         if mcfg.coarse_voxel_size_m is not None:
             steps.append((mcfg.coarse_voxel_size_m, 2.0 * mcfg.coarse_voxel_size_m))
         steps.append((mcfg.voxel_size_m, 3.0 * mcfg.voxel_size_m))
         for voxel_m, threshold_m in steps:
-            vmap = kiss._VoxelHashMap(voxel_m, 1e6, mcfg.max_points_per_voxel)
-            vmap._update(kiss._Vector3dVector(t3), np.eye(4))
-            src = np.asarray(kiss._voxel_down_sample(kiss._Vector3dVector(s3), voxel_m))
-            m = self.front._icp._align_points_to_map(
-                points=kiss._Vector3dVector(src), voxel_map=vmap,
-                initial_guess=_to_matrix(pose),
-                max_correspondance_distance=3.0 * threshold_m,
-                kernel=mcfg.kernel_factor * threshold_m,
-            )
-            pose = _to_se2(np.asarray(m))
+            pose = front.align_to_points(s3, t3, pose, voxel_m=voxel_m, threshold_m=threshold_m)
         if float(np.hypot(*(pose[:2] - guess[:2]))) > cfg.loop_max_correction_m:
             return None
         c, s = math.cos(pose[2]), math.sin(pose[2])

@@ -162,3 +162,17 @@ def test_intel_log_slice_beats_odometry() -> None:
     assert figures["rpe_trans_5m_m"] < figures["odom_rpe_trans_5m_m"]
     assert figures["drift_m"] < figures["odom_drift_m"]
     assert figures["scans_per_s"] > 0  # the rate itself: `convoy bench mapper`
+
+
+KISS_PRIVATE = ("kiss_icp.pybind", "kiss_icp_pybind", "_VoxelHashMap", "_Registration",
+                "_AdaptiveThreshold", "_voxel_down_sample", "_Vector3dVector")
+
+
+def test_offboard_uses_only_kiss_icps_public_python_api() -> None:
+    """kiss-icp's pybind symbols are private and change between releases; the mapper goes
+    through kiss_icp.mapping, .registration, .threshold and .voxelization (tested on 1.0.0
+    and 1.3.0, the range pyproject.toml allows)."""
+    repo = Path(__file__).resolve().parents[2]
+    used = [(p.name, name) for p in sorted((repo / "offboard").glob("*.py"))
+            for name in KISS_PRIVATE if name in p.read_text()]
+    assert not used
