@@ -9,7 +9,11 @@ A reader thread decodes the board's frames, resynchronises after garbage, re-sen
 parameters and re-arms after a board reset (a new HELLO, or the board's clock going
 backwards), reopens the port with capped backoff after the device disappears, and integrates
 the cumulative encoder counts into wheel odometry. Counts are always differenced between two
-telemetry frames of the same boot, so a reset never makes the pose jump.
+telemetry frames of the same boot, so a reset never makes the pose jump; and after a reset
+while the link was up, the first frame of the new boot is counted from zero, where the board's
+counters started, so what the wheels rolled since the reset is not lost either. (What they
+rolled between the last frame before the reset and the reset itself was never counted: at most
+one frame period, or the 128 ms of a hang the hardware watchdog ends.)
 """
 
 from __future__ import annotations
@@ -67,6 +71,8 @@ FrameSentCallback = Callable[[FrameType, int, int], None]
 _INT16_MAX = 0x7FFF
 _INT32_MOD = 1 << 32
 _U32_MOD = 1 << 32
+_BOOT = Telemetry(millis_ms=0, left_count=0, right_count=0, left_pwm=0, right_pwm=0, flags=0)
+"""A board's counters and clock at boot: what the first frame after a reset counts from."""
 
 
 def _wrap_int32(value: int) -> int:
@@ -279,6 +285,8 @@ class ArduinoLink:
         self._unexpected = 0
         self._board_resets = 0
         self._reconnects = 0
+        self._count_from_boot = False
+        """After a reset while the link was up: count the new boot's first frame from zero."""
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -529,6 +537,7 @@ class ArduinoLink:
             self._state = LinkState.CONNECTING
             self._connected = False
             self._prev_telemetry = None
+            self._count_from_boot = False
             self._last_board_seq = None
             self._hello_deadline_s = time.monotonic() + self._hello_timeout_s
             self._arm_seq = None
@@ -624,6 +633,7 @@ class ArduinoLink:
             if self._state is LinkState.CONNECTED:
                 self._board_resets += 1
                 _log.warning("Arduino on %s reset (%s)", self._url, hello.reset_causes)
+                self._count_from_boot = True
             self._hello = hello
             self._prev_telemetry = None
         self._configure()
@@ -663,20 +673,24 @@ class ArduinoLink:
         reboot = False
         with self._state_lock:
             prev = self._prev_telemetry
+            if prev is not None and (tel.millis_ms - prev.millis_ms) % _U32_MOD > _U32_MOD // 2:
+                # The board's clock went back without a HELLO we could read: it rebooted, and
+                # this is the new boot's first frame.
+                self._board_resets += 1
+                self._count_from_boot = True
+                prev = None
+                reboot = True
             self._telemetry = tel
             self._telemetry_mono_s = now_ns / 1e9
             self._prev_telemetry = tel
             if prev is None:
                 self._velocity_window.clear()
-                return
-            dt_ms = (tel.millis_ms - prev.millis_ms) % _U32_MOD
-            if dt_ms > _U32_MOD // 2:
-                # The board's clock went back without a HELLO we could read: it rebooted.
-                self._board_resets += 1
-                self._prev_telemetry = None
-                reboot = True
+                if self._count_from_boot:
+                    # The board's counters started at 0 when it booted.
+                    self._count_from_boot = False
+                    self._integrate(_BOOT, tel, tel.millis_ms, now_ns)
             else:
-                self._integrate(prev, tel, dt_ms, now_ns)
+                self._integrate(prev, tel, (tel.millis_ms - prev.millis_ms) % _U32_MOD, now_ns)
         if reboot:
             self._configure()
 

@@ -163,6 +163,18 @@ def test_board_reset_mid_run(convoy: FaultConvoy) -> None:
     assert convoy.runner.arduino("r1").armed  # re-armed by the driver and the resume
 
 
+@pytest.mark.timeout(40)
+def test_board_watchdog_reset_mid_run(convoy: FaultConvoy) -> None:
+    # Right after the board reset, so that every episode after it drives on its odometry:
+    # r1 once came within 0.11 m of r0 in those, its pose 2 cm off for good, because the first
+    # frame of the new boot was dropped with what the wheels rolled since the reset.
+    assert convoy.runner is not None
+    boots = convoy.runner.arduino("r1").stats.boots
+    _episode(convoy, "board_watchdog")
+    board = convoy.runner.arduino("r1")
+    assert board.stats.boots == boots + 1 and board.armed
+
+
 @pytest.mark.timeout(50)
 def test_process_restart_rejoins(convoy: FaultConvoy) -> None:
     _episode(convoy, "process_restart")
@@ -196,17 +208,6 @@ def test_an_agent_restarted_mid_run_resumes_from_its_stored_pose(convoy: FaultCo
     after = result["pose_error_m"]["after"]
     assert after is not None and after["max"] <= 2 * TARGET_POSE_ERROR_M, result
     assert result["cross_track_m"]["after"] is not None
-
-
-@pytest.mark.timeout(40)
-def test_board_watchdog_reset_mid_run(convoy: FaultConvoy) -> None:
-    # Run last of the course episodes: after it, r1 was seen to come within 0.11 m of r0 in
-    # the episodes that followed (not traced yet; docs/safety.md), so none follows it.
-    assert convoy.runner is not None
-    boots = convoy.runner.arduino("r1").stats.boots
-    _episode(convoy, "board_watchdog")
-    board = convoy.runner.arduino("r1")
-    assert board.stats.boots == boots + 1 and board.armed
 
 
 # -- the proxy on its own -------------------------------------------------------------------

@@ -324,3 +324,54 @@ def test_virtual_arduino_without_server_boot_and_counts() -> None:
     tel = [r.frame for r in decoder.feed(out) if isinstance(r.frame, Telemetry)]
     assert tel and (tel[-1].left_count, tel[-1].right_count) == (10, 20)
     assert tel[-1].millis_ms == 100
+
+
+class PushedWorld(World):
+    """The wheels turn at a fixed speed whatever the board commands (a robot coasting, or
+    pushed): what the encoders count is the true travel, resets or not."""
+
+    def __init__(self, arduino: VirtualArduino, wheel_radps: float) -> None:
+        super().__init__(arduino)
+        self.wheel_radps = wheel_radps
+
+    def run(self) -> None:
+        last_s = time.monotonic()
+        while not self.stop.wait(0.005):
+            now_s = time.monotonic()
+            for i in (0, 1):
+                self.counts_f[i] += self.wheel_radps * (now_s - last_s) * TICKS_PER_REV / (
+                    2 * math.pi)
+            self.arduino.set_encoder_counts(int(self.counts_f[0]), int(self.counts_f[1]))
+            self.arduino.step(now_s)
+            last_s = now_s
+
+    def travelled_m(self) -> float:
+        return self.counts_f[0] * 2 * math.pi * WHEEL_RADIUS_M / TICKS_PER_REV
+
+
+def test_a_board_reset_while_driving_loses_no_travel() -> None:
+    """The wheels keep turning through a reset with a 0.3 s boot: the first frame of the new
+    boot counts from zero, where the board's counters started. (Dropping that frame's counts
+    left the odometry 0.3 s of driving, 6 cm, behind for good.)"""
+    arduino = VirtualArduino(ticks_per_rev=TICKS_PER_REV, boot_delay_s=0.3)
+    world = PushedWorld(arduino, wheel_radps=0.2 / WHEEL_RADIUS_M)  # 0.2 m/s
+    world.thread.start()
+    server = VirtualArduinoServer(arduino)
+    server.start()
+    try:
+        with make_link(server.url) as link:
+            assert wait_for(lambda: link.odometry.x_m > 0.05)
+            x0_m, true0_m = link.odometry.x_m, world.travelled_m()
+            arduino.reset("watchdog")
+            assert wait_for(lambda: link.stats.board_resets == 1 and link.status.armed)
+            assert wait_for(lambda: link.odometry.x_m > x0_m + 0.3, timeout_s=5.0)
+            moved_m = link.odometry.x_m - x0_m
+            true_m = world.travelled_m() - true0_m
+            # Frames come every 20 ms, the world turns the wheels every 5 ms: each pose read
+            # trails the counts by up to two frames of driving (0.2 m/s x 40 ms), not by the
+            # 0.3 s boot.
+            assert abs(moved_m - true_m) <= 0.02, (moved_m, true_m)
+    finally:
+        server.close()
+        world.stop.set()
+        world.thread.join(timeout=2.0)

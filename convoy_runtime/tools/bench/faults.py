@@ -857,6 +857,9 @@ FAULTS: tuple[Fault, ...] = (
           "r1's Arduino unplugged for 2 s, then replugged"),
     Fault("board_reset", lambda c: c.sim_control(SimAction.RESET_BOARD, "r1"), _nothing, 1.5,
           (("r1", "command_loss"),), "r1's Arduino reset mid-run (new HELLO, re-armed)"),
+    Fault("board_watchdog", lambda c: c.hang_board("r1"), _nothing, 1.5,
+          (("r1", "command_loss"),),
+          "r1's board main loop hangs: the hardware watchdog resets it (HELLO: watchdog)"),
     Fault("process_restart", lambda c: c.signal_agent("r2", signal.SIGTERM),
           lambda c: c.restart_agent_in_place("r2"), 0.5, (("r2", "command_loss"),),
           "r2's agent stopped (SIGTERM) and started again while the others run"),
@@ -866,9 +869,6 @@ FAULTS: tuple[Fault, ...] = (
           lambda c: c.restart_agent_from_store("r2"), 0.5, (("r2", "command_loss"),),
           "agent restarted mid-run: SIGKILL of r2's agent, started again with no pose given "
           "(it resumes from its stored pose)", cross_track="r2"),
-    Fault("board_watchdog", lambda c: c.hang_board("r1"), _nothing, 1.5,
-          (("r1", "command_loss"),),
-          "r1's board main loop hangs: the hardware watchdog resets it (HELLO: watchdog)"),
     Fault("offboard_killed", lambda c: _offboard(c).kill_offboard(),
           lambda c: _offboard(c).start_offboard(), 3.0, (("r0", "planner_loss"),),
           "SIGKILL of the offboard service under a planner-driven leader; restarted after "
