@@ -32,12 +32,14 @@ from protocols.messages import (
     PathReference,
     Pose2D,
     PoseEstimate,
+    RobotStatus,
     TopologyMode,
     TopologyOp,
     TopologyRequest,
     Twist2D,
 )
 from robots.bodies import FleetBodies
+from robots.pose_store import POSE_PREDICTED, PREDICTED_GAP_MARGIN_M
 
 log = logging.getLogger("convoy.follower")
 
@@ -61,6 +63,10 @@ class FollowerRole:
         self._lock = threading.Lock()
         self.predecessor: str | None = None
         self._sub: Subscription | None = None
+        self._status_sub: Subscription | None = None
+        self._predecessor_margin_m = 0.0
+        """Extra gap kept to a predecessor whose pose is a prediction (its status reports
+        :data:`~robots.pose_store.POSE_PREDICTED`)."""
         self._clock = ClockMap()
         self._last_mono_ns: int | None = None
         self._retarget_mono_ns: int | None = None
@@ -97,10 +103,12 @@ class FollowerRole:
         if predecessor == self.predecessor:
             return
         log.info("following %s", predecessor or "nobody")
-        if self._sub is not None:
-            self._sub.close()
-            self._sub = None
+        for sub in (self._sub, self._status_sub):
+            if sub is not None:
+                sub.close()
+        self._sub = self._status_sub = None
         with self._lock:
+            self._predecessor_margin_m = 0.0
             # A switch from one stream to another is not a loss of data: the new
             # predecessor's age counts from the switch until its first pose arrives. (To
             # nobody, too: a robot promoted to leader must not latch HOLD in the instant
@@ -117,6 +125,9 @@ class FollowerRole:
         self._sub = self._bus.subscribe(
             robot_key(self.settings.fleet, predecessor, "pose"), PoseEstimate, self._on_pred_pose
         )
+        self._status_sub = self._bus.subscribe(
+            robot_key(self.settings.fleet, predecessor, "status"), RobotStatus,
+            self._on_pred_status)
         threading.Thread(target=self._backfill, args=(predecessor,), name="backfill",
                          daemon=True).start()
 
@@ -164,6 +175,14 @@ class FollowerRole:
             self._add(msg)
         self._on_pose(msg.stamp_ns, rec.recv_ns)
 
+    def _on_pred_status(self, rec: Received[RobotStatus]) -> None:
+        msg = rec.msg
+        with self._lock:
+            if msg.robot_id != self.predecessor:
+                return
+            self._predecessor_margin_m = (PREDICTED_GAP_MARGIN_M if POSE_PREDICTED in msg.faults
+                                          else 0.0)
+
     def predecessor_age_s(self, now_mono_ns: int) -> float:
         """Age of the newest predecessor pose on this robot's clock (s). After a switch of
         predecessor (or to none) and before its first pose, the time since the switch; inf
@@ -190,9 +209,11 @@ class FollowerRole:
         bodies = self._bodies.bodies(now_mono_ns)
         with self._lock:
             t_pred = self._clock.to_remote_s(now_mono_ns)
+            # A predecessor whose pose is a prediction may be nearer than it says.
             out = self.core.step(FollowerTick(
                 pose.x_m, pose.y_m, pose.yaw_rad, twist.v_mps, twist.omega_radps,
-                now_s=now_mono_ns * 1e-9, t_s=t_pred, bodies=bodies, extra_gap_m=extra_gap_m))
+                now_s=now_mono_ns * 1e-9, t_s=t_pred, bodies=bodies,
+                extra_gap_m=extra_gap_m + self._predecessor_margin_m))
             version = self.core.topology_version
             mode = self.core.mode
         self.gap_m = None if out.gap_m is None else (
@@ -210,7 +231,8 @@ class FollowerRole:
 
     def close(self) -> None:
         """Undeclare the predecessor and fleet pose subscriptions."""
-        if self._sub is not None:
-            self._sub.close()
-            self._sub = None
+        for sub in (self._sub, self._status_sub):
+            if sub is not None:
+                sub.close()
+        self._sub = self._status_sub = None
         self._bodies.close()

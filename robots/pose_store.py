@@ -39,6 +39,13 @@ from pathlib import Path
 
 log = logging.getLogger("convoy.pose_store")
 
+PREDICTED_GAP_MARGIN_M = 0.10
+"""A robot resumed from a pose stored by a process that ended unannounced (a SIGKILL: its
+coast is a prediction) may be off by as much until an operator sets its pose: it keeps this
+much more gap to the robot ahead, and the robot behind it keeps this much more to it."""
+POSE_PREDICTED = "pose:predicted"
+"""The fault such a robot reports in its status while its pose is that prediction."""
+
 WRITE_PERIOD_S = 0.1
 """The stored pose is at most this old when a process dies without saying so (SIGKILL): ten
 small writes a second."""
