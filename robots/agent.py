@@ -18,7 +18,6 @@ Robot side: nothing here imports numpy.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import json
 import logging
@@ -928,32 +927,13 @@ class Agent:
         }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The agent's command line."""
-    parser = argparse.ArgumentParser(
-        prog="convoy agent",
-        description="Run one robot's agent: Arduino link, Zenoh, leader or follower control.",
-        epilog=(
-            "examples:\n"
-            "  convoy agent --config /etc/convoy/r1.toml\n"
-            "  CONVOY_ZENOH__CONNECT='[\"tcp/192.168.1.10:7447\"]' convoy agent --config r1.toml\n"
-            "  convoy config dump --role follower > r1.toml   # a commented starting point\n"
-            "exit codes: 0 stopped by a signal, 2 bad configuration, 3 fatal runtime error,\n"
-            "  4 the control loop or a bus callback raised (motors stopped, FAULT published)"
-        ),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("--config", type=Path, help="the robot's TOML file")
-    parser.add_argument("--metrics-out", type=Path,
-                        help="write latency samples as JSON here on exit (benchmarks)")
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``convoy agent`` and ``python -m robots.agent``."""
-    args = build_parser().parse_args(argv)
+def run_agent(config: Path | None, metrics_out: Path | None = None) -> int:
+    """Load the robot's settings from ``config``, run its agent until a signal or a fatal
+    error, and return the exit code (``EXIT_*``); with ``metrics_out``, write the latency
+    samples there as JSON on the way out. The command of ``convoy agent`` and
+    ``python -m robots.agent`` (:mod:`robots.agent_command`)."""
     try:
-        settings = load_settings(AgentSettings, args.config)
+        settings = load_settings(AgentSettings, config)
     except ConvoyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -965,14 +945,28 @@ def main(argv: list[str] | None = None) -> int:
     install_stop_signals(stop)
     agent = Agent(settings)
     code = agent.run(stop)
-    if args.metrics_out is not None:
-        args.metrics_out.write_text(json.dumps(agent.metrics()))
+    if metrics_out is not None:
+        metrics_out.write_text(json.dumps(agent.metrics()))
     if code == EXIT_CRASH:
         # A thread left wedged by the crash must not keep a dead agent's process alive.
         logging.shutdown()
         sys.stderr.flush()
         os._exit(code)
     return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m robots.agent``: the agent's typer command on an application
+    of its own (the operator's commands are not loaded). Returns the exit code."""
+    from robots.agent_command import agent_app
+
+    try:
+        agent_app(run_agent)(args=argv, prog_name="python -m robots.agent")
+    except SystemExit as exc:
+        if exc.code is None:
+            return EXIT_OK
+        return exc.code if isinstance(exc.code, int) else EXIT_CONFIG
+    return EXIT_OK
 
 
 if __name__ == "__main__":

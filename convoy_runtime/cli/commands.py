@@ -23,21 +23,17 @@ from convoy_runtime.cli.app import (
     stop_on_signals,
 )
 from convoy_runtime.engine.errors import ConvoyError
+from robots.agent_command import agent_command
 
 
-@app.command(
-    rich_help_panel=RUN,
-    context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
-    add_help_option=False,
-)
-def agent(ctx: typer.Context) -> None:
-    """Run one robot's agent (Arduino link, Zenoh, leader or follower control).
+def _run_agent(config: Path | None, metrics_out: Path | None) -> int:
+    from robots.agent import run_agent
 
-    Example: convoy agent --config /etc/convoy/r1.toml   (convoy agent --help for options)
-    """
-    from robots.agent import main as agent_main
+    return run_agent(config, metrics_out)
 
-    raise typer.Exit(agent_main(list(ctx.args)))
+
+# Declared in robots/agent_command.py, which python -m robots.agent shares.
+app.command("agent", rich_help_panel=RUN)(agent_command(_run_agent))
 
 
 @app.command(rich_help_panel=RUN)
