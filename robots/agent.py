@@ -40,6 +40,7 @@ from convoy_runtime.engine.safety import (
     SafetyLimits,
     SafetySupervisor,
 )
+from protocols.geometry import Pose, compose, inverse, wrap_angle
 from protocols.keys import fleet_key, robot_key, robot_of, robot_wildcard
 from protocols.messages import (
     ConvoyTopology,
@@ -54,7 +55,6 @@ from protocols.messages import (
     RobotStatus,
     Role,
     Twist2D,
-    wrap_angle,
 )
 from robots.camera import CameraStreamer, start_camera
 from robots.follower import FollowerRole
@@ -106,18 +106,9 @@ def clock_offset_ns_from_env() -> int:
     return int(offset_s * 1e9) if math.isfinite(offset_s) else 0
 
 
-def compose(base: Pose2D, rel_x: float, rel_y: float, rel_yaw: float) -> tuple[float, float, float]:
-    """``base ∘ (rel_x, rel_y, rel_yaw)``: a pose given in ``base``'s frame, in the outer frame."""
-    c, s = math.cos(base.yaw_rad), math.sin(base.yaw_rad)
-    return (base.x_m + c * rel_x - s * rel_y, base.y_m + s * rel_x + c * rel_y,
-            wrap_angle(base.yaw_rad + rel_yaw))
-
-
-def inverse(pose: Pose2D) -> Pose2D:
-    """The inverse transform: ``compose(pose, *inverse(pose))`` is the identity."""
-    c, s = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
-    return Pose2D(x_m=-c * pose.x_m - s * pose.y_m, y_m=s * pose.x_m - c * pose.y_m,
-                  yaw_rad=wrap_angle(-pose.yaw_rad))
+def _xyz(pose: Pose2D) -> Pose:
+    """``pose`` as the ``(x, y, yaw)`` of :mod:`protocols.geometry`."""
+    return (pose.x_m, pose.y_m, pose.yaw_rad)
 
 
 STOP_WAIT_S = 0.5
@@ -499,14 +490,9 @@ class Agent:
         odo = self._link.odometry
         correction = self._correction(time.monotonic_ns())
         # correction ∘ start ∘ odo = given, so start = correction⁻¹ ∘ given ∘ odo⁻¹.
-        odo_inv = inverse(Pose2D(x_m=odo.x_m, y_m=odo.y_m, yaw_rad=wrap_angle(odo.yaw_rad)))
-        at_given = Pose2D(**dict(zip(("x_m", "y_m", "yaw_rad"),
-                                     compose(given, odo_inv.x_m, odo_inv.y_m, odo_inv.yaw_rad),
-                                     strict=True)))
-        c_inv = inverse(correction)
-        start = Pose2D(**dict(zip(("x_m", "y_m", "yaw_rad"),
-                                  compose(c_inv, at_given.x_m, at_given.y_m, at_given.yaw_rad),
-                                  strict=True)))
+        x, y, yaw = compose(inverse(_xyz(correction)),
+                            compose(_xyz(given), inverse((odo.x_m, odo.y_m, odo.yaw_rad))))
+        start = Pose2D(x_m=x, y_m=y, yaw_rad=yaw)
         with self._lock:
             self._start_pose = start
             self._moved_base_m = abs(odo.left_m) + abs(odo.right_m)
@@ -533,9 +519,9 @@ class Agent:
         odo = self._link.odometry
         with self._lock:
             start = self._start_pose or Pose2D()
-        x, y, yaw = compose(start, odo.x_m, odo.y_m, odo.yaw_rad)
         correction = self._correction(time.monotonic_ns())
-        x, y, yaw = compose(correction, x, y, yaw)
+        x, y, yaw = compose(_xyz(correction),
+                            compose(_xyz(start), (odo.x_m, odo.y_m, odo.yaw_rad)))
         return Pose2D(x_m=x, y_m=y, yaw_rad=yaw), Twist2D(v_mps=odo.v_mps,
                                                           omega_radps=odo.omega_radps), odo
 

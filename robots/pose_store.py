@@ -37,6 +37,8 @@ from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 
+from protocols.geometry import wrap_angle
+
 log = logging.getLogger("convoy.pose_store")
 
 WRITE_PERIOD_S = 0.1
@@ -84,7 +86,7 @@ class StoredPose:
         yaw_end = yaw + w * t
         return (self.x_m + r * (math.sin(yaw_end) - math.sin(yaw)),
                 self.y_m - r * (math.cos(yaw_end) - math.cos(yaw)),
-                math.remainder(yaw_end, math.tau))
+                wrap_angle(yaw_end))
 
 
 class StartKind(StrEnum):

@@ -1,8 +1,7 @@
-"""Unit tests of the agent's pure pieces: clock mapping, courses, composition, the no-numpy rule."""
+"""Unit tests of the agent's pure pieces: clock mapping, courses, the no-numpy rule."""
 
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 import textwrap
@@ -15,8 +14,6 @@ from hypothesis import strategies as st
 from convoy_runtime.engine.clock import ClockMap
 from convoy_runtime.engine.course import course_names, load_course
 from convoy_runtime.engine.errors import ConfigError
-from protocols.messages import Pose2D
-from robots.agent import compose
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -82,12 +79,6 @@ def test_course_errors_name_the_problem(tmp_path: Path) -> None:
 def test_a_lockstep_scenario_file_is_a_course() -> None:
     course = load_course(REPO / "convoy_runtime" / "tools" / "sim" / "scenarios" / "corner.toml")
     assert course.duration_s > 0
-
-
-def test_compose() -> None:
-    base = Pose2D(x_m=1.0, y_m=2.0, yaw_rad=math.pi / 2)
-    x, y, yaw = compose(base, 1.0, 0.0, 0.0)
-    assert (round(x, 9), round(y, 9), round(yaw, 9)) == (1.0, 3.0, round(math.pi / 2, 9))
 
 
 def test_agent_runs_without_numpy() -> None:

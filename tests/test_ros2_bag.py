@@ -24,7 +24,8 @@ from convoy_runtime.cli.main import app
 from convoy_runtime.tools.operator import RecordingError
 from convoy_runtime.tools.operator.record import McapRecorder, read_recording
 from convoy_runtime.tools.operator.ros2.bag import export_ros2
-from convoy_runtime.tools.operator.ros2.convert import compose, invert, status_values
+from convoy_runtime.tools.operator.ros2.convert import status_values
+from protocols import geometry
 from protocols.codec import decode, encode
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
@@ -144,6 +145,12 @@ def _offsets(src: dict[str, list[tuple[int, Any]]]) -> dict[str, int]:
         for recv, msg in items:
             offsets[source] = min(offsets.get(source, recv - msg.stamp_ns), recv - msg.stamp_ns)
     return offsets
+
+
+def compose(a: Pose2D, b: Pose2D) -> Pose2D:
+    """``a ∘ b`` of two message poses (protocols.geometry works on tuples)."""
+    x, y, yaw = geometry.compose((a.x_m, a.y_m, a.yaw_rad), (b.x_m, b.y_m, b.yaw_rad))
+    return Pose2D(x_m=x, y_m=y, yaw_rad=yaw)
 
 
 def _ns(stamp: Any) -> int:
@@ -510,13 +517,6 @@ def test_a_mapper_correction_replaces_the_pose_derived_map_to_odom() -> None:
     assert _same_pose(corrected, correction.map_from_odom)
     # From now on the mapper's transform is the only map → odom of r0.
     assert map_to_odom(conv.convert_message(pose, "r0", T0, source="r0")) == []
-
-
-def test_inverse_and_compose_are_consistent() -> None:
-    a = Pose2D(x_m=1.0, y_m=-2.0, yaw_rad=0.7)
-    b = Pose2D(x_m=0.3, y_m=0.4, yaw_rad=-2.9)
-    back = compose(compose(a, b), invert(b))
-    assert (back.x_m, back.y_m, back.yaw_rad) == pytest.approx((a.x_m, a.y_m, a.yaw_rad))
 
 
 def _poses_with_odometry(recording: Path, robots: list[str]) -> dict[str, int]:

@@ -427,7 +427,8 @@ def pose(
     import math
 
     from convoy_runtime.tools.operator.commands import send_pose
-    from protocols.messages import POSITION_LIMIT_M, Pose2D, wrap_angle
+    from protocols.geometry import wrap_angle
+    from protocols.messages import POSITION_LIMIT_M, Pose2D
 
     if start == (xy is not None):
         fail("give --xy X,Y and --yaw YAW, or --start (not both)")

@@ -34,7 +34,8 @@ from offboard.metrics import absolute_trajectory_error_m, final_drift_m
 from offboard.service import MappingCore
 from protocols import scip
 from protocols.codec import decode, encode
-from protocols.messages import LaserScan, Pose2D, wrap_angle
+from protocols.geometry import wrap_angle
+from protocols.messages import LaserScan, Pose2D
 
 __all__ = ["ROOM_ROUTE", "run_mapper_bench_sim"]
 

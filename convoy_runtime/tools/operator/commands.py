@@ -18,6 +18,7 @@ from pathlib import Path
 from convoy_runtime.engine.bus import Bus, Received
 from convoy_runtime.tools.operator import OperatorError
 from convoy_runtime.tools.operator.status import StatusBoard
+from protocols.geometry import wrap_angle
 from protocols.keys import fleet_key
 from protocols.messages import (
     Goal,
@@ -27,7 +28,6 @@ from protocols.messages import (
     OperatorAction,
     OperatorCommand,
     Pose2D,
-    wrap_angle,
 )
 
 RESEND_S = 0.5

@@ -46,6 +46,7 @@ from convoy_runtime.tools.sim.virtual_urg import VirtualUrg, VirtualUrgServer
 from convoy_runtime.tools.sim.world_config import DynamicsSettings, SimRobot, WorldSettings
 from convoy_runtime.tools.sim.world_map import WorldMap, load_map, open_floor
 from protocols import scip
+from protocols.geometry import wrap_angle
 from protocols.keys import fleet_key, sim_control_key, sim_events_key, sim_truth_key
 from protocols.messages import (
     GroundTruth,
@@ -55,7 +56,6 @@ from protocols.messages import (
     SimEvent,
     SimEventKind,
     Twist2D,
-    wrap_angle,
 )
 
 __all__ = [

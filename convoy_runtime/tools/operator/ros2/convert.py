@@ -51,6 +51,7 @@ from typing import Any, Literal
 from convoy_runtime.engine.clock import ClockMap
 from protocols.codec import decode
 from protocols.errors import DecodeError, KeySpaceError
+from protocols.geometry import compose, inverse
 from protocols.keys import parse_key
 from protocols.messages import (
     MESSAGE_BY_KIND,
@@ -153,19 +154,6 @@ class RosMessage:
     msgtype: str
     msg: Any
     log_time_ns: int
-
-
-def compose(a: Pose2D, b: Pose2D) -> Pose2D:
-    """``a ∘ b``: pose ``b`` (given in frame ``a``) expressed in ``a``'s parent frame."""
-    c, s = math.cos(a.yaw_rad), math.sin(a.yaw_rad)
-    return Pose2D(x_m=a.x_m + c * b.x_m - s * b.y_m, y_m=a.y_m + s * b.x_m + c * b.y_m,
-                  yaw_rad=math.remainder(a.yaw_rad + b.yaw_rad, math.tau))
-
-
-def invert(a: Pose2D) -> Pose2D:
-    """``a⁻¹``."""
-    c, s = math.cos(a.yaw_rad), math.sin(a.yaw_rad)
-    return Pose2D(x_m=-(c * a.x_m + s * a.y_m), y_m=s * a.x_m - c * a.y_m, yaw_rad=-a.yaw_rad)
 
 
 def yaw_of(qz: float, qw: float) -> float:
@@ -327,7 +315,9 @@ class Ros2Converter:
             odom_msg = self._odom.get(robot)
             if (msg.frame == "map" and robot not in self._corrected and odom_msg is not None
                     and abs(odom_msg.stamp_ns - msg.stamp_ns) <= self._pose_tf_max_age_ns):
-                map_from_odom = compose(msg.pose, invert(odom_msg.pose))
+                p, o = msg.pose, odom_msg.pose
+                x, y, yaw = compose((p.x_m, p.y_m, p.yaw_rad), inverse((o.x_m, o.y_m, o.yaw_rad)))
+                map_from_odom = Pose2D(x_m=x, y_m=y, yaw_rad=yaw)
                 out.insert(0, self._tf([self._transform(ns, MAP_FRAME, odom_frame(robot),
                                                         map_from_odom)], recv_ns))
             if msg.frame == "map":
