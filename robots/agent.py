@@ -28,7 +28,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 from convoy_runtime.engine.bus import Bus, Publisher, Received
 from convoy_runtime.engine.config import AgentSettings, load_settings
@@ -67,6 +67,9 @@ from robots.pose_store import (
     UnreadableStore,
     decide_start,
 )
+
+if TYPE_CHECKING:
+    from robots.arduino import ArduinoLink, FrameSentCallback, WheelOdometry
 
 log = logging.getLogger("convoy.agent")
 
@@ -109,6 +112,23 @@ def clock_offset_ns_from_env() -> int:
 def _xyz(pose: Pose2D) -> Pose:
     """``pose`` as the ``(x, y, yaw)`` of :mod:`protocols.geometry`."""
     return (pose.x_m, pose.y_m, pose.yaw_rad)
+
+
+def arduino_link(settings: AgentSettings, on_frame_sent: FrameSentCallback) -> ArduinoLink:
+    """The Arduino driver of ``settings`` (``[serial]``, ``[geometry]``, the command ttl as
+    the board's watchdog), not opened yet."""
+    from robots.arduino import ArduinoLink
+
+    return ArduinoLink(
+        settings.serial.port,
+        wheel_radius_m=settings.geometry.wheel_radius_m,
+        wheel_base_m=settings.geometry.wheel_base_m,
+        ticks_per_rev=settings.geometry.ticks_per_rev,
+        baudrate=settings.serial.baudrate,
+        hello_timeout_s=settings.serial.hello_timeout_s,
+        watchdog_ms=settings.safety.cmd_ttl_ms,
+        on_frame_sent=on_frame_sent,
+    )
 
 
 STOP_WAIT_S = 0.5
@@ -223,19 +243,19 @@ class Agent:
     Args:
         settings: the robot's configuration.
         bus: an open bus (tests pass a MemoryBus); by default a Zenoh session is opened.
-        link: an Arduino driver with the :class:`robots.arduino.ArduinoLink` interface; by
-            default one is opened on ``settings.serial.port``.
+        link: the Arduino driver; by default one for ``settings.serial.port`` (opened by
+            :meth:`run`).
     """
 
     def __init__(self, settings: AgentSettings, *, bus: Bus | None = None,
-                 link: Any | None = None) -> None:
-        self.s = settings
+                 link: ArduinoLink | None = None) -> None:
+        self.settings = settings
         self.robot_id = settings.robot_id
         self.fleet = settings.fleet
         self.role = Role(settings.role)
         self._bus = bus
-        self._link: Any = link  # an ArduinoLink, or a stand-in of the same shape
         self.latency = LatencyLog()
+        self._link = link if link is not None else arduino_link(settings, self._on_frame_sent)
         # The supervisor counts its windows in ticks: those of this agent's loop rate.
         rate_hz = settings.publish.pose_rate_hz
         self.supervisor = SafetySupervisor(SafetyLimits(
@@ -293,22 +313,9 @@ class Agent:
         return robot_key(self.fleet, self.robot_id, subject)
 
     def _open(self) -> None:
-        s = self.s
+        s = self.settings
         # The Arduino first: a missing device is reported at once, while the router may
         # legitimately come up later (the bus waits for it).
-        if self._link is None:
-            from robots.arduino import ArduinoLink
-
-            self._link = ArduinoLink(
-                s.serial.port,
-                wheel_radius_m=s.geometry.wheel_radius_m,
-                wheel_base_m=s.geometry.wheel_base_m,
-                ticks_per_rev=s.geometry.ticks_per_rev,
-                baudrate=s.serial.baudrate,
-                hello_timeout_s=s.serial.hello_timeout_s,
-                watchdog_ms=s.safety.cmd_ttl_ms,
-                on_frame_sent=self._on_frame_sent,
-            )
         self._link.open()
         if self._bus is None:
             from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
@@ -404,16 +411,15 @@ class Agent:
                 log.info("topology resume ignored in %s", self.supervisor.state.value)
                 return
         log.warning("operator %s (%s)", cmd.action.value, cmd.reason or "no reason given")
-        if cmd.action is OperatorAction.ESTOP and self._link is not None:
+        if cmd.action is OperatorAction.ESTOP:
             self._link.estop()
         elif cmd.action in (OperatorAction.RESUME, OperatorAction.RESUME_INPUTS):
             if self.follower is not None:
                 self.follower.reset_guard()
-            if self._link is not None:
-                try:
-                    self._link.arm()
-                except ConvoyError as exc:
-                    log.warning("re-arm after resume failed: %s", exc)
+            try:
+                self._link.arm()
+            except ConvoyError as exc:
+                log.warning("re-arm after resume failed: %s", exc)
 
     def _on_correction(self, rec: Received[MapCorrection]) -> None:
         # The leader blends each correction in over ~1 s, so the pose never jumps.
@@ -437,11 +443,11 @@ class Agent:
     def _decide_start(self) -> None:
         """Where this robot starts from: the configured pose, its stored last pose, or
         nowhere (``robots/pose_store.py``)."""
-        state = self.s.state
+        state = self.settings.state
         if state.dir is None:
             return
         store = PoseStore(state.dir / f"{self.robot_id}.pose.json")
-        ip = self.s.initial_pose
+        ip = self.settings.initial_pose
         try:
             stored, unreadable = store.load(), ""
         except UnreadableStore as exc:
@@ -474,13 +480,11 @@ class Agent:
     def _set_pose(self, cmd: OperatorCommand) -> None:
         """An operator's ``pose`` order: from now on the robot stands at ``cmd.pose`` (or at
         its configured initial pose). Only a standing robot takes it."""
-        ip = self.s.initial_pose
+        ip = self.settings.initial_pose
         given = cmd.pose or Pose2D(x_m=ip.x_m, y_m=ip.y_m, yaw_rad=ip.yaw_rad)
         if len(cmd.targets) != 1:
             log.warning("a pose order must name exactly one robot (got %s): ignored",
                         list(cmd.targets) or "all")
-            return
-        if self._link is None:
             return
         with self._lock:
             state = self.supervisor.state
@@ -513,7 +517,7 @@ class Agent:
         """This robot's wall clock for message stamps (shifted by the test clock offset)."""
         return time.time_ns() + self._clock_offset_ns
 
-    def _own_pose(self) -> tuple[Pose2D, Twist2D, Any]:
+    def _own_pose(self) -> tuple[Pose2D, Twist2D, WheelOdometry]:
         """This robot's map-frame pose and twist, and its odometry (with the pose unknown,
         the pose is the odometry's own, which is never published)."""
         odo = self._link.odometry
@@ -525,7 +529,7 @@ class Agent:
         return Pose2D(x_m=x, y_m=y, yaw_rad=yaw), Twist2D(v_mps=odo.v_mps,
                                                           omega_radps=odo.omega_radps), odo
 
-    def _publish_pose(self, pose: Pose2D, twist: Twist2D, odo: Any, seq: int, *,
+    def _publish_pose(self, pose: Pose2D, twist: Twist2D, odo: WheelOdometry, seq: int, *,
                       stamp_ns: int, reference: PathReference | None = None) -> None:
         """Publish this robot's pose estimate (with the follower law's reference for this
         tick, if it ran) and odometry, stamped ``stamp_ns`` (wall ns)."""
@@ -583,7 +587,7 @@ class Agent:
         v, w = self._last_cmd
         if v <= 0.0:
             return 0.0, 0.0
-        v_new = max(0.0, v - self.s.safety.decel_mps2 * dt_s)
+        v_new = max(0.0, v - self.settings.safety.decel_mps2 * dt_s)
         return v_new, w * (v_new / v)
 
     def _tick(self, now_mono_ns: int, dt_s: float, late_s: float,
@@ -688,7 +692,7 @@ class Agent:
         sent = False
         if st.connected and not out.estop:
             try:
-                link.set_velocity(v, w, ttl_ms=self.s.safety.cmd_ttl_ms)
+                link.set_velocity(v, w, ttl_ms=self.settings.safety.cmd_ttl_ms)
                 sent = True
             except ConvoyError as exc:
                 log.debug("SET_WHEELS not sent: %s", exc)
@@ -696,8 +700,8 @@ class Agent:
             # With the command the board drives on with should this process die now: until
             # its watchdog (the ttl), then braking (as far as the ttl's distance plus
             # v²/2a, so half of v/a more at that speed).
-            coast_s = self.s.safety.cmd_ttl_ms * 1e-3 + abs(v) / (
-                2.0 * self.s.geometry.max_accel_mps2)
+            coast_s = self.settings.safety.cmd_ttl_ms * 1e-3 + abs(v) / (
+                2.0 * self.settings.geometry.max_accel_mps2)
             self._pose_store.offer(pose.x_m, pose.y_m, pose.yaw_rad, moved=moved,
                                    v_mps=v if sent else 0.0, omega_radps=w if sent else 0.0,
                                    coast_s=coast_s if sent else 0.0)
@@ -762,7 +766,7 @@ class Agent:
             topology_version=topo.version if topo else 0,
             faults=self._faults, link_ages_s=ages, rejected=rejected, pose=pose,
             v_mps=twist.v_mps, gap_m=gap if gap is not None and math.isfinite(gap) else None,
-            controller="" if leading else self.s.control.controller,
+            controller="" if leading else self.settings.control.controller,
             recoveries=self.supervisor.stall_recoveries,
             course_s=self.leader.course_time_s if leading and self.leader is not None else None,
             seq=self._status_seq % 2**32, sender=self.robot_id, stamp_ns=self._stamp_ns(),
@@ -783,10 +787,10 @@ class Agent:
                 return EXIT_OK
             log.error("%s", exc)
             return EXIT_RUNTIME
-        period_s = 1.0 / self.s.publish.pose_rate_hz
-        status_period_s = 1.0 / self.s.publish.status_rate_hz
+        period_s = 1.0 / self.settings.publish.pose_rate_hz
+        status_period_s = 1.0 / self.settings.publish.status_rate_hz
         log.info("%s %s up (fleet %s, serial %s)", self.role.value, self.robot_id, self.fleet,
-                 self.s.serial.port)
+                 self.settings.serial.port)
         # A follower's ticks are driven by its predecessor's poses, which arrive once a period
         # with some jitter: a fallback due exactly one period after the last tick would often
         # fire just before a slightly late pose and tick twice for it. The slack stays far
@@ -847,11 +851,10 @@ class Agent:
         else:
             log.critical("%s raised; the motors are stopped and the agent exits for a restart",
                          where, exc_info=exc)
-        if self._link is not None:
-            try:
-                self._link.estop()
-            except Exception as stop_exc:
-                log.error("ESTOP to the board failed: %s", stop_exc)
+        try:
+            self._link.estop()
+        except Exception as stop_exc:
+            log.error("ESTOP to the board failed: %s", stop_exc)
         if self._bus is not None:
             try:
                 self._bus.publish(self._key("status"), RobotStatus(
@@ -865,13 +868,12 @@ class Agent:
 
     def _shutdown(self) -> None:
         """Motors first, then the stored pose, the bus and the port."""
-        if self._link is not None:
-            try:
-                self._link.stop()
-            except ConvoyError as exc:
-                log.debug("stop on shutdown: %s", exc)
-            self._store_final_pose()
-            self._link.close()
+        try:
+            self._link.stop()
+        except ConvoyError as exc:
+            log.debug("stop on shutdown: %s", exc)
+        self._store_final_pose()
+        self._link.close()
         if self._pose_store is not None:
             self._pose_store.stop()
         if self.leader is not None:

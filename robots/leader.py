@@ -35,7 +35,7 @@ import math
 import threading
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from convoy_runtime.engine.bus import Bus, Received
 from convoy_runtime.engine.config import AgentSettings
@@ -45,7 +45,18 @@ from protocols.geometry import compose, wrap_angle
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import LaserScan, MapCorrection, Path, Pose2D, VelocityCommand
 
+if TYPE_CHECKING:
+    from robots.arduino import WheelOdometry
+
 log = logging.getLogger("convoy.leader")
+
+
+class OdometrySource(Protocol):
+    """What the leader reads of the Arduino driver (:class:`robots.arduino.ArduinoLink`): the
+    latest wheel odometry, to date each scan."""
+
+    @property
+    def odometry(self) -> WheelOdometry: ...
 
 
 class CorrectionBlender:
@@ -148,8 +159,9 @@ class LeaderRole:
             only exercise the motion sources.
     """
 
-    def __init__(self, settings: AgentSettings, bus: Bus, *, link: Any | None = None) -> None:
-        self.s = settings
+    def __init__(self, settings: AgentSettings, bus: Bus, *,
+                 link: OdometrySource | None = None) -> None:
+        self.settings = settings
         self._bus = bus
         self._link = link
         ls = settings.leader
@@ -203,7 +215,7 @@ class LeaderRole:
         Raises:
             DeviceError: the scanner cannot be opened or refuses to scan.
         """
-        lidar = self.s.lidar
+        lidar = self.settings.lidar
         if not lidar.port or self._urg is not None:
             return
         from robots.urg import UrgDriver
@@ -217,7 +229,7 @@ class LeaderRole:
     @property
     def has_scanner(self) -> bool:
         """A scanner is configured for this robot."""
-        return bool(self.s.lidar.port)
+        return bool(self.settings.lidar.port)
 
     def scan_age_s(self, now_mono_ns: int) -> float | None:
         """Age of the newest scan (s): None without a scanner, inf before the first one."""
@@ -230,7 +242,7 @@ class LeaderRole:
     def _odom_at(self, t_mono_ns: int) -> tuple[float, float, float]:
         """The odometry pose (initial pose ∘ wheel odometry) at ``t_mono_ns``, extrapolated
         back from the latest telemetry with its velocity (the gap is about one scan)."""
-        ip = self.s.initial_pose
+        ip = self.settings.initial_pose
         start = (ip.x_m, ip.y_m, ip.yaw_rad)
         if self._link is None:
             return start
@@ -247,7 +259,7 @@ class LeaderRole:
         measured_ns = scan.measured_ns
         if measured_ns is None or not 0 <= scan.stamp_ns - measured_ns <= 1_000_000_000:
             # No time-stamp mode, or a mapping a sensor reset has made stale: date by arrival.
-            measured_ns = scan.stamp_ns - int(self.s.lidar.scan_latency_s * 1e9)
+            measured_ns = scan.stamp_ns - int(self.settings.lidar.scan_latency_s * 1e9)
         with self._lock:
             self._latest_scan = scan
             self._scan_mono_ns = scan.stamp_ns
@@ -260,7 +272,7 @@ class LeaderRole:
                 scan_time_s=scan.scan_period_s,
                 ranges_m=tuple(r if math.isfinite(r) else 0.0 for r in scan.ranges_m),
                 odom_pose=Pose2D(x_m=x, y_m=y, yaw_rad=yaw),
-                stamp_ns=max(0, wall_ns), seq=scan.seq % 2**32, sender=self.s.robot_id,
+                stamp_ns=max(0, wall_ns), seq=scan.seq % 2**32, sender=self.settings.robot_id,
             )
             self._bus.publish(self._scan_key, msg)
             self.scans_published += 1
@@ -272,7 +284,7 @@ class LeaderRole:
     # -- bus callbacks ----------------------------------------------------------------------
 
     def _on_cmd(self, rec: Received[VelocityCommand]) -> None:
-        ttl_ns = min(rec.msg.ttl_ms, self.s.safety.cmd_ttl_ms) * 1_000_000
+        ttl_ns = min(rec.msg.ttl_ms, self.settings.safety.cmd_ttl_ms) * 1_000_000
         with self._lock:
             self._cmd = (rec.msg, rec.recv_mono_ns + ttl_ns)
             self._cmd_last_mono_ns = rec.recv_mono_ns
@@ -308,8 +320,8 @@ class LeaderRole:
     def start_course(self, now_mono_s: float) -> None:
         """Start the course ``start_delay_s`` from now (the convoy is ready)."""
         if self.course is not None and self.course_start_mono_s is None:
-            self.course_start_mono_s = now_mono_s + self.s.leader.start_delay_s
-            log.info("course %s starts in %.1f s", self.course.name, self.s.leader.start_delay_s)
+            self.course_start_mono_s = now_mono_s + self.settings.leader.start_delay_s
+            log.info("course %s starts in %.1f s", self.course.name, self.settings.leader.start_delay_s)
 
     @property
     def course_time_s(self) -> float | None:
@@ -339,7 +351,7 @@ class LeaderRole:
 
     def command_age_s(self, now_mono_ns: int) -> float | None:
         """Age of the newest bus command or plan (None when the source is the course)."""
-        source = self.s.leader.source
+        source = self.settings.leader.source
         if source == "course":
             return None
         with self._lock:
@@ -349,7 +361,7 @@ class LeaderRole:
     def _plan_scale(self, now_mono_ns: int) -> float:
         """1 while the plan is fresh, down to 0 between ``plan_slow_s`` and ``plan_stop_s``;
         0 once the offboard service's token is gone."""
-        ls = self.s.leader
+        ls = self.settings.leader
         with self._lock:
             gone = self._offboard_seen and not self._offboard_alive
         age = self.command_age_s(now_mono_ns)
@@ -366,7 +378,7 @@ class LeaderRole:
             scan = self._latest_scan
         if scan is None or v_mps <= 0.0:
             return False
-        s = self.s
+        s = self.settings
         radius = s.geometry.radius_m
         stop_m = v_mps * v_mps / (2.0 * s.safety.decel_mps2) + s.leader.obstacle_margin_m
         beams = self._beams.get(scan.angle_min_rad, scan.angle_increment_rad, len(scan.ranges_m))
@@ -383,7 +395,7 @@ class LeaderRole:
                 v, w = 0.0, 0.0
             else:
                 v, w = self.course.command_at(self._course_time(now_s))
-        elif self.s.leader.source == "planner":
+        elif self.settings.leader.source == "planner":
             v, w = self._track(pose, now_mono_ns)
         else:
             with self._lock:
@@ -410,7 +422,7 @@ class LeaderRole:
         if last_ns is not None:
             # Ramp up at the acceleration limit; slowing down is never limited here.
             dt_s = max(0.0, min(0.2, (now_mono_ns - last_ns) * 1e-9))
-            v_max = self._last_v + self.s.geometry.max_accel_mps2 * dt_s
+            v_max = self._last_v + self.settings.geometry.max_accel_mps2 * dt_s
             if v > v_max:
                 w *= v_max / v
                 v = v_max

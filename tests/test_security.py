@@ -30,7 +30,7 @@ from convoy_runtime.engine.errors import BusError
 from convoy_runtime.engine.proc import die_with_parent
 from convoy_runtime.tools.security import (
     CA_CERT_FILE,
-    Role,
+    CertRole,
     SecurityError,
     access_table,
     build_acl,
@@ -120,7 +120,7 @@ def test_acl_is_default_deny_with_allow_rules_only(acl: dict) -> None:
 
 
 def test_a_robot_may_publish_exactly_its_own_keys(acl: dict) -> None:
-    own = {s for s, spec in ROBOT_SUBJECTS.items() if Role.ROBOT in publishers_of(spec)}
+    own = {s for s, spec in ROBOT_SUBJECTS.items() if CertRole.ROBOT in publishers_of(spec)}
     assert own == {"pose", "odom", "scan", "camera", "status", "alive", "history", "settled"}
     # The subjects whose sender the bus binds to the key are exactly the robot's own payloads.
     assert own - {"alive"} == OWN_SUBJECTS
@@ -153,8 +153,8 @@ def test_no_robot_may_put_topology_requests_resume_estop_or_goals(acl: dict,
 
 def test_publisher_roles_are_read_as_whole_words() -> None:
     spec = replace(KEYS[0], publisher="operator, agents (settled)")
-    assert publishers_of(spec) == {Role.OPERATOR}
-    assert publishers_of(replace(KEYS[0], publisher="leader agent")) == {Role.ROBOT}
+    assert publishers_of(spec) == {CertRole.OPERATOR}
+    assert publishers_of(replace(KEYS[0], publisher="leader agent")) == {CertRole.ROBOT}
 
 
 def test_history_queries_of_every_robot_reach_each_robot(acl: dict) -> None:
@@ -239,8 +239,8 @@ def test_bad_acl_inputs_are_refused(robots: list[str], kwargs: dict, match: str)
 
 def test_certificates_have_the_node_name_as_cn_and_private_keys(tmp_path: Path) -> None:
     init_ca(tmp_path, fleet="lab")
-    issue_cert(tmp_path, "router", role=Role.ROUTER, hosts=["192.168.1.10", "convoy-laptop"])
-    robot = issue_cert(tmp_path, "r3", role=Role.ROBOT)
+    issue_cert(tmp_path, "router", role=CertRole.ROUTER, hosts=["192.168.1.10", "convoy-laptop"])
+    robot = issue_cert(tmp_path, "r3", role=CertRole.ROBOT)
     assert stat.S_IMODE(robot.key_file.stat().st_mode) == 0o600
     assert stat.S_IMODE((tmp_path / "ca.key").stat().st_mode) == 0o600
     certs = {c.name: c for c in list_certs(tmp_path)}
@@ -253,23 +253,23 @@ def test_certificates_have_the_node_name_as_cn_and_private_keys(tmp_path: Path) 
 
 def test_certificates_are_not_overwritten_and_names_are_checked(tmp_path: Path) -> None:
     with pytest.raises(SecurityError, match="no fleet CA"):
-        issue_cert(tmp_path, "r0", role=Role.ROBOT)
+        issue_cert(tmp_path, "r0", role=CertRole.ROBOT)
     init_ca(tmp_path, fleet="lab")
     with pytest.raises(SecurityError, match="already exists"):
         init_ca(tmp_path, fleet="lab")
-    issue_cert(tmp_path, "r0", role=Role.ROBOT)
+    issue_cert(tmp_path, "r0", role=CertRole.ROBOT)
     with pytest.raises(SecurityError, match="already exists"):
-        issue_cert(tmp_path, "r0", role=Role.ROBOT)
+        issue_cert(tmp_path, "r0", role=CertRole.ROBOT)
     with pytest.raises(SecurityError, match="reserved"):
-        issue_cert(tmp_path, "topology", role=Role.ROBOT)
+        issue_cert(tmp_path, "topology", role=CertRole.ROBOT)
     with pytest.raises(SecurityError, match="invalid"):
-        issue_cert(tmp_path, "../evil", role=Role.OPERATOR)
+        issue_cert(tmp_path, "../evil", role=CertRole.OPERATOR)
 
 
 def test_a_certificate_from_another_ca_is_flagged(tmp_path: Path) -> None:
     init_ca(tmp_path / "a", fleet="lab")
     init_ca(tmp_path / "b", fleet="lab")
-    issue_cert(tmp_path / "b", "r0", role=Role.ROBOT)
+    issue_cert(tmp_path / "b", "r0", role=CertRole.ROBOT)
     (tmp_path / "a" / "r0.pem").write_bytes((tmp_path / "b" / "r0.pem").read_bytes())
     listed = {c.name: c for c in list_certs(tmp_path / "a")}
     assert listed["r0"].signed_by_fleet_ca is False
@@ -390,10 +390,10 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SecureFleet]:
     tmp = tmp_path_factory.mktemp("secure")
     certs = tmp / "certs"
     issue_fleet(certs, fleet=FLEET, robots=[*ACL_ROBOTS, "r2"], world=["world"])
-    issue_cert(certs, "stranger", role=Role.OPERATOR)
+    issue_cert(certs, "stranger", role=CertRole.OPERATOR)
     other = tmp / "other-ca"
     init_ca(other, fleet=FLEET)
-    issue_cert(other, "r0", role=Role.ROBOT)
+    issue_cert(other, "r0", role=CertRole.ROBOT)
     router = _start_secure_router(tmp, certs)
     try:
         yield SecureFleet(certs, other, router)

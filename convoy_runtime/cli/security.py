@@ -73,12 +73,12 @@ def certs_issue(
 
     Example: convoy certs issue router --role router --host 192.168.1.10 --host convoy-laptop
     """
-    from convoy_runtime.tools.security import Role, issue_cert
+    from convoy_runtime.tools.security import CertRole, issue_cert
 
     try:
-        chosen = Role(role)
+        chosen = CertRole(role)
     except ValueError:
-        fail(f"unknown role {role!r}; choose one of {', '.join(r.value for r in Role)}")
+        fail(f"unknown role {role!r}; choose one of {', '.join(r.value for r in CertRole)}")
     try:
         files = issue_cert(directory, name, role=chosen, hosts=host or (), days=days, force=force)
     except ConvoyError as exc:

@@ -22,7 +22,7 @@ PRE_HISTORY_M = 5.0
 backwards from its start, so a follower still behind the start is measured against it."""
 
 PRE_HISTORY_STEP_M = 0.01
-"""Vertex spacing of the pre-history line. :class:`~convoy_runtime.tools.sim.metrics.PathReference`
+"""Vertex spacing of the pre-history line. :class:`~convoy_runtime.tools.sim.metrics.CentreLine`
 measures a point against the segments next to its nearest vertex, so one long segment would
 lose to any vertex of the leader's later path that passes closer than the pre-history's end
 (a follower on the line read ~1.2 m off when the explore leader came back near the start);
@@ -58,13 +58,13 @@ class Track:
 def _leader_reference(leader: Track) -> Any:
     import numpy as np
 
-    from convoy_runtime.tools.sim.metrics import PathReference
+    from convoy_runtime.tools.sim.metrics import CentreLine
 
     x = np.asarray(leader.x_m)
     y = np.asarray(leader.y_m)
     yaw0 = leader.yaw_rad[0]
     back_m = np.arange(-PRE_HISTORY_M, 0.0, PRE_HISTORY_STEP_M)
-    return PathReference(np.concatenate([x[0] + back_m * math.cos(yaw0), x]),
+    return CentreLine(np.concatenate([x[0] + back_m * math.cos(yaw0), x]),
                          np.concatenate([y[0] + back_m * math.sin(yaw0), y]))
 
 

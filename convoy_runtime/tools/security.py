@@ -76,7 +76,7 @@ class SecurityError(ConfigError):
     """A certificate, key or access-control input is missing, invalid or inconsistent."""
 
 
-class Role(StrEnum):
+class CertRole(StrEnum):
     """What a certificate's holder is; decides its access-control rules."""
 
     ROBOT = "robot"
@@ -250,7 +250,7 @@ def issue_cert(
     certs_dir: Path,
     name: str,
     *,
-    role: Role,
+    role: CertRole,
     hosts: Sequence[str] = (),
     days: int = NODE_DAYS,
     force: bool = False,
@@ -277,8 +277,8 @@ def issue_cert(
     from cryptography.hazmat.primitives import hashes
     from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-    role = Role(role)
-    _valid_id(name, "robot id" if role is Role.ROBOT else "node name")
+    role = CertRole(role)
+    _valid_id(name, "robot id" if role is CertRole.ROBOT else "node name")
     ca_cert, ca_key = _load_ca(certs_dir)
     cert_path, key_path = certs_dir / f"{name}.pem", certs_dir / f"{name}.key"
     if name == CA_CERT_FILE.removesuffix(".pem"):
@@ -286,7 +286,7 @@ def issue_cert(
     if (cert_path.exists() or key_path.exists()) and not force:
         raise SecurityError(f"a certificate for {name!r} already exists in {certs_dir} "
                             "(use --force to replace it)")
-    all_hosts = [name, *hosts, *(ROUTER_HOSTS if role is Role.ROUTER else ())]
+    all_hosts = [name, *hosts, *(ROUTER_HOSTS if role is CertRole.ROUTER else ())]
     key = _new_key()
     now = _now()
     ca_ski = ca_cert.extensions.get_extension_for_class(x509.SubjectKeyIdentifier).value
@@ -414,17 +414,17 @@ def issue_fleet(
     """
     if not (certs_dir / CA_CERT_FILE).exists():
         init_ca(certs_dir, fleet=fleet)
-    wanted: dict[str, Role] = {"router": Role.ROUTER}
-    wanted.update({n: Role.ROBOT for n in robots})
-    wanted.update({n: Role.OFFBOARD for n in offboard})
-    wanted.update({n: Role.OPERATOR for n in operators})
-    wanted.update({n: Role.WORLD for n in world})
+    wanted: dict[str, CertRole] = {"router": CertRole.ROUTER}
+    wanted.update({n: CertRole.ROBOT for n in robots})
+    wanted.update({n: CertRole.OFFBOARD for n in offboard})
+    wanted.update({n: CertRole.OPERATOR for n in operators})
+    wanted.update({n: CertRole.WORLD for n in world})
     out: dict[str, NodeFiles] = {}
     for name, role in wanted.items():
         if (certs_dir / f"{name}.pem").exists() and (certs_dir / f"{name}.key").exists():
             out[name] = node_files(certs_dir, name)
         else:
-            hosts = router_hosts if role is Role.ROUTER else ()
+            hosts = router_hosts if role is CertRole.ROUTER else ()
             out[name] = issue_cert(certs_dir, name, role=role, hosts=hosts)
     return out
 
@@ -445,14 +445,14 @@ DECLARATIONS = (DECLARE_SUBSCRIBER, DECLARE_QUERYABLE, LIVELINESS_TOKEN,
                 DECLARE_LIVELINESS_SUBSCRIBER)
 """Declarations the router forwards to a node so its publishers and queries find their peers."""
 
-_PUBLISHER_WORDS: tuple[tuple[str, Role], ...] = (
-    ("agent", Role.ROBOT),
-    ("offboard", Role.OFFBOARD),
-    ("operator", Role.OPERATOR),
-    ("demo", Role.OPERATOR),
-    ("world", Role.WORLD),
-    ("tests", Role.OPERATOR),
-    ("benchmark", Role.OPERATOR),
+_PUBLISHER_WORDS: tuple[tuple[str, CertRole], ...] = (
+    ("agent", CertRole.ROBOT),
+    ("offboard", CertRole.OFFBOARD),
+    ("operator", CertRole.OPERATOR),
+    ("demo", CertRole.OPERATOR),
+    ("world", CertRole.WORLD),
+    ("tests", CertRole.OPERATOR),
+    ("benchmark", CertRole.OPERATOR),
 )
 """How the ``publisher`` column of the key table names roles. ``demo``, tests and benchmarks run
 with the operator's identity: they are operator tools."""
@@ -468,7 +468,7 @@ WORLD_READS = ("sim/control",)
 """What the world simulator may receive: fault-injection orders."""
 
 
-def publishers_of(spec: KeySpec) -> frozenset[Role]:
+def publishers_of(spec: KeySpec) -> frozenset[CertRole]:
     """The roles allowed to publish ``spec``'s key, read from its ``publisher`` column.
 
     Raises:
@@ -506,10 +506,10 @@ class _Grant:
     key_exprs: tuple[str, ...]
 
 
-def _publish_grants(base: str, role: Role, self_name: str, *, sim: bool) -> list[_Grant]:
+def _publish_grants(base: str, role: CertRole, self_name: str, *, sim: bool) -> list[_Grant]:
     # A robot's grant names its own id; trusted roles write the per-robot keys they own for
     # every robot at once ("*"), which the rule includes also when they address one robot.
-    robot_chunk = self_name if role is Role.ROBOT else "*"
+    robot_chunk = self_name if role is CertRole.ROBOT else "*"
     by_messages: dict[tuple[str, ...], list[str]] = {}
     for spec in KEYS:
         if spec.scope == "sim" and not sim:
@@ -530,17 +530,17 @@ def _read_grants(base: str, reads: Sequence[str]) -> list[_Grant]:
     ]
 
 
-def _grants(fleet: str, name: str, role: Role, *, sim: bool) -> list[_Grant]:
+def _grants(fleet: str, name: str, role: CertRole, *, sim: bool) -> list[_Grant]:
     base = f"{ROOT}/{fleet}"
     grants = _publish_grants(base, role, name, sim=sim)
-    if role is Role.ROBOT:
+    if role is CertRole.ROBOT:
         grants += _read_grants(base, [r.format(self=name) for r in ROBOT_READS])
         # Queries for history reach the robot's queryable, also a query of every robot's
         # (``*/history``): zenoh checks the query's key expression, which a rule naming only
         # ``<self>/history`` does not include. The robot answers for its own history only (its
         # reply rule names its own key).
         grants.append(_Grant((QUERY,), "egress", (f"{base}/*/history",)))
-    elif role is Role.WORLD:
+    elif role is CertRole.WORLD:
         grants += _read_grants(base, WORLD_READS)
     else:
         # Offboard service and operator tools see the whole fleet; nothing outside it.
@@ -579,11 +579,11 @@ def build_acl(
     _valid_id(fleet, "fleet id")
     if not robots:
         raise SecurityError("an access-control list needs at least one robot")
-    identities: dict[str, Role] = {}
-    for names, role in ((robots, Role.ROBOT), (offboard, Role.OFFBOARD),
-                        (operators, Role.OPERATOR), (world, Role.WORLD)):
+    identities: dict[str, CertRole] = {}
+    for names, role in ((robots, CertRole.ROBOT), (offboard, CertRole.OFFBOARD),
+                        (operators, CertRole.OPERATOR), (world, CertRole.WORLD)):
         for name in names:
-            _valid_id(name, "robot id" if role is Role.ROBOT else "node name")
+            _valid_id(name, "robot id" if role is CertRole.ROBOT else "node name")
             if name in identities:
                 raise SecurityError(f"{name!r} is listed twice (as {identities[name].value} and "
                                     f"{role.value}); one certificate name, one role")

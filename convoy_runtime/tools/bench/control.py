@@ -18,7 +18,7 @@ import numpy as np
 from convoy_runtime.engine.control.laws import CONTROLLER_NAMES
 from convoy_runtime.tools.sim.lockstep import LockstepResult, nominal_path, run_lockstep
 from convoy_runtime.tools.sim.metrics import (
-    PathReference,
+    CentreLine,
     body_gaps_m,
     gap_series_m,
     omega_total_variation,
@@ -42,13 +42,13 @@ __all__ = [
 _MIN_CIRCLE_S = 20.0
 
 
-def _path_with_prehistory(res: LockstepResult, robot: int) -> PathReference:
+def _path_with_prehistory(res: LockstepResult, robot: int) -> CentreLine:
     """A robot's true path, preceded by the straight line it was on before t = 0."""
     sc = res.scenario
     v0 = max(abs(sc.initial_speed_mps), 1e-3)
     x0 = float(res.x_m[robot, 0])
     back = np.arange(-res.prehistory_m - sc.spacing_m * robot, 0.0, 0.05)
-    return PathReference(
+    return CentreLine(
         np.concatenate([x0 + back, res.x_m[robot]]),
         np.concatenate([np.zeros_like(back), res.y_m[robot]]),
         np.concatenate([back / v0, res.t_s]),
@@ -109,7 +109,7 @@ def evaluate(res: LockstepResult) -> dict[str, Any]:
     corridor = None
     if sc.corridor is not None:
         centre = nominal_path(sc)
-        corridor = PathReference(centre[:, 0], centre[:, 1])
+        corridor = CentreLine(centre[:, 0], centre[:, 1])
     omega_c = _circle(sc)
 
     def contacts(i: int) -> int:

@@ -131,7 +131,7 @@ class VizBridge:
         self.robot_radius_m = robot_radius_m
         self._trail_len = max(2, int(trail_s * 20))
         self._bus = bus
-        self._s = _State()
+        self._state = _State()
         self._robots = SceneUpdateChannel("/convoy/robots", context=context)
         self._gaps = SceneUpdateChannel("/convoy/gaps", context=context)
         self._plan = SceneUpdateChannel("/convoy/plan", context=context)
@@ -181,8 +181,8 @@ class VizBridge:
     @property
     def robots_seen(self) -> int:
         """How many robots have published a pose."""
-        with self._s.lock:
-            return len(self._s.poses)
+        with self._state.lock:
+            return len(self._state.poses)
 
     # -- transport callbacks ---------------------------------------------------------------
 
@@ -190,53 +190,53 @@ class VizBridge:
         robot = parse_key(rec.key).robot
         if robot is None:
             return
-        with self._s.lock:
-            self._s.poses[robot] = rec.msg
-            trail = self._s.trails.setdefault(robot, collections.deque(maxlen=self._trail_len))
+        with self._state.lock:
+            self._state.poses[robot] = rec.msg
+            trail = self._state.trails.setdefault(robot, collections.deque(maxlen=self._trail_len))
             trail.append((rec.msg.pose.x_m, rec.msg.pose.y_m))
 
     def _on_status(self, rec: Received[RobotStatus]) -> None:
-        with self._s.lock:
-            self._s.status[rec.msg.robot_id] = rec.msg
+        with self._state.lock:
+            self._state.status[rec.msg.robot_id] = rec.msg
 
     def _on_scan(self, rec: Received[LaserScan]) -> None:
         robot = parse_key(rec.key).robot or ""
-        with self._s.lock:
-            self._s.scan = (robot, rec.msg)
-            self._s.scan_new = True
+        with self._state.lock:
+            self._state.scan = (robot, rec.msg)
+            self._state.scan_new = True
 
     def _on_camera(self, rec: Received[CameraFrame]) -> None:
         robot = parse_key(rec.key).robot
         if robot is None:
             return
-        with self._s.lock:
-            self._s.camera[robot] = rec.msg
+        with self._state.lock:
+            self._state.camera[robot] = rec.msg
 
     def _on_topology(self, rec: Received[ConvoyTopology]) -> None:
-        with self._s.lock:
-            if self._s.topology is None or rec.msg.version >= self._s.topology.version:
-                self._s.topology = rec.msg
+        with self._state.lock:
+            if self._state.topology is None or rec.msg.version >= self._state.topology.version:
+                self._state.topology = rec.msg
 
     def _on_map(self, rec: Received[OccupancyGrid]) -> None:
-        with self._s.lock:
-            self._s.grid = rec.msg
-            self._s.grid_new = True
+        with self._state.lock:
+            self._state.grid = rec.msg
+            self._state.grid_new = True
 
     def _on_plan(self, rec: Received[PlannedPath]) -> None:
-        with self._s.lock:
-            self._s.plan = rec.msg
-            self._s.plan_new = True
+        with self._state.lock:
+            self._state.plan = rec.msg
+            self._state.plan_new = True
 
     def _on_goals(self, rec: Received[GoalList]) -> None:
-        with self._s.lock:
-            self._s.goals = rec.msg
-            self._s.goal_states = {}
-            self._s.plan_new = True
+        with self._state.lock:
+            self._state.goals = rec.msg
+            self._state.goal_states = {}
+            self._state.plan_new = True
 
     def _on_goal_status(self, rec: Received[GoalStatus]) -> None:
-        with self._s.lock:
-            self._s.goal_states[rec.msg.goal_name] = rec.msg.state
-            self._s.plan_new = True
+        with self._state.lock:
+            self._state.goal_states[rec.msg.goal_name] = rec.msg.state
+            self._state.plan_new = True
 
     # -- rendering -----------------------------------------------------------------------------
 
@@ -254,17 +254,17 @@ class VizBridge:
     def render_once(self, *, force_slow: bool = False) -> None:
         """Publish the robots and gaps, and whatever else is new (everything if
         ``force_slow``)."""
-        with self._s.lock:
-            poses = dict(self._s.poses)
-            trails = {k: list(v) for k, v in self._s.trails.items()}
-            status = dict(self._s.status)
-            topo = self._s.topology
-            scan = self._s.scan if self._s.scan_new else None
-            grid = self._s.grid if (self._s.grid_new or force_slow) else None
-            plan_due = self._s.plan_new or force_slow
-            plan, goals, goal_states = self._s.plan, self._s.goals, dict(self._s.goal_states)
-            self._s.scan_new = self._s.grid_new = self._s.plan_new = False
-            frames, self._s.camera = self._s.camera, {}
+        with self._state.lock:
+            poses = dict(self._state.poses)
+            trails = {k: list(v) for k, v in self._state.trails.items()}
+            status = dict(self._state.status)
+            topo = self._state.topology
+            scan = self._state.scan if self._state.scan_new else None
+            grid = self._state.grid if (self._state.grid_new or force_slow) else None
+            plan_due = self._state.plan_new or force_slow
+            plan, goals, goal_states = self._state.plan, self._state.goals, dict(self._state.goal_states)
+            self._state.scan_new = self._state.grid_new = self._state.plan_new = False
+            frames, self._state.camera = self._state.camera, {}
         order = self._order(poses, status, topo)
         if poses:
             self._robots.log(self._robot_scene(poses, trails, status, order))

@@ -15,8 +15,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 __all__ = [
+    "CentreLine",
     "CrossTrack",
-    "PathReference",
     "body_gaps_m",
     "circle_radius_m",
     "gap_series_m",
@@ -39,8 +39,11 @@ class CrossTrack:
     """Signed error at every sample (+ = left of the path's direction)."""
 
 
-class PathReference:
-    """A polyline path with exact point-to-segment distances and the time of every vertex."""
+class CentreLine:
+    """The line a trajectory is measured against (the leader's path, a predecessor's, a
+    corridor's centre): a polyline with exact point-to-segment distances and the time of every
+    vertex. Not :class:`protocols.messages.PathReference`, the follower law's reference on the
+    wire."""
 
     def __init__(self, x_m: np.ndarray, y_m: np.ndarray, t_s: np.ndarray | None = None) -> None:
         """``x_m``, ``y_m``: vertices in order of travel; ``t_s``: their times (optional).
@@ -135,7 +138,7 @@ def time_gap_error_s(
     x_m: np.ndarray,
     y_m: np.ndarray,
     v_mps: np.ndarray,
-    predecessor: PathReference,
+    predecessor: CentreLine,
     delay_s: float,
     *,
     moving_mps: float = 0.02,
@@ -151,7 +154,7 @@ def time_gap_error_s(
 
 
 def wall_contacts(
-    centre_line: PathReference, x_m: np.ndarray, y_m: np.ndarray, *, width_m: float,
+    centre_line: CentreLine, x_m: np.ndarray, y_m: np.ndarray, *, width_m: float,
     robot_radius_m: float
 ) -> int:
     """Number of times a robot's body enters a wall of a corridor of ``width_m`` centred on

@@ -39,7 +39,7 @@ from convoy_runtime.engine.topology import (
     TopologyError,
 )
 from convoy_runtime.tools.sim.lockstep import build_controller, leader_commands
-from convoy_runtime.tools.sim.metrics import PathReference
+from convoy_runtime.tools.sim.metrics import CentreLine
 from convoy_runtime.tools.sim.scenario import Scenario
 from protocols.messages import TopologyMode
 
@@ -383,7 +383,7 @@ def evaluate_topology(res: TopologyResult) -> dict[str, Any]:
     window = (t >= t_op) & (t <= t_end + 3.0 * T)
     # The leader's path, with the straight line the column started on.
     back = np.arange(-sc.spacing_m * (n + 2), 0.0, 0.05)
-    lead = PathReference(np.concatenate([back, res.x_m[0]]),
+    lead = CentreLine(np.concatenate([back, res.x_m[0]]),
                          np.concatenate([np.zeros_like(back), res.y_m[0]]))
     cross: dict[str, float] = {}
     for i in range(1, n):

@@ -142,17 +142,17 @@ class _Robot:
     """Mutable state of one robot (slots, plain floats: the step loop is hot)."""
 
     __slots__ = (
-        "angle_l", "angle_r", "blocked", "distance_m", "id", "omega", "p", "r_left", "r_right",
-        "rng", "setpoint_l", "setpoint_r", "slip_l", "slip_r", "slip_until", "speed_l",
-        "speed_r", "v", "wall_contact", "x", "y", "yaw",
+        "angle_l", "angle_r", "blocked", "distance_m", "id", "omega", "params", "r_left",
+        "r_right", "rng", "setpoint_l", "setpoint_r", "slip_l", "slip_r", "slip_until",
+        "speed_l", "speed_r", "v_mps", "wall_contact", "x_m", "y_m", "yaw",
     )
 
     def __init__(self, robot_id: str, x: float, y: float, yaw: float, params: RobotParams,
                  rng: random.Random) -> None:
         self.id = robot_id
-        self.p = params
-        self.x = x
-        self.y = y
+        self.params = params
+        self.x_m = x
+        self.y_m = y
         self.yaw = wrap_angle(yaw)
         self.rng = rng
         self.r_left = params.wheel_radius_m * (1.0 + params.radius_error_left)
@@ -166,7 +166,7 @@ class _Robot:
         self.slip_l = 0.0
         self.slip_r = 0.0
         self.slip_until = -math.inf
-        self.v = 0.0
+        self.v_mps = 0.0
         self.omega = 0.0
         self.distance_m = 0.0
         self.blocked = False
@@ -235,14 +235,14 @@ class World:
         params = params if params is not None else RobotParams()
         rng = random.Random(f"{self._seed}/{robot_id}")
         robot = _Robot(robot_id, x_m, y_m, yaw_rad, params, rng)
-        if self._wall_penetration(robot.x, robot.y, params.body_radius_m) is not None:
+        if self._wall_penetration(robot.x_m, robot.y_m, params.body_radius_m) is not None:
             raise ConfigError(
                 f"robot {robot_id!r} at ({x_m}, {y_m}) overlaps a wall or obstacle of map "
                 f"{self.map.name!r}"
             )
         for other in self._order:
-            gap = math.hypot(other.x - robot.x, other.y - robot.y)
-            if gap < params.body_radius_m + other.p.body_radius_m:
+            gap = math.hypot(other.x_m - robot.x_m, other.y_m - robot.y_m)
+            if gap < params.body_radius_m + other.params.body_radius_m:
                 raise ConfigError(
                     f"robot {robot_id!r} at ({x_m}, {y_m}) overlaps robot {other.id!r}"
                 )
@@ -257,7 +257,7 @@ class World:
 
     def params(self, robot_id: str) -> RobotParams:
         """The physical parameters of ``robot_id``."""
-        return self._robot(robot_id).p
+        return self._robot(robot_id).params
 
     def _robot(self, robot_id: str) -> _Robot:
         try:
@@ -274,17 +274,17 @@ class World:
     def pose(self, robot_id: str) -> Pose2D:
         """True pose of ``robot_id`` (axle centre, map frame)."""
         robot = self._robot(robot_id)
-        return Pose2D(x_m=robot.x, y_m=robot.y, yaw_rad=robot.yaw)
+        return Pose2D(x_m=robot.x_m, y_m=robot.y_m, yaw_rad=robot.yaw)
 
     def pose_tuple(self, robot_id: str) -> tuple[float, float, float]:
         """True pose as (x_m, y_m, yaw_rad), without building a message."""
         robot = self._robot(robot_id)
-        return (robot.x, robot.y, robot.yaw)
+        return (robot.x_m, robot.y_m, robot.yaw)
 
     def twist(self, robot_id: str) -> Twist2D:
         """True body velocity of ``robot_id`` over the last step (m/s, rad/s)."""
         robot = self._robot(robot_id)
-        return Twist2D(v_mps=robot.v, omega_radps=robot.omega)
+        return Twist2D(v_mps=robot.v_mps, omega_radps=robot.omega)
 
     def wheel_speeds_radps(self, robot_id: str) -> tuple[float, float]:
         """Actual (left, right) wheel angular speeds after the motor lag (rad/s)."""
@@ -299,7 +299,7 @@ class World:
     def encoder_counts(self, robot_id: str) -> tuple[int, int]:
         """Cumulative (left, right) encoder counts: floor of the wheel's turns × ticks_per_rev."""
         robot = self._robot(robot_id)
-        scale = robot.p.ticks_per_rev / _TWO_PI
+        scale = robot.params.ticks_per_rev / _TWO_PI
         return (math.floor(robot.angle_l * scale), math.floor(robot.angle_r * scale))
 
     def distance_m(self, robot_id: str) -> float:
@@ -313,7 +313,7 @@ class World:
 
     def bodies(self) -> list[tuple[str, float, float, float]]:
         """(id, x_m, y_m, radius_m) of every robot body, for ray casting."""
-        return [(r.id, r.x, r.y, r.p.body_radius_m) for r in self._order]
+        return [(r.id, r.x_m, r.y_m, r.params.body_radius_m) for r in self._order]
 
     # -- stepping -----------------------------------------------------------------------------
 
@@ -355,13 +355,13 @@ class World:
             self._resolve(proposals, wall_hits, pair_hits)
             for i, robot in enumerate(robots):
                 nx, ny, nyaw, blocked = proposals[i]
-                moved[i] += math.hypot(nx - robot.x, ny - robot.y)
+                moved[i] += math.hypot(nx - robot.x_m, ny - robot.y_m)
                 turned[i] += wrap_angle(nyaw - robot.yaw)
-                robot.x, robot.y, robot.yaw = nx, ny, nyaw
+                robot.x_m, robot.y_m, robot.yaw = nx, ny, nyaw
                 robot.blocked = robot.blocked or blocked
         for i, robot in enumerate(robots):
             sign = 1.0 if (travel[i][0] + travel[i][1]) >= 0.0 else -1.0
-            robot.v = sign * moved[i] / dt_s
+            robot.v_mps = sign * moved[i] / dt_s
             robot.omega = turned[i] / dt_s
             robot.distance_m += moved[i]
         self.sim_time_s += dt_s
@@ -376,7 +376,7 @@ class World:
         Returns:
             The (left, right) wheel rotation during the step (rad).
         """
-        p = robot.p
+        p = robot.params
         limit = p.max_wheel_speed_radps
         max_dw = p.max_wheel_accel_radps2 * dt_s
         # Exact discretisation of the first-order lag: stable for any dt.
@@ -412,16 +412,16 @@ class World:
     def _arc(robot: _Robot, d_l: float, d_r: float) -> tuple[float, float, float, bool]:
         """The pose after the wheels roll d_l and d_r over the ground (exact circular arc)."""
         d = 0.5 * (d_l + d_r)
-        d_yaw = (d_r - d_l) / robot.p.wheel_base_m
+        d_yaw = (d_r - d_l) / robot.params.wheel_base_m
         yaw = robot.yaw
         if abs(d_yaw) < 1e-9:
             mid = yaw + 0.5 * d_yaw
-            nx = robot.x + d * math.cos(mid)
-            ny = robot.y + d * math.sin(mid)
+            nx = robot.x_m + d * math.cos(mid)
+            ny = robot.y_m + d * math.sin(mid)
         else:
             radius = d / d_yaw
-            nx = robot.x + radius * (math.sin(yaw + d_yaw) - math.sin(yaw))
-            ny = robot.y - radius * (math.cos(yaw + d_yaw) - math.cos(yaw))
+            nx = robot.x_m + radius * (math.sin(yaw + d_yaw) - math.sin(yaw))
+            ny = robot.y_m - radius * (math.cos(yaw + d_yaw) - math.cos(yaw))
         return (nx, ny, wrap_angle(yaw + d_yaw), False)
 
     def _wall_penetration(self, x: float, y: float, radius: float) -> tuple[float, float] | None:
@@ -467,23 +467,23 @@ class World:
         robots = self._order
         for i, robot in enumerate(robots):
             nx, ny, nyaw, _ = proposals[i]
-            radius = robot.p.body_radius_m
+            radius = robot.params.body_radius_m
             hit = self._wall_penetration(nx, ny, radius)
             if hit is not None:
                 # Up to the wall, not short of it: the largest part of the move that stays
                 # clear (bisection). Stopped a sub-step short instead, a robot pushing on with a
                 # smaller step (a late tick, then an on-time one) would leave the contact's
                 # release distance and hit again: one push, two contact episodes.
-                dx, dy = nx - robot.x, ny - robot.y
+                dx, dy = nx - robot.x_m, ny - robot.y_m
                 lo, hi = 0.0, 1.0
                 for _ in range(_CONTACT_BISECTIONS):
                     mid = 0.5 * (lo + hi)
-                    if self._wall_penetration(robot.x + mid * dx, robot.y + mid * dy,
+                    if self._wall_penetration(robot.x_m + mid * dx, robot.y_m + mid * dy,
                                               radius) is None:
                         lo = mid
                     else:
                         hi = mid
-                proposals[i] = (robot.x + lo * dx, robot.y + lo * dy, nyaw, True)
+                proposals[i] = (robot.x_m + lo * dx, robot.y_m + lo * dy, nyaw, True)
                 wall_hits.setdefault(robot.id, hit)
         n = len(robots)
         changed = n > 1
@@ -495,21 +495,21 @@ class World:
                     b = robots[j]
                     ax, ay, ayaw, a_stopped = proposals[i]
                     bx, by, byaw, b_stopped = proposals[j]
-                    reach = a.p.body_radius_m + b.p.body_radius_m
+                    reach = a.params.body_radius_m + b.params.body_radius_m
                     if (ax - bx) ** 2 + (ay - by) ** 2 >= reach * reach:
                         continue
                     # Stop whoever moves towards the other; if neither alone does, both.
-                    before = math.hypot(a.x - b.x, a.y - b.y)
-                    stop_a = not a_stopped and math.hypot(ax - b.x, ay - b.y) < before
-                    stop_b = not b_stopped and math.hypot(bx - a.x, by - a.y) < before
+                    before = math.hypot(a.x_m - b.x_m, a.y_m - b.y_m)
+                    stop_a = not a_stopped and math.hypot(ax - b.x_m, ay - b.y_m) < before
+                    stop_b = not b_stopped and math.hypot(bx - a.x_m, by - a.y_m) < before
                     if not (stop_a or stop_b):
                         stop_a, stop_b = not a_stopped, not b_stopped
                     if stop_a:
-                        proposals[i] = (a.x, a.y, ayaw, True)
+                        proposals[i] = (a.x_m, a.y_m, ayaw, True)
                     if stop_b:
-                        proposals[j] = (b.x, b.y, byaw, True)
-                    share = a.p.body_radius_m / reach
-                    point = (a.x + (b.x - a.x) * share, a.y + (b.y - a.y) * share)
+                        proposals[j] = (b.x_m, b.y_m, byaw, True)
+                    share = a.params.body_radius_m / reach
+                    point = (a.x_m + (b.x_m - a.x_m) * share, a.y_m + (b.y_m - a.y_m) * share)
                     pair_hits.setdefault((a.id, b.id) if a.id < b.id else (b.id, a.id), point)
                     changed = True
 
@@ -529,7 +529,7 @@ class World:
             hit = wall_hits.get(robot.id)
             if robot.wall_contact:
                 if hit is None and not self._wall_clearance(
-                    robot.x, robot.y, robot.p.body_radius_m, CONTACT_RELEASE_M
+                    robot.x_m, robot.y_m, robot.params.body_radius_m, CONTACT_RELEASE_M
                 ):
                     robot.wall_contact = False
             elif hit is not None:
@@ -539,8 +539,8 @@ class World:
             if pair in pair_hits:
                 continue
             a, b = self._robots[pair[0]], self._robots[pair[1]]
-            reach = a.p.body_radius_m + b.p.body_radius_m + CONTACT_RELEASE_M
-            if math.hypot(a.x - b.x, a.y - b.y) >= reach:
+            reach = a.params.body_radius_m + b.params.body_radius_m + CONTACT_RELEASE_M
+            if math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) >= reach:
                 self._pair_contacts.discard(pair)
         for pair, point in pair_hits.items():
             if pair not in self._pair_contacts:

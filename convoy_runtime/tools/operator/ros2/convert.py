@@ -178,7 +178,7 @@ class Ros2Converter:
                  pose_tf_max_age_ns: int = 200_000_000) -> None:
         if stamps not in ("mapped", "robot"):
             raise ValueError(f"stamps must be 'mapped' or 'robot', not {stamps!r}")
-        self._t = typestore.types
+        self._types = typestore.types
         self._stamps = stamps
         self._offsets = dict(offsets_ns or {})
         self._clocks: dict[str, ClockMap] = {}
@@ -208,15 +208,15 @@ class Ros2Converter:
 
     def _time(self, ns: int) -> Any:
         sec, nanosec = divmod(ns, 1_000_000_000)
-        return self._t["builtin_interfaces/msg/Time"](sec=int(sec), nanosec=int(nanosec))
+        return self._types["builtin_interfaces/msg/Time"](sec=int(sec), nanosec=int(nanosec))
 
     def _header(self, ns: int, frame: str) -> Any:
-        return self._t["std_msgs/msg/Header"](stamp=self._time(ns), frame_id=frame)
+        return self._types["std_msgs/msg/Header"](stamp=self._time(ns), frame_id=frame)
 
     # -- geometry ---------------------------------------------------------------------------
 
     def _pose3(self, pose: Pose2D) -> Any:
-        t = self._t
+        t = self._types
         half = 0.5 * pose.yaw_rad
         return t["geometry_msgs/msg/Pose"](
             position=t["geometry_msgs/msg/Point"](x=pose.x_m, y=pose.y_m, z=0.0),
@@ -224,7 +224,7 @@ class Ros2Converter:
                                                           w=math.cos(half)))
 
     def _transform(self, ns: int, parent: str, child: str, pose: Pose2D) -> Any:
-        t = self._t
+        t = self._types
         half = 0.5 * pose.yaw_rad
         return t["geometry_msgs/msg/TransformStamped"](
             header=self._header(ns, parent), child_frame_id=child,
@@ -244,14 +244,14 @@ class Ros2Converter:
         if sent is not None and 0 <= ns - sent < PATH_PERIOD_NS:
             return []  # (a stamp before the last one: the robot restarted; send at once)
         self._trail_sent_ns[robot] = ns
-        t = self._t
+        t = self._types
         poses = [t[POSE_TYPE](header=self._header(at, MAP_FRAME), pose=self._pose3(p))
                  for at, p in trail]
         path = t[PATH_TYPE](header=self._header(ns, MAP_FRAME), poses=poses)
         return [RosMessage(robot_topic(robot, "path"), PATH_TYPE, path, recv_ns)]
 
     def _tf(self, transforms: list[Any], recv_ns: int) -> RosMessage:
-        return RosMessage(TF_TOPIC, TF_TYPE, self._t[TF_TYPE](transforms=transforms), recv_ns)
+        return RosMessage(TF_TOPIC, TF_TYPE, self._types[TF_TYPE](transforms=transforms), recv_ns)
 
     # -- conversion -------------------------------------------------------------------------
 
@@ -277,7 +277,7 @@ class Ros2Converter:
         """The ROS 2 messages of one decoded payload from ``robot`` (None: a fleet key)."""
         ns = self.mapped_ns(source, msg.stamp_ns, recv_ns)
         np = _numpy()
-        t = self._t
+        t = self._types
         if robot is None:
             if isinstance(msg, OccupancyGrid):
                 info = t["nav_msgs/msg/MapMetaData"](
