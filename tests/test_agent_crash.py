@@ -83,7 +83,7 @@ CALLBACKS: list[tuple[str, str, tuple[str, str], Callable[[MemoryNetwork], None]
     ("topology", "follower", ("agent", "_on_topology"), _topology),
     ("operator", "follower", ("agent", "_on_operator"), _operator),
     ("correction", "follower", ("agent", "_on_correction"), _correction),
-    ("history query", "follower", ("agent", "_on_history_query"), _history),
+    ("history query", "follower", ("reports", "history"), _history),
     ("presence", "follower", ("agent", "_on_presence"), _presence),
     ("predecessor pose", "follower", ("follower", "_on_pred_pose"), _predecessor_pose),
     ("velocity command", "leader", ("leader", "_on_cmd"), _velocity_command),
@@ -116,11 +116,13 @@ def test_an_exception_in_a_callback_stops_the_board_and_ends_the_agent(
         trigger: Callable[[MemoryNetwork], None], monkeypatch: pytest.MonkeyPatch,
         caplog: pytest.LogCaptureFixture) -> None:
     from robots.agent import EXIT_CRASH, Agent
+    from robots.agent_reports import Reports
     from robots.follower import FollowerRole
     from robots.leader import LeaderRole
 
     owner, method = target
-    cls = {"agent": Agent, "follower": FollowerRole, "leader": LeaderRole}[owner]
+    cls = {"agent": Agent, "reports": Reports, "follower": FollowerRole,
+           "leader": LeaderRole}[owner]
     monkeypatch.setattr(cls, method, _raise)
     net = MemoryNetwork()
     statuses: list[RobotStatus] = []

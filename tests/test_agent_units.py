@@ -129,3 +129,17 @@ def test_agent_missing_device_exits_3(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=60, cwd=REPO)
     assert out.returncode == 3, out.stderr
     assert f"127.0.0.1:{port}" in out.stderr
+
+
+def test_the_agent_is_split_into_modules_under_600_lines() -> None:
+    """The loop and its parts (drivers, bus, health, pose, reports, command line) are modules
+    of their own, each short enough to read whole; robots.agent still has the Agent."""
+    import robots.agent
+
+    parts = sorted((REPO / "robots").glob("agent*.py"))
+    names = {p.stem for p in parts}
+    assert {"agent", "agent_bus", "agent_command", "agent_drivers", "agent_health",
+            "agent_pose", "agent_reports"} <= names
+    too_long = {p.name: n for p in parts if (n := len(p.read_text().splitlines())) >= 600}
+    assert not too_long, too_long
+    assert robots.agent.Agent.__module__ == "robots.agent"

@@ -161,13 +161,13 @@ def _float_properties(schema: dict[str, Any]) -> list[tuple[str, dict[str, Any]]
 
 
 def _follower(net: MemoryNetwork) -> tuple[Any, Any, list[tuple[str, BaseException]]]:
-    from robots.agent import _AgentBus
+    from robots.agent_bus import AgentBus
     from robots.follower import FollowerRole
 
     crashes: list[tuple[str, BaseException]] = []
     bus = MemoryBus("r1", net)
     settings = AgentSettings.model_validate({"fleet": "lab", "robot_id": "r1"})
-    follower = FollowerRole(settings, _AgentBus(bus, lambda where, exc: crashes.append(
+    follower = FollowerRole(settings, AgentBus(bus, lambda where, exc: crashes.append(
         (where, exc))), lambda stamp_ns, arrival_ns: None)
     # r1 joins behind r0: it measures the gap on r0's path (the code path of the crash).
     follower.apply_topology(m.ConvoyTopology(
