@@ -35,7 +35,7 @@ import math
 import threading
 import time
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Protocol
 
 from convoy_runtime.engine.bus import Bus, Received
 from convoy_runtime.engine.config import AgentSettings
@@ -47,6 +47,7 @@ from protocols.messages import LaserScan, MapCorrection, Path, Pose2D, VelocityC
 
 if TYPE_CHECKING:
     from robots.arduino import WheelOdometry
+    from robots.urg import UrgDriver, UrgScan
 
 log = logging.getLogger("convoy.leader")
 
@@ -184,8 +185,8 @@ class LeaderRole:
             max_omega_radps=settings.geometry.max_omega_radps, decel_mps2=settings.safety.decel_mps2,
         )
         self._beams = BeamTable()
-        self._urg: Any | None = None
-        self._latest_scan: Any | None = None
+        self._urg: UrgDriver | None = None
+        self._latest_scan: UrgScan | None = None
         self._scan_mono_ns: int | None = None
         self._scan_key = robot_key(settings.fleet, settings.robot_id, "scan")
         self.scans_published = 0
@@ -254,7 +255,7 @@ class LeaderRole:
                 odo.y_m - odo.v_mps * dt_s * math.sin(mid), wrap_angle(odo.yaw_rad - d_yaw))
         return compose(start, back)
 
-    def _on_scan(self, scan: Any) -> None:
+    def _on_scan(self, scan: UrgScan) -> None:
         """URG reader thread: stream the scan; keep it for the obstacle check."""
         measured_ns = scan.measured_ns
         if measured_ns is None or not 0 <= scan.stamp_ns - measured_ns <= 1_000_000_000:

@@ -85,7 +85,8 @@ def test_the_scan_sees_one_letter_attributes(source: str) -> None:
 
 
 def test_the_driver_links_are_typed() -> None:
-    """The agent's and the leader's Arduino link is a class or a Protocol, not ``Any``."""
+    """The agent's and the leader's Arduino link and the leader's URG driver are a class or a
+    Protocol, not ``Any``."""
     found = []
     for path in _sources("robots"):
         if path.name == "follower.py":
@@ -93,7 +94,7 @@ def test_the_driver_links_are_typed() -> None:
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.arg | ast.AnnAssign) and node.annotation is not None:
                 name = node.arg if isinstance(node, ast.arg) else ast.unparse(node.target)
-                if name.rpartition(".")[2].lstrip("_") == "link" and "Any" in ast.unparse(
+                if name.rpartition(".")[2].lstrip("_") in ("link", "urg") and "Any" in ast.unparse(
                         node.annotation):
                     found.append(f"{path.relative_to(REPO)}:{node.lineno}: {name}")
     assert not found, "untyped links:\n" + "\n".join(found)
