@@ -191,13 +191,13 @@ def test_clock_offset_changes_nothing(convoy: FaultConvoy) -> None:
 @pytest.mark.timeout(60)
 def test_an_agent_restarted_mid_run_resumes_from_its_stored_pose(convoy: FaultConvoy) -> None:
     # Run last of the course episodes: the restarted robot's pose stays a prediction until an
-    # operator sets it, so nothing after it would start from a known state. The robot behind
-    # it steers by that prediction, so it may come closer than the safety distance by the
-    # prediction's error: 0.117 m was measured at the end of the whole sequence, where the
-    # error was about 7 cm. The allowance is that error's bound below (2 × 5 cm); a robot
-    # behind a restarted one keeping the full 0.15 m is still to be built.
-    result = _episode(convoy, "agent_restarted", gap_allowance_m=2 * TARGET_POSE_ERROR_M)
+    # operator sets it, so nothing after it would start from a known state. It reports
+    # pose:predicted, and the robot behind it keeps the prediction's margin more gap to it
+    # (it once came within 0.117 m, steering by a pose 7 cm off).
+    result = _episode(convoy, "agent_restarted")
     assert convoy.agents["r2"].alive
+    # Until an operator sets its pose, r2 says its pose is a prediction.
+    assert "pose:predicted" in convoy.statuses()["r2"].faults, convoy.describe_robots()
     log = (convoy.out_dir / "logs" / f"r2-{convoy._restarts['r2']}.log").read_text()
     assert "a restart mid-run: resuming from the pose stored" in log
     assert "pose:unknown" not in result["faults_seen"]["r2"]

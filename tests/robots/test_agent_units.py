@@ -1,8 +1,7 @@
-"""Unit tests of the agent's pure pieces: clock mapping, courses, composition, the no-numpy rule."""
+"""Unit tests of the agent's pure pieces: clock mapping, courses, the no-numpy rule."""
 
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 import textwrap
@@ -15,8 +14,6 @@ from hypothesis import strategies as st
 from convoy_runtime.engine.clock import ClockMap
 from convoy_runtime.engine.course import course_names, load_course
 from convoy_runtime.engine.errors import ConfigError
-from protocols.messages import Pose2D
-from robots.agent import compose
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -84,12 +81,6 @@ def test_a_lockstep_scenario_file_is_a_course() -> None:
     assert course.duration_s > 0
 
 
-def test_compose() -> None:
-    base = Pose2D(x_m=1.0, y_m=2.0, yaw_rad=math.pi / 2)
-    x, y, yaw = compose(base, 1.0, 0.0, 0.0)
-    assert (round(x, 9), round(y, 9), round(yaw, 9)) == (1.0, 3.0, round(math.pi / 2, 9))
-
-
 def test_agent_runs_without_numpy() -> None:
     """The robot side must import and run with numpy absent (no armv7 wheel on PyPI)."""
     code = textwrap.dedent("""
@@ -138,3 +129,17 @@ def test_agent_missing_device_exits_3(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=60, cwd=REPO)
     assert out.returncode == 3, out.stderr
     assert f"127.0.0.1:{port}" in out.stderr
+
+
+def test_the_agent_is_split_into_modules_under_600_lines() -> None:
+    """The loop and its parts (drivers, bus, health, pose, reports, command line) are modules
+    of their own, each short enough to read whole; robots.agent still has the Agent."""
+    import robots.agent
+
+    parts = sorted((REPO / "robots").glob("agent*.py"))
+    names = {p.stem for p in parts}
+    assert {"agent", "agent_bus", "agent_command", "agent_drivers", "agent_health",
+            "agent_pose", "agent_reports"} <= names
+    too_long = {p.name: n for p in parts if (n := len(p.read_text().splitlines())) >= 600}
+    assert not too_long, too_long
+    assert robots.agent.Agent.__module__ == "robots.agent"

@@ -51,6 +51,7 @@ from typing import Any, Literal
 from convoy_runtime.engine.clock import ClockMap
 from protocols.codec import decode
 from protocols.errors import DecodeError, KeySpaceError
+from protocols.geometry import compose, inverse
 from protocols.keys import parse_key
 from protocols.messages import (
     MESSAGE_BY_KIND,
@@ -155,19 +156,6 @@ class RosMessage:
     log_time_ns: int
 
 
-def compose(a: Pose2D, b: Pose2D) -> Pose2D:
-    """``a ∘ b``: pose ``b`` (given in frame ``a``) expressed in ``a``'s parent frame."""
-    c, s = math.cos(a.yaw_rad), math.sin(a.yaw_rad)
-    return Pose2D(x_m=a.x_m + c * b.x_m - s * b.y_m, y_m=a.y_m + s * b.x_m + c * b.y_m,
-                  yaw_rad=math.remainder(a.yaw_rad + b.yaw_rad, math.tau))
-
-
-def invert(a: Pose2D) -> Pose2D:
-    """``a⁻¹``."""
-    c, s = math.cos(a.yaw_rad), math.sin(a.yaw_rad)
-    return Pose2D(x_m=-(c * a.x_m + s * a.y_m), y_m=s * a.x_m - c * a.y_m, yaw_rad=-a.yaw_rad)
-
-
 def yaw_of(qz: float, qw: float) -> float:
     """The yaw of a rotation about +z given as a quaternion's z and w."""
     return 2.0 * math.atan2(qz, qw)
@@ -190,7 +178,7 @@ class Ros2Converter:
                  pose_tf_max_age_ns: int = 200_000_000) -> None:
         if stamps not in ("mapped", "robot"):
             raise ValueError(f"stamps must be 'mapped' or 'robot', not {stamps!r}")
-        self._t = typestore.types
+        self._types = typestore.types
         self._stamps = stamps
         self._offsets = dict(offsets_ns or {})
         self._clocks: dict[str, ClockMap] = {}
@@ -220,15 +208,15 @@ class Ros2Converter:
 
     def _time(self, ns: int) -> Any:
         sec, nanosec = divmod(ns, 1_000_000_000)
-        return self._t["builtin_interfaces/msg/Time"](sec=int(sec), nanosec=int(nanosec))
+        return self._types["builtin_interfaces/msg/Time"](sec=int(sec), nanosec=int(nanosec))
 
     def _header(self, ns: int, frame: str) -> Any:
-        return self._t["std_msgs/msg/Header"](stamp=self._time(ns), frame_id=frame)
+        return self._types["std_msgs/msg/Header"](stamp=self._time(ns), frame_id=frame)
 
     # -- geometry ---------------------------------------------------------------------------
 
     def _pose3(self, pose: Pose2D) -> Any:
-        t = self._t
+        t = self._types
         half = 0.5 * pose.yaw_rad
         return t["geometry_msgs/msg/Pose"](
             position=t["geometry_msgs/msg/Point"](x=pose.x_m, y=pose.y_m, z=0.0),
@@ -236,7 +224,7 @@ class Ros2Converter:
                                                           w=math.cos(half)))
 
     def _transform(self, ns: int, parent: str, child: str, pose: Pose2D) -> Any:
-        t = self._t
+        t = self._types
         half = 0.5 * pose.yaw_rad
         return t["geometry_msgs/msg/TransformStamped"](
             header=self._header(ns, parent), child_frame_id=child,
@@ -256,14 +244,14 @@ class Ros2Converter:
         if sent is not None and 0 <= ns - sent < PATH_PERIOD_NS:
             return []  # (a stamp before the last one: the robot restarted; send at once)
         self._trail_sent_ns[robot] = ns
-        t = self._t
+        t = self._types
         poses = [t[POSE_TYPE](header=self._header(at, MAP_FRAME), pose=self._pose3(p))
                  for at, p in trail]
         path = t[PATH_TYPE](header=self._header(ns, MAP_FRAME), poses=poses)
         return [RosMessage(robot_topic(robot, "path"), PATH_TYPE, path, recv_ns)]
 
     def _tf(self, transforms: list[Any], recv_ns: int) -> RosMessage:
-        return RosMessage(TF_TOPIC, TF_TYPE, self._t[TF_TYPE](transforms=transforms), recv_ns)
+        return RosMessage(TF_TOPIC, TF_TYPE, self._types[TF_TYPE](transforms=transforms), recv_ns)
 
     # -- conversion -------------------------------------------------------------------------
 
@@ -289,7 +277,7 @@ class Ros2Converter:
         """The ROS 2 messages of one decoded payload from ``robot`` (None: a fleet key)."""
         ns = self.mapped_ns(source, msg.stamp_ns, recv_ns)
         np = _numpy()
-        t = self._t
+        t = self._types
         if robot is None:
             if isinstance(msg, OccupancyGrid):
                 info = t["nav_msgs/msg/MapMetaData"](
@@ -327,7 +315,9 @@ class Ros2Converter:
             odom_msg = self._odom.get(robot)
             if (msg.frame == "map" and robot not in self._corrected and odom_msg is not None
                     and abs(odom_msg.stamp_ns - msg.stamp_ns) <= self._pose_tf_max_age_ns):
-                map_from_odom = compose(msg.pose, invert(odom_msg.pose))
+                p, o = msg.pose, odom_msg.pose
+                x, y, yaw = compose((p.x_m, p.y_m, p.yaw_rad), inverse((o.x_m, o.y_m, o.yaw_rad)))
+                map_from_odom = Pose2D(x_m=x, y_m=y, yaw_rad=yaw)
                 out.insert(0, self._tf([self._transform(ns, MAP_FRAME, odom_frame(robot),
                                                         map_from_odom)], recv_ns))
             if msg.frame == "map":
