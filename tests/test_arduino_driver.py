@@ -324,3 +324,26 @@ def test_virtual_arduino_without_server_boot_and_counts() -> None:
     tel = [r.frame for r in decoder.feed(out) if isinstance(r.frame, Telemetry)]
     assert tel and (tel[-1].left_count, tel[-1].right_count) == (10, 20)
     assert tel[-1].millis_ms == 100
+
+
+def test_the_boards_host_side_state_follows_its_frames() -> None:
+    """The state properties every simulated board shares read what the board told the host:
+    armed after ARM, ESTOP latched after ESTOP; ``stats`` is a copy (its ``rejected`` too)."""
+    from protocols.arduino_link import Arm, Estop, encode_frame
+
+    board = VirtualArduino(ticks_per_rev=TICKS_PER_REV)
+    assert board.now_s is None and not board.booted
+    board.step(0.0)
+    assert board.booted and board.now_s == 0.0 and not board.armed
+    board.receive(encode_frame(Arm(), 0), 0.01)
+    assert board.armed and not board.estop_latched and not board.watchdog_tripped
+    board.step(1.0)  # no SET_WHEELS within the watchdog period
+    assert board.watchdog_tripped and not board.armed
+    board.receive(encode_frame(Estop(), 1), 1.01)
+    assert board.estop_latched
+    board.receive(b"\x05\x01\x02\x00", 1.02)  # a frame with a bad CRC
+    stats = board.stats
+    assert stats.estops == 1 and stats.watchdog_trips == 1 and stats.rejected
+    stats.rejected.clear()
+    stats.estops = 0
+    assert board.stats.rejected and board.stats.estops == 1

@@ -16,7 +16,9 @@ to the wall clock with nanosecond sleeps, and cannot be held up by Python's GIL 
 physics thread. The world talks to it over a socketpair in small binary messages.
 
 The board's state as the host sees it (armed, watchdog tripped, ESTOP, reset cause) is read from
-the frames the firmware sends (HELLO and TELEMETRY), not from inside the AVR.
+the frames the firmware sends (HELLO and TELEMETRY), not from inside the AVR; the properties
+that show it, and the output sink, are those of every simulated board
+(:class:`~convoy_runtime.tools.sim.virtual_arduino.BoardHostSide`).
 
 Size: The host side of the board bridge in one module: building the ELF, running the bridge
 process and the byte protocol with it are one life cycle.
@@ -38,6 +40,7 @@ from pathlib import Path
 
 import robots
 from convoy_runtime.engine.errors import ConfigError, DeviceError
+from convoy_runtime.tools.sim.virtual_arduino import BoardHostSide
 from protocols.arduino_link import (
     Ack,
     FrameDecoder,
@@ -187,7 +190,7 @@ class BoardEvent:
     value: object
 
 
-class FirmwareBoard:
+class FirmwareBoard(BoardHostSide[FirmwareBoardStats]):
     """The firmware in simavr as a simulated robot's board.
 
     Args:
@@ -250,7 +253,7 @@ class FirmwareBoard:
         self._last_angles: tuple[float, float] | None = None
         self._flags = TelemetryFlags(0)
         self._reset_flags = int(ResetCause.POWER_ON)
-        self._hello_seen = False
+        self._booted = False
         self._replies: dict[str, list[bytes]] = {"k": [], "g": [], "l": [], "x": [], "d": []}
         self._served = False
         self.connections = 0
@@ -377,7 +380,7 @@ class FirmwareBoard:
                 self._flags = flags
                 self._stats.telemetry_sent += 1
             elif isinstance(frame, Hello):
-                self._hello_seen = True
+                self._booted = True
                 self._reset_flags = frame.reset_flags
                 self._flags = TelemetryFlags(0)
             elif isinstance(frame, Ack):
@@ -413,14 +416,6 @@ class FirmwareBoard:
             self._out.clear()
             return out
 
-    def set_output_sink(self, sink: Callable[[bytes], None] | None) -> None:
-        """Deliver the board's output bytes to ``sink`` as they come (None: keep for ``step``)."""
-        with self._lock:
-            self._sink = sink
-            if sink is not None and self._out:
-                sink(bytes(self._out))
-                self._out.clear()
-
     def reset(self, cause: str = "external") -> None:
         """Reset the MCU with ``cause`` in MCUSR; the firmware starts after the bootloader's
         wait (``boot_delay_s``). ``"power_on"`` also powers an unpowered board up."""
@@ -429,7 +424,7 @@ class FirmwareBoard:
         except KeyError:
             raise ValueError(f"unknown reset cause {cause!r}") from None
         with self._lock:
-            self._hello_seen = False
+            self._booted = False
             self._flags = TelemetryFlags(0)
             self._out.clear()
             self._powered = True
@@ -442,16 +437,8 @@ class FirmwareBoard:
         with self._lock:
             self._powered = False
             self._duties = (0.0, 0.0)
-            self._hello_seen = False
+            self._booted = False
         self._send("P")
-
-    def inject_line_noise(self, data: bytes) -> None:
-        """Put ``data`` on the board→host line between frames, as electrical noise would."""
-        with self._lock:
-            if self._sink is not None:
-                self._sink(bytes(data))
-            else:
-                self._out += data
 
     def hang_main_loop(self) -> None:
         """Send the test build's hang frame into the UART (a delimiter first ends any frame
@@ -487,33 +474,10 @@ class FirmwareBoard:
         self._last_angles = angles
         self._send("E", struct.pack("<ddf", angles[0], angles[1], max(span_s, 1e-4)))
 
-    # -- state, as the host sees it -------------------------------------------------------------
+    # -- state, as the host sees it (now_s, booted, armed, ...: BoardHostSide) ---------------
 
-    @property
-    def now_s(self) -> float | None:
-        with self._lock:
-            return self._now_s
-
-    @property
-    def booted(self) -> bool:
-        """HELLO has come since the last reset."""
-        with self._lock:
-            return self._hello_seen
-
-    @property
-    def armed(self) -> bool:
-        with self._lock:
-            return bool(self._flags & TelemetryFlags.ARMED)
-
-    @property
-    def watchdog_tripped(self) -> bool:
-        with self._lock:
-            return bool(self._flags & TelemetryFlags.WATCHDOG_TRIPPED)
-
-    @property
-    def estop_latched(self) -> bool:
-        with self._lock:
-            return bool(self._flags & TelemetryFlags.ESTOP_LATCHED)
+    def _host_flags(self) -> TelemetryFlags:
+        return self._flags
 
     @property
     def reset_flags(self) -> int:
@@ -540,12 +504,6 @@ class FirmwareBoard:
     def alive(self) -> bool:
         """The bridge process runs."""
         return self._proc.poll() is None
-
-    @property
-    def stats(self) -> FirmwareBoardStats:
-        with self._lock:
-            return FirmwareBoardStats(**{**self._stats.__dict__,
-                                         "rejected": dict(self._stats.rejected)})
 
     # -- inspection ----------------------------------------------------------------------------
 

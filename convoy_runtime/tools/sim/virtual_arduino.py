@@ -22,13 +22,15 @@ socket I/O. Lock order is always arduino → server buffer, never the reverse.
 from __future__ import annotations
 
 import contextlib
+import copy
 import selectors
 import socket
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Generic, Protocol, TypeVar
 
 from convoy_runtime.tools.sim.net import TcpServer
 from protocols.arduino_link import (
@@ -53,6 +55,7 @@ from protocols.arduino_link import (
 
 __all__ = [
     "FIRMWARE_VERSION",
+    "BoardHostSide",
     "ServedBoard",
     "VirtualArduino",
     "VirtualArduinoServer",
@@ -86,7 +89,96 @@ class VirtualArduinoStats:
     rejected: dict[str, int] = field(default_factory=dict)
 
 
-class VirtualArduino:
+class _BoardStats(Protocol):
+    rejected: dict[str, int]
+
+
+StatsT = TypeVar("StatsT", bound=_BoardStats)
+
+
+class BoardHostSide(ABC, Generic[StatsT]):
+    """What the host sees of a simulated board, shared by :class:`VirtualArduino` and
+    :class:`~convoy_runtime.tools.sim.firmware_board.FirmwareBoard`: the output bytes (kept
+    for ``step`` or given to a sink) and the state properties, each read under the board's
+    lock.
+
+    A board sets ``_lock``, ``_out``, ``_sink``, ``_now_s``, ``_booted`` (HELLO sent since the
+    last reset) and ``_stats`` (a dataclass with a ``rejected`` dict), and says in
+    :meth:`_host_flags` which of ARMED, WATCHDOG_TRIPPED and ESTOP_LATCHED hold.
+    """
+
+    _lock: threading.RLock
+    _out: bytearray
+    _sink: Callable[[bytes], None] | None
+    _now_s: float | None
+    _booted: bool
+    _stats: StatsT
+
+    @abstractmethod
+    def _host_flags(self) -> TelemetryFlags:
+        """The board's ARMED / WATCHDOG_TRIPPED / ESTOP_LATCHED flags now (lock held)."""
+
+    def _flush_to_sink(self) -> None:
+        if self._sink is not None and self._out:
+            self._sink(bytes(self._out))
+            self._out.clear()
+
+    def inject_line_noise(self, data: bytes) -> None:
+        """Put ``data`` on the board→host line between frames, as electrical noise would."""
+        with self._lock:
+            self._out += data
+            self._flush_to_sink()
+
+    def set_output_sink(self, sink: Callable[[bytes], None] | None) -> None:
+        """Deliver output bytes to ``sink`` as they are produced (None: buffer for ``step``).
+
+        The sink is called with the board's lock held and must not block.
+        """
+        with self._lock:
+            self._sink = sink
+            self._flush_to_sink()
+
+    def _has(self, flag: TelemetryFlags) -> bool:
+        with self._lock:
+            return bool(self._host_flags() & flag)
+
+    @property
+    def now_s(self) -> float | None:
+        """The latest time the board has seen, seconds (None before the first call)."""
+        with self._lock:
+            return self._now_s
+
+    @property
+    def booted(self) -> bool:
+        """HELLO has been sent since the last reset."""
+        with self._lock:
+            return self._booted
+
+    @property
+    def armed(self) -> bool:
+        """The board accepts SET_WHEELS."""
+        return self._has(TelemetryFlags.ARMED)
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        """The motor watchdog stopped the motors; latched until ARM."""
+        return self._has(TelemetryFlags.WATCHDOG_TRIPPED)
+
+    @property
+    def estop_latched(self) -> bool:
+        """An ESTOP stopped the motors; latched until ARM."""
+        return self._has(TelemetryFlags.ESTOP_LATCHED)
+
+    @property
+    def stats(self) -> StatsT:
+        """A copy of the board's counters."""
+        with self._lock:
+            stats = copy.copy(self._stats)
+            stats.rejected = dict(self._stats.rejected)
+            return stats
+
+
+class VirtualArduino(BoardHostSide[VirtualArduinoStats]):
     """Byte-level model of the convoy firmware on an Arduino Uno.
 
     Args:
@@ -149,11 +241,6 @@ class VirtualArduino:
         self._out += encode_frame(frame, self._seq)
         self._seq = (self._seq + 1) & 0xFF
 
-    def _flush_to_sink(self) -> None:
-        if self._sink is not None and self._out:
-            self._sink(bytes(self._out))
-            self._out.clear()
-
     def _advance(self, now_s: float) -> None:
         """Move the board's time to ``now_s`` (never backwards): boot, then the watchdog."""
         if self._now_s is None or now_s > self._now_s:
@@ -184,8 +271,7 @@ class VirtualArduino:
         raw = round(self._kff_q8 * setpoint_mradps / 256_000)
         return max(-_MAX_PWM, min(_MAX_PWM, raw))
 
-    def _telemetry(self) -> Telemetry:
-        left_pwm, right_pwm = (self._pwm(s) for s in self._setpoints_mradps)
+    def _host_flags(self) -> TelemetryFlags:
         flags = TelemetryFlags(0)
         if self._armed:
             flags |= TelemetryFlags.ARMED
@@ -193,6 +279,11 @@ class VirtualArduino:
             flags |= TelemetryFlags.WATCHDOG_TRIPPED
         if self._estop:
             flags |= TelemetryFlags.ESTOP_LATCHED
+        return flags
+
+    def _telemetry(self) -> Telemetry:
+        left_pwm, right_pwm = (self._pwm(s) for s in self._setpoints_mradps)
+        flags = self._host_flags()
         if _MAX_PWM in (abs(left_pwm), abs(right_pwm)):
             flags |= TelemetryFlags.SATURATED
         if self._reset_flags & ResetCause.WATCHDOG:
@@ -316,51 +407,6 @@ class VirtualArduino:
         with self._lock:
             self._power_up(flag)
 
-    def inject_line_noise(self, data: bytes) -> None:
-        """Put ``data`` on the board→host line between frames, as electrical noise would."""
-        with self._lock:
-            self._out += data
-            self._flush_to_sink()
-
-    def set_output_sink(self, sink: Callable[[bytes], None] | None) -> None:
-        """Deliver output bytes to ``sink`` as they are produced (None: buffer for ``step``).
-
-        The sink is called with the board's lock held and must not block.
-        """
-        with self._lock:
-            self._sink = sink
-            self._flush_to_sink()
-
-    @property
-    def now_s(self) -> float | None:
-        """The latest time the board has seen, seconds (None before the first call)."""
-        with self._lock:
-            return self._now_s
-
-    @property
-    def booted(self) -> bool:
-        """HELLO has been sent since the last reset."""
-        with self._lock:
-            return self._booted
-
-    @property
-    def armed(self) -> bool:
-        """The board accepts SET_WHEELS."""
-        with self._lock:
-            return self._armed
-
-    @property
-    def watchdog_tripped(self) -> bool:
-        """The motor watchdog stopped the motors; latched until ARM."""
-        with self._lock:
-            return self._tripped
-
-    @property
-    def estop_latched(self) -> bool:
-        """An ESTOP stopped the motors; latched until ARM."""
-        with self._lock:
-            return self._estop
-
     @property
     def ticks_per_rev(self) -> int:
         """Encoder counts per wheel revolution currently configured."""
@@ -372,14 +418,6 @@ class VirtualArduino:
         """Motor watchdog period currently configured, ms."""
         with self._lock:
             return self._watchdog_ms
-
-    @property
-    def stats(self) -> VirtualArduinoStats:
-        """A copy of the board's counters."""
-        with self._lock:
-            return VirtualArduinoStats(
-                **{**self._stats.__dict__, "rejected": dict(self._stats.rejected)}
-            )
 
 
 class ServedBoard(Protocol):
