@@ -1,7 +1,9 @@
-"""Process plumbing: clean shutdown on signals, and child processes that never outlive us."""
+"""Process plumbing: clean shutdown on signals, child processes that never outlive us, and the
+start / close life cycle of what runs them."""
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import ctypes
 import logging
@@ -14,7 +16,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Self
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +38,32 @@ def install_stop_signals(stop: threading.Event) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+
+
+class Lifecycle(abc.ABC):
+    """Something brought up by :meth:`start` and taken down by :meth:`close`, and a context
+    manager: entering starts it, and a start that fails half-way closes what it brought up
+    before the error goes on; leaving closes it. ``close`` must be idempotent and safe after a
+    failed ``start``."""
+
+    @abc.abstractmethod
+    def start(self) -> None:
+        """Bring everything up."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Take everything down (idempotent)."""
+
+    def __enter__(self) -> Self:
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def die_with_parent() -> None:  # pragma: no cover - runs in the child before exec

@@ -28,6 +28,7 @@ from typing import Any
 from convoy_runtime.engine.config import to_toml
 from convoy_runtime.engine.proc import (
     Child,
+    Lifecycle,
     ProcessGroup,
     free_tcp_port,
     python_command,
@@ -291,7 +292,7 @@ class FleetView:
             }
 
 
-class Fleet:
+class Fleet(Lifecycle):
     """The processes of a :class:`FleetPlan`, and a bus client watching them.
 
     Args:
@@ -454,14 +455,3 @@ class Fleet:
         if self.bus is not None:
             self.bus.close()
             self.bus = None
-
-    def __enter__(self) -> Fleet:
-        try:
-            self.start()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

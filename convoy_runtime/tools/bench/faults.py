@@ -71,6 +71,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from convoy_runtime.engine.proc import Lifecycle
 from protocols.keys import fleet_key, robot_wildcard, sim_control_key
 from protocols.messages import (
     Column,
@@ -152,7 +153,7 @@ class _Sample:
     cmd_zero: dict[str, bool]
 
 
-class FaultConvoy:
+class FaultConvoy(Lifecycle):
     """A small convoy on loopback that faults can be injected into (a context manager).
 
     Args:
@@ -290,17 +291,6 @@ class FaultConvoy:
         if self._tmp is not None:
             self._tmp.cleanup()
             self._tmp = None
-
-    def __enter__(self) -> FaultConvoy:
-        try:
-            self.start()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # -- processes --------------------------------------------------------------------------
 
