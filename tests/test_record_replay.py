@@ -282,3 +282,27 @@ def test_recorded_demo_replays_byte_for_byte(tmp_path_factory: pytest.TempPathFa
     # The replay lasts the recording's span / RATE: never less, and not much more.
     span_s = info.duration_s / RATE
     assert span_s - 1e-3 <= stats.wall_s < span_s + 1.5, (stats.wall_s, span_s)
+
+
+def test_cli_replay_puts_a_recording_on_a_router_and_says_how_much(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from convoy_runtime.cli.main import app
+
+    robots = MemoryBus("r0")
+    path = tmp_path / "small.mcap"
+    rec = McapRecorder(path, fleet="lab")
+    subs = attach(robots, rec, "lab")
+    for i in range(4):
+        robots.publish(robot_key("lab", "r0", "pose"), PoseEstimate(pose=Pose2D(x_m=float(i))))
+    for sub in subs:
+        sub.close()
+    rec.close()
+    router = start_router(tmp_path)
+    try:
+        result = CliRunner().invoke(app, ["replay", str(path), "--rate", "20",
+                                          "--connect", router.endpoint])
+    finally:
+        stop_router(router)
+    assert result.exit_code == 0, result.output
+    assert "replayed 4 messages" in result.output and "1 pass(es)" in result.output

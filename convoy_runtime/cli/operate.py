@@ -10,6 +10,7 @@ inside each command.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -111,6 +112,29 @@ def status(
 # -- record / replay ---------------------------------------------------------------------------
 
 
+def _with_progress(bus: Any, progress: Any, *, total: float | None, describe: Callable[[Any], str],
+                   run: Callable[[Callable[[float, Any], None]], Any], first: str = "") -> Any:
+    """What ``run(tick)`` returns, shown on ``progress`` (a transient rich Progress) meanwhile.
+
+    ``tick(done_s, stats)`` moves the bar to ``done_s`` of ``total`` (None: no end) and shows
+    ``describe(stats)``; ``first`` is shown until the first tick. The bus is closed at the end,
+    and a ConvoyError ends the command (exit code 3).
+    """
+    try:
+        with progress:
+            task = progress.add_task(first, total=total)
+
+            def tick(done_s: float, stats: Any) -> None:
+                progress.update(task, completed=done_s if total is None else min(done_s, total),
+                                description=describe(stats))
+
+            return run(tick)
+    except ConvoyError as exc:
+        fail(str(exc), code=3)
+    finally:
+        bus.close()
+
+
 @app.command(rich_help_panel=OPERATE)
 def record(
     path: Annotated[Path | None, typer.Argument(
@@ -152,21 +176,13 @@ def record(
     if duration is not None:
         columns.append(BarColumn())
     columns.append(TextColumn("{task.description}"))
-    try:
-        with Progress(*columns, console=console, transient=True) as progress:
-            task = progress.add_task("waiting for data", total=duration)
-
-            def tick(elapsed_s: float, stats: Any) -> None:
-                progress.update(task, completed=elapsed_s, description=(
-                    f"{stats.messages:,} messages on {stats.channels} channels, "
-                    f"{format_bytes(stats.bytes)}"))
-
-            stats = run_record(bus, path, fleet=settings.fleet, stop=stop, duration_s=duration,
-                               on_tick=tick)
-    except ConvoyError as exc:
-        fail(str(exc), code=3)
-    finally:
-        bus.close()
+    stats = _with_progress(
+        bus, Progress(*columns, console=console, transient=True), total=duration,
+        first="waiting for data",
+        describe=lambda stats: (f"{stats.messages:,} messages on {stats.channels} channels, "
+                                f"{format_bytes(stats.bytes)}"),
+        run=lambda tick: run_record(bus, path, fleet=settings.fleet, stop=stop,
+                                    duration_s=duration, on_tick=tick))
     console.print(f"recorded {stats.messages:,} messages on {stats.channels} channels "
                   f"({format_bytes(stats.bytes)}, {stats.duration_s:.1f} s of data, "
                   f"{stats.presence_events} presence events)" + bag.to_mcap)
@@ -204,22 +220,13 @@ def replay(
     _settings, bus = _connect(config, connect, info.fleet, "operator-replay")
     stop = _stop_on_signals()
     console = _console()
-    try:
-        with Progress(TextColumn("[bold]replaying[/]"), BarColumn(), TimeRemainingColumn(),
-                      TextColumn("{task.description}"), console=console,
-                      transient=True) as progress:
-            task = progress.add_task("", total=max(info.duration_s, 1e-3))
-
-            def tick(played_s: float, stats: Any) -> None:
-                progress.update(task, completed=min(played_s, info.duration_s),
-                                description=f"pass {stats.passes + 1}, "
-                                            f"{stats.messages:,} messages")
-
-            stats = run_replay(bus, path, stop=stop, rate=rate, loop=loop, on_progress=tick)
-    except ConvoyError as exc:
-        fail(str(exc), code=3)
-    finally:
-        bus.close()
+    stats = _with_progress(
+        bus, Progress(TextColumn("[bold]replaying[/]"), BarColumn(), TimeRemainingColumn(),
+                      TextColumn("{task.description}"), console=console, transient=True),
+        total=max(info.duration_s, 1e-3),
+        describe=lambda stats: f"pass {stats.passes + 1}, {stats.messages:,} messages",
+        run=lambda tick: run_replay(bus, path, stop=stop, rate=rate, loop=loop,
+                                    on_progress=tick))
     console.print(f"replayed {stats.messages:,} messages ({format_bytes(stats.bytes)}) of "
                   f"{path} in {stats.wall_s:.1f} s at x{rate:g}, {stats.passes} pass(es), "
                   f"pacing within {stats.late_max_s * 1000:.0f} ms")
