@@ -28,6 +28,14 @@ def test_both_demos_ask_for_the_operator_tools_default_port() -> None:
     assert DEFAULT_ENDPOINT == "tcp/127.0.0.1:7447"
 
 
+def test_a_demo_starts_the_fleet_it_was_asked_for() -> None:
+    chosen = {"followers": 2, "controller": "pure_pursuit", "delay_s": 2.5, "course": "line",
+              "fleet": "lab", "k1": 1.5, "k2": 0.5, "seed": 7}
+    fleet = DemoOptions(**chosen, secure=True, board="firmware").fleet_options()
+    assert {name: getattr(fleet, name) for name in chosen} == chosen
+    assert fleet.secure and fleet.world_overrides == {"board": "firmware"}
+
+
 def test_a_free_preferred_port_is_taken_a_busy_one_is_not(tmp_path: Path) -> None:
     port = free_tcp_port()
     assert tcp_port_or_free(port) == port

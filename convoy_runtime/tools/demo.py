@@ -21,6 +21,7 @@ from typing import Any
 from convoy_runtime.engine.errors import ConvoyError
 from convoy_runtime.tools.launch import (
     ROBOT_RADIUS_M,
+    ConvoyOptions,
     Fleet,
     FleetOptions,
     FleetPlan,
@@ -106,22 +107,14 @@ class DemoRecording:
         return written
 
 
-@dataclass
-class DemoOptions:
+@dataclass(kw_only=True)
+class DemoOptions(ConvoyOptions):
     """What ``convoy demo`` runs."""
 
-    followers: int = 4
     duration_s: float | None = None
     """None: until the course is done and every robot has stopped (capped)."""
     headless: bool = False
     out_dir: Path | None = None
-    controller: str = "default"
-    delay_s: float = 3.0
-    course: str = "lab"
-    fleet: str = "demo"
-    k1: float = 1.0
-    k2: float = 1.0
-    seed: int = 0
     secure: bool = False
     topology: bool = False
     """Run the topology script: index 2 leaves and re-joins at the tail, split, merge."""
@@ -134,9 +127,7 @@ class DemoOptions:
 
     def fleet_options(self) -> FleetOptions:
         """The fleet this demo starts."""
-        return FleetOptions(followers=self.followers, controller=self.controller,
-                            delay_s=self.delay_s, course=self.course, fleet=self.fleet,
-                            k1=self.k1, k2=self.k2, seed=self.seed, secure=self.secure,
+        return FleetOptions(**self.convoy_options(), secure=self.secure,
                             world_overrides={"board": self.board},
                             router_port=self.router_port)
 

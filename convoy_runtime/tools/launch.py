@@ -21,7 +21,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -52,9 +52,10 @@ ROBOT_RADIUS_M = 0.08
 """Simulated robots are 16 cm across (small two-wheel robots with a caster, as in the paper)."""
 
 
-@dataclass
-class FleetOptions:
-    """What fleet to start."""
+@dataclass(kw_only=True)
+class ConvoyOptions:
+    """What every convoy run chooses: how many followers, their control law and its gains,
+    the time gap T, the leader's course, the fleet's name and the seed."""
 
     followers: int = 4
     controller: str = "default"
@@ -64,6 +65,16 @@ class FleetOptions:
     k1: float = 1.0
     k2: float = 1.0
     seed: int = 0
+
+    def convoy_options(self) -> dict[str, Any]:
+        """These fields as keyword arguments (for the options of another run)."""
+        return {f.name: getattr(self, f.name) for f in fields(ConvoyOptions)}
+
+
+@dataclass(kw_only=True)
+class FleetOptions(ConvoyOptions):
+    """What fleet to start."""
+
     map_file: str = "lab"
     start_x_m: float = 3.0
     start_y_m: float = 1.0
