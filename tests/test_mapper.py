@@ -8,7 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from convoy_runtime.tools.bench.mapper import noisy_odometry, run_mapper_bench_log
+from convoy_runtime.tools.bench.mapper import (
+    OdometryNoise,
+    noisy_odometry,
+    run_mapper_bench_log,
+)
 from offboard.grid import OccupancyGrid
 from offboard.mapper import Mapper, MapperConfig, MapperError, scan_to_points_xy
 from offboard.metrics import (
@@ -71,7 +75,8 @@ def _trajectory(n: int) -> np.ndarray:
 def test_mapper_beats_odometry_in_a_synthetic_room() -> None:
     rng = np.random.default_rng(7)
     truth = _trajectory(260)
-    odom = noisy_odometry(truth, seed=3, heading_sigma_rad=0.01, forward_scale_sigma=0.05)
+    odom = noisy_odometry(truth, seed=3, noise=OdometryNoise(heading_sigma_rad=0.01,
+                                                             forward_scale_sigma=0.05))
     angles = np.linspace(-2 * math.pi / 3, 2 * math.pi / 3, 682)
     mapper = Mapper(MapperConfig())
     grid = OccupancyGrid(resolution_m=0.05, center_xy_m=(4.0, 3.0))
@@ -137,14 +142,7 @@ def test_noisy_odometry_is_seeded_and_exact_without_noise() -> None:
     a = noisy_odometry(truth, seed=1)
     assert np.array_equal(a, noisy_odometry(truth, seed=1))
     assert not np.array_equal(a, noisy_odometry(truth, seed=2))
-    clean = noisy_odometry(
-        truth,
-        forward_scale_sigma=0,
-        lateral_sigma_frac=0,
-        lateral_sigma_m=0,
-        heading_scale_sigma=0,
-        heading_sigma_rad=0,
-    )
+    clean = noisy_odometry(truth, noise=OdometryNoise(0, 0, 0, 0, 0))
     assert np.allclose(se2_between(clean[0], clean[-1]), se2_between(truth[0], truth[-1]))
 
 

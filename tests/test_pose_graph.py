@@ -10,7 +10,11 @@ import pytest
 from typer.testing import CliRunner
 
 from convoy_runtime.cli.main import app
-from convoy_runtime.tools.bench.mapper import noisy_odometry, run_mapper_bench_log
+from convoy_runtime.tools.bench.mapper import (
+    OdometryNoise,
+    noisy_odometry,
+    run_mapper_bench_log,
+)
 from offboard.mapper import Mapper, MapperConfig, MapperError, scan_to_points_xy
 from offboard.metrics import absolute_trajectory_error_m, relative_pose_error, se2_between
 from offboard.pose_graph import CorrectionLimiter, PoseGraphConfig, PoseGraphMapper
@@ -19,6 +23,9 @@ from protocols.messages import LaserScan, Pose2D
 from tests.test_mapper import _ray_cast, _trajectory
 
 pytestmark = pytest.mark.timeout(300)
+
+NOISY_HEADING = OdometryNoise(heading_sigma_rad=0.02, heading_scale_sigma=0.1)
+"""Odometry whose heading drifts enough for loop closures to matter."""
 
 _HERE = Path(__file__).resolve()
 _DATASETS = next((p for p in (_HERE.parents[2] / "shared" / "datasets",
@@ -49,7 +56,7 @@ def _run(mapper: Mapper | PoseGraphMapper, truth: np.ndarray, odom: np.ndarray
 def test_second_lap_closes_loops_that_match_the_truth() -> None:
     truth = _two_laps()
     # Odometry worse than the default noise, so the front end drifts measurably.
-    odom = noisy_odometry(truth, seed=5, heading_sigma_rad=0.02, heading_scale_sigma=0.1)
+    odom = noisy_odometry(truth, seed=5, noise=NOISY_HEADING)
     graph = PoseGraphMapper(MapperConfig(), PoseGraphConfig(loop_min_travel_m=6.0))
     _, keyframe_of, front = _run(graph, truth, odom)
     loops = graph.closures()
@@ -122,7 +129,7 @@ def test_correction_limiter_glides_to_a_jump() -> None:
 @pytest.mark.slow
 def test_mapping_core_rebuilds_the_grid_after_a_closure() -> None:
     truth = _two_laps()
-    odom = noisy_odometry(truth, seed=5, heading_sigma_rad=0.02, heading_scale_sigma=0.1)
+    odom = noisy_odometry(truth, seed=5, noise=NOISY_HEADING)
     core = MappingCore(loop_closure=True, rebuild_period_s=5.0, sensor_mount_x_m=0.0)
     assert isinstance(core.mapper, PoseGraphMapper)
     core.mapper.graph_config = PoseGraphConfig(loop_min_travel_m=6.0)

@@ -97,9 +97,12 @@ def bench_mapper(
     """
     if sum((log is not None, all_dir is not None, sim)) != 1:
         fail("give exactly one of --log FILE, --all DIR or --sim")
-    noise: dict[str, Any] = {"seed": seed, "forward_scale_sigma": forward_scale_sigma,
-             "lateral_sigma_frac": lateral_sigma_frac, "lateral_sigma_m": lateral_sigma_m,
-             "heading_scale_sigma": heading_scale_sigma, "heading_sigma_rad": heading_sigma_rad}
+    from convoy_runtime.tools.bench.mapper import OdometryNoise
+
+    noise: dict[str, Any] = {"seed": seed, "noise": OdometryNoise(
+        forward_scale_sigma=forward_scale_sigma, lateral_sigma_frac=lateral_sigma_frac,
+        lateral_sigma_m=lateral_sigma_m, heading_scale_sigma=heading_scale_sigma,
+        heading_sigma_rad=heading_sigma_rad)}
     if all_dir is not None:
         from convoy_runtime.tools.bench.mapper import run_mapper_bench_all
 

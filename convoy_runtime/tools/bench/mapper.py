@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ from offboard.metrics import (
 )
 from offboard.pose_graph import PoseGraphConfig, PoseGraphMapper
 
-__all__ = ["log_mapper_config", "noisy_odometry", "run_mapper_bench_all", "run_mapper_bench_log"]
+__all__ = ["OdometryNoise", "log_mapper_config", "noisy_odometry", "run_mapper_bench_all", "run_mapper_bench_log"]
 
 FloatArray = NDArray[np.float64]
 
@@ -51,20 +52,26 @@ def log_mapper_config() -> MapperConfig:
     return MapperConfig.for_max_range(LOG_MAX_RANGE_M, threshold_range_m=5.0)
 
 
+@dataclass(frozen=True)
+class OdometryNoise:
+    """The odometry noise model (see the module docstring); every σ 0 is exact odometry."""
+
+    forward_scale_sigma: float = 0.05
+    lateral_sigma_frac: float = 0.02
+    lateral_sigma_m: float = 0.005
+    heading_scale_sigma: float = 0.05
+    heading_sigma_rad: float = 0.01
+
+
 def noisy_odometry(
-    reference: FloatArray,
-    *,
-    seed: int = 0,
-    forward_scale_sigma: float = 0.05,
-    lateral_sigma_frac: float = 0.02,
-    lateral_sigma_m: float = 0.005,
-    heading_scale_sigma: float = 0.05,
-    heading_sigma_rad: float = 0.01,
+    reference: FloatArray, *, seed: int = 0, noise: OdometryNoise | None = None
 ) -> FloatArray:
-    """Integrate the reference's per-step relative motion corrupted with seeded noise.
+    """Integrate the reference's per-step relative motion corrupted with seeded noise
+    (default :class:`OdometryNoise`).
 
     Returns ``(N, 3)`` odometry poses starting at the first reference pose.
     """
+    n = noise or OdometryNoise()
     rng = np.random.default_rng(seed)
     steps = se2_between(reference[:-1], reference[1:])
     odom = np.empty_like(reference)
@@ -72,10 +79,10 @@ def noisy_odometry(
     for k, (dx, dy, dyaw) in enumerate(steps):
         length = float(np.hypot(dx, dy))
         # One draw per term per step, in this order, so a seed names one noise sequence.
-        forward = dx * (1.0 + rng.normal(0.0, forward_scale_sigma))
-        lateral = dy + rng.normal(0.0, lateral_sigma_frac * length + lateral_sigma_m)
-        turn = dyaw * (1.0 + rng.normal(0.0, heading_scale_sigma)) + rng.normal(
-            0.0, heading_sigma_rad
+        forward = dx * (1.0 + rng.normal(0.0, n.forward_scale_sigma))
+        lateral = dy + rng.normal(0.0, n.lateral_sigma_frac * length + n.lateral_sigma_m)
+        turn = dyaw * (1.0 + rng.normal(0.0, n.heading_scale_sigma)) + rng.normal(
+            0.0, n.heading_sigma_rad
         )
         odom[k + 1] = se2_compose(odom[k], np.array([forward, lateral, turn]))
     return odom
@@ -97,11 +104,7 @@ def run_mapper_bench_log(
     log_path: str | Path,
     *,
     seed: int = 0,
-    forward_scale_sigma: float = 0.05,
-    lateral_sigma_frac: float = 0.02,
-    lateral_sigma_m: float = 0.005,
-    heading_scale_sigma: float = 0.05,
-    heading_sigma_rad: float = 0.01,
+    noise: OdometryNoise | None = None,
     max_scans: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     config: MapperConfig | None = None,
@@ -113,7 +116,7 @@ def run_mapper_bench_log(
 
     Args:
         log_path: a CARMEN log with ``FLASER`` lines (plain or gzip).
-        seed, *_sigma*: the odometry noise model (see the module docstring).
+        seed, noise: the odometry noise's seed and model (default :class:`OdometryNoise`).
         max_scans: stop after this many scans.
         progress: called as ``progress(done, total)`` every 100 scans and at the end.
         config: mapper parameters; default :func:`log_mapper_config`.
@@ -142,15 +145,7 @@ def run_mapper_bench_log(
     if len(scans) < 2:
         raise CarmenFormatError("fewer than two FLASER scans", path=str(log_path), line_no=0)
     reference = np.array([s.pose_xyyaw for s in scans], dtype=np.float64)
-    odom = noisy_odometry(
-        reference,
-        seed=seed,
-        forward_scale_sigma=forward_scale_sigma,
-        lateral_sigma_frac=lateral_sigma_frac,
-        lateral_sigma_m=lateral_sigma_m,
-        heading_scale_sigma=heading_scale_sigma,
-        heading_sigma_rad=heading_sigma_rad,
-    )
+    odom = noisy_odometry(reference, seed=seed, noise=noise)
     cfg = config or log_mapper_config()
     mapper: Mapper | PoseGraphMapper = (
         PoseGraphMapper(cfg, graph) if loop_closure else Mapper(cfg)
