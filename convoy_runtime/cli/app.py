@@ -7,11 +7,13 @@ command line is whole. Nothing here imports a command module, so there is no imp
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, NoReturn
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn, TypeVar
 
 import typer
 
@@ -132,6 +134,29 @@ def load_process_settings(cls: type[Any], config: Path | None) -> Any:
         fail(str(exc))
     setup_logging(settings.log_level)
     return settings
+
+
+def print_result(result: Any, as_json: bool, show: Callable[[Any], object]) -> None:
+    """A command's result: one JSON object with ``--json``, else ``show(result)`` (its table)."""
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+    else:
+        show(result)
+
+
+_T = TypeVar("_T")
+
+
+def with_progress(label: str, total: float, run: Callable[[Callable[[float, float], None]], _T],
+                  *, hidden: bool = False) -> _T:
+    """What ``run(progress)`` returns, with a transient progress bar ``label`` meanwhile:
+    ``progress(done, total)`` moves it to ``done`` of ``total``. ``hidden``: no bar (the
+    output is JSON)."""
+    from rich.progress import Progress
+
+    with Progress(transient=True, disable=hidden) as bar:
+        task = bar.add_task(label, total=total)
+        return run(lambda done, _total: bar.update(task, completed=done))
 
 
 def stop_on_signals() -> threading.Event:

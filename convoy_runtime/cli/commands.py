@@ -6,7 +6,6 @@ implementation lazily.
 
 from __future__ import annotations
 
-import json
 import threading
 from pathlib import Path
 from typing import Annotated
@@ -19,8 +18,10 @@ from convoy_runtime.cli.app import (
     bench_app,
     fail,
     load_process_settings,
+    print_result,
     setup_logging,
     stop_on_signals,
+    with_progress,
 )
 from convoy_runtime.engine.errors import ConvoyError
 
@@ -166,11 +167,7 @@ def bench_bus(
     """
     from convoy_runtime.tools.bench.bus import print_bus_bench, run_bus_bench
 
-    result = run_bus_bench(samples=samples)
-    if as_json:
-        typer.echo(json.dumps(result, indent=2))
-    else:
-        print_bus_bench(result)
+    print_result(run_bus_bench(samples=samples), as_json, print_bus_bench)
 
 
 @bench_app.command("control")
@@ -266,21 +263,14 @@ def bench_camera(
 
       convoy bench camera --width 320 --height 240 --rate-hz 5
     """
-    from rich.progress import Progress
-
     from convoy_runtime.tools.bench.camera import print_camera_bench, run_camera_bench
 
     if rate_hz is not None and rate_hz <= 0:
         fail(f"--rate-hz must be positive, not {rate_hz}")
-    with Progress(transient=True, disable=as_json) as progress:
-        task = progress.add_task("rendering", total=frames)
-        result = run_camera_bench(
-            frames=frames, width=width, height=height, rate_hz=rate_hz,
-            progress=lambda done, total: progress.update(task, completed=done))
-    if as_json:
-        typer.echo(json.dumps(result, indent=2))
-    else:
-        print_camera_bench(result)
+    result = with_progress("rendering", frames, lambda progress: run_camera_bench(
+        frames=frames, width=width, height=height, rate_hz=rate_hz, progress=progress),
+        hidden=as_json)
+    print_result(result, as_json, print_camera_bench)
 
 
 @bench_app.command("scanner-clock")
@@ -298,22 +288,14 @@ def bench_scanner_clock(
 
       convoy bench scanner-clock --scans 1200 --drift-ppm 50 --json
     """
-    from rich.progress import Progress
-
     from convoy_runtime.tools.bench.scanner_clock import (
         print_scanner_clock_bench,
         run_scanner_clock_bench,
     )
 
-    with Progress(transient=True, disable=as_json) as progress:
-        task = progress.add_task("reading scans", total=scans)
-        result = run_scanner_clock_bench(
-            scans=scans, drift_ppm=drift_ppm,
-            progress=lambda done, total: progress.update(task, completed=done))
-    if as_json:
-        typer.echo(json.dumps(result, indent=2))
-    else:
-        print_scanner_clock_bench(result)
+    result = with_progress("reading scans", scans, lambda progress: run_scanner_clock_bench(
+        scans=scans, drift_ppm=drift_ppm, progress=progress), hidden=as_json)
+    print_result(result, as_json, print_scanner_clock_bench)
 
 
 @bench_app.command("agent")
@@ -337,21 +319,13 @@ def bench_agent(
 
       convoy bench agent --role leader --duration 20
     """
-    from rich.progress import Progress
-
     from convoy_runtime.tools.bench.agent import print_agent_bench, run_agent_bench
 
     try:
-        with Progress(transient=True, disable=as_json) as progress:
-            task = progress.add_task(f"measuring the {role}", total=duration)
-            result = run_agent_bench(
-                duration_s=duration, role=role, camera=camera,
-                progress=lambda done, total: progress.update(task, completed=done))
+        result = with_progress(f"measuring the {role}", duration, lambda progress: run_agent_bench(
+            duration_s=duration, role=role, camera=camera, progress=progress), hidden=as_json)
     except ValueError as exc:
         fail(str(exc))
     except RuntimeError as exc:
         fail(str(exc), code=3)
-    if as_json:
-        typer.echo(json.dumps(result, indent=2))
-    else:
-        print_agent_bench(result)
+    print_result(result, as_json, print_agent_bench)

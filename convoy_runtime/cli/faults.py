@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from convoy_runtime.cli.app import bench_app, fail, setup_logging
+from convoy_runtime.cli.app import bench_app, fail, print_result, setup_logging
 
 
 @bench_app.command("faults")
@@ -60,9 +59,6 @@ def bench_faults(
                                   board="firmware" if firmware else "python")
     except RuntimeError as exc:
         fail(str(exc), code=3)
-    if as_json:
-        typer.echo(json.dumps(result, indent=2))
-    else:
-        print_faults_bench(result)
+    print_result(result, as_json, print_faults_bench)
     if check and not result["ok"]:
         raise typer.Exit(1)

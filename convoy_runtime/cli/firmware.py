@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from typing import Annotated
 
 import typer
 
-from convoy_runtime.cli.app import bench_app, fail, setup_logging
+from convoy_runtime.cli.app import bench_app, fail, print_result, setup_logging
 from convoy_runtime.engine.errors import ConvoyError
 
 
@@ -38,7 +37,4 @@ def bench_firmware(
         result = run_firmware_bench(step_radps=step, hold_s=hold)
     except ConvoyError as exc:
         fail(str(exc), code=3)
-    if as_json:
-        typer.echo(json.dumps(result, indent=2))
-    else:
-        print_firmware_bench(result)
+    print_result(result, as_json, print_firmware_bench)

@@ -19,6 +19,7 @@ from convoy_runtime.cli.app import (
     bench_app,
     fail,
     load_process_settings,
+    print_result,
     stop_on_signals,
 )
 from convoy_runtime.engine.errors import ConvoyError
@@ -113,10 +114,7 @@ def bench_mapper(
                                         **noise)
         except ConvoyError as exc:
             fail(str(exc), code=3)
-        if as_json:
-            typer.echo(json.dumps(rows, indent=2))
-        else:
-            _print_log_table(rows)
+        print_result(rows, as_json, _print_log_table)
         return
     try:
         if sim:
