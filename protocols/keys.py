@@ -198,54 +198,53 @@ def _checked(key: str) -> str:
     return key
 
 
+def _fleet_root(fleet: str) -> str:
+    """``convoy/@v1/<fleet>``, once the fleet id is checked."""
+    return f"{ROOT}/{validate_id(fleet, what='fleet id')}"
+
+
+def _known(subject: str, subjects: dict[str, KeySpec], what: str) -> str:
+    if subject not in subjects:
+        raise KeySpaceError(f"unknown {what} subject {subject!r}; known: {sorted(subjects)}")
+    return subject
+
+
 def robot_key(fleet: str, robot: str, subject: str) -> str:
     """The key of a per-robot subject, e.g. ``convoy/@v1/lab/r1/pose``."""
-    validate_id(fleet, what="fleet id")
-    validate_id(robot, what="robot id")
-    if subject not in ROBOT_SUBJECTS:
-        raise KeySpaceError(f"unknown robot subject {subject!r}; known: {sorted(ROBOT_SUBJECTS)}")
-    return _checked(f"{ROOT}/{fleet}/{robot}/{subject}")
+    root = _fleet_root(fleet)
+    robot = validate_id(robot, what="robot id")
+    return _checked(f"{root}/{robot}/{_known(subject, ROBOT_SUBJECTS, 'robot')}")
 
 
 def fleet_key(fleet: str, subject: str) -> str:
     """The key of a fleet-level subject, e.g. ``convoy/@v1/lab/topology``."""
-    validate_id(fleet, what="fleet id")
-    if subject not in FLEET_SUBJECTS:
-        raise KeySpaceError(f"unknown fleet subject {subject!r}; known: {sorted(FLEET_SUBJECTS)}")
-    return _checked(f"{ROOT}/{fleet}/{subject}")
+    return _checked(f"{_fleet_root(fleet)}/{_known(subject, FLEET_SUBJECTS, 'fleet')}")
 
 
 def sim_truth_key(fleet: str, robot: str) -> str:
     """Simulation-only ground truth of one robot."""
-    validate_id(fleet, what="fleet id")
-    validate_id(robot, what="robot id")
-    return _checked(f"{ROOT}/{fleet}/sim/truth/{robot}")
+    root = _fleet_root(fleet)
+    return _checked(f"{root}/sim/truth/{validate_id(robot, what='robot id')}")
 
 
 def sim_events_key(fleet: str) -> str:
     """Simulation-only collision and lifecycle events."""
-    validate_id(fleet, what="fleet id")
-    return _checked(f"{ROOT}/{fleet}/sim/events")
+    return _checked(f"{_fleet_root(fleet)}/sim/events")
 
 
 def sim_control_key(fleet: str) -> str:
     """Simulation-only fault injection orders to the world simulator."""
-    validate_id(fleet, what="fleet id")
-    return _checked(f"{ROOT}/{fleet}/sim/control")
+    return _checked(f"{_fleet_root(fleet)}/sim/control")
 
 
 def robot_wildcard(fleet: str, subject: str) -> str:
     """A key expression matching ``subject`` of every robot of the fleet."""
-    validate_id(fleet, what="fleet id")
-    if subject not in ROBOT_SUBJECTS:
-        raise KeySpaceError(f"unknown robot subject {subject!r}")
-    return _checked(f"{ROOT}/{fleet}/*/{subject}")
+    return _checked(f"{_fleet_root(fleet)}/*/{_known(subject, ROBOT_SUBJECTS, 'robot')}")
 
 
 def fleet_wildcard(fleet: str) -> str:
     """A key expression matching every key of the fleet."""
-    validate_id(fleet, what="fleet id")
-    return _checked(f"{ROOT}/{fleet}/**")
+    return _checked(f"{_fleet_root(fleet)}/**")
 
 
 @dataclass(frozen=True, slots=True)

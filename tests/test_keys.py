@@ -82,8 +82,11 @@ def test_invalid_ids_are_refused_everywhere(bad: str) -> None:
         keys.fleet_key(bad, "topology")
     with pytest.raises(KeySpaceError):
         keys.sim_truth_key("lab", bad)
+    for fleet_only in (keys.fleet_wildcard, keys.sim_events_key, keys.sim_control_key):
+        with pytest.raises(KeySpaceError):
+            fleet_only(bad)
     with pytest.raises(KeySpaceError):
-        keys.fleet_wildcard(bad)
+        keys.robot_wildcard(bad, "pose")
 
 
 def test_longest_id_is_valid() -> None:
@@ -112,7 +115,7 @@ def test_unknown_subjects_are_refused() -> None:
         keys.robot_key("lab", "r1", "velocity")
     with pytest.raises(KeySpaceError, match="unknown fleet subject"):
         keys.fleet_key("lab", "pose")
-    with pytest.raises(KeySpaceError):
+    with pytest.raises(KeySpaceError, match=r"unknown robot subject 'nope'; known: \[.*'pose'"):
         keys.robot_wildcard("lab", "nope")
 
 
