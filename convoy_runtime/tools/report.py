@@ -237,6 +237,41 @@ def draw_cross_track(ax: Any, tracks: Mapping[str, Track], order: Sequence[str])
         ax.legend(loc="best", fontsize=7, ncol=min(5, len(series)))
 
 
+def pyplot() -> Any:
+    """``matplotlib.pyplot``, drawing off screen (the Agg backend).
+
+    Raises:
+        ConfigError: matplotlib is not installed (the ``report`` extra).
+    """
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        from convoy_runtime.engine.errors import ConfigError
+
+        raise ConfigError("plotting needs matplotlib: pip install 'convoy-runtime[report]'") from exc
+    return plt
+
+
+def save_figure(fig: Any, path: str | Path, *, dpi: float | None = None,
+                layout: bool = True) -> Path:
+    """Write ``fig`` to ``path`` (its folder made if missing) and close it; returns the path.
+
+    ``layout``: tighten the figure's layout first; ``dpi``: None keeps the figure's own.
+    """
+    import matplotlib.pyplot as plt
+
+    out = Path(path)
+    if layout:
+        fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
 def trajectory_figure(tracks: Mapping[str, Track], order: Sequence[str], *,
                       title: str = "Convoy paths (ground truth)",
                       walls: Sequence[tuple[float, float, float, float]] = (),
@@ -278,13 +313,8 @@ def plot_trajectories(tracks: Mapping[str, Track], order: Sequence[str], path: P
     :func:`draw_paths`), so on a good run, where every path coincides, each one still shows.
     ``events``: (x_m, y_m, label) markers drawn on the paths (topology changes).
     """
-    import matplotlib.pyplot as plt
-
     fig = trajectory_figure(tracks, order, title=title, walls=walls, events=events)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, layout=False)
 
 
 def plot_speed(track: Track, path: Path, *, title: str = "") -> Path:
@@ -301,10 +331,7 @@ def plot_speed(track: Track, path: Path, *, title: str = "") -> Path:
     ax.set_ylabel("speed (m/s)")
     ax.set_title(title or f"Speed of {track.robot_id}")
     ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # -- reports of recordings (``convoy report run.mcap``) ------------------------------------------
@@ -459,11 +486,7 @@ def plot_localization_error(errors: Mapping[str, tuple[list[float], list[float]]
     ax_i.set_xticks(indices)
     ax_i.grid(True, axis="y", alpha=0.3)
     ax_i.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_map(grid: Any, tracks: Mapping[str, Track], order: Sequence[str], path: Path, *,
@@ -511,11 +534,7 @@ def plot_map(grid: Any, tracks: Mapping[str, Track], order: Sequence[str], path:
     ax.set_ylabel("y (m)")
     ax.set_title(title or "Paths and goals")
     draw_cross_track(ax_ct, tracks, order)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def write_summary_md(report: Mapping[str, Any], path: Path, *,

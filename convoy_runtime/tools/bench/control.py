@@ -350,15 +350,9 @@ def print_tables(results: dict[str, Any] | list[dict[str, Any]]) -> None:
 def plot_run(res: LockstepResult, out_png: str | Path) -> Path:
     """Draw every robot's path over the leader's (Fig. 4a) and the last robot's speed
     (Fig. 4b) into ``out_png``; returns the path written."""
-    try:
-        import matplotlib
+    from convoy_runtime.tools.report import pyplot, save_figure
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as exc:
-        from convoy_runtime.engine.errors import ConfigError
-
-        raise ConfigError("plotting needs matplotlib: pip install 'convoy-runtime[report]'") from exc
+    plt = pyplot()
     fig, (ax_path, ax_v) = plt.subplots(1, 2, figsize=(13, 5.5))
     for i in range(res.x_m.shape[0]):
         ax_path.plot(res.x_m[i], res.y_m[i], lw=1.6 if i == 0 else 0.9,
@@ -374,11 +368,7 @@ def plot_run(res: LockstepResult, out_png: str | Path) -> Path:
     ax_v.set_xlabel("t (s)")
     ax_v.set_title("last robot's speed")
     ax_v.legend()
-    fig.tight_layout()
-    path = Path(out_png)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out_png, dpi=110)
 
 
 def gamma_over_seeds(

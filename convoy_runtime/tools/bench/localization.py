@@ -25,7 +25,6 @@ from typing import Any
 import numpy as np
 
 from convoy_runtime.engine.control.estimator import PoseEkf
-from convoy_runtime.engine.errors import ConfigError
 from convoy_runtime.tools.sim.lockstep import run_lockstep
 from convoy_runtime.tools.sim.scenario import Noise, load_scenario
 
@@ -199,13 +198,9 @@ def run_localization_bench(
 def plot_errors(out: dict[str, Any], out_png: str | Path) -> Path:
     """Draw every follower's position error over time (the paper's Fig. 4) and the error bound
     into ``out_png``; returns the path written."""
-    try:
-        import matplotlib
+    from convoy_runtime.tools.report import pyplot, save_figure
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as exc:
-        raise ConfigError("plotting needs matplotlib: pip install 'convoy-runtime[report]'") from exc
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(9, 5))
     cmap = plt.get_cmap("viridis")
     n = len(out["robots"])
@@ -217,11 +212,7 @@ def plot_errors(out: dict[str, Any], out_png: str | Path) -> Path:
     ax.set_ylabel("position error (m)")
     ax.set_title(f"localisation error down the column — {out['scenario']}, seed {out['seed']}")
     ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    path = Path(out_png)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out_png, dpi=110)
 
 
 def main(
