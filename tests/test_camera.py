@@ -31,8 +31,8 @@ from convoy_runtime.tools.sim.virtual_camera import (
     VirtualCameraServer,
     encode_jpeg,
 )
-from convoy_runtime.tools.sim.world import WorldRunner
 from convoy_runtime.tools.sim.world_config import WorldSettings
+from convoy_runtime.tools.sim.world_runner import WorldRunner
 from protocols import camera_link
 from protocols.codec import decode, encode
 from protocols.errors import DecodeError

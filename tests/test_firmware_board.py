@@ -18,8 +18,8 @@ from convoy_runtime.engine.bus.memory import MemoryBus
 from convoy_runtime.engine.errors import ConfigError
 from convoy_runtime.tools.sim.firmware_board import FirmwareBoard, FirmwareServer
 from convoy_runtime.tools.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
-from convoy_runtime.tools.sim.world import WorldRunner
 from convoy_runtime.tools.sim.world_config import FirmwareSimSettings, SimRobot, WorldSettings
+from convoy_runtime.tools.sim.world_runner import WorldRunner
 from protocols.arduino_link import (
     Ack,
     Arm,

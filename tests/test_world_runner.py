@@ -22,8 +22,8 @@ import pytest
 
 from convoy_runtime.engine.bus import MemoryBus, MemoryNetwork, Received
 from convoy_runtime.engine.config import GeometrySettings
-from convoy_runtime.tools.sim.world import WorldRunner, run_world
 from convoy_runtime.tools.sim.world_config import DynamicsSettings, WorldSettings
+from convoy_runtime.tools.sim.world_runner import WorldRunner, run_world
 from protocols import scip
 from protocols.arduino_link import (
     Ack,

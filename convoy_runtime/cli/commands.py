@@ -49,8 +49,8 @@ def world(
 
     Example: convoy world --config world.toml   (convoy config dump --role world > world.toml)
     """
-    from convoy_runtime.tools.sim.world import run_world
     from convoy_runtime.tools.sim.world_config import WorldSettings
+    from convoy_runtime.tools.sim.world_runner import run_world
 
     settings = load_process_settings(WorldSettings, config)
     stop = stop_on_signals()

@@ -88,7 +88,7 @@ if TYPE_CHECKING:
     from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
     from convoy_runtime.engine.proc import Child, ProcessGroup
     from convoy_runtime.tools.sim.fault_proxy import FaultProxy
-    from convoy_runtime.tools.sim.world import WorldRunner
+    from convoy_runtime.tools.sim.world_runner import WorldRunner
 
 __all__ = ["FAULTS", "Fault", "FaultConvoy", "OffboardFaultConvoy", "print_faults_bench",
            "run_fault", "run_faults_bench"]
@@ -209,8 +209,8 @@ class FaultConvoy(Lifecycle):
         from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
         from convoy_runtime.engine.config import ZenohSettings, load_settings
         from convoy_runtime.engine.proc import ProcessGroup
-        from convoy_runtime.tools.sim.world import WorldRunner
         from convoy_runtime.tools.sim.world_config import WorldSettings
+        from convoy_runtime.tools.sim.world_runner import WorldRunner
 
         self.out_dir.mkdir(parents=True, exist_ok=True)
         # A fresh run: no robot resumes from the poses a previous run stored here.
