@@ -19,13 +19,13 @@ from typing import Any
 
 import pytest
 
+from convoy_runtime.tools.bench.fault_convoy import FaultConvoy
+from convoy_runtime.tools.bench.fault_planner_convoy import OffboardFaultConvoy
 from convoy_runtime.tools.bench.faults import (
     FAULTS_BY_NAME,
     TARGET_MIN_GAP_M,
     TARGET_PLANNER_LOSS_S,
     TARGET_POSE_ERROR_M,
-    FaultConvoy,
-    OffboardFaultConvoy,
     run_fault,
 )
 from convoy_runtime.tools.sim.fault_proxy import FaultProxy, ProxyMode

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from convoy_runtime.tools.bench.faults import BOARD_FAULTS, FAULTS_BY_NAME, FaultConvoy, run_fault
+from convoy_runtime.tools.bench.fault_convoy import FaultConvoy
+from convoy_runtime.tools.bench.faults import BOARD_FAULTS, FAULTS_BY_NAME, run_fault
 from convoy_runtime.tools.sim.firmware_board import FirmwareBoard
 from protocols.arduino_link import ResetCause
 

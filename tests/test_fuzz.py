@@ -249,7 +249,7 @@ def test_config_refuses_bad_values_for_real_keys(tmp_path: Path,
 @pytest.mark.integration
 @pytest.mark.timeout(150)
 def test_running_convoy_refuses_garbage_and_keeps_tracking(tmp_path: Path) -> None:
-    from convoy_runtime.tools.bench.faults import FLEET, FaultConvoy
+    from convoy_runtime.tools.bench.fault_convoy import FLEET, FaultConvoy
     from protocols.keys import fleet_key, robot_key
     from protocols.messages import RobotState
 
