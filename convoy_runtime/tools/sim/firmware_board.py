@@ -18,7 +18,7 @@ physics thread. The world talks to it over a socketpair in small binary messages
 The board's state as the host sees it (armed, watchdog tripped, ESTOP, reset cause) is read from
 the frames the firmware sends (HELLO and TELEMETRY), not from inside the AVR; the properties
 that show it, and the output sink, are those of every simulated board
-(:class:`~convoy_runtime.tools.sim.virtual_arduino.BoardHostSide`).
+(:class:`~convoy_runtime.tools.sim.board_host.BoardHostSide`).
 
 Size: The host side of the board bridge in one module: building the ELF, running the bridge
 process and the byte protocol with it are one life cycle.
@@ -40,7 +40,7 @@ from pathlib import Path
 
 import robots
 from convoy_runtime.engine.errors import ConfigError, DeviceError
-from convoy_runtime.tools.sim.virtual_arduino import BoardHostSide
+from convoy_runtime.tools.sim.board_host import BoardHostSide
 from protocols.arduino_link import (
     Ack,
     FrameDecoder,
