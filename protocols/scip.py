@@ -16,6 +16,10 @@ characters; a value may straddle two lines, so the lines are joined before decod
 Every decoder here raises :class:`protocols.errors.DecodeError` (with a ``reason``) on any
 malformed, truncated or checksum-failing input, and nothing else. Encoders raise ``ValueError``
 for arguments outside the protocol's ranges: those are programming errors, not wire errors.
+
+Size: Long because it is the whole SCIP 2.0 subset both sides speak (the driver and the virtual
+URG-04LX): every command's encoder and every reply's decoder in one place, so the two sides
+cannot drift apart. Each function is short and stands alone.
 """
 
 from __future__ import annotations

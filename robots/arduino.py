@@ -10,6 +10,10 @@ parameters and re-arms after a board reset (a new HELLO, or the board's clock go
 backwards), reopens the port with capped backoff after the device disappears, and integrates
 the cumulative encoder counts into wheel odometry. Counts are always differenced between two
 telemetry frames of the same boot, so a reset never makes the pose jump.
+
+Size: Long because :class:`ArduinoLink` is one life cycle on one serial port: the handshake,
+the reader thread, the re-arming after a board reset, the reconnection and the odometry share
+the link's state (under its state lock).
 """
 
 from __future__ import annotations

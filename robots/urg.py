@@ -22,6 +22,10 @@ the mapping is also corrected by the arrivals: the shortest delay from a scan's 
 its arrival over each window of scans is the same while the clocks keep pace, and a change of it
 is drift (:class:`ScannerClock`). A sensor without the time-stamp mode leaves ``measured_ns``
 ``None``, and the caller dates the scan by its arrival.
+
+Size: Long because :class:`UrgDriver` is one life cycle on one serial port: open and
+configure the sensor, stream and decode the scans, date them against its timer, and reopen
+after a failure share the driver's state and its reader thread.
 """
 
 from __future__ import annotations

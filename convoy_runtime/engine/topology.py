@@ -26,6 +26,10 @@ Fallback when no authority runs: robots keep the last topology version they rece
 act only on newer versions), so the convoy keeps its order; ``convoy demo`` publishes a fixed
 version 1, ``convoy topology serve`` is the authority for a real fleet, and a manager that
 starts adopts the newest version on the bus before it publishes, so versions never go back.
+
+Size: Long because it holds the authority's pure core (:class:`TopologyCore`) and its bus
+shell (:class:`TopologyManager`), which share the transition and event types. The seam if it
+grows: the manager in its own module.
 """
 
 from __future__ import annotations
