@@ -134,6 +134,16 @@ def test_ss_cr_and_hs_answer_as_the_specification_says(line: bytes, status: str)
 _SEQUENCE_URG = VirtualUrg(now_s=0.0)
 
 
+@pytest.mark.parametrize("command", [b"SS057600", b"CR05", b"HS1"])
+def test_a_setting_with_a_tag_too_long_is_refused_and_one_within_it_is_taken(
+        command: bytes) -> None:
+    urg = VirtualUrg(now_s=0.0)
+    too_long = command + b"t" * (scip.MAX_TAG_CHARS + 1) + b"\n"
+    assert _reply(urg, too_long, 0.0).status == "0G"
+    tagged = _reply(urg, command + b"tag\n", 0.0)
+    assert (tagged.status, tagged.echo) == ("00", command + b"tag")
+
+
 def test_power_cycle_restores_the_settings() -> None:
     urg = VirtualUrg(now_s=0.0)
     assert _reply(urg, b"HS1\n", 0.0).status == "00"

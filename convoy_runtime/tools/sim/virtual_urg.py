@@ -386,12 +386,22 @@ class VirtualUrg:
             return scip.encode_reply(line, "00")
         return scip.encode_reply(line, "01")
 
+    @staticmethod
+    def _setting_field(line: bytes, width: int) -> tuple[bytes, bytes | None]:
+        """The value field of a setting command (``SS``, ``CR``, ``HS``: the code, ``width``
+        digits, a tag) and the error reply if it has one: ``0G`` for a tag too long, ``01`` for
+        a field that is not ``width`` digits."""
+        field = line[2:2 + width]
+        if len(line) - 2 - width > scip.MAX_TAG_CHARS:
+            return field, scip.encode_reply(line, "0G")
+        if len(field) != width or not field.isdigit():
+            return field, scip.encode_reply(line, "01")
+        return field, None
+
     def _handle_ss(self, line: bytes) -> bytes:
-        field = line[2:8]
-        if len(line) - 8 > scip.MAX_TAG_CHARS:
-            return scip.encode_reply(line, "0G")
-        if len(field) != 6 or not field.isdigit():
-            return scip.encode_reply(line, "01")
+        field, error = self._setting_field(line, 6)
+        if error is not None:
+            return error
         bit_rate = int(field)
         if bit_rate not in SS_BIT_RATES:
             return scip.encode_reply(line, "02")
@@ -401,15 +411,11 @@ class VirtualUrg:
         return scip.encode_reply(line, "00")
 
     def _handle_cr(self, line: bytes) -> bytes:
-        field = line[2:4]
-        if len(line) - 4 > scip.MAX_TAG_CHARS:
-            return scip.encode_reply(line, "0G")
-        if len(field) != 2 or not field.isdigit():
-            return scip.encode_reply(line, "01")
-        speed = int(field)
-        if speed == 99:
-            speed = 0
-        elif speed > 10:
+        field, error = self._setting_field(line, 2)
+        if error is not None:
+            return error
+        speed = 0 if field == b"99" else int(field)
+        if speed > 10:
             return scip.encode_reply(line, "02")
         if speed == self._motor_speed:
             return scip.encode_reply(line, "03")
@@ -417,11 +423,11 @@ class VirtualUrg:
         return scip.encode_reply(line, "00")
 
     def _handle_hs(self, line: bytes) -> bytes:
-        field = line[2:3]
-        if len(line) - 3 > scip.MAX_TAG_CHARS:
-            return scip.encode_reply(line, "0G")
-        if field not in (b"0", b"1"):
-            return scip.encode_reply(line, "01")
+        field, error = self._setting_field(line, 1)
+        if error is None and field not in (b"0", b"1"):
+            error = scip.encode_reply(line, "01")
+        if error is not None:
+            return error
         high = field == b"1"
         if high == self._high_sensitivity:
             return scip.encode_reply(line, "02")
