@@ -14,6 +14,10 @@ while the link was up, the first frame of the new boot is counted from zero, whe
 counters started, so what the wheels rolled since the reset is not lost either. (What they
 rolled between the last frame before the reset and the reset itself was never counted: at most
 one frame period, or the 128 ms of a hang the hardware watchdog ends.)
+
+Size: Long because :class:`ArduinoLink` is one life cycle on one serial port: the handshake,
+the reader thread, the re-arming after a board reset, the reconnection and the odometry share
+the link's state (under its state lock).
 """
 
 from __future__ import annotations

@@ -19,6 +19,7 @@ from convoy_runtime.cli.app import (
     bench_app,
     fail,
     load_process_settings,
+    print_result,
     stop_on_signals,
 )
 from convoy_runtime.engine.errors import ConvoyError
@@ -97,9 +98,12 @@ def bench_mapper(
     """
     if sum((log is not None, all_dir is not None, sim)) != 1:
         fail("give exactly one of --log FILE, --all DIR or --sim")
-    noise: dict[str, Any] = {"seed": seed, "forward_scale_sigma": forward_scale_sigma,
-             "lateral_sigma_frac": lateral_sigma_frac, "lateral_sigma_m": lateral_sigma_m,
-             "heading_scale_sigma": heading_scale_sigma, "heading_sigma_rad": heading_sigma_rad}
+    from convoy_runtime.tools.bench.mapper import OdometryNoise
+
+    noise: dict[str, Any] = {"seed": seed, "noise": OdometryNoise(
+        forward_scale_sigma=forward_scale_sigma, lateral_sigma_frac=lateral_sigma_frac,
+        lateral_sigma_m=lateral_sigma_m, heading_scale_sigma=heading_scale_sigma,
+        heading_sigma_rad=heading_sigma_rad)}
     if all_dir is not None:
         from convoy_runtime.tools.bench.mapper import run_mapper_bench_all
 
@@ -110,10 +114,7 @@ def bench_mapper(
                                         **noise)
         except ConvoyError as exc:
             fail(str(exc), code=3)
-        if as_json:
-            typer.echo(json.dumps(rows, indent=2))
-        else:
-            _print_log_table(rows)
+        print_result(rows, as_json, _print_log_table)
         return
     try:
         if sim:
