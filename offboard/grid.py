@@ -1,7 +1,7 @@
 """Log-odds occupancy grid that grows as the robot explores, updated from registered scans.
 
 Cell ``[row, col]`` covers ``x ∈ [ox + col·res, ox + (col+1)·res)`` and
-``y ∈ [oy + row·res, oy + (row+1)·res)`` where ``(ox, oy)`` is :attr:`OccupancyGrid.origin_xy_m`.
+``y ∈ [oy + row·res, oy + (row+1)·res)`` where ``(ox, oy)`` is :attr:`GridMap.origin_xy_m`.
 Rays are traced by sampling every beam at a third of a cell, all beams of a scan at once with
 numpy; each cell is updated at most once per scan (numpy's fancy ``+=`` does not accumulate
 duplicates, which is exactly the once-per-scan rule an inverse sensor model wants).
@@ -17,11 +17,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from protocols.errors import ConvoyError
 
-__all__ = ["GridError", "GridExport", "OccupancyGrid"]
+__all__ = ["GridError", "GridExport", "GridMap"]
 
 FloatArray = NDArray[np.float64]
 
-#: Value of never-observed cells in the int8 export (as in ROS's OccupancyGrid).
+#: Value of never-observed cells in the int8 export (as in ROS's nav_msgs OccupancyGrid).
 UNKNOWN = -1
 
 
@@ -49,7 +49,7 @@ class GridExport:
         return (int(self.data.shape[0]), int(self.data.shape[1]))
 
 
-class OccupancyGrid:
+class GridMap:
     """A log-odds occupancy grid in the map frame.
 
     Args:

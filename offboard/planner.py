@@ -28,7 +28,7 @@ from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from offboard.grid import GridExport, OccupancyGrid
+from offboard.grid import GridExport, GridMap
 
 __all__ = [
     "PlanResult",
@@ -202,9 +202,9 @@ def _build_field(
 
 
 def _occupied_from(
-    grid: GridExport | OccupancyGrid, threshold: int
+    grid: GridExport | GridMap, threshold: int
 ) -> tuple[BoolArray, tuple[float, float], float]:
-    if isinstance(grid, OccupancyGrid):
+    if isinstance(grid, GridMap):
         return grid.occupied_mask(threshold=threshold / 100.0), grid.origin_xy_m, grid.resolution_m
     # Unknown (-1) is below any threshold, so it counts as free.
     return grid.data >= threshold, grid.origin_xy_m, grid.resolution_m
@@ -300,7 +300,7 @@ class Planner:
         self._field: _Field | None = None
         self._field_key: tuple[int, tuple[float, float], tuple[int, ...], float] | None = None
 
-    def _cost_field(self, grid: GridExport | OccupancyGrid) -> _Field:
+    def _cost_field(self, grid: GridExport | GridMap) -> _Field:
         cfg = self.config
         occupied, origin, res = _occupied_from(grid, cfg.occupied_threshold)
         # The field depends on the obstacles only, so a checksum of them is a safe cache key.
@@ -312,7 +312,7 @@ class Planner:
         return self._field
 
     def plan(
-        self, grid: GridExport | OccupancyGrid, start_xy_m: ArrayLike, goal_xy_m: ArrayLike
+        self, grid: GridExport | GridMap, start_xy_m: ArrayLike, goal_xy_m: ArrayLike
     ) -> PlanResult:
         """Plan from ``start_xy_m`` to ``goal_xy_m`` (map frame, metres) on ``grid``.
 
@@ -538,7 +538,7 @@ def _lines_from(
 
 def is_path_blocked(
     path_xy_m: ArrayLike,
-    grid: GridExport | OccupancyGrid,
+    grid: GridExport | GridMap,
     *,
     clearance_m: float = 0.12,
     occupied_threshold: int = 65,

@@ -1,7 +1,7 @@
 """The offboard service (``convoy offboard``): maps the leader's scans and plans its path.
 
 The shell around the pure cores :class:`offboard.mapper.Mapper`,
-:class:`offboard.grid.OccupancyGrid` and :class:`offboard.planner.Planner`:
+:class:`offboard.grid.GridMap` and :class:`offboard.planner.Planner`:
 
 - **Mapper thread.** The leader's :class:`LaserScan` stream arrives through a
   :class:`~convoy_runtime.engine.bus.RingChannel` (bounded: the oldest scans are dropped when the
@@ -38,12 +38,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from convoy_runtime.engine.bus import Bus, LatestChannel, Received, RingChannel, Subscription
-from offboard.grid import GridError, GridExport
-from offboard.grid import OccupancyGrid as LogOddsGrid
+from offboard.grid import GridError, GridExport, GridMap
 from offboard.mapper import Mapper, MapperConfig, MapperError, MapperResult
 from offboard.planner import Planner, PlannerConfig, is_path_blocked
 from offboard.pose_graph import CorrectionLimiter, PoseGraphMapper
 from offboard.settings import OffboardSettings
+from protocols.geometry import compose
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
     Goal,
@@ -56,7 +56,6 @@ from protocols.messages import (
     Path,
     Pose2D,
     PoseEstimate,
-    wrap_angle,
 )
 
 __all__ = ["MappingCore", "OffboardService", "OffboardStats", "grid_message", "run_offboard"]
@@ -100,12 +99,6 @@ def grid_message(export: GridExport, *, sender: str = "offboard", seq: int = 0) 
     )
 
 
-def _compose(a: tuple[float, float, float], b: tuple[float, float, float]
-             ) -> tuple[float, float, float]:
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap_angle(a[2] + b[2]))
-
-
 class MappingCore:
     """Registration plus occupancy grid for one scanner: the mapping half of the service,
     pure (no threads, no bus), shared by the service and ``convoy bench mapper --sim``.
@@ -147,8 +140,8 @@ class MappingCore:
         self._loops_seen = 0
         self._last_rebuild_s = -math.inf
 
-    def _new_grid(self) -> LogOddsGrid:
-        return LogOddsGrid(resolution_m=self.resolution_m, initial_size_m=10.0,
+    def _new_grid(self) -> GridMap:
+        return GridMap(resolution_m=self.resolution_m, initial_size_m=10.0,
                            max_free_range_m=self.mapper.config.max_range_m)
 
     def process(self, scan: LaserScan) -> MapperResult:
@@ -168,7 +161,7 @@ class MappingCore:
         mapper = self.mapper
         keyframes_before = len(mapper.keyframes) if isinstance(mapper, PoseGraphMapper) else 0
         result = mapper.process(pts, odom, stamp_s)
-        sensor = _compose(result.pose_xyyaw, (mount, 0.0, 0.0))
+        sensor = compose(result.pose_xyyaw, (mount, 0.0, 0.0))
         self.grid.integrate_ranges(sensor, ranges, angles, max_range_m=scan.range_max_m,
                                    min_range_m=scan.range_min_m, no_return=ranges <= 0.0)
         if not isinstance(mapper, PoseGraphMapper):
@@ -196,7 +189,7 @@ class MappingCore:
         grid = self._new_grid()
         for pose, (ranges, angles, rmin, rmax, mount) in zip(
                 poses, self._keyframe_scans, strict=False):
-            sensor = _compose((float(pose[0]), float(pose[1]), float(pose[2])), mount)
+            sensor = compose((float(pose[0]), float(pose[1]), float(pose[2])), mount)
             grid.integrate_ranges(sensor, ranges, angles, max_range_m=rmax, min_range_m=rmin,
                                   no_return=ranges <= 0.0)
         self.grid = grid
@@ -214,7 +207,7 @@ class OffboardService:
 
     def __init__(self, settings: OffboardSettings, *, bus: Bus,
                  clock_s: Any = time.monotonic) -> None:
-        self.s = settings
+        self.settings = settings
         self._bus = bus
         self._clock_s = clock_s
         fleet, leader = settings.fleet, settings.leader
@@ -258,7 +251,7 @@ class OffboardService:
     def start(self) -> None:
         """Subscribe, serve the map, declare presence and start both threads."""
         bus = self._bus
-        self._ring = bus.subscribe_ring(self._scan_key, LaserScan, self.s.mapper.ring_capacity)
+        self._ring = bus.subscribe_ring(self._scan_key, LaserScan, self.settings.mapper.ring_capacity)
         self._poses = bus.subscribe_latest(self._pose_key, PoseEstimate)
         self._subs.append(bus.subscribe(self._goals_key, GoalList, self._on_goals))
         self._subs.append(bus.serve(self._map_key, self._on_map_query))
@@ -269,7 +262,7 @@ class OffboardService:
             thread.start()
             self._threads.append(thread)
         # Presence last: whoever sees it finds the service answering.
-        self._subs.append(bus.declare_token(fleet_key(self.s.fleet, "offboard/alive")))
+        self._subs.append(bus.declare_token(fleet_key(self.settings.fleet, "offboard/alive")))
         log.info("offboard up: mapping %s, planning on %s", self._scan_key, self._plan_key)
 
     def close(self) -> None:
@@ -322,7 +315,7 @@ class OffboardService:
 
     def measure_distance_m(self, start_xy_m: tuple[float, float],
                            end_xy_m: tuple[float, float]) -> float | None:
-        """A wall-to-wall distance on the current grid (see :meth:`LogOddsGrid.measure_distance_m`).
+        """A wall-to-wall distance on the current grid (see :meth:`GridMap.measure_distance_m`).
 
         Call it after :meth:`close` (the grid belongs to the mapper thread while it runs).
         """
@@ -351,7 +344,7 @@ class OffboardService:
     def _mapper_loop(self) -> None:
         ring = self._ring
         assert ring is not None
-        ms = self.s.mapper
+        ms = self.settings.mapper
         next_snapshot_s = 0.0
         next_map_s = 0.0
         while not self._stop.is_set():
@@ -418,12 +411,12 @@ class OffboardService:
         rec = poses.get(self._pose_key) if poses is not None else None
         if rec is None:
             return None
-        if (time.monotonic_ns() - rec.recv_mono_ns) * 1e-9 > self.s.planner.pose_stale_s:
+        if (time.monotonic_ns() - rec.recv_mono_ns) * 1e-9 > self.settings.planner.pose_stale_s:
             return None
         return rec.msg.pose.x_m, rec.msg.pose.y_m
 
     def _planner_loop(self) -> None:
-        ps = self.s.planner
+        ps = self.settings.planner
         period_s = 1.0 / ps.replan_rate_hz
         next_plan_s = 0.0
         seen_goals = -1
@@ -468,7 +461,7 @@ class OffboardService:
                 continue  # no fresh leader pose: let the plan age, the leader slows and stops
             grid = snapshot if snapshot is not None else GridExport(
                 data=np.full((1, 1), -1, dtype=np.int8), origin_xy_m=(xy[0], xy[1]),
-                resolution_m=self.s.mapper.resolution_m)
+                resolution_m=self.settings.mapper.resolution_m)
             result = self._planner.plan(grid, xy, (goal.x_m, goal.y_m))
             with self._lock:
                 self._stats.plan_time_max_s = max(self._stats.plan_time_max_s,
@@ -494,7 +487,7 @@ class OffboardService:
         start = 0
         if xy is not None:
             start = int(np.argmin(np.hypot(path[:, 0] - xy[0], path[:, 1] - xy[1])))
-        ps = self.s.planner
+        ps = self.settings.planner
         return is_path_blocked(path, snapshot, clearance_m=ps.robot_radius_m,
                                from_index=start, lookahead_m=ps.blocked_lookahead_m)
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from offboard.grid import UNKNOWN, GridError, OccupancyGrid
+from offboard.grid import UNKNOWN, GridError, GridMap
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -26,7 +26,7 @@ def _room_scan(
 
 
 def test_free_and_occupied_cells() -> None:
-    grid = OccupancyGrid(resolution_m=0.05, initial_size_m=6.0)
+    grid = GridMap(resolution_m=0.05, initial_size_m=6.0)
     ranges, angles = _room_scan((0.0, 0.0, 0.0), 2.0)
     for _ in range(6):
         grid.integrate_ranges((0.0, 0.0, 0.0), ranges, angles, max_range_m=5.6)
@@ -49,7 +49,7 @@ def test_free_and_occupied_cells() -> None:
 
 
 def test_grows_when_a_scan_leaves_the_bounds() -> None:
-    grid = OccupancyGrid(resolution_m=0.1, initial_size_m=2.0, growth_margin_m=1.0)
+    grid = GridMap(resolution_m=0.1, initial_size_m=2.0, growth_margin_m=1.0)
     before_origin = grid.origin_xy_m
     grid.integrate_ranges((0.0, 0.0, 0.0), [1.0], [0.0], max_range_m=5.0)
     r, c = grid.world_to_cell((0.5, 0.0))
@@ -69,7 +69,7 @@ def test_grows_when_a_scan_leaves_the_bounds() -> None:
 
 
 def test_no_return_clears_without_marking() -> None:
-    grid = OccupancyGrid(resolution_m=0.05, initial_size_m=4.0)
+    grid = GridMap(resolution_m=0.05, initial_size_m=4.0)
     grid.integrate_ranges((0.0, 0.0, 0.0), [81.0], [0.0], max_range_m=3.0, no_return=[True])
     assert not grid.occupied_mask().any()
     r, c = grid.world_to_cell((2.9, 0.0))
@@ -79,7 +79,7 @@ def test_no_return_clears_without_marking() -> None:
 
 
 def test_log_odds_are_clamped() -> None:
-    grid = OccupancyGrid(resolution_m=0.05, initial_size_m=4.0, l_max=2.0, l_min=-1.0)
+    grid = GridMap(resolution_m=0.05, initial_size_m=4.0, l_max=2.0, l_min=-1.0)
     for _ in range(20):
         grid.integrate_ranges((0.0, 0.0, 0.0), [1.0], [0.0], max_range_m=5.0)
     assert grid.log_odds.max() == pytest.approx(2.0)
@@ -87,7 +87,7 @@ def test_log_odds_are_clamped() -> None:
 
 
 def test_measures_wall_to_wall_distance() -> None:
-    grid = OccupancyGrid(resolution_m=0.05, initial_size_m=8.0)
+    grid = GridMap(resolution_m=0.05, initial_size_m=8.0)
     half_w = 1.537  # a room 3.074 m wide, walls not on cell borders
     for pose in [(0.0, 0.0, 0.0), (0.4, -0.3, 0.7), (-0.5, 0.5, 2.0)]:
         ranges, angles = _room_scan(pose, half_w)
@@ -100,10 +100,10 @@ def test_measures_wall_to_wall_distance() -> None:
 
 
 def test_rejects_bad_input() -> None:
-    grid = OccupancyGrid()
+    grid = GridMap()
     with pytest.raises(GridError):
         grid.integrate_scan((0.0, 0.0, math.nan), np.zeros((1, 2)))
     with pytest.raises(GridError):
         grid.integrate_scan((0.0, 0.0, 0.0), np.zeros((3,)))
     with pytest.raises(GridError):
-        OccupancyGrid(resolution_m=0.0)
+        GridMap(resolution_m=0.0)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from convoy_runtime.tools.bench.mapper import noisy_odometry, run_mapper_bench_log
-from offboard.grid import OccupancyGrid
+from offboard.grid import GridMap
 from offboard.mapper import Mapper, MapperConfig, MapperError, scan_to_points_xy
 from offboard.metrics import (
     absolute_trajectory_error_m,
@@ -74,7 +74,7 @@ def test_mapper_beats_odometry_in_a_synthetic_room() -> None:
     odom = noisy_odometry(truth, seed=3, heading_sigma_rad=0.01, forward_scale_sigma=0.05)
     angles = np.linspace(-2 * math.pi / 3, 2 * math.pi / 3, 682)
     mapper = Mapper(MapperConfig())
-    grid = OccupancyGrid(resolution_m=0.05, center_xy_m=(4.0, 3.0))
+    grid = GridMap(resolution_m=0.05, center_xy_m=(4.0, 3.0))
     estimate = []
     for k, pose in enumerate(truth):
         ranges = _ray_cast(pose, angles, 5.6) + rng.normal(0.0, 0.01, len(angles))

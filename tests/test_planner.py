@@ -7,7 +7,7 @@ import pytest
 from scipy import ndimage
 
 from convoy_runtime.tools.bench.planner import make_obstacle_map, run_planner_bench
-from offboard.grid import GridExport, OccupancyGrid
+from offboard.grid import GridExport, GridMap
 from offboard.planner import (
     Planner,
     PlannerConfig,
@@ -119,7 +119,7 @@ def test_is_path_blocked_detects_new_obstacle_ahead() -> None:
 
 
 def test_plans_on_occupancy_grid_directly() -> None:
-    grid = OccupancyGrid(resolution_m=RES, initial_size_m=6.0)
+    grid = GridMap(resolution_m=RES, initial_size_m=6.0)
     angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
     ranges = np.full(360, 10.0)
     ranges[np.abs(angles) < 0.2] = 1.5  # an obstacle 1.5 m ahead

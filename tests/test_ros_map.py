@@ -15,7 +15,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from convoy_runtime.cli.main import app
-from offboard.grid import GridExport, OccupancyGrid
+from offboard.grid import GridExport, GridMap
 from offboard.ros_map import RosMapError, read_ros_map, write_ros_map
 from offboard.service import grid_message
 from protocols.codec import encode
@@ -80,7 +80,7 @@ def test_pillow_reads_the_image_and_map_server_rules_give_back_the_grid(tmp_path
 
 def test_origin_is_the_lower_left_corner_of_the_lower_left_pixel(tmp_path: Path) -> None:
     # A grid built from a scan: a wall at x = 2.025 m (mid-cell) seen from the origin.
-    grid = OccupancyGrid(resolution_m=RES, initial_size_m=6.0, center_xy_m=(0.7, -0.3))
+    grid = GridMap(resolution_m=RES, initial_size_m=6.0, center_xy_m=(0.7, -0.3))
     angles = np.linspace(-0.3, 0.3, 61)
     ranges = 2.025 / np.cos(angles)
     for _ in range(5):

@@ -146,12 +146,12 @@ def map_distance_errors(grid: OccupancyGrid, world_map: WorldMap) -> dict[str, d
     """
     import numpy as np
 
-    from offboard.grid import OccupancyGrid as LogOddsGrid
+    from offboard.grid import GridMap
 
     data = _grid_arrays(grid).astype(np.float32)
     known = data >= 0
     p = np.clip(data / 100.0, 0.01, 0.99)
-    grid_core = LogOddsGrid(resolution_m=grid.resolution_m, initial_size_m=grid.resolution_m)
+    grid_core = GridMap(resolution_m=grid.resolution_m, initial_size_m=grid.resolution_m)
     grid_core.origin_xy_m = (grid.origin_x_m, grid.origin_y_m)
     grid_core.log_odds = np.where(known, np.log(p / (1.0 - p)), 0.0).astype(np.float32)
     grid_core.known = known

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from offboard.carmen import CarmenFormatError, read_scans
-from offboard.grid import OccupancyGrid
+from offboard.grid import GridMap
 from offboard.mapper import Mapper, MapperConfig, scan_to_points_xy
 from offboard.metrics import (
     absolute_trajectory_error_m,
@@ -156,8 +156,8 @@ def run_mapper_bench_log(
         PoseGraphMapper(cfg, graph) if loop_closure else Mapper(cfg)
     )
 
-    def new_grid() -> OccupancyGrid:
-        return OccupancyGrid(
+    def new_grid() -> GridMap:
+        return GridMap(
             resolution_m=grid_resolution_m,
             center_xy_m=(float(reference[0, 0]), float(reference[0, 1])),
             max_free_range_m=cfg.max_range_m,
