@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -94,6 +95,24 @@ class GridMap:
         self.known = np.zeros((n, n), dtype=bool)
         self.scans_integrated = 0
         self.version = 0
+
+    @classmethod
+    def from_export(cls, export: GridExport, **kwargs: Any) -> GridMap:
+        """A grid holding ``export``'s cells (-1 unknown, 0..100 occupancy) as log-odds,
+        clamped to ``[l_min, l_max]`` (a kept map reloads as certain free and occupied
+        cells); ``kwargs`` are the constructor's, ``resolution_m`` taken from the export."""
+        data = np.asarray(export.data)
+        if data.ndim != 2 or data.size == 0:
+            raise GridError(f"a grid export must be a non-empty 2-D array, got {data.shape}")
+        grid = cls(resolution_m=export.resolution_m, initial_size_m=export.resolution_m,
+                   **kwargs)
+        known = data >= 0
+        p = np.clip(data.astype(np.float64) / 100.0, 1e-6, 1.0 - 1e-6)
+        log_odds = np.clip(np.log(p / (1.0 - p)), grid.l_min, grid.l_max)
+        grid.log_odds = np.where(known, log_odds, 0.0).astype(np.float32)
+        grid.known = known.copy()
+        grid.origin_xy_m = (float(export.origin_xy_m[0]), float(export.origin_xy_m[1]))
+        return grid
 
     @property
     def shape(self) -> tuple[int, int]:

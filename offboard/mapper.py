@@ -149,8 +149,8 @@ def _to_se2(m: FloatArray) -> FloatArray:
 class Mapper:
     """Scan-to-map registration of planar scans seeded with wheel odometry.
 
-    The map frame coincides with the odometry frame at the first scan. Not thread-safe:
-    call :meth:`process` from one worker.
+    The map frame coincides with the odometry frame at the first scan, unless :meth:`seed`
+    started it in a kept map. Not thread-safe: call :meth:`process` from one worker.
     """
 
     def __init__(self, config: MapperConfig | None = None) -> None:
@@ -176,7 +176,54 @@ class Mapper:
         )
         self._last_pose: FloatArray | None = None
         self._last_odom: FloatArray | None = None
+        self._start_pose: FloatArray | None = None
+        self.frozen = False
+        """True: scans are registered against the seeded map only, which never changes."""
         self.scans_processed = 0
+
+    def seed(self, map_points_xy: ArrayLike, start_pose_xyyaw: ArrayLike, *,
+             frozen: bool = False) -> None:
+        """Start in an existing map instead of an empty one (call before the first scan).
+
+        Args:
+            map_points_xy: ``(N, 2)`` points of the map, map frame (metres).
+            start_pose_xyyaw: the robot's map-frame pose at the first scan (the first scan
+                is registered from there, so this need only be close).
+            frozen: register every scan against these points only and never add to them
+                (localisation in a kept map); False keeps mapping from them.
+
+        Raises:
+            MapperError: after the first scan, or non-finite input.
+        """
+        if self._last_pose is not None:
+            raise MapperError("seed the mapper before its first scan")
+        pts = np.asarray(map_points_xy, dtype=np.float64)
+        start = np.asarray(start_pose_xyyaw, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
+            raise MapperError(f"map points must be finite (N, 2), got shape {pts.shape}")
+        if start.shape != (3,) or not np.all(np.isfinite(start)):
+            raise MapperError(f"start pose must be 3 finite numbers, got {start!r}")
+        cfg, kiss = self.config, self._kiss
+        if frozen:
+            # Nothing is ever forgotten: the whole map stays the registration target.
+            self._fine_map = kiss._VoxelHashMap(cfg.voxel_size_m, 1e9, cfg.max_points_per_voxel)
+            if cfg.coarse_voxel_size_m is not None:
+                self._coarse_map = kiss._VoxelHashMap(cfg.coarse_voxel_size_m, 1e9,
+                                                      cfg.max_points_per_voxel)
+        # kiss-icp forgets points far from the pose an update is made at: add the map as
+        # seen from the start pose, so what is kept is the map around the robot.
+        local = se2_compose(se2_inverse(start), np.column_stack([pts, np.zeros(len(pts))]))
+        pts3 = np.zeros((len(pts), 3))
+        pts3[:, :2] = local[:, :2]
+        pose_m = _to_matrix(start)
+        if len(pts3):
+            vec = kiss._Vector3dVector
+            self._fine_map._update(vec(self._downsample(pts3, 0.5 * cfg.voxel_size_m)), pose_m)
+            if self._coarse_map is not None and cfg.coarse_voxel_size_m is not None:
+                self._coarse_map._update(
+                    vec(self._downsample(pts3, 0.5 * cfg.coarse_voxel_size_m)), pose_m)
+        self._start_pose = start.copy()
+        self.frozen = frozen
 
     @property
     def pose_xyyaw(self) -> tuple[float, float, float] | None:
@@ -241,14 +288,15 @@ class Mapper:
         )
 
         if self._last_pose is None or self._last_odom is None:
-            guess = odom.copy()
+            guess = odom.copy() if self._start_pose is None else self._start_pose.copy()
         else:
             guess = se2_compose(self._last_pose, se2_between(self._last_odom, odom))
         adaptive_m = float(self._threshold._compute_threshold())
         threshold_m = cfg.fixed_threshold_m or adaptive_m
         registered = False
         pose = guess
-        if self._last_pose is not None and len(source) >= cfg.min_points:
+        has_map = self._last_pose is not None or self._start_pose is not None
+        if has_map and len(source) >= cfg.min_points:
             if self._coarse_map is not None and cfg.coarse_voxel_size_m is not None:
                 coarse_source = self._downsample(fine_frame, cfg.coarse_voxel_size_m)
                 coarse_m = max(cfg.coarse_voxel_size_m, adaptive_m)
@@ -258,7 +306,7 @@ class Mapper:
             deviation = se2_between(guess, pose)
             self._threshold._update_model_deviation(_to_matrix(deviation))
         pose_m = _to_matrix(pose)
-        if len(fine_frame):
+        if len(fine_frame) and not self.frozen:
             self._fine_map._update(self._kiss._Vector3dVector(fine_frame), pose_m)
             if self._coarse_map is not None and cfg.coarse_voxel_size_m is not None:
                 coarse_frame = self._downsample(fine_frame, 0.5 * cfg.coarse_voxel_size_m)

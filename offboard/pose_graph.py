@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from enum import IntEnum
 from typing import Any
 
 import numpy as np
@@ -48,6 +49,8 @@ from offboard.metrics import se2_between, se2_compose, se2_inverse, wrap_angle_r
 
 __all__ = [
     "CorrectionLimiter",
+    "Edge",
+    "EdgeKind",
     "Keyframe",
     "LoopClosureStats",
     "PoseGraphConfig",
@@ -126,6 +129,28 @@ class LoopClosureStats:
     rejected: int = 0
 
 
+class EdgeKind(IntEnum):
+    """What a pose graph edge was made from (its noise model follows from it)."""
+
+    REGISTRATION = 0
+    """The front end's relative motion between consecutive keyframes (Huber kernel)."""
+    ODOMETRY = 1
+    """The wheel odometry's relative motion between consecutive keyframes (Gaussian)."""
+    LOOP = 2
+    """A verified loop closure, or the link of a loaded map's first new keyframe (Cauchy)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Edge:
+    """One Pose2 factor of the graph: ``rel`` is keyframe ``j`` seen from keyframe ``i``."""
+
+    i: int
+    j: int
+    rel: FloatArray
+    sigmas: FloatArray
+    kind: EdgeKind
+
+
 @dataclass
 class Keyframe:
     """One graph node: the scan's points (robot frame) and the poses it was made with."""
@@ -173,6 +198,8 @@ class PoseGraphMapper:
         self.keyframes: list[Keyframe] = []
         self.loops: list[tuple[int, int, FloatArray]] = []
         """Accepted loop edges: (older keyframe, newer keyframe, relative pose older → newer)."""
+        self.edges: list[Edge] = []
+        """Every factor between keyframes, in the order added (what a saved map keeps)."""
         self._poses: FloatArray = np.zeros((0, 3))
         self._travel: FloatArray = np.zeros(0)
         self._stats = LoopClosureStats()
@@ -183,6 +210,67 @@ class PoseGraphMapper:
         self._last_loop_travel_m = 0.0
         self.scans_processed = 0
         self.optimisations = 0
+        self.loaded_keyframes = 0
+        """Keyframes that came from a kept map (:meth:`load`); the new ones follow them."""
+        self._anchor_pending = False
+
+    def load(self, poses: ArrayLike, travel_m: ArrayLike,
+             points_xy: list[NDArray[np.float32]], edges: list[Edge],
+             start_pose_xyyaw: ArrayLike) -> None:
+        """Start from a kept map's graph (call before the first scan).
+
+        The saved keyframes (optimised ``poses``, map frame; ``points_xy`` in each keyframe's
+        frame) and ``edges`` become the graph, keyframe 0 held by a prior as when it was
+        built; the front end is seeded with the map's points around ``start_pose_xyyaw`` (the
+        robot's map pose at the first scan). The first new keyframe is tied to the nearest
+        loaded one by a loop-kind edge from its registered pose, and the travel counter
+        continues past ``loop_min_travel_m`` so that every loaded keyframe is a loop
+        candidate at once.
+
+        Raises:
+            MapperError: after the first scan, or inconsistent arrays.
+        """
+        if self.keyframes or self.scans_processed:
+            raise MapperError("load a kept map before the first scan")
+        p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+        travel = np.asarray(travel_m, dtype=np.float64).reshape(-1)
+        if len(p) == 0 or len(travel) != len(p) or len(points_xy) != len(p):
+            raise MapperError(f"a kept map needs as many poses ({len(p)}), travels "
+                              f"({len(travel)}) and point sets ({len(points_xy)}), at least one")
+        gt = self._gt
+        for k, (pose, pts) in enumerate(zip(p, points_xy, strict=True)):
+            self.keyframes.append(Keyframe(index=k, scan_index=-1, points_xy=pts,
+                                           front_pose=pose.copy(), odom_pose=pose.copy(),
+                                           travel_m=float(travel[k])))
+            self._pending_values.insert(k, gt.Pose2(*pose))
+        self._pending_graph.add(gt.PriorFactorPose2(0, gt.Pose2(*p[0]),
+                                                    gt.noiseModel.Isotropic.Sigma(3, 1e-6)))
+        for edge in edges:
+            if not (0 <= edge.i < len(p) and 0 <= edge.j < len(p)):
+                raise MapperError(f"edge {edge.i} -> {edge.j} names a keyframe outside 0..{len(p) - 1}")
+            self._add_edge(edge)
+        self._poses = p.copy()
+        self._travel = travel.copy()
+        self._pending_keys = list(range(len(p)))
+        self._flush(read_all=True)
+        self._travel_m = float(travel.max()) + self.graph_config.loop_min_travel_m
+        self._last_loop_travel_m = self._travel_m
+        self.loaded_keyframes = len(p)
+        self._anchor_pending = True
+        world = self.map_points_xy()
+        self.front.seed(world, start_pose_xyyaw)
+
+    def map_points_xy(self) -> FloatArray:
+        """Every keyframe's points on its optimised pose, ``(N, 2)`` map frame (metres)."""
+        chunks = []
+        for pose, kf in zip(self._poses, self.keyframes, strict=True):
+            if not len(kf.points_xy):
+                continue
+            pts = kf.points_xy.astype(np.float64)
+            c, s = math.cos(pose[2]), math.sin(pose[2])
+            chunks.append(np.column_stack([pose[0] + c * pts[:, 0] - s * pts[:, 1],
+                                           pose[1] + s * pts[:, 0] + c * pts[:, 1]]))
+        return np.vstack(chunks) if chunks else np.zeros((0, 2))
 
     # -- accessors --------------------------------------------------------------------------
 
@@ -261,19 +349,25 @@ class PoseGraphMapper:
             guess = front.copy()
             graph.add(gt.PriorFactorPose2(0, gt.Pose2(*guess),
                                           gt.noiseModel.Isotropic.Sigma(3, 1e-6)))
+        elif self._anchor_pending:
+            # The first keyframe in a kept map: tied to the nearest loaded keyframe by its
+            # registration in that map (the wheel odometry knows nothing of the old frame).
+            self._anchor_pending = False
+            d = np.hypot(*(self._poses[:, :2] - front[:2]).T)
+            near = int(np.argmin(d))
+            self._add_edge(Edge(near, kf.index, se2_between(self._poses[near], front),
+                                np.array([cfg.loop_sigma_xy_m, cfg.loop_sigma_xy_m,
+                                          cfg.loop_sigma_yaw_rad]), EdgeKind.LOOP))
+            guess = front.copy()
         else:
             prev = self.keyframes[-1]
             reg = se2_between(prev.front_pose, front)
-            reg_noise = gt.noiseModel.Robust.Create(
-                gt.noiseModel.mEstimator.Huber.Create(cfg.registration_huber),
-                gt.noiseModel.Diagonal.Sigmas(np.array([
-                    cfg.registration_sigma_xy_m, cfg.registration_sigma_xy_m,
-                    cfg.registration_sigma_yaw_rad])),
-            )
-            graph.add(gt.BetweenFactorPose2(prev.index, kf.index, gt.Pose2(*reg), reg_noise))
+            self._add_edge(Edge(prev.index, kf.index, reg, np.array([
+                cfg.registration_sigma_xy_m, cfg.registration_sigma_xy_m,
+                cfg.registration_sigma_yaw_rad]), EdgeKind.REGISTRATION))
             wheel = se2_between(prev.odom_pose, odom)
-            odom_noise = gt.noiseModel.Diagonal.Sigmas(np.sqrt(self._odom_var))
-            graph.add(gt.BetweenFactorPose2(prev.index, kf.index, gt.Pose2(*wheel), odom_noise))
+            self._add_edge(Edge(prev.index, kf.index, wheel, np.sqrt(self._odom_var),
+                                EdgeKind.ODOMETRY))
             guess = se2_compose(self._poses[prev.index], reg)
         values.insert(kf.index, gt.Pose2(*guess))
         self._odom_var = np.zeros(3)
@@ -283,12 +377,9 @@ class PoseGraphMapper:
         loop = self._find_loop(kf) if cfg.loop_closure else None
         if loop is not None:
             j, rel = loop
-            loop_noise = gt.noiseModel.Robust.Create(
-                gt.noiseModel.mEstimator.Cauchy.Create(cfg.loop_cauchy),
-                gt.noiseModel.Diagonal.Sigmas(np.array([
-                    cfg.loop_sigma_xy_m, cfg.loop_sigma_xy_m, cfg.loop_sigma_yaw_rad])),
-            )
-            graph.add(gt.BetweenFactorPose2(j, kf.index, gt.Pose2(*rel), loop_noise))
+            self._add_edge(Edge(j, kf.index, rel, np.array([
+                cfg.loop_sigma_xy_m, cfg.loop_sigma_xy_m, cfg.loop_sigma_yaw_rad]),
+                EdgeKind.LOOP))
             kf.edges_to.append(j)
             self.loops.append((j, kf.index, rel))
         self._pending_keys.append(kf.index)
@@ -296,6 +387,21 @@ class PoseGraphMapper:
             self._last_loop_travel_m = kf.travel_m
         if loop is not None or len(self._pending_keys) >= cfg.isam_batch:
             self._flush(read_all=loop is not None)
+
+    def _add_edge(self, edge: Edge) -> None:
+        gt, cfg = self._gt, self.graph_config
+        gaussian = gt.noiseModel.Diagonal.Sigmas(np.asarray(edge.sigmas, dtype=np.float64))
+        if edge.kind is EdgeKind.REGISTRATION:
+            noise = gt.noiseModel.Robust.Create(
+                gt.noiseModel.mEstimator.Huber.Create(cfg.registration_huber), gaussian)
+        elif edge.kind is EdgeKind.LOOP:
+            noise = gt.noiseModel.Robust.Create(
+                gt.noiseModel.mEstimator.Cauchy.Create(cfg.loop_cauchy), gaussian)
+        else:
+            noise = gaussian
+        self._pending_graph.add(gt.BetweenFactorPose2(edge.i, edge.j, gt.Pose2(*edge.rel),
+                                                      noise))
+        self.edges.append(edge)
 
     def flush(self) -> None:
         """Optimise the keyframes still waiting for their batch (see ``isam_batch``)."""
