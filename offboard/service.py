@@ -32,7 +32,9 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path as PathType
 from typing import Any, Literal
+from urllib.parse import unquote
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,7 +45,7 @@ from offboard.localize import Localisation, MapMatcher
 from offboard.mapper import Mapper, MapperConfig, MapperError, MapperResult
 from offboard.planner import Planner, PlannerConfig, is_path_blocked
 from offboard.pose_graph import CorrectionLimiter, PoseGraphMapper
-from offboard.saved_map import KeyframeScan, SavedMap
+from offboard.saved_map import KeyframeScan, SavedMap, SavedMapError, load_saved_map, save_map
 from offboard.settings import OffboardSettings
 from protocols.geometry import compose, relative
 from protocols.keys import fleet_key, robot_key
@@ -69,6 +71,18 @@ FloatPose = tuple[float, float, float]
 _TRAJECTORY_CAPACITY = 200_000
 
 
+_SAVE_TIMEOUT_S = 20.0
+"""How long a map_save query waits for the mapper thread to write the folder."""
+
+
+@dataclass
+class _SaveRequest:
+    path: PathType
+    overwrite: bool
+    done: threading.Event = field(default_factory=threading.Event)
+    error: str = ""
+
+
 @dataclass
 class OffboardStats:
     """Counters of one service run (a snapshot is returned by :attr:`OffboardService.stats`)."""
@@ -78,6 +92,12 @@ class OffboardStats:
     """Scans the mapper never saw: dropped by the ring when full, or skipped when behind."""
     scans_rejected: int = 0
     """Scans the mapper or the grid refused (bad shapes, non-finite poses)."""
+    scans_unlocalised: int = 0
+    """Scans that came while the leader was not localised in the kept map (not mapped)."""
+    localisation: dict[str, Any] = field(default_factory=dict)
+    """With a kept map: how the leader was localised in it (pose, score, runner_up,
+    hypotheses, attempts); empty until it is."""
+    maps_saved: int = 0
     corrections_published: int = 0
     grids_published: int = 0
     plans_published: int = 0
@@ -343,13 +363,27 @@ class OffboardService:
         self._plan_key = fleet_key(fleet, "plan")
         self._goals_key = fleet_key(fleet, "goals")
         self._status_key = fleet_key(fleet, "goal_status")
+        self._save_key = fleet_key(fleet, "offboard/map_save")
         ms, ps = settings.mapper, settings.planner
+        saved = load_saved_map(settings.map) if settings.map is not None else None
         self.core = MappingCore(resolution_m=ms.resolution_m, voxel_size_m=ms.voxel_size_m,
                                 sensor_mount_x_m=ms.sensor_mount_x_m,
                                 loop_closure=ms.loop_closure,
                                 rebuild_period_s=ms.rebuild_period_s,
                                 correction_max_speed_mps=ms.correction_max_speed_mps,
-                                correction_max_yaw_rate_radps=ms.correction_max_yaw_rate_radps)
+                                correction_max_yaw_rate_radps=ms.correction_max_yaw_rate_radps,
+                                saved=saved, mode=settings.mode,
+                                start_pose=settings.start_pose,
+                                relocalise_period_s=settings.relocalise_period_s)
+        if saved is not None:
+            log.info("kept map %s: %d keyframes, %dx%d grid; mode %s, start %s",
+                     settings.map, saved.keyframe_count, *saved.grid.shape, settings.mode,
+                     settings.start_pose or "unknown (global search)")
+        self._localised = threading.Event()
+        if self.core.localised:
+            self._localised.set()
+        self._save_requests: collections.deque[_SaveRequest] = collections.deque()
+        self._last_localisation_error = ""
         self._planner = Planner(PlannerConfig(robot_radius_m=ps.robot_radius_m,
                                               inflation_margin_m=ps.inflation_margin_m))
         self._lock = threading.Lock()
@@ -380,6 +414,14 @@ class OffboardService:
         self._poses = bus.subscribe_latest(self._pose_key, PoseEstimate)
         self._subs.append(bus.subscribe(self._goals_key, GoalList, self._on_goals))
         self._subs.append(bus.serve(self._map_key, self._on_map_query))
+        self._subs.append(bus.serve(self._save_key, self._on_save_query))
+        if self.core.saved is not None:
+            # The kept map is there before the first scan: published, and planned on.
+            export = self.core.grid.export()
+            with self._wake:
+                self._snapshot = export
+                self._snapshot_version += 1
+            self._publish_grid(export)
         self._stop.clear()
         for name, target in (("offboard-mapper", self._mapper_loop),
                              ("offboard-planner", self._planner_loop)):
@@ -422,8 +464,9 @@ class OffboardService:
         """A snapshot of the counters."""
         with self._lock:
             snap = OffboardStats(**{k: v for k, v in self._stats.__dict__.items()
-                                    if k != "goal_events"})
+                                    if k not in ("goal_events", "localisation")})
             snap.goal_events = list(self._stats.goal_events)
+            snap.localisation = dict(self._stats.localisation)
             if self._ring is not None:
                 snap.scans_skipped += self._ring.dropped
             return snap
@@ -464,6 +507,53 @@ class OffboardService:
         grid = self.latest_grid()
         return [] if grid is None else [(self._map_key, grid)]
 
+    def _on_save_query(self, key: str, params: dict[str, str]) -> list[tuple[str, GoalStatus]]:
+        """``offboard/map_save?path=P[;overwrite=1]``: the mapper thread writes the map."""
+        path = unquote(params.get("path", ""))
+        if not path or not PathType(path).is_absolute():
+            return [(self._save_key, self._save_reply(False, f"the folder must be an absolute "
+                                                             f"path, got {path!r}"))]
+        request = _SaveRequest(PathType(path), params.get("overwrite", "") in ("1", "true"))
+        with self._lock:
+            self._save_requests.append(request)
+        if not request.done.wait(_SAVE_TIMEOUT_S):
+            return [(self._save_key, self._save_reply(False, "the mapper did not save within "
+                                                             f"{_SAVE_TIMEOUT_S:g} s"))]
+        return [(self._save_key, self._save_reply(request.error == "", request.error
+                                                  or str(request.path)))]
+
+    def _save_reply(self, ok: bool, reason: str) -> GoalStatus:
+        return GoalStatus(goal_name="map_save",
+                          state=GoalState.REACHED if ok else GoalState.UNREACHABLE,
+                          reason=reason[:256], sender=self._bus.node_id)
+
+    def save_map(self, folder: str | PathType, *, overwrite: bool = False) -> PathType:
+        """Write the map as a kept-map folder (call from the mapper thread, or when stopped).
+
+        Raises:
+            MapperError, SavedMapError: nothing to save, or the folder cannot be written.
+        """
+        saved = self.core.saved_map(source=f"convoy offboard, fleet {self.settings.fleet}, "
+                                           f"leader {self.settings.leader}")
+        out = save_map(saved, folder, overwrite=overwrite)
+        with self._lock:
+            self._stats.maps_saved += 1
+        log.info("map saved to %s (%d keyframes)", out, saved.keyframe_count)
+        return out
+
+    def _serve_save_requests(self) -> None:
+        while True:
+            with self._lock:
+                if not self._save_requests:
+                    return
+                request = self._save_requests.popleft()
+            try:
+                request.path = self.save_map(request.path, overwrite=request.overwrite)
+            except (MapperError, SavedMapError) as exc:
+                request.error = str(exc)
+                log.warning("map not saved: %s", exc)
+            request.done.set()
+
     # -- mapper thread ----------------------------------------------------------------------
 
     def _mapper_loop(self) -> None:
@@ -473,6 +563,7 @@ class OffboardService:
         next_snapshot_s = 0.0
         next_map_s = 0.0
         while not self._stop.is_set():
+            self._serve_save_requests()
             rec = ring.recv(timeout_s=0.1)
             if rec is None:
                 continue
@@ -499,6 +590,13 @@ class OffboardService:
         t0 = time.perf_counter()
         try:
             result = self.core.process(scan)
+        except LocalisationError as exc:
+            with self._lock:
+                self._stats.scans_unlocalised += 1
+            if "next attempt" not in str(exc) and str(exc) != self._last_localisation_error:
+                log.error("%s; the planner waits (no plan, no correction)", exc)
+            self._last_localisation_error = str(exc)
+            return
         except (MapperError, GridError) as exc:
             with self._lock:
                 self._stats.scans_rejected += 1
@@ -511,6 +609,14 @@ class OffboardService:
         ))
         x, y, yaw = result.pose_xyyaw
         self.trajectory.append((scan.stamp_ns, x, y, yaw))
+        if not self._localised.is_set():
+            loc = self.core.localisation
+            with self._lock:
+                self._stats.localisation = {} if loc is None else {
+                    "pose": [round(v, 4) for v in loc.pose_xyyaw], "score": round(loc.score, 3),
+                    "runner_up": round(loc.runner_up, 3), "hypotheses": loc.hypotheses,
+                    "attempts": self.core.localisation_attempts}
+            self._localised.set()
         with self._lock:
             self._stats.scans_processed += 1
             self._stats.corrections_published += 1
@@ -582,8 +688,10 @@ class OffboardService:
             if goal is None:
                 self._publish_path(np.zeros((0, 2)), "")
                 continue
-            if xy is None:
-                continue  # no fresh leader pose: let the plan age, the leader slows and stops
+            if xy is None or not self._localised.is_set():
+                # No fresh leader pose, or not yet localised in the kept map (the pose is
+                # not in its frame): let the plan age, the leader slows and stops.
+                continue
             grid = snapshot if snapshot is not None else GridExport(
                 data=np.full((1, 1), -1, dtype=np.int8), origin_xy_m=(xy[0], xy[1]),
                 resolution_m=self.settings.mapper.resolution_m)

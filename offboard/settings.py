@@ -15,11 +15,20 @@ unknown keys are errors naming the key and the file)::
     [planner]
     robot_radius_m = 0.1
     replan_rate_hz = 2.0
+
+A kept map (``convoy map save NAME``, docs/mapping.md) is loaded with::
+
+    map = "maps/lab"            # the folder; relative paths from the working directory
+    mode = "localize"           # or "map": keep mapping, extending it
+    start_pose = [2.4, 0.6, 0.0]  # the leader's map pose at its first scan; unset: search
 """
 
 from __future__ import annotations
 
-from pydantic import Field
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
 
 from convoy_runtime.engine.config import ProcessSettings, RobotId, Section
 
@@ -83,5 +92,36 @@ class OffboardSettings(ProcessSettings):
     """The offboard mapper and planner for the fleet's leader (``convoy offboard``)."""
 
     leader: RobotId = Field("r0", description="Robot id of the leader whose scans are mapped.")
+    map: Path | None = Field(
+        None, description="A kept map's folder (convoy map save) to start in; unset: start "
+        "with an empty map.",
+    )
+    mode: Literal["map", "localize"] = Field(
+        "map", description="With a kept map: 'map' keeps mapping, extending it (needs "
+        "[mapper] loop_closure); 'localize' only localises the leader in it, unchanged.",
+    )
+    start_pose: tuple[float, float, float] | None = Field(
+        None, description="With a kept map: the leader's map pose [x_m, y_m, yaw_rad] at its "
+        "first scan, refined by registration; unset: searched for in the whole map.",
+    )
+    relocalise_period_s: float = Field(
+        2.0, gt=0, le=60, description="Until the leader is localised in the kept map, a "
+        "new attempt this often (scan time).",
+    )
     mapper: MapperSettings = Field(default_factory=MapperSettings)
     planner: PlannerSettings = Field(default_factory=PlannerSettings)
+
+    @field_validator("start_pose")
+    @classmethod
+    def _finite_start(cls, value: tuple[float, float, float] | None
+                      ) -> tuple[float, float, float] | None:
+        if value is not None and not all(abs(v) < 1e6 for v in value):
+            raise ValueError("start_pose must be three finite numbers [x_m, y_m, yaw_rad]")
+        return value
+
+    @model_validator(mode="after")
+    def _map_mode_needs_the_graph(self) -> OffboardSettings:
+        if self.map is not None and self.mode == "map" and not self.mapper.loop_closure:
+            raise ValueError("mode = 'map' extends the kept map's pose graph: it needs "
+                             "[mapper] loop_closure = true (or mode = 'localize')")
+        return self

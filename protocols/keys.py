@@ -150,6 +150,8 @@ FLEET_SUBJECTS: dict[str, KeySpec] = {
                 "viz, record, planner"),
         KeySpec("offboard/alive", "fleet", "liveliness", "token", QOS_CONTROL,
                 "offboard service", "status, leader agent"),
+        KeySpec("offboard/map_save", "fleet", "queryable", "on request", QOS_CONTROL,
+                "offboard service", "operator (convoy map save), demo"),
         KeySpec("world/alive", "fleet", "liveliness", "token", QOS_CONTROL, "world simulator",
                 "demo"),
     )

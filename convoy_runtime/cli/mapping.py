@@ -7,7 +7,7 @@ imported inside the commands only.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -18,8 +18,8 @@ from convoy_runtime.engine.errors import ConvoyError
 if TYPE_CHECKING:
     from protocols.messages import OccupancyGrid
 
-map_app = typer.Typer(help="Export the offboard mapper's map (ROS map_server files).",
-                      no_args_is_help=True)
+map_app = typer.Typer(help="Keep the offboard mapper's map (save) or export it (ROS "
+                           "map_server files).", no_args_is_help=True)
 app.add_typer(map_app, name="map", rich_help_panel="Operate")
 
 _FORMATS = ("ros",)
@@ -97,3 +97,69 @@ def export(
         fail(str(exc), code=3)
     typer.echo(f"wrote {pgm} and {yaml_path} ({grid.width}x{grid.height} cells at "
                f"{grid.resolution_m:g} m)")
+
+
+def request_map_save(bus: Any, fleet: str, folder: Path, *, overwrite: bool = False,
+                     timeout_s: float = 30.0) -> str:
+    """Ask the offboard service on ``bus`` to write its map into ``folder`` (a kept map).
+
+    Returns the folder it wrote. Raises:
+        ConvoyError: no service answered within ``timeout_s``, or it could not save (its
+            reason is the message).
+    """
+    from urllib.parse import quote
+
+    from protocols.keys import fleet_key
+    from protocols.messages import GoalState, GoalStatus
+
+    key = fleet_key(fleet, "offboard/map_save")
+    selector = f"{key}?path={quote(str(folder.resolve()), safe='/')}"
+    if overwrite:
+        selector += ";overwrite=1"
+    replies = bus.query(selector, GoalStatus, timeout_s=timeout_s)
+    if not replies:
+        raise ConvoyError(f"no answer on {key} within {timeout_s:g} s: is `convoy offboard` "
+                          f"running for fleet {fleet!r}?")
+    reply = replies[-1]
+    if reply.state is not GoalState.REACHED:
+        raise ConvoyError(f"the offboard service did not save the map: {reply.reason}")
+    return reply.reason
+
+
+@map_app.command("save")
+def save(
+    name: Annotated[Path, typer.Argument(help="The folder to write (on the offboard "
+                                              "service's machine; relative to here).")],
+    overwrite: Annotated[bool, typer.Option(help="Replace a map already in NAME.")] = False,
+    timeout: Annotated[float, typer.Option(min=0.1, help="Seconds to wait for the service "
+                                                          "to write it.")] = 30.0,
+    connect: ConnectOpt = None,
+    fleet: FleetOpt = None,
+    config: ConfigOpt = None,
+) -> None:
+    """Keep the running offboard service's map: its pose graph, keyframes and grid.
+
+    The service writes the folder NAME (manifest.json, graph.npz, keyframes.npz, map.pgm,
+    map.yaml; docs/mapping.md); a later `convoy offboard` started with `map = "NAME"` in its
+    config localises the leader in it (mode = "localize") or keeps extending it
+    (mode = "map"). NAME is resolved here and written by the service: on another machine,
+    give a path that exists there.
+
+    Examples:
+
+      convoy map save maps/lab
+
+      convoy map save maps/lab --overwrite
+
+      convoy demo --explore --map maps/lab      # plan on the kept map at once
+    """
+    try:
+        settings, bus = _connect(config, connect, fleet, "operator-map")
+        try:
+            written = request_map_save(bus, settings.fleet, name, overwrite=overwrite,
+                                       timeout_s=timeout)
+        finally:
+            bus.close()
+    except ConvoyError as exc:
+        fail(str(exc), code=3)
+    typer.echo(f"map saved to {written}")

@@ -1,0 +1,131 @@
+"""The offboard service with kept maps, on the in-memory bus: ``convoy map save``'s request
+writes the folder; a service started with ``map = PATH`` publishes the kept grid before any
+scan, localises the leader in it and corrects its pose into the map's frame; the config
+refuses what cannot work."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import pytest
+
+from convoy_runtime.cli.mapping import request_map_save
+from convoy_runtime.engine.bus.memory import MemoryBus, MemoryNetwork
+from convoy_runtime.engine.config import ConfigError, load_settings
+from convoy_runtime.engine.errors import ConvoyError
+from offboard.saved_map import load_saved_map
+from offboard.service import OffboardService
+from offboard.settings import OffboardSettings
+from protocols.geometry import compose, inverse
+from protocols.keys import fleet_key, robot_key
+from protocols.messages import GoalState, GoalStatus, MapCorrection, OccupancyGrid
+from tests.conftest import wait_until
+from tests.room_scans import room_scans, route_poses
+
+pytest.importorskip("kiss_icp")
+pytest.importorskip("gtsam")
+pytestmark = pytest.mark.timeout(120)
+
+FLEET = "t"
+
+
+def _feed(bus: MemoryBus, service: OffboardService, scans: list, *, timeout_s: float = 60.0
+          ) -> None:
+    """Publish the scans one at a time, each once the mapper has taken the previous one."""
+    key = robot_key(FLEET, "r0", "scan")
+
+    def taken() -> int:
+        st = service.stats
+        return st.scans_processed + st.scans_unlocalised + st.scans_rejected
+
+    for scan in scans:
+        seen = taken()
+        bus.publish(key, scan)
+        assert wait_until(lambda: taken() > seen, timeout_s=timeout_s)  # noqa: B023
+
+
+@pytest.fixture(scope="module")
+def kept_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    net = MemoryNetwork()
+    operator = MemoryBus("operator", net)
+    service = OffboardService(OffboardSettings(fleet=FLEET), bus=MemoryBus("offboard", net))
+    folder = tmp_path_factory.mktemp("kept") / "room"
+    with service:
+        with pytest.raises(ConvoyError, match="nothing mapped yet"):
+            request_map_save(operator, FLEET, folder, timeout_s=5.0)
+        _feed(operator, service, room_scans(route_poses(
+            [(2.4, 0.6), (5.0, 1.0), (5.0, 3.8), (1.0, 4.0)], step_m=0.08)))
+        assert request_map_save(operator, FLEET, folder, timeout_s=10.0) == str(folder)
+        with pytest.raises(ConvoyError, match="exists and is not an empty folder"):
+            request_map_save(operator, FLEET, folder, timeout_s=10.0)
+        assert request_map_save(operator, FLEET, folder, overwrite=True, timeout_s=10.0)
+        assert service.stats.maps_saved == 2
+    return folder
+
+
+def test_the_service_saves_its_graph_and_grid(kept_folder: Path) -> None:
+    saved = load_saved_map(kept_folder)
+    assert saved.keyframe_count > 10 and len(saved.edges) >= 2 * (saved.keyframe_count - 1)
+    assert (saved.grid.data == 100).sum() > 200  # the room's walls
+
+
+def test_a_relative_folder_is_refused(memory_network: MemoryNetwork) -> None:
+    service = OffboardService(OffboardSettings(fleet=FLEET),
+                              bus=MemoryBus("offboard", memory_network))
+    with service:
+        reply = MemoryBus("operator", memory_network).query(
+            fleet_key(FLEET, "offboard/map_save") + "?path=maps/lab", GoalStatus, timeout_s=5.0)
+    assert reply and reply[0].state is GoalState.UNREACHABLE
+    assert "absolute path" in reply[0].reason
+
+
+def test_a_loaded_service_localises_the_leader_in_the_kept_map(
+        kept_folder: Path, memory_network: MemoryNetwork) -> None:
+    operator = MemoryBus("operator", memory_network)
+    corrections: list[MapCorrection] = []
+    operator.subscribe(robot_key(FLEET, "r0", "correction"), MapCorrection,
+                       lambda rec: corrections.append(rec.msg))
+    settings = OffboardSettings(fleet=FLEET, map=kept_folder, mode="localize")
+    service = OffboardService(settings, bus=MemoryBus("offboard", memory_network))
+    truth = route_poses([(4.0, 3.0), (1.5, 3.6)], step_m=0.05)
+    odom_origin = (0.0, 0.0, 0.0)
+    scans = room_scans(truth, odom_origin=odom_origin, seed=2)
+    with service:
+        # The kept grid is served before the leader has sent a scan.
+        grids = operator.query(fleet_key(FLEET, "map"), OccupancyGrid, timeout_s=5.0)
+        assert grids and grids[0].width > 50
+        _feed(operator, service, scans)
+        stats = service.stats
+    assert stats.scans_processed == len(scans) and stats.scans_unlocalised == 0
+    assert stats.localisation["hypotheses"] > 50 and stats.localisation["score"] >= 0.6
+    # The correction takes the odometry's frame (origin where the robot started) into the
+    # map's: map_from_odom ≈ truth[0] ∘ odom_origin⁻¹.
+    assert wait_until(lambda: len(corrections) >= len(scans), timeout_s=5.0)
+    want = compose(truth[0], inverse(odom_origin))
+    last = corrections[-1].map_from_odom
+    assert math.hypot(last.x_m - want[0], last.y_m - want[1]) < 0.03
+    assert abs(last.yaw_rad - want[2]) < 0.02
+
+
+def test_the_config_names_what_cannot_work(tmp_path: Path) -> None:
+    path = tmp_path / "offboard.toml"
+    path.write_text('map = "maps/lab"\n[mapper]\nloop_closure = false\n')
+    with pytest.raises(ConfigError, match="loop_closure"):
+        load_settings(OffboardSettings, path)
+    path.write_text('map = "maps/lab"\nmode = "replay"\n')
+    with pytest.raises(ConfigError, match="mode"):
+        load_settings(OffboardSettings, path)
+    path.write_text('map = "maps/lab"\nstart_pose = [1.0, 2.0]\n')
+    with pytest.raises(ConfigError, match="start_pose"):
+        load_settings(OffboardSettings, path)
+
+
+def test_a_missing_map_stops_the_service_with_its_name(tmp_path: Path,
+                                                        memory_network: MemoryNetwork) -> None:
+    settings = OffboardSettings(fleet=FLEET, map=tmp_path / "nowhere", mode="localize")
+    t0 = time.monotonic()
+    with pytest.raises(ConvoyError, match="nowhere: no such map folder"):
+        OffboardService(settings, bus=MemoryBus("offboard", memory_network))
+    assert time.monotonic() - t0 < 5.0
