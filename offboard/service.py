@@ -34,7 +34,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path as PathType
 from typing import Any, Literal
-from urllib.parse import unquote
+from urllib.parse import quote, unquote
 
 import numpy as np
 from numpy.typing import NDArray
@@ -62,7 +62,15 @@ from protocols.messages import (
     PoseEstimate,
 )
 
-__all__ = ["MappingCore", "OffboardService", "OffboardStats", "grid_message", "run_offboard"]
+__all__ = [
+    "LocalisationError",
+    "MappingCore",
+    "OffboardService",
+    "OffboardStats",
+    "grid_message",
+    "request_map_save",
+    "run_offboard",
+]
 
 log = logging.getLogger("convoy.offboard")
 
@@ -768,6 +776,28 @@ class OffboardService:
             seq = self._stats.plans_published
         self._bus.publish(self._plan_key, Path(poses=tuple(poses), goal_name=goal_name[:64],
                                                seq=seq % 2**32, sender=self._bus.node_id))
+
+
+def request_map_save(bus: Bus, fleet: str, folder: PathType, *, overwrite: bool = False,
+                     timeout_s: float = 30.0) -> str:
+    """Ask the offboard service on ``bus`` to write its map into ``folder`` (a kept map).
+
+    Returns the folder it wrote. Raises:
+        MapperError: no service answered within ``timeout_s``, or it could not save (its
+            reason is the message).
+    """
+    key = fleet_key(fleet, "offboard/map_save")
+    selector = f"{key}?path={quote(str(folder.resolve()), safe='/')}"
+    if overwrite:
+        selector += ";overwrite=1"
+    replies = bus.query(selector, GoalStatus, timeout_s=timeout_s)
+    if not replies:
+        raise MapperError(f"no answer on {key} within {timeout_s:g} s: is `convoy offboard` "
+                          f"running for fleet {fleet!r}?")
+    reply = replies[-1]
+    if reply.state is not GoalState.REACHED:
+        raise MapperError(f"the offboard service did not save the map: {reply.reason}")
+    return reply.reason
 
 
 def run_offboard(settings: OffboardSettings, *, stop: threading.Event,

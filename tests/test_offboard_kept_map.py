@@ -6,22 +6,24 @@ refuses what cannot work."""
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from convoy_runtime.cli.mapping import request_map_save
+from convoy_runtime.engine.bus import Bus
 from convoy_runtime.engine.bus.memory import MemoryBus, MemoryNetwork
 from convoy_runtime.engine.config import ConfigError, load_settings
 from convoy_runtime.engine.errors import ConvoyError
 from offboard.saved_map import load_saved_map
-from offboard.service import OffboardService
+from offboard.service import OffboardService, request_map_save
 from offboard.settings import OffboardSettings
 from protocols.geometry import compose, inverse
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import GoalState, GoalStatus, MapCorrection, OccupancyGrid
-from tests.conftest import wait_until
+from tests.conftest import RouterProcess, subprocess_env, wait_until, zenoh_settings
 from tests.room_scans import room_scans, route_poses
 
 pytest.importorskip("kiss_icp")
@@ -31,7 +33,7 @@ pytestmark = pytest.mark.timeout(120)
 FLEET = "t"
 
 
-def _feed(bus: MemoryBus, service: OffboardService, scans: list, *, timeout_s: float = 60.0
+def _feed(bus: Bus, service: OffboardService, scans: list, *, timeout_s: float = 60.0
           ) -> None:
     """Publish the scans one at a time, each once the mapper has taken the previous one."""
     key = robot_key(FLEET, "r0", "scan")
@@ -129,3 +131,37 @@ def test_a_missing_map_stops_the_service_with_its_name(tmp_path: Path,
     with pytest.raises(ConvoyError, match="nowhere: no such map folder"):
         OffboardService(settings, bus=MemoryBus("offboard", memory_network))
     assert time.monotonic() - t0 < 5.0
+
+
+@pytest.mark.integration
+def test_convoy_map_save_asks_the_running_service(router: RouterProcess,
+                                                  tmp_path: Path) -> None:
+    from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
+
+    service_bus = ZenohBus(zenoh_settings(router), node_id="offboard")
+    leader = ZenohBus(zenoh_settings(router), node_id="r0")
+    service = OffboardService(OffboardSettings(fleet=FLEET), bus=service_bus)
+    out = tmp_path / "maps" / "room"
+    try:
+        with service:
+            _feed(leader, service, room_scans(route_poses([(2.4, 0.6), (5.0, 1.0)], step_m=0.1)))
+
+            def convoy(*args: str) -> subprocess.CompletedProcess[str]:
+                return subprocess.run(
+                    [sys.executable, "-m", "convoy_runtime.cli.main", "map", "save", *args,
+                     "--connect", router.endpoint], capture_output=True, text=True,
+                    timeout=60, env=subprocess_env(), check=False, stdin=subprocess.DEVNULL)
+
+            done = convoy(str(out), "--fleet", FLEET)
+            assert done.returncode == 0, done.stderr
+            assert f"map saved to {out}" in done.stdout
+            assert load_saved_map(out).keyframe_count > 3
+            again = convoy(str(out), "--fleet", FLEET)
+            assert again.returncode == 3 and "--overwrite" not in again.stdout
+            assert "exists and is not an empty folder" in again.stderr, again.stderr
+            # Nobody serves fleet "other": the error names the key and what to start.
+            none = convoy(str(out), "--fleet", "other", "--timeout", "0.5")
+            assert none.returncode == 3 and "convoy offboard" in none.stderr, none.stderr
+    finally:
+        leader.close()
+        service_bus.close()

@@ -91,6 +91,11 @@ def demo(
         bool, typer.Option(help="The unknown room: the leader maps it and passes goals A-D "
                            "through the offboard service.")
     ] = False,
+    kept_map: Annotated[
+        Path | None, typer.Option("--map", help="--explore in a kept map (convoy map save, or "
+                                  "OUT/kept-map of an earlier run): localise in it and plan "
+                                  "the goals on it at once.")
+    ] = None,
     firmware: Annotated[
         bool, typer.Option(help="Every robot's board runs the Uno firmware in simavr "
                            "(needs gcc-avr, libsimavr-dev) instead of its Python model.")
@@ -119,6 +124,8 @@ def demo(
 
       convoy demo --explore        # map the unknown room, pass goals A-D
 
+      convoy demo --explore --map /tmp/run1/kept-map   # again, in the map kept by run 1
+
       convoy demo --firmware --headless   # the boards run the real firmware in simavr
       convoy demo --record --out /tmp/run1    # also /tmp/run1/run.mcap
     """
@@ -132,6 +139,8 @@ def demo(
         fail("choose one of --topology and --explore")
     if firmware and explore:
         fail("--firmware runs the course demo; --explore keeps the Python boards")
+    if kept_map is not None and not explore:
+        fail("--map is a kept map for --explore")
     if topology and followers < 3:
         fail("--topology needs at least 3 followers")
     opts = DemoOptions(followers=followers, duration_s=duration, headless=headless, out_dir=out,
@@ -145,7 +154,7 @@ def demo(
 
             report = run_explore(ExploreOptions(
                 followers=followers, out_dir=out, seed=seed, controller=controller,
-                headless=headless, record=record), stop=stop)
+                headless=headless, record=record, kept_map=kept_map), stop=stop)
         else:
             report = run_demo(opts, stop=stop)
     except (ConvoyError, RuntimeError) as exc:

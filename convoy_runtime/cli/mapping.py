@@ -7,7 +7,7 @@ imported inside the commands only.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -99,33 +99,6 @@ def export(
                f"{grid.resolution_m:g} m)")
 
 
-def request_map_save(bus: Any, fleet: str, folder: Path, *, overwrite: bool = False,
-                     timeout_s: float = 30.0) -> str:
-    """Ask the offboard service on ``bus`` to write its map into ``folder`` (a kept map).
-
-    Returns the folder it wrote. Raises:
-        ConvoyError: no service answered within ``timeout_s``, or it could not save (its
-            reason is the message).
-    """
-    from urllib.parse import quote
-
-    from protocols.keys import fleet_key
-    from protocols.messages import GoalState, GoalStatus
-
-    key = fleet_key(fleet, "offboard/map_save")
-    selector = f"{key}?path={quote(str(folder.resolve()), safe='/')}"
-    if overwrite:
-        selector += ";overwrite=1"
-    replies = bus.query(selector, GoalStatus, timeout_s=timeout_s)
-    if not replies:
-        raise ConvoyError(f"no answer on {key} within {timeout_s:g} s: is `convoy offboard` "
-                          f"running for fleet {fleet!r}?")
-    reply = replies[-1]
-    if reply.state is not GoalState.REACHED:
-        raise ConvoyError(f"the offboard service did not save the map: {reply.reason}")
-    return reply.reason
-
-
 @map_app.command("save")
 def save(
     name: Annotated[Path, typer.Argument(help="The folder to write (on the offboard "
@@ -153,6 +126,8 @@ def save(
 
       convoy demo --explore --map maps/lab      # plan on the kept map at once
     """
+    from offboard.service import request_map_save
+
     try:
         settings, bus = _connect(config, connect, fleet, "operator-map")
         try:

@@ -9,7 +9,12 @@ The run ends when every goal is reported reached or unreachable (or at the time 
 writes, in the output folder, ``report.json`` (the convoy report plus ``goals_reached``,
 ``goal_events``, ``map_distance_errors``, ``mapper``), ``map.png``: the last occupancy grid
 with every robot's ground-truth path and the goals, like the paper's Fig. 8, and that grid as
-``map.pgm`` + ``map.yaml`` for ROS map_server (:mod:`offboard.ros_map`).
+``map.pgm`` + ``map.yaml`` for ROS map_server (:mod:`offboard.ros_map`), and the kept map
+(``convoy map save``) as ``kept-map/``. With ``--map SAVED`` (:attr:`ExploreOptions.kept_map`)
+the offboard service starts in that kept map, localise-only: the goals are planned on the
+whole room at once, nothing is explored; ``report.json``'s ``run`` compares the runs
+(``goals_s`` from the goals sent to the last one settled, ``leader_distance_m``,
+``replans_blocked``).
 
 Entry point: :func:`run_explore` (``convoy demo --explore`` calls it).
 """
@@ -79,11 +84,29 @@ class ExploreOptions:
     """The router's port when free, else a free one."""
     record: bool = False
     """Record the whole run into ``<out>/run.mcap``."""
+    kept_map: Path | None = None
+    """A kept map (``convoy map save``, or ``<out>/kept-map`` of an earlier run): the offboard
+    service localises the leader in it (``mode = "localize"``) and plans on it at once."""
+    kept_map_start_known: bool = True
+    """With ``kept_map``: the service is told the leader's start pose; False: it finds it by
+    the global search."""
+    save_map: bool = True
+    """Without ``kept_map``: keep the map at the end of the run in ``<out>/kept-map``."""
+
+    def offboard_overrides(self) -> dict[str, Any]:
+        """The offboard service's config beyond the fleet's: the kept map, if any."""
+        if self.kept_map is None:
+            return {}
+        out: dict[str, Any] = {"map": str(self.kept_map.resolve()), "mode": "localize"}
+        if self.kept_map_start_known:
+            out["start_pose"] = [self.start_xy_m[0], self.start_xy_m[1], 0.0]
+        return out
 
     def fleet_options(self) -> FleetOptions:
         """The fleet this demo starts: the leader with a scanner tracking the planner, the
         offboard service, the followers behind on a straight line."""
         return FleetOptions(
+            offboard_overrides=self.offboard_overrides(),
             followers=self.followers, controller=self.controller, delay_s=self.delay_s,
             fleet=self.fleet, seed=self.seed, map_file=self.map_name,
             start_x_m=self.start_xy_m[0], start_y_m=self.start_xy_m[1],
@@ -105,6 +128,10 @@ class _GoalView:
     """(goal name, state, reason) in arrival order."""
     grid: OccupancyGrid | None = None
     pose_errors_m: list[float] = field(default_factory=list)
+    goals_sent_s: float | None = None
+    """Monotonic time the goals went out."""
+    settled_s: float | None = None
+    """Monotonic time the last goal was settled."""
 
     def on_goal(self, rec: Any) -> None:
         m: GoalStatus = rec.msg
@@ -194,6 +221,10 @@ def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any
     console = Console()
     out_dir = opts.out_dir or Path.cwd() / f"convoy-explore-{datetime.now():%Y%m%d-%H%M%S}"
     world_map = load_map(shipped_maps().get(opts.map_name, Path(opts.map_name)))
+    if opts.kept_map is not None:
+        from offboard.saved_map import load_saved_map
+
+        load_saved_map(opts.kept_map)  # a broken kept map is named here, before any process
     goal_list = GoalList(goals=tuple(world_map.goal(n) for n in opts.goals), sender="operator")
     plan = plan_fleet(opts.fleet_options(), out_dir)
     ids = plan.robot_ids
@@ -216,6 +247,8 @@ def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any
         if display is not None:
             display.start()
         _drive(opts, fleet, seen, goal_list, display, console, stop, started)
+        if opts.kept_map is None and opts.save_map and "offboard" not in fleet.dead():
+            _keep_map(fleet, opts.fleet, out_dir / "kept-map", console)
     finally:
         if display is not None:
             display.stop()
@@ -223,12 +256,40 @@ def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any
         recorded = recording.close() if recording is not None else {}
     report = _finish(opts, ids, fleet.view, seen, world_map, out_dir, plan.offboard_stats_file,
                      time.monotonic() - started)
+    run = report["run"]
+    loc = report["mapper"].get("localisation") or {}
+    console.print(
+        f"goals {' '.join(report['goals_reached']) or 'none'} reached"
+        + (f" in {run['goals_s']:.1f} s" if run["goals_s"] is not None else "")
+        + (f"; the leader drove {run['leader_distance_m']:.2f} m"
+           if run["leader_distance_m"] is not None else "")
+        + f"; {run['replans_blocked']} replans for newly seen obstacles"
+        + (f"; in the kept map {run['kept_map']}" if run["kept_map"] else "")
+        + (f", localised at {100 * loc['score']:.0f} % of a scan after {loc['attempts']} "
+           f"attempt(s)" if loc else "")
+        + (f"; leader pose error {report['mapper']['leader_pose_error_rms_m']:.3f} m RMS"
+           if "leader_pose_error_rms_m" in report["mapper"] else ""),
+        highlight=False, markup=False, soft_wrap=True)
     figures = [out_dir / "map.png"] if (out_dir / "map.png").exists() else []
     page = write_demo_page(report, plan, figures, recorded,
                            title=f"convoy demo --explore — {out_dir.name}",
                            settings=_settings(opts))
     console.print(f"report: {page} ({out_dir / 'report.json'})", soft_wrap=True)
     return report
+
+
+def _keep_map(fleet: Fleet, fleet_id: str, folder: Path, console: Any) -> None:
+    """Ask the offboard service to keep its map in ``folder`` (as ``convoy map save``)."""
+    from offboard.service import request_map_save
+    from protocols.errors import ConvoyError
+
+    try:
+        written = request_map_save(fleet.bus, fleet_id, folder, overwrite=True, timeout_s=30.0)
+    except ConvoyError as exc:
+        log.warning("the map was not kept: %s", exc)
+        return
+    console.print(f"map kept in {written} (run again with --map {written})", soft_wrap=True,
+                  highlight=False, markup=False)
 
 
 def _drive(opts: ExploreOptions, fleet: Fleet, seen: _GoalView, goal_list: GoalList,
@@ -253,9 +314,11 @@ def _drive(opts: ExploreOptions, fleet: Fleet, seen: _GoalView, goal_list: GoalL
         if not goals_sent and len(states) == len(ids) and set(states.values()) <= ready:
             fleet.bus.publish(fleet_key(opts.fleet, "goals"), goal_list)
             goals_sent = True
+            seen.goals_sent_s = now
             log.info("goals sent: %s", " ".join(opts.goals))
         if goals_sent and set(opts.goals) <= done:
             settled_s = settled_s or now
+            seen.settled_s = settled_s
             if now - settled_s > _SETTLED_S:
                 return
         if now - started > opts.max_duration_s:
@@ -287,8 +350,9 @@ def _finish(opts: ExploreOptions, ids: list[str], view: FleetView, seen: _GoalVi
     if stats_path is not None and stats_path.exists():
         stats = json.loads(stats_path.read_text())
         mapper = {k: stats[k] for k in ("scans_processed", "scans_skipped", "scans_rejected",
-                                        "corrections_published", "grids_published",
-                                        "plans_published", "replans_blocked")}
+                                        "scans_unlocalised", "corrections_published",
+                                        "grids_published", "plans_published",
+                                        "replans_blocked", "localisation")}
         if stats["scans_processed"]:
             mapper["mapper_ms_per_scan"] = round(
                 1000.0 * stats["mapper_time_s"] / stats["scans_processed"], 2)
@@ -298,13 +362,21 @@ def _finish(opts: ExploreOptions, ids: list[str], view: FleetView, seen: _GoalVi
             math.sqrt(sum(e * e for e in errors_m) / len(errors_m)), 4)
         mapper["leader_pose_error_max_m"] = round(max(errors_m), 4)
     distance_errors = map_distance_errors(grid, world_map) if grid is not None else {}
+    goals_s = (round(seen.settled_s - seen.goals_sent_s, 2)
+               if seen.settled_s is not None and seen.goals_sent_s is not None else None)
+    leader_m = (round(tracks[ids[0]].distance_m, 3)
+                if ids[0] in tracks and tracks[ids[0]].t_s else None)
+    run = {"kept_map": str(opts.kept_map) if opts.kept_map is not None else None,
+           "goals_s": goals_s, "leader_distance_m": leader_m,
+           "replans_blocked": mapper.get("replans_blocked"),
+           "plans_published": mapper.get("plans_published")}
     report = build_report(
         tracks, ids, radius_m=ROBOT_RADIUS_M, collisions=collisions, duration_s=duration_s,
         extra={"demo": "explore", "map": world_map.name, "fleet": opts.fleet,
                "delay_s": opts.delay_s, "controller": opts.controller,
                "goals": list(opts.goals), "goals_reached": reached,
                "goal_events": [{"goal": n, "state": s, "reason": r} for n, s, r in events],
-               "map_distance_errors": distance_errors, "mapper": mapper},
+               "map_distance_errors": distance_errors, "mapper": mapper, "run": run},
     )
     write_report(report, out_dir)
     if grid is not None:
