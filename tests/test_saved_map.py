@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from offboard.mapper import MapperError
 from offboard.pose_graph import PoseGraphMapper
 from offboard.saved_map import (
     FORMAT_VERSION,
@@ -177,7 +178,7 @@ def test_a_scan_of_another_place_is_not_localised(kept: tuple[Path, MappingCore]
     with pytest.raises(LocalisationError, match="next attempt in"):
         core.process(lab[1])
     assert not core.localised and core.localisation_attempts == 1
-    with pytest.raises(Exception, match="not localised"):
+    with pytest.raises(MapperError, match="not localised"):
         core.saved_map()
 
 
@@ -197,5 +198,5 @@ def test_map_mode_extends_the_kept_map(kept: tuple[Path, MappingCore], tmp_path:
 
 
 def test_map_mode_needs_the_pose_graph(kept: tuple[Path, MappingCore]) -> None:
-    with pytest.raises(Exception, match="loop_closure"):
+    with pytest.raises(MapperError, match="loop_closure"):
         MappingCore(loop_closure=False, saved=load_saved_map(kept[0]), mode="map")
