@@ -153,7 +153,9 @@ class MappingCore:
     :class:`LocalisationError`). Then ``mode = "map"`` keeps mapping: the saved graph is
     loaded into the pose graph, the front end seeded with its points, new keyframes extend
     it and the grid takes the new scans; ``mode = "localize"`` registers every scan against
-    the kept map's points, which never change, and leaves the grid as loaded.
+    the kept map's points, which never change, and the kept map stays as loaded: the grid
+    (:attr:`grid`, planned on and published) starts as its grid and takes the live scans, so
+    that what moves is seen, but a save writes the kept map unchanged.
 
     Args:
         resolution_m: grid cell edge.
@@ -281,8 +283,9 @@ class MappingCore:
         mapper = self.mapper
         keyframes_before = len(mapper.keyframes) if isinstance(mapper, PoseGraphMapper) else 0
         result = mapper.process(pts, odom, stamp_s)
-        if self.saved is not None and self.mode == "localize":
-            return result  # the kept map is not changed
+        # In localize mode too: the grid the planner uses takes the live scans (what moves,
+        # such as the robots behind the leader, is avoided and clears again); the kept map
+        # itself (self.saved, what a save writes) is not changed.
         sensor = compose(result.pose_xyyaw, (mount, 0.0, 0.0))
         self.grid.integrate_ranges(sensor, ranges, angles, max_range_m=scan.range_max_m,
                                    min_range_m=scan.range_min_m, no_return=ranges <= 0.0)

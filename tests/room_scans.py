@@ -31,13 +31,15 @@ def route_poses(points: Sequence[tuple[float, float]], step_m: float = 0.02) -> 
 
 def room_scans(truth: Sequence[Pose], *, odom_origin: Pose | None = None,
                true_origin: Pose | None = None, noise_m: float = 0.01, seed: int = 0,
-               map_name: str = "room") -> list[LaserScan]:
+               map_name: str = "room",
+               circles: Sequence[tuple[float, float, float]] = ()) -> list[LaserScan]:
     """One scan per true pose. The odometry is exact but may be in its own frame: it reads
     ``odom_origin`` where the robot truly stands at ``true_origin`` (default: the first
-    pose); with no ``odom_origin`` it is the world frame."""
+    pose); with no ``odom_origin`` it is the world frame. ``circles`` (x, y, radius) are
+    bodies standing in the room besides the map's obstacles."""
     world = load_map(shipped_maps()[map_name])
     segments = [w.as_tuple() for w in world.walls]
-    circles = [c.as_tuple() for c in world.circles]
+    bodies = [c.as_tuple() for c in world.circles] + list(circles)
     sensor = scip.DEFAULT_PARAMETERS
     beams = [sensor.step_angle_rad(s) for s in range(sensor.first_step, sensor.last_step + 1)]
     rmax = sensor.max_range_mm / 1000.0
@@ -47,7 +49,7 @@ def room_scans(truth: Sequence[Pose], *, odom_origin: Pose | None = None,
     scans = []
     for i, (x, y, yaw) in enumerate(truth):
         r = np.asarray(cast_rays(x + MOUNT_X_M * math.cos(yaw), y + MOUNT_X_M * math.sin(yaw),
-                                 yaw, beams, segments, circles, rmax))
+                                 yaw, beams, segments, bodies, rmax))
         r = np.where(np.isfinite(r), r + rng.normal(0.0, noise_m, len(r)), 0.0)
         ox, oy, oyaw = compose(odom_at, relative(origin, (x, y, yaw)))
         scans.append(LaserScan(

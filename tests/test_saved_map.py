@@ -142,7 +142,6 @@ def _edit_npz(path: Path, drop: str = "", **arrays: np.ndarray) -> None:
 def test_localise_only_from_an_unknown_start(kept: tuple[Path, MappingCore]) -> None:
     saved = load_saved_map(kept[0])
     core = MappingCore(loop_closure=True, saved=saved, mode="localize")
-    before = core.grid.export().data.copy()
     scans, truth = _later_scans()
     errors = _run(core, scans, truth)
     loc = core.localisation
@@ -150,9 +149,32 @@ def test_localise_only_from_an_unknown_start(kept: tuple[Path, MappingCore]) -> 
     assert loc.score >= 0.6 and loc.runner_up < loc.score - 0.1
     rms = math.sqrt(float(np.mean(np.square(errors))))
     assert rms <= POSE_ERROR_RMS_M, (rms, max(errors))
-    # Nothing of the kept map changed.
-    assert np.array_equal(core.grid.export().data, before)
-    assert core.saved_map().keyframe_count == saved.keyframe_count
+    # Nothing of the kept map changed: a save writes it as it was loaded.
+    again = core.saved_map()
+    assert again.keyframe_count == saved.keyframe_count and again.edges == saved.edges
+    np.testing.assert_array_equal(again.poses, saved.poses)
+    np.testing.assert_array_equal(again.grid.data, saved.grid.data)
+
+
+def test_the_planners_grid_sees_what_is_not_in_the_kept_map(
+        kept: tuple[Path, MappingCore]) -> None:
+    # A robot body (a follower) stands at (2.0, 3.6), on free floor of the kept map.
+    saved = load_saved_map(kept[0])
+    core = MappingCore(loop_closure=True, saved=saved, mode="localize")
+    body = (2.0, 3.6)
+    r, c = core.grid.world_to_cell(np.array(body))
+    window = np.s_[r - 3:r + 4, c - 3:c + 4]  # the body's cells, ± 0.15 m
+    assert np.all((core.grid.export().data[window] >= 0)
+                  & (core.grid.export().data[window] <= 25))  # known free
+    truth = [(3.2, 3.6, math.pi)] * 10
+    scans = room_scans(truth, seed=3, circles=[(*body, 0.12)])
+    for scan in scans:
+        core.process(scan)
+    assert core.grid.export().data[window].max() >= 65
+    # ... while the kept map is still as it was.
+    kr, kc = (np.floor((np.array(body) - saved.grid.origin_xy_m) / saved.grid.resolution_m)
+              .astype(int)[::-1])
+    assert np.all(core.saved_map().grid.data[kr - 3:kr + 4, kc - 3:kc + 4] == 0)
 
 
 def test_a_start_pose_is_refined_not_searched(kept: tuple[Path, MappingCore]) -> None:
