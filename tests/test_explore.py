@@ -84,3 +84,44 @@ def test_two_goals_with_one_follower(tmp_path: Path) -> None:
     from_ros = map_distance_errors(grid_message(ros), load_map(shipped_maps()["room"]))
     assert from_ros["L1"]["measured_m"] == pytest.approx(
         report["map_distance_errors"]["L1"]["measured_m"], abs=0.1)
+
+
+KEPT_MAP_POSE_ERROR_RMS_M = 0.05
+"""Bound on the leader's position error (its estimate against the world's ground truth) in a
+second run localised in the first run's kept map. The map is in the world's frame to about a
+centimetre (the first run's own error is ~1 cm RMS); scan registration against it adds about
+as much; 5 cm is a quarter of a goal's tolerance (0.2 m) and half the planner's inflation
+margin (0.1 m), so the leader passes where the plan says. Measured: 0.8 cm RMS (1.7 cm max)."""
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+@pytest.mark.timeout(200)
+def test_a_second_run_in_the_kept_map_finds_the_leader_and_plans_on_it(tmp_path: Path) -> None:
+    stop = threading.Event()
+    first = run_explore(ExploreOptions(followers=1, goals=("A", "B"), out_dir=tmp_path / "one",
+                                       max_duration_s=55.0), stop=stop)
+    assert first["goals_reached"] == ["A", "B"], first["goal_events"]
+    kept = tmp_path / "one" / "kept-map"
+    assert (kept / "manifest.json").exists()
+    # The second run is not told where the leader stands: the service searches the kept map.
+    second = run_explore(ExploreOptions(followers=1, goals=("A", "B"), out_dir=tmp_path / "two",
+                                        max_duration_s=55.0, kept_map=kept,
+                                        kept_map_start_known=False), stop=stop)
+    assert second["goals_reached"] == ["A", "B"], second["goal_events"]
+    assert second["collisions"] == 0
+    mapper = second["mapper"]
+    loc = mapper["localisation"]
+    assert loc["hypotheses"] > 50 and loc["score"] >= 0.6, loc
+    assert math.hypot(loc["pose"][0] - 2.4, loc["pose"][1] - 0.6) < 0.05, loc
+    assert mapper["leader_pose_error_rms_m"] <= KEPT_MAP_POSE_ERROR_RMS_M, mapper
+    # Without exploring: the first grid of the second run (what its planner started on) is
+    # the whole room the first run had mapped by its end, where the first run started on
+    # what one scan shows. The leader's way is no longer than the first run's (the room's
+    # walls and obstacles are in view from the start, so the first run explores little and
+    # it is not shorter either: see docs/mapping.md).
+    run1, run2 = first["run"], second["run"]
+    assert run2["first_map_known_m2"] >= 0.95 * run1["last_map_known_m2"], (run1, run2)
+    assert run1["first_map_known_m2"] < 0.9 * run1["last_map_known_m2"], run1
+    assert run2["leader_distance_m"] <= run1["leader_distance_m"] * 1.05, (run1, run2)
+    assert run2["kept_map"] == str(kept)

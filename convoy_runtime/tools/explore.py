@@ -14,7 +14,8 @@ with every robot's ground-truth path and the goals, like the paper's Fig. 8, and
 the offboard service starts in that kept map, localise-only: the goals are planned on the
 whole room at once, nothing is explored; ``report.json``'s ``run`` compares the runs
 (``goals_s`` from the goals sent to the last one settled, ``leader_distance_m``,
-``replans_blocked``).
+``replans_blocked``, ``first_map_known_m2`` and ``last_map_known_m2``: the known area of the
+first grid the run saw and of the last).
 
 Entry point: :func:`run_explore` (``convoy demo --explore`` calls it).
 """
@@ -138,9 +139,13 @@ class _GoalView:
         with self.lock:
             self.goal_events.append((m.goal_name, m.state.value, m.reason))
 
+    first_grid: OccupancyGrid | None = None
+    """The first grid seen: what the planner started on."""
+
     def on_grid(self, rec: Any) -> None:
         with self.lock:
             self.grid = rec.msg
+            self.first_grid = self.first_grid or rec.msg
 
     def on_leader_pose(self, rec: Any) -> None:
         m: PoseEstimate = rec.msg
@@ -163,6 +168,14 @@ def _grid_arrays(grid: OccupancyGrid) -> Any:
     import numpy as np
 
     return np.frombuffer(grid.cells, dtype=np.int8).reshape(grid.height, grid.width)
+
+
+def _known_m2(grid: OccupancyGrid | None) -> float | None:
+    """The area of the grid's known cells (free or occupied), m²."""
+    if grid is None:
+        return None
+    known = int((_grid_arrays(grid) >= 0).sum())
+    return round(known * grid.resolution_m ** 2, 2)
 
 
 def map_distance_errors(grid: OccupancyGrid, world_map: WorldMap) -> dict[str, dict[str, Any]]:
@@ -264,6 +277,9 @@ def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any
         + (f"; the leader drove {run['leader_distance_m']:.2f} m"
            if run["leader_distance_m"] is not None else "")
         + f"; {run['replans_blocked']} replans for newly seen obstacles"
+        + (f"; planning started on {run['first_map_known_m2']:.1f} m² of known map (at the end "
+           f"{run['last_map_known_m2']:.1f} m²)" if run["first_map_known_m2"] is not None
+           else "")
         + (f"; in the kept map {run['kept_map']}" if run["kept_map"] else "")
         + (f", localised at {100 * loc['score']:.0f} % of a scan after {loc['attempts']} "
            f"attempt(s)" if loc else "")
@@ -344,6 +360,7 @@ def _finish(opts: ExploreOptions, ids: list[str], view: FleetView, seen: _GoalVi
     with seen.lock:
         events = list(seen.goal_events)
         grid = seen.grid
+        first_grid = seen.first_grid
         errors_m = list(seen.pose_errors_m)
     reached = [name for name, state, _ in events if state == GoalState.REACHED.value]
     mapper: dict[str, Any] = {}
@@ -369,7 +386,8 @@ def _finish(opts: ExploreOptions, ids: list[str], view: FleetView, seen: _GoalVi
     run = {"kept_map": str(opts.kept_map) if opts.kept_map is not None else None,
            "goals_s": goals_s, "leader_distance_m": leader_m,
            "replans_blocked": mapper.get("replans_blocked"),
-           "plans_published": mapper.get("plans_published")}
+           "plans_published": mapper.get("plans_published"),
+           "first_map_known_m2": _known_m2(first_grid), "last_map_known_m2": _known_m2(grid)}
     report = build_report(
         tracks, ids, radius_m=ROBOT_RADIUS_M, collisions=collisions, duration_s=duration_s,
         extra={"demo": "explore", "map": world_map.name, "fleet": opts.fleet,
