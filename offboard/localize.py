@@ -6,8 +6,8 @@ scan from a guess and scores it: the *score* is the fraction of the scan's point
 within ``inlier_m`` of a map point. :meth:`MapMatcher.relocalise` is the global search used
 when the start is unknown: every keyframe pose of the map (thinned to one per
 ``candidate_spacing_m``) under ``headings`` evenly spaced headings is a hypothesis; each is
-registered coarse, the best ``refine_best`` of them fine, and the best-scoring pose is
-accepted when
+registered coarse, the best ``refine_best`` distinct results of that (farther apart than
+``distinct_m`` or ``distinct_rad``) fine, and the best-scoring pose is accepted when
 
 - its score is at least ``min_score``, and
 - no hypothesis that ended elsewhere (farther than ``distinct_m`` or ``distinct_rad``)
@@ -143,6 +143,10 @@ class MapMatcher:
         dist, _ = self._tree.query(moved, distance_upper_bound=self.rules.inlier_m)
         return float(np.mean(np.isfinite(dist)))
 
+    def _distinct(self, a: FloatArray, b: FloatArray) -> bool:
+        return bool(math.hypot(a[0] - b[0], a[1] - b[1]) > self.rules.distinct_m
+                    or abs(float(wrap_angle_rad(a[2] - b[2]))) > self.rules.distinct_rad)
+
     def _too_few(self, p3: FloatArray) -> bool:
         return len(p3) < self.config.min_points
 
@@ -183,15 +187,22 @@ class MapMatcher:
         coarse = slice(0, len(self._maps) - 1) if len(self._maps) > 1 else slice(None)
         first = [self._align(p3, h, coarse) for h in hyps]
         first_scores = np.array([self._score(p3, p) for p in first])
-        order = np.argsort(-first_scores)[: rules.refine_best]
+        # The best distinct coarse results go on to the fine pass: many hypotheses converge
+        # to the same pose, and the runner-up that makes a search ambiguous (the other end
+        # of a symmetric hall) must be among those compared.
+        order: list[int] = []
+        for i in np.argsort(-first_scores):
+            if all(self._distinct(first[i], first[j]) for j in order):
+                order.append(int(i))
+            if len(order) == rules.refine_best:
+                break
         fine = [self._align(p3, first[i], slice(len(self._maps) - 1, None)) for i in order]
         scores = np.array([self._score(p3, p) for p in fine])
         best = int(np.argmax(scores))
         pose, score = fine[best], float(scores[best])
         runner_up = 0.0
         for p, sc in zip(fine, scores, strict=True):
-            if (math.hypot(*(p[:2] - pose[:2])) > rules.distinct_m
-                    or abs(float(wrap_angle_rad(p[2] - pose[2]))) > rules.distinct_rad):
+            if self._distinct(p, pose):
                 runner_up = max(runner_up, float(sc))
         if score < rules.min_score:
             return Localisation(False, _t(pose), score, runner_up, len(hyps), (

@@ -70,6 +70,7 @@ __all__ = [
     "grid_message",
     "request_map_save",
     "run_offboard",
+    "scan_points_xy",
 ]
 
 log = logging.getLogger("convoy.offboard")
@@ -127,6 +128,16 @@ def grid_message(export: GridExport, *, sender: str = "offboard", seq: int = 0) 
         cells=np.ascontiguousarray(export.data, dtype=np.int8).tobytes(), sender=sender,
         seq=seq,
     )
+
+
+def scan_points_xy(scan: LaserScan, mount_x_m: float) -> NDArray[np.float64]:
+    """The scan's returns as ``(N, 2)`` points in the axle's frame (the scanner ``mount_x_m``
+    ahead of it); no-return beams and ranges outside [range_min, range_max) left out."""
+    ranges = np.asarray(scan.ranges_m, dtype=np.float64)
+    angles = scan.angle_min_rad + scan.angle_increment_rad * np.arange(len(ranges))
+    hit = (ranges >= max(scan.range_min_m, 1e-3)) & (ranges < scan.range_max_m)
+    return np.column_stack([ranges[hit] * np.cos(angles[hit]) + mount_x_m,
+                            ranges[hit] * np.sin(angles[hit])])
 
 
 class LocalisationError(MapperError):
@@ -273,9 +284,7 @@ class MappingCore:
         mount = self.mount_x_m
         ranges = np.asarray(scan.ranges_m, dtype=np.float64)
         angles = scan.angle_min_rad + scan.angle_increment_rad * np.arange(len(ranges))
-        hit = (ranges >= max(scan.range_min_m, 1e-3)) & (ranges < scan.range_max_m)
-        pts = np.column_stack([ranges[hit] * np.cos(angles[hit]) + mount,
-                               ranges[hit] * np.sin(angles[hit])])
+        pts = scan_points_xy(scan, mount)
         odom = (scan.odom_pose.x_m, scan.odom_pose.y_m, scan.odom_pose.yaw_rad)
         stamp_s = scan.stamp_ns * 1e-9
         if not self.localised:

@@ -17,6 +17,7 @@ from convoy_runtime.engine.bus import Bus
 from convoy_runtime.engine.bus.memory import MemoryBus, MemoryNetwork
 from convoy_runtime.engine.config import ConfigError, load_settings
 from convoy_runtime.engine.errors import ConvoyError
+from convoy_runtime.tools.bench.relocalise import room_scans, route_poses
 from offboard.saved_map import load_saved_map
 from offboard.service import OffboardService, request_map_save
 from offboard.settings import OffboardSettings
@@ -24,7 +25,6 @@ from protocols.geometry import compose, inverse
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import GoalState, GoalStatus, MapCorrection, OccupancyGrid
 from tests.conftest import RouterProcess, subprocess_env, wait_until, zenoh_settings
-from tests.room_scans import room_scans, route_poses
 
 pytest.importorskip("kiss_icp")
 pytest.importorskip("gtsam")

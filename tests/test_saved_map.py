@@ -1,6 +1,6 @@
 """Kept maps: the folder format (round trip, clear errors), localisation in a loaded map
 (from a start pose, and by global search when the start is unknown), localise-only and
-extending modes. Scans are ray-cast in the shipped room (tests/room_scans.py)."""
+extending modes. Scans are ray-cast in the shipped room (convoy_runtime/tools/bench/relocalise.py)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from convoy_runtime.tools.bench.relocalise import room_scans, route_poses
 from offboard.mapper import MapperError
 from offboard.pose_graph import PoseGraphMapper
 from offboard.saved_map import (
@@ -22,7 +23,6 @@ from offboard.saved_map import (
     save_map,
 )
 from offboard.service import LocalisationError, MappingCore
-from tests.room_scans import room_scans, route_poses
 
 pytest.importorskip("kiss_icp")
 pytest.importorskip("gtsam")
@@ -222,3 +222,23 @@ def test_map_mode_extends_the_kept_map(kept: tuple[Path, MappingCore], tmp_path:
 def test_map_mode_needs_the_pose_graph(kept: tuple[Path, MappingCore]) -> None:
     with pytest.raises(MapperError, match="loop_closure"):
         MappingCore(loop_closure=False, saved=load_saved_map(kept[0]), mode="map")
+
+
+def test_a_symmetric_hall_is_refused_not_guessed() -> None:
+    # The lab hall is an empty 8 m x 6 m rectangle: every scan fits at two poses, mirrored
+    # through the centre. The global search must say so instead of picking one.
+    from convoy_runtime.tools.bench.relocalise import MOUNT_X_M, ROUTES
+    from offboard.localize import MapMatcher
+    from offboard.service import scan_points_xy
+
+    core = MappingCore(loop_closure=True)
+    for scan in room_scans(route_poses(ROUTES["lab"], step_m=0.1), map_name="lab"):
+        core.process(scan)
+    saved = core.saved_map()
+    matcher = MapMatcher(saved.map_points_xy(), saved.poses)
+    poses = [(1.319, 3.887, 1.946), (2.0, 1.5, 0.3), (6.5, 4.2, -2.0)]
+    for truth, scan in zip(poses, room_scans(poses, map_name="lab", seed=4), strict=True):
+        loc = matcher.relocalise(scan_points_xy(scan, MOUNT_X_M))
+        assert not loc.ok and loc.reason.startswith("ambiguous"), (truth, loc)
+        # ... and both poses it hesitated between fit the scan.
+        assert loc.score >= 0.6 and loc.runner_up >= loc.score - 0.1

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from convoy_runtime.cli.app import app, fail
+from convoy_runtime.cli.app import app, bench_app, fail
 from convoy_runtime.cli.operate import ConfigOpt, ConnectOpt, FleetOpt, _connect
 from convoy_runtime.engine.errors import ConvoyError
 
@@ -138,3 +138,45 @@ def save(
     except ConvoyError as exc:
         fail(str(exc), code=3)
     typer.echo(f"map saved to {written}")
+
+
+@bench_app.command("relocalise")
+def bench_relocalise(
+    maps: Annotated[str, typer.Option(help="Shipped maps, comma separated.")] = "room,lab",
+    samples: Annotated[int, typer.Option(min=1, max=1000, help="Poses tried per map.")] = 40,
+    seed: Annotated[int, typer.Option(help="Seed of the poses and the range noise.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Global relocalisation in kept maps of the shipped worlds: correct, wrong, refused.
+
+    Builds each map's kept map from ray-cast scans along a route, then relocalises one scan
+    at each of SAMPLES random poses near it by the global search, and by registration from
+    a start pose 0.2 m and 0.1 rad off (docs/mapping.md, "Maps that are kept").
+
+    Examples:
+
+      convoy bench relocalise
+
+      convoy bench relocalise --maps room --samples 100 --json
+    """
+    from convoy_runtime.tools.bench.relocalise import (
+        ROUTES,
+        print_relocalise_bench,
+        run_relocalise_bench,
+    )
+
+    names = [m.strip() for m in maps.split(",") if m.strip()]
+    unknown = [m for m in names if m not in ROUTES]
+    if not names or unknown:
+        fail(f"--maps: unknown {', '.join(unknown) or '(none given)'}; choose from "
+             f"{', '.join(ROUTES)}")
+    try:
+        rows = run_relocalise_bench(maps=names, samples=samples, seed=seed)
+    except ConvoyError as exc:
+        fail(str(exc), code=3)
+    if as_json:
+        import json
+
+        typer.echo(json.dumps(rows, indent=2))
+    else:
+        print_relocalise_bench(rows)
