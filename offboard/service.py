@@ -822,7 +822,10 @@ def run_offboard(settings: OffboardSettings, *, stop: threading.Event,
     Raises:
         BusError: the Zenoh session cannot be opened.
         MapperError: kiss-icp is not installed.
+        SavedMapError: the kept map (``map``) cannot be read.
     """
+    if settings.map is not None:
+        load_saved_map(settings.map)  # a broken kept map is named before the bus is opened
     own_bus = bus is None
     if bus is None:
         from convoy_runtime.engine.bus.zenoh_bus import ZenohBus

@@ -165,3 +165,16 @@ def test_convoy_map_save_asks_the_running_service(router: RouterProcess,
     finally:
         leader.close()
         service_bus.close()
+
+
+def test_convoy_offboard_names_a_broken_kept_map(tmp_path: Path) -> None:
+    (tmp_path / "lab").mkdir()
+    (tmp_path / "lab" / "manifest.json").write_text('{"format": "convoy-map", "version": 7}')
+    config = tmp_path / "offboard.toml"
+    config.write_text(f'map = "{tmp_path / "lab"}"\nmode = "localize"\n')
+    done = subprocess.run(
+        [sys.executable, "-m", "convoy_runtime.cli.main", "offboard", "--config", str(config)],
+        capture_output=True, text=True, timeout=60, env=subprocess_env(), check=False,
+        stdin=subprocess.DEVNULL)
+    assert done.returncode == 3, done.stderr
+    assert "manifest.json: version 7" in done.stderr, done.stderr
