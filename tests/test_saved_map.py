@@ -1,6 +1,7 @@
 """Kept maps: the folder format (round trip, clear errors), localisation in a loaded map
 (from a start pose, and by global search when the start is unknown), localise-only and
-extending modes. Scans are ray-cast in the shipped room (convoy_runtime/tools/bench/relocalise.py)."""
+extending modes. Scans are ray-cast in the shipped room
+(convoy_runtime/tools/bench/relocalise.py)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import pytest
 
 from convoy_runtime.tools.bench.relocalise import room_scans, route_poses
 from offboard.mapper import MapperError
+from offboard.mapping_core import LocalisationError, MappingCore
 from offboard.pose_graph import PoseGraphMapper
 from offboard.saved_map import (
     FORMAT_VERSION,
@@ -22,7 +24,6 @@ from offboard.saved_map import (
     load_saved_map,
     save_map,
 )
-from offboard.service import LocalisationError, MappingCore
 
 pytest.importorskip("kiss_icp")
 pytest.importorskip("gtsam")
@@ -229,7 +230,7 @@ def test_a_symmetric_hall_is_refused_not_guessed() -> None:
     # through the centre. The global search must say so instead of picking one.
     from convoy_runtime.tools.bench.relocalise import MOUNT_X_M, ROUTES
     from offboard.localize import MapMatcher
-    from offboard.service import scan_points_xy
+    from offboard.mapping_core import scan_points_xy
 
     core = MappingCore(loop_closure=True)
     for scan in room_scans(route_poses(ROUTES["lab"], step_m=0.1), map_name="lab"):

@@ -115,7 +115,7 @@ def run_relocalise_bench(*, maps: Sequence[str] = ("room", "lab"), samples: int 
     """One row per map (see the module docstring): counts and mean times of both searches."""
     from offboard.localize import MapMatcher
     from offboard.mapper import MapperConfig
-    from offboard.service import MappingCore, scan_points_xy
+    from offboard.mapping_core import MappingCore, scan_points_xy
 
     rows: list[dict[str, object]] = []
     rng = np.random.default_rng(seed)
