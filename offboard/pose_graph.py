@@ -247,7 +247,8 @@ class PoseGraphMapper:
                                                     gt.noiseModel.Isotropic.Sigma(3, 1e-6)))
         for edge in edges:
             if not (0 <= edge.i < len(p) and 0 <= edge.j < len(p)):
-                raise MapperError(f"edge {edge.i} -> {edge.j} names a keyframe outside 0..{len(p) - 1}")
+                raise MapperError(f"edge {edge.i} -> {edge.j} names a keyframe outside "
+                                  f"0..{len(p) - 1}")
             self._add_edge(edge)
         self._poses = p.copy()
         self._travel = travel.copy()

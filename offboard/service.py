@@ -207,7 +207,8 @@ class OffboardService:
     def start(self) -> None:
         """Subscribe, serve the map, declare presence and start both threads."""
         bus = self._bus
-        self._ring = bus.subscribe_ring(self._scan_key, LaserScan, self.settings.mapper.ring_capacity)
+        self._ring = bus.subscribe_ring(self._scan_key, LaserScan,
+                                        self.settings.mapper.ring_capacity)
         self._poses = bus.subscribe_latest(self._pose_key, PoseEstimate)
         self._subs.append(bus.subscribe(self._goals_key, GoalList, self._on_goals))
         self._subs.append(bus.serve(self._map_key, self._on_map_query))

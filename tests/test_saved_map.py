@@ -213,6 +213,12 @@ def test_map_mode_extends_the_kept_map(kept: tuple[Path, MappingCore], tmp_path:
     assert math.sqrt(float(np.mean(np.square(errors)))) <= POSE_ERROR_RMS_M
     more: SavedMap = core.saved_map()
     assert more.keyframe_count > saved.keyframe_count
+    # The new keyframes are tied into the kept graph: the anchor edge, and loop closures
+    # with kept keyframes found on the way.
+    mapper = core.mapper
+    assert isinstance(mapper, PoseGraphMapper) and mapper.loaded_keyframes == saved.keyframe_count
+    ties = [e for e in more.edges if e.i < saved.keyframe_count <= e.j]
+    assert len(ties) >= 2 and mapper.closures().accepted >= 1, (ties, mapper.closures())
     # The kept keyframes are still where they were (the graph only grew around them).
     np.testing.assert_allclose(more.poses[: saved.keyframe_count, :2], saved.poses[:, :2],
                                atol=0.02)
