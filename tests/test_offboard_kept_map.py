@@ -178,3 +178,19 @@ def test_convoy_offboard_names_a_broken_kept_map(tmp_path: Path) -> None:
         stdin=subprocess.DEVNULL)
     assert done.returncode == 3, done.stderr
     assert "manifest.json: version 7" in done.stderr, done.stderr
+
+
+def test_the_demo_names_a_missing_kept_map_before_starting_anything(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from convoy_runtime.cli.main import app
+
+    runner = CliRunner()
+    alone = runner.invoke(app, ["demo", "--map", str(tmp_path)])
+    assert alone.exit_code == 2 and "--map is a kept map for --explore" in alone.output
+    out = tmp_path / "run"
+    missing = runner.invoke(app, ["demo", "--explore", "--headless", "--out", str(out),
+                                  "--map", str(tmp_path / "nowhere")])
+    assert missing.exit_code == 3, missing.output
+    assert "nowhere: no such map folder" in missing.output
+    assert not out.exists()  # no process was started, no folder written
