@@ -83,6 +83,10 @@ class MappingCore:
         mode: ``"map"`` (extend the kept map; needs ``loop_closure``) or ``"localize"``.
         start_pose: the robot's map pose at its first scan, None: unknown.
         relocalise_period_s: the least scan time between two localisation attempts.
+        track_check_period_s: in ``localize`` mode, how often (scan time) the registered
+            scan is scored against the kept map; ``lost_after_checks`` checks in a row below
+            the acceptance score and the leader is declared lost: nothing is mapped or
+            planned until the global search finds it again.
     """
 
     def __init__(self, *, resolution_m: float = 0.05, voxel_size_m: float = 0.05,
@@ -90,7 +94,8 @@ class MappingCore:
                  rebuild_period_s: float = 2.0, correction_max_speed_mps: float = 0.1,
                  correction_max_yaw_rate_radps: float = 0.1, saved: SavedMap | None = None,
                  mode: MapMode = "map", start_pose: FloatPose | None = None,
-                 relocalise_period_s: float = 2.0) -> None:
+                 relocalise_period_s: float = 2.0, track_check_period_s: float = 1.0,
+                 lost_after_checks: int = 3) -> None:
         if mode not in ("map", "localize"):
             raise MapperError(f"mode must be 'map' or 'localize', got {mode!r}")
         if saved is not None and mode == "map" and not loop_closure:
@@ -117,6 +122,13 @@ class MappingCore:
         self.localisation: Localisation | None = None
         """How the robot was localised in the kept map (None: not yet, or no kept map)."""
         self.localisation_attempts = 0
+        self.track_check_period_s = track_check_period_s
+        self.lost_after_checks = lost_after_checks
+        self.track_score: float | None = None
+        """The last tracking check's score (``localize`` mode)."""
+        self.times_lost = 0
+        self._low_checks = 0
+        self._next_check_s = -math.inf
         self._matcher: MapMatcher | None = None
         self._first_odom: FloatPose | None = None
         self._next_attempt_s = -math.inf
@@ -175,6 +187,34 @@ class MappingCore:
             (k.ranges_m.astype(np.float64), k.angles_rad(), k.range_min_m, k.range_max_m,
              (k.mount_x_m, 0.0, 0.0)) for k in saved.scans]
 
+    def _check_tracking(self, pts: NDArray[np.float64], result: MapperResult,
+                        stamp_s: float) -> None:
+        """Score the registered scan against the kept map now and then; declare the leader
+        lost (and raise) when it keeps failing."""
+        matcher = self._matcher
+        if matcher is None or stamp_s < self._next_check_s:
+            return
+        self._next_check_s = stamp_s + self.track_check_period_s
+        self.track_score = matcher.score(pts, result.pose_xyyaw)
+        if self.track_score >= matcher.rules.min_score:
+            self._low_checks = 0
+            return
+        self._low_checks += 1
+        if self._low_checks < self.lost_after_checks:
+            return
+        self.times_lost += 1
+        self._low_checks = 0
+        self.localisation = None
+        self.start_pose = None  # where it started says nothing now: search the whole map
+        self._first_odom = None
+        self._next_attempt_s = -math.inf
+        self.mapper = Mapper(self._config)
+        raise LocalisationError(
+            f"lost in the kept map: the scan at ({result.pose_xyyaw[0]:.2f}, "
+            f"{result.pose_xyyaw[1]:.2f}) matched {100 * self.track_score:.0f} % of its points, "
+            f"below {100 * matcher.rules.min_score:.0f} %, {self.lost_after_checks} checks in "
+            "a row; searching the whole map")
+
     def process(self, scan: LaserScan) -> MapperResult:
         """Register ``scan`` seeded with its ``odom_pose`` and trace it into the grid.
 
@@ -193,6 +233,8 @@ class MappingCore:
         mapper = self.mapper
         keyframes_before = len(mapper.keyframes) if isinstance(mapper, PoseGraphMapper) else 0
         result = mapper.process(pts, odom, stamp_s)
+        if self.saved is not None and self.mode == "localize":
+            self._check_tracking(pts, result, stamp_s)
         # In localize mode too: the grid the planner uses takes the live scans (what moves,
         # such as the robots behind the leader, is avoided and clears again); the kept map
         # itself (self.saved, what a save writes) is not changed.

@@ -389,6 +389,8 @@ class OffboardService:
         try:
             result = self.core.process(scan)
         except LocalisationError as exc:
+            if not self.core.localised:
+                self._localised.clear()  # lost: no plan until it is found again
             with self._lock:
                 self._stats.scans_unlocalised += 1
             if "next attempt" not in str(exc) and str(exc) != self._last_localisation_error:
@@ -413,7 +415,8 @@ class OffboardService:
                 self._stats.localisation = {} if loc is None else {
                     "pose": [round(v, 4) for v in loc.pose_xyyaw], "score": round(loc.score, 3),
                     "runner_up": round(loc.runner_up, 3), "hypotheses": loc.hypotheses,
-                    "attempts": self.core.localisation_attempts}
+                    "attempts": self.core.localisation_attempts,
+                    "times_lost": self.core.times_lost}
             self._localised.set()
         with self._lock:
             self._stats.scans_processed += 1

@@ -249,3 +249,28 @@ def test_a_symmetric_hall_is_refused_not_guessed() -> None:
         assert not loc.ok and loc.reason.startswith("ambiguous"), (truth, loc)
         # ... and both poses it hesitated between fit the scan.
         assert loc.score >= 0.6 and loc.runner_up >= loc.score - 0.1
+
+
+def test_a_kidnapped_leader_is_declared_lost_and_found_again(
+        kept: tuple[Path, MappingCore]) -> None:
+    core = MappingCore(loop_closure=True, saved=load_saved_map(kept[0]), mode="localize",
+                       relocalise_period_s=0.5)
+    here = route_poses([(4.0, 3.0), (3.0, 3.5)], step_m=0.05)
+    _run(core, room_scans(here, seed=5), here)
+    assert core.track_score is not None and core.track_score >= 0.6
+    # Carried 2.5 m away while the odometry saw nothing (it reads on from where it was).
+    there = [(1.5, 1.2, 0.5)] * 60
+    last = here[-1]
+    scans = room_scans(there, odom_origin=last, true_origin=there[0], seed=6)
+    outcomes = []
+    for scan in scans:
+        try:
+            r = core.process(scan)
+            outcomes.append(math.hypot(r.pose_xyyaw[0] - 1.5, r.pose_xyyaw[1] - 1.2))
+        except LocalisationError as exc:
+            outcomes.append(str(exc))
+    lost = [o for o in outcomes if isinstance(o, str) and o.startswith("lost in the kept map")]
+    assert core.times_lost == 1 and len(lost) == 1, outcomes
+    # Found again by the global search, and tracked at the new place from then on.
+    assert core.localised and core.localisation is not None
+    assert isinstance(outcomes[-1], float) and outcomes[-1] < 0.05, outcomes[-5:]
