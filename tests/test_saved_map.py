@@ -262,7 +262,7 @@ def test_a_kidnapped_leader_is_declared_lost_and_found_again(
     there = [(1.5, 1.2, 0.5)] * 60
     last = here[-1]
     scans = room_scans(there, odom_origin=last, true_origin=there[0], seed=6)
-    outcomes = []
+    outcomes: list[float | str] = []
     for scan in scans:
         try:
             r = core.process(scan)
