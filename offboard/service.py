@@ -92,7 +92,7 @@ _SAVE_TIMEOUT_S = 20.0
 """How long a map_save query waits for the mapper thread to write the folder."""
 
 
-@dataclass
+@dataclass(eq=False)
 class _SaveRequest:
     path: PathType
     overwrite: bool
@@ -315,6 +315,9 @@ class OffboardService:
         with self._lock:
             self._save_requests.append(request)
         if not request.done.wait(_SAVE_TIMEOUT_S):
+            with self._lock:
+                if request in self._save_requests:  # not started: it will not be
+                    self._save_requests.remove(request)
             return [(self._save_key, self._save_reply(False, "the mapper did not save within "
                                                              f"{_SAVE_TIMEOUT_S:g} s"))]
         return [(self._save_key, self._save_reply(request.error == "", request.error
