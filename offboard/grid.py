@@ -1,7 +1,7 @@
 """Log-odds occupancy grid that grows as the robot explores, updated from registered scans.
 
 Cell ``[row, col]`` covers ``x ∈ [ox + col·res, ox + (col+1)·res)`` and
-``y ∈ [oy + row·res, oy + (row+1)·res)`` where ``(ox, oy)`` is :attr:`OccupancyGrid.origin_xy_m`.
+``y ∈ [oy + row·res, oy + (row+1)·res)`` where ``(ox, oy)`` is :attr:`GridMap.origin_xy_m`.
 Rays are traced by sampling every beam at a third of a cell, all beams of a scan at once with
 numpy; each cell is updated at most once per scan (numpy's fancy ``+=`` does not accumulate
 duplicates, which is exactly the once-per-scan rule an inverse sensor model wants).
@@ -11,17 +11,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from protocols.errors import ConvoyError
 
-__all__ = ["GridError", "GridExport", "OccupancyGrid"]
+__all__ = ["GridError", "GridExport", "GridMap"]
 
 FloatArray = NDArray[np.float64]
 
-#: Value of never-observed cells in the int8 export (as in ROS's OccupancyGrid).
+#: Value of never-observed cells in the int8 export (as in ROS's nav_msgs OccupancyGrid).
 UNKNOWN = -1
 
 
@@ -49,7 +50,7 @@ class GridExport:
         return (int(self.data.shape[0]), int(self.data.shape[1]))
 
 
-class OccupancyGrid:
+class GridMap:
     """A log-odds occupancy grid in the map frame.
 
     Args:
@@ -94,6 +95,24 @@ class OccupancyGrid:
         self.known = np.zeros((n, n), dtype=bool)
         self.scans_integrated = 0
         self.version = 0
+
+    @classmethod
+    def from_export(cls, export: GridExport, **kwargs: Any) -> GridMap:
+        """A grid holding ``export``'s cells (-1 unknown, 0..100 occupancy) as log-odds,
+        clamped to ``[l_min, l_max]`` (a kept map reloads as certain free and occupied
+        cells); ``kwargs`` are the constructor's, ``resolution_m`` taken from the export."""
+        data = np.asarray(export.data)
+        if data.ndim != 2 or data.size == 0:
+            raise GridError(f"a grid export must be a non-empty 2-D array, got {data.shape}")
+        grid = cls(resolution_m=export.resolution_m, initial_size_m=export.resolution_m,
+                   **kwargs)
+        known = data >= 0
+        p = np.clip(data.astype(np.float64) / 100.0, 1e-6, 1.0 - 1e-6)
+        log_odds = np.clip(np.log(p / (1.0 - p)), grid.l_min, grid.l_max)
+        grid.log_odds = np.where(known, log_odds, 0.0).astype(np.float32)
+        grid.known = known.copy()
+        grid.origin_xy_m = (float(export.origin_xy_m[0]), float(export.origin_xy_m[1]))
+        return grid
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -1,7 +1,7 @@
 """The offboard service (``convoy offboard``): maps the leader's scans and plans its path.
 
-The shell around the pure cores :class:`offboard.mapper.Mapper`,
-:class:`offboard.grid.OccupancyGrid` and :class:`offboard.planner.Planner`:
+The shell around the pure cores :class:`offboard.mapping_core.MappingCore` (registration,
+grid, pose graph, kept maps) and :class:`offboard.planner.Planner`:
 
 - **Mapper thread.** The leader's :class:`LaserScan` stream arrives through a
   :class:`~convoy_runtime.engine.bus.RingChannel` (bounded: the oldest scans are dropped when the
@@ -19,30 +19,42 @@ The shell around the pure cores :class:`offboard.mapper.Mapper`,
   reason once no path was found for ``unreachable_after_s``. With no goal left it publishes
   an empty path, so the leader stands still but stays supervised.
 
+- **Kept maps.** With ``map = PATH`` the service starts in a kept map
+  (:mod:`offboard.saved_map`): its grid is published and planned on before the first scan,
+  and no plan goes out until the leader is localised in it (:class:`MappingCore`). A query
+  on ``offboard/map_save?path=P`` (``convoy map save``, :func:`request_map_save`) makes the
+  mapper thread write the map as a kept-map folder, between two scans.
+
 A liveliness token on ``offboard/alive`` tells the leader the service is up. Everything is
 stopped and joined by :meth:`OffboardService.close`; :func:`run_offboard` is the process.
+
+Over 600 lines because the two threads and the transport callbacks share one lock and the
+state it guards (snapshot, goals, path, counters, save requests); the pure parts live in
+their own modules, and the planner thread would be the next to move out with its state.
+``MappingCore``, ``LocalisationError`` and ``scan_points_xy`` are re-exported from
+:mod:`offboard.mapping_core`.
 """
 
 from __future__ import annotations
 
 import collections
-import dataclasses
 import logging
 import math
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path as PathType
 from typing import Any
+from urllib.parse import quote, unquote
 
 import numpy as np
-from numpy.typing import NDArray
 
 from convoy_runtime.engine.bus import Bus, LatestChannel, Received, RingChannel, Subscription
 from offboard.grid import GridError, GridExport
-from offboard.grid import OccupancyGrid as LogOddsGrid
-from offboard.mapper import Mapper, MapperConfig, MapperError, MapperResult
+from offboard.mapper import MapperError
+from offboard.mapping_core import LocalisationError, MappingCore, scan_points_xy
 from offboard.planner import Planner, PlannerConfig, is_path_blocked
-from offboard.pose_graph import CorrectionLimiter, PoseGraphMapper
+from offboard.saved_map import SavedMapError, load_saved_map, save_map
 from offboard.settings import OffboardSettings
 from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
@@ -56,16 +68,36 @@ from protocols.messages import (
     Path,
     Pose2D,
     PoseEstimate,
-    wrap_angle,
 )
 
-__all__ = ["MappingCore", "OffboardService", "OffboardStats", "grid_message", "run_offboard"]
+__all__ = [
+    "LocalisationError",
+    "MappingCore",
+    "OffboardService",
+    "OffboardStats",
+    "grid_message",
+    "request_map_save",
+    "run_offboard",
+    "scan_points_xy",
+]
 
 log = logging.getLogger("convoy.offboard")
 
 _MAX_GRID_CELLS_SIDE = 8192
 FloatPose = tuple[float, float, float]
 _TRAJECTORY_CAPACITY = 200_000
+
+
+_SAVE_TIMEOUT_S = 20.0
+"""How long a map_save query waits for the mapper thread to write the folder."""
+
+
+@dataclass(eq=False)
+class _SaveRequest:
+    path: PathType
+    overwrite: bool
+    done: threading.Event = field(default_factory=threading.Event)
+    error: str = ""
 
 
 @dataclass
@@ -77,6 +109,12 @@ class OffboardStats:
     """Scans the mapper never saw: dropped by the ring when full, or skipped when behind."""
     scans_rejected: int = 0
     """Scans the mapper or the grid refused (bad shapes, non-finite poses)."""
+    scans_unlocalised: int = 0
+    """Scans that came while the leader was not localised in the kept map (not mapped)."""
+    localisation: dict[str, Any] = field(default_factory=dict)
+    """With a kept map: how the leader was localised in it (pose, score, runner_up,
+    hypotheses, attempts); empty until it is."""
+    maps_saved: int = 0
     corrections_published: int = 0
     grids_published: int = 0
     plans_published: int = 0
@@ -100,109 +138,6 @@ def grid_message(export: GridExport, *, sender: str = "offboard", seq: int = 0) 
     )
 
 
-def _compose(a: tuple[float, float, float], b: tuple[float, float, float]
-             ) -> tuple[float, float, float]:
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap_angle(a[2] + b[2]))
-
-
-class MappingCore:
-    """Registration plus occupancy grid for one scanner: the mapping half of the service,
-    pure (no threads, no bus), shared by the service and ``convoy bench mapper --sim``.
-
-    With ``loop_closure`` the registration feeds a keyframe pose graph
-    (:class:`offboard.pose_graph.PoseGraphMapper`); after a loop closure the grid is rebuilt
-    from the keyframes' scans on their optimised poses (at most every
-    ``rebuild_period_s`` of scan time), and the published correction glides to the
-    optimised one through a :class:`~offboard.pose_graph.CorrectionLimiter`.
-
-    Args:
-        resolution_m: grid cell edge.
-        voxel_size_m: kiss-icp fine map voxel edge.
-        sensor_mount_x_m: the scanner ahead of the wheel axle; the mapper registers the
-            axle's pose (the frame of the scans' ``odom_pose``), the grid traces from the
-            scanner.
-        loop_closure: keep the pose graph and close loops.
-        rebuild_period_s: the least scan time between two grid rebuilds.
-        correction_max_speed_mps, correction_max_yaw_rate_radps: the correction limiter's
-            rates.
-    """
-
-    def __init__(self, *, resolution_m: float = 0.05, voxel_size_m: float = 0.05,
-                 sensor_mount_x_m: float = 0.05, loop_closure: bool = False,
-                 rebuild_period_s: float = 2.0, correction_max_speed_mps: float = 0.1,
-                 correction_max_yaw_rate_radps: float = 0.1) -> None:
-        self.mount_x_m = sensor_mount_x_m
-        config = MapperConfig(voxel_size_m=voxel_size_m)
-        self.mapper: Mapper | PoseGraphMapper = (
-            PoseGraphMapper(config) if loop_closure else Mapper(config))
-        self.resolution_m = resolution_m
-        self.grid = self._new_grid()
-        self.rebuild_period_s = rebuild_period_s
-        self.rebuilds = 0
-        self._limiter = CorrectionLimiter(max_speed_mps=correction_max_speed_mps,
-                                          max_yaw_rate_radps=correction_max_yaw_rate_radps)
-        self._keyframe_scans: list[tuple[NDArray[np.float64], NDArray[np.float64], float,
-                                         float, FloatPose]] = []
-        self._loops_seen = 0
-        self._last_rebuild_s = -math.inf
-
-    def _new_grid(self) -> LogOddsGrid:
-        return LogOddsGrid(resolution_m=self.resolution_m, initial_size_m=10.0,
-                           max_free_range_m=self.mapper.config.max_range_m)
-
-    def process(self, scan: LaserScan) -> MapperResult:
-        """Register ``scan`` seeded with its ``odom_pose`` and trace it into the grid.
-
-        Raises:
-            MapperError, GridError: the scan or its pose cannot be used.
-        """
-        mount = self.mount_x_m
-        ranges = np.asarray(scan.ranges_m, dtype=np.float64)
-        angles = scan.angle_min_rad + scan.angle_increment_rad * np.arange(len(ranges))
-        hit = (ranges >= max(scan.range_min_m, 1e-3)) & (ranges < scan.range_max_m)
-        pts = np.column_stack([ranges[hit] * np.cos(angles[hit]) + mount,
-                               ranges[hit] * np.sin(angles[hit])])
-        odom = (scan.odom_pose.x_m, scan.odom_pose.y_m, scan.odom_pose.yaw_rad)
-        stamp_s = scan.stamp_ns * 1e-9
-        mapper = self.mapper
-        keyframes_before = len(mapper.keyframes) if isinstance(mapper, PoseGraphMapper) else 0
-        result = mapper.process(pts, odom, stamp_s)
-        sensor = _compose(result.pose_xyyaw, (mount, 0.0, 0.0))
-        self.grid.integrate_ranges(sensor, ranges, angles, max_range_m=scan.range_max_m,
-                                   min_range_m=scan.range_min_m, no_return=ranges <= 0.0)
-        if not isinstance(mapper, PoseGraphMapper):
-            return result
-        if len(mapper.keyframes) > keyframes_before:
-            self._keyframe_scans.append((ranges, np.asarray(angles, dtype=np.float64),
-                                         scan.range_min_m, scan.range_max_m, (mount, 0.0, 0.0)))
-        accepted = mapper.closures().accepted
-        if accepted > self._loops_seen and stamp_s - self._last_rebuild_s >= self.rebuild_period_s:
-            self._loops_seen = accepted
-            self._last_rebuild_s = stamp_s
-            t0 = time.perf_counter()
-            self.rebuild_grid()
-            log.info("loop closures: %d accepted; grid rebuilt from %d keyframes in %.0f ms",
-                     accepted, len(self._keyframe_scans), 1e3 * (time.perf_counter() - t0))
-        return dataclasses.replace(
-            result, map_to_odom_xyyaw=self._limiter.step(result.map_to_odom_xyyaw, stamp_s))
-
-    def rebuild_grid(self) -> None:
-        """Rebuild the grid from every keyframe's scan on its optimised pose."""
-        mapper = self.mapper
-        if not isinstance(mapper, PoseGraphMapper):
-            return
-        poses = mapper.keyframe_poses()
-        grid = self._new_grid()
-        for pose, (ranges, angles, rmin, rmax, mount) in zip(
-                poses, self._keyframe_scans, strict=False):
-            sensor = _compose((float(pose[0]), float(pose[1]), float(pose[2])), mount)
-            grid.integrate_ranges(sensor, ranges, angles, max_range_m=rmax, min_range_m=rmin,
-                                  no_return=ranges <= 0.0)
-        self.grid = grid
-        self.rebuilds += 1
-
-
 class OffboardService:
     """Mapper and planner for one leader, on ``bus``. :meth:`start`, then :meth:`close`.
 
@@ -214,7 +149,7 @@ class OffboardService:
 
     def __init__(self, settings: OffboardSettings, *, bus: Bus,
                  clock_s: Any = time.monotonic) -> None:
-        self.s = settings
+        self.settings = settings
         self._bus = bus
         self._clock_s = clock_s
         fleet, leader = settings.fleet, settings.leader
@@ -225,13 +160,27 @@ class OffboardService:
         self._plan_key = fleet_key(fleet, "plan")
         self._goals_key = fleet_key(fleet, "goals")
         self._status_key = fleet_key(fleet, "goal_status")
+        self._save_key = fleet_key(fleet, "offboard/map_save")
         ms, ps = settings.mapper, settings.planner
+        saved = load_saved_map(settings.map) if settings.map is not None else None
         self.core = MappingCore(resolution_m=ms.resolution_m, voxel_size_m=ms.voxel_size_m,
                                 sensor_mount_x_m=ms.sensor_mount_x_m,
                                 loop_closure=ms.loop_closure,
                                 rebuild_period_s=ms.rebuild_period_s,
                                 correction_max_speed_mps=ms.correction_max_speed_mps,
-                                correction_max_yaw_rate_radps=ms.correction_max_yaw_rate_radps)
+                                correction_max_yaw_rate_radps=ms.correction_max_yaw_rate_radps,
+                                saved=saved, mode=settings.mode,
+                                start_pose=settings.start_pose,
+                                relocalise_period_s=settings.relocalise_period_s)
+        if saved is not None:
+            log.info("kept map %s: %d keyframes, %dx%d grid; mode %s, start %s",
+                     settings.map, saved.keyframe_count, *saved.grid.shape, settings.mode,
+                     settings.start_pose or "unknown (global search)")
+        self._localised = threading.Event()
+        if self.core.localised:
+            self._localised.set()
+        self._save_requests: collections.deque[_SaveRequest] = collections.deque()
+        self._last_localisation_error = ""
         self._planner = Planner(PlannerConfig(robot_radius_m=ps.robot_radius_m,
                                               inflation_margin_m=ps.inflation_margin_m))
         self._lock = threading.Lock()
@@ -258,10 +207,19 @@ class OffboardService:
     def start(self) -> None:
         """Subscribe, serve the map, declare presence and start both threads."""
         bus = self._bus
-        self._ring = bus.subscribe_ring(self._scan_key, LaserScan, self.s.mapper.ring_capacity)
+        self._ring = bus.subscribe_ring(self._scan_key, LaserScan,
+                                        self.settings.mapper.ring_capacity)
         self._poses = bus.subscribe_latest(self._pose_key, PoseEstimate)
         self._subs.append(bus.subscribe(self._goals_key, GoalList, self._on_goals))
         self._subs.append(bus.serve(self._map_key, self._on_map_query))
+        self._subs.append(bus.serve(self._save_key, self._on_save_query))
+        if self.core.saved is not None:
+            # The kept map is there before the first scan: published, and planned on.
+            export = self.core.grid.export()
+            with self._wake:
+                self._snapshot = export
+                self._snapshot_version += 1
+            self._publish_grid(export)
         self._stop.clear()
         for name, target in (("offboard-mapper", self._mapper_loop),
                              ("offboard-planner", self._planner_loop)):
@@ -269,7 +227,7 @@ class OffboardService:
             thread.start()
             self._threads.append(thread)
         # Presence last: whoever sees it finds the service answering.
-        self._subs.append(bus.declare_token(fleet_key(self.s.fleet, "offboard/alive")))
+        self._subs.append(bus.declare_token(fleet_key(self.settings.fleet, "offboard/alive")))
         log.info("offboard up: mapping %s, planning on %s", self._scan_key, self._plan_key)
 
     def close(self) -> None:
@@ -304,8 +262,9 @@ class OffboardService:
         """A snapshot of the counters."""
         with self._lock:
             snap = OffboardStats(**{k: v for k, v in self._stats.__dict__.items()
-                                    if k != "goal_events"})
+                                    if k not in ("goal_events", "localisation")})
             snap.goal_events = list(self._stats.goal_events)
+            snap.localisation = dict(self._stats.localisation)
             if self._ring is not None:
                 snap.scans_skipped += self._ring.dropped
             return snap
@@ -322,7 +281,7 @@ class OffboardService:
 
     def measure_distance_m(self, start_xy_m: tuple[float, float],
                            end_xy_m: tuple[float, float]) -> float | None:
-        """A wall-to-wall distance on the current grid (see :meth:`LogOddsGrid.measure_distance_m`).
+        """A wall-to-wall distance on the current grid (see :meth:`GridMap.measure_distance_m`).
 
         Call it after :meth:`close` (the grid belongs to the mapper thread while it runs).
         """
@@ -346,15 +305,66 @@ class OffboardService:
         grid = self.latest_grid()
         return [] if grid is None else [(self._map_key, grid)]
 
+    def _on_save_query(self, key: str, params: dict[str, str]) -> list[tuple[str, GoalStatus]]:
+        """``offboard/map_save?path=P[;overwrite=1]``: the mapper thread writes the map."""
+        path = unquote(params.get("path", ""))
+        if not path or not PathType(path).is_absolute():
+            return [(self._save_key, self._save_reply(False, f"the folder must be an absolute "
+                                                             f"path, got {path!r}"))]
+        request = _SaveRequest(PathType(path), params.get("overwrite", "") in ("1", "true"))
+        with self._lock:
+            self._save_requests.append(request)
+        if not request.done.wait(_SAVE_TIMEOUT_S):
+            with self._lock:
+                if request in self._save_requests:  # not started: it will not be
+                    self._save_requests.remove(request)
+            return [(self._save_key, self._save_reply(False, "the mapper did not save within "
+                                                             f"{_SAVE_TIMEOUT_S:g} s"))]
+        return [(self._save_key, self._save_reply(request.error == "", request.error
+                                                  or str(request.path)))]
+
+    def _save_reply(self, ok: bool, reason: str) -> GoalStatus:
+        return GoalStatus(goal_name="map_save",
+                          state=GoalState.REACHED if ok else GoalState.UNREACHABLE,
+                          reason=reason[:256], sender=self._bus.node_id)
+
+    def save_map(self, folder: str | PathType, *, overwrite: bool = False) -> PathType:
+        """Write the map as a kept-map folder (call from the mapper thread, or when stopped).
+
+        Raises:
+            MapperError, SavedMapError: nothing to save, or the folder cannot be written.
+        """
+        saved = self.core.saved_map(source=f"convoy offboard, fleet {self.settings.fleet}, "
+                                           f"leader {self.settings.leader}")
+        out = save_map(saved, folder, overwrite=overwrite)
+        with self._lock:
+            self._stats.maps_saved += 1
+        log.info("map saved to %s (%d keyframes)", out, saved.keyframe_count)
+        return out
+
+    def _serve_save_requests(self) -> None:
+        while True:
+            with self._lock:
+                if not self._save_requests:
+                    return
+                request = self._save_requests.popleft()
+            try:
+                request.path = self.save_map(request.path, overwrite=request.overwrite)
+            except (MapperError, SavedMapError) as exc:
+                request.error = str(exc)
+                log.warning("map not saved: %s", exc)
+            request.done.set()
+
     # -- mapper thread ----------------------------------------------------------------------
 
     def _mapper_loop(self) -> None:
         ring = self._ring
         assert ring is not None
-        ms = self.s.mapper
+        ms = self.settings.mapper
         next_snapshot_s = 0.0
         next_map_s = 0.0
         while not self._stop.is_set():
+            self._serve_save_requests()
             rec = ring.recv(timeout_s=0.1)
             if rec is None:
                 continue
@@ -381,6 +391,15 @@ class OffboardService:
         t0 = time.perf_counter()
         try:
             result = self.core.process(scan)
+        except LocalisationError as exc:
+            if not self.core.localised:
+                self._localised.clear()  # lost: no plan until it is found again
+            with self._lock:
+                self._stats.scans_unlocalised += 1
+            if "next attempt" not in str(exc) and str(exc) != self._last_localisation_error:
+                log.error("%s; the planner waits (no plan, no correction)", exc)
+            self._last_localisation_error = str(exc)
+            return
         except (MapperError, GridError) as exc:
             with self._lock:
                 self._stats.scans_rejected += 1
@@ -393,6 +412,15 @@ class OffboardService:
         ))
         x, y, yaw = result.pose_xyyaw
         self.trajectory.append((scan.stamp_ns, x, y, yaw))
+        if not self._localised.is_set():
+            loc = self.core.localisation
+            with self._lock:
+                self._stats.localisation = {} if loc is None else {
+                    "pose": [round(v, 4) for v in loc.pose_xyyaw], "score": round(loc.score, 3),
+                    "runner_up": round(loc.runner_up, 3), "hypotheses": loc.hypotheses,
+                    "attempts": self.core.localisation_attempts,
+                    "times_lost": self.core.times_lost}
+            self._localised.set()
         with self._lock:
             self._stats.scans_processed += 1
             self._stats.corrections_published += 1
@@ -418,12 +446,12 @@ class OffboardService:
         rec = poses.get(self._pose_key) if poses is not None else None
         if rec is None:
             return None
-        if (time.monotonic_ns() - rec.recv_mono_ns) * 1e-9 > self.s.planner.pose_stale_s:
+        if (time.monotonic_ns() - rec.recv_mono_ns) * 1e-9 > self.settings.planner.pose_stale_s:
             return None
         return rec.msg.pose.x_m, rec.msg.pose.y_m
 
     def _planner_loop(self) -> None:
-        ps = self.s.planner
+        ps = self.settings.planner
         period_s = 1.0 / ps.replan_rate_hz
         next_plan_s = 0.0
         seen_goals = -1
@@ -464,11 +492,13 @@ class OffboardService:
             if goal is None:
                 self._publish_path(np.zeros((0, 2)), "")
                 continue
-            if xy is None:
-                continue  # no fresh leader pose: let the plan age, the leader slows and stops
+            if xy is None or not self._localised.is_set():
+                # No fresh leader pose, or not yet localised in the kept map (the pose is
+                # not in its frame): let the plan age, the leader slows and stops.
+                continue
             grid = snapshot if snapshot is not None else GridExport(
                 data=np.full((1, 1), -1, dtype=np.int8), origin_xy_m=(xy[0], xy[1]),
-                resolution_m=self.s.mapper.resolution_m)
+                resolution_m=self.settings.mapper.resolution_m)
             result = self._planner.plan(grid, xy, (goal.x_m, goal.y_m))
             with self._lock:
                 self._stats.plan_time_max_s = max(self._stats.plan_time_max_s,
@@ -494,7 +524,7 @@ class OffboardService:
         start = 0
         if xy is not None:
             start = int(np.argmin(np.hypot(path[:, 0] - xy[0], path[:, 1] - xy[1])))
-        ps = self.s.planner
+        ps = self.settings.planner
         return is_path_blocked(path, snapshot, clearance_m=ps.robot_radius_m,
                                from_index=start, lookahead_m=ps.blocked_lookahead_m)
 
@@ -544,6 +574,28 @@ class OffboardService:
                                                seq=seq % 2**32, sender=self._bus.node_id))
 
 
+def request_map_save(bus: Bus, fleet: str, folder: PathType, *, overwrite: bool = False,
+                     timeout_s: float = 30.0) -> str:
+    """Ask the offboard service on ``bus`` to write its map into ``folder`` (a kept map).
+
+    Returns the folder it wrote. Raises:
+        MapperError: no service answered within ``timeout_s``, or it could not save (its
+            reason is the message).
+    """
+    key = fleet_key(fleet, "offboard/map_save")
+    selector = f"{key}?path={quote(str(folder.resolve()), safe='/')}"
+    if overwrite:
+        selector += ";overwrite=1"
+    replies = bus.query(selector, GoalStatus, timeout_s=timeout_s)
+    if not replies:
+        raise MapperError(f"no answer on {key} within {timeout_s:g} s: is `convoy offboard` "
+                          f"running for fleet {fleet!r}?")
+    reply = replies[-1]
+    if reply.state is not GoalState.REACHED:
+        raise MapperError(f"the offboard service did not save the map: {reply.reason}")
+    return reply.reason
+
+
 def run_offboard(settings: OffboardSettings, *, stop: threading.Event,
                  bus: Bus | None = None) -> OffboardStats:
     """The ``convoy offboard`` process: run the service until ``stop`` is set.
@@ -554,7 +606,10 @@ def run_offboard(settings: OffboardSettings, *, stop: threading.Event,
     Raises:
         BusError: the Zenoh session cannot be opened.
         MapperError: kiss-icp is not installed.
+        SavedMapError: the kept map (``map``) cannot be read.
     """
+    if settings.map is not None:
+        load_saved_map(settings.map)  # a broken kept map is named before the bus is opened
     own_bus = bus is None
     if bus is None:
         from convoy_runtime.engine.bus.zenoh_bus import ZenohBus

@@ -11,15 +11,15 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from convoy_runtime.cli.app import app, fail
+from convoy_runtime.cli.app import app, bench_app, fail
 from convoy_runtime.cli.operate import ConfigOpt, ConnectOpt, FleetOpt, _connect
 from convoy_runtime.engine.errors import ConvoyError
 
 if TYPE_CHECKING:
     from protocols.messages import OccupancyGrid
 
-map_app = typer.Typer(help="Export the offboard mapper's map (ROS map_server files).",
-                      no_args_is_help=True)
+map_app = typer.Typer(help="Keep the offboard mapper's map (save) or export it (ROS "
+                           "map_server files).", no_args_is_help=True)
 app.add_typer(map_app, name="map", rich_help_panel="Operate")
 
 _FORMATS = ("ros",)
@@ -97,3 +97,86 @@ def export(
         fail(str(exc), code=3)
     typer.echo(f"wrote {pgm} and {yaml_path} ({grid.width}x{grid.height} cells at "
                f"{grid.resolution_m:g} m)")
+
+
+@map_app.command("save")
+def save(
+    name: Annotated[Path, typer.Argument(help="The folder to write (on the offboard "
+                                              "service's machine; relative to here).")],
+    overwrite: Annotated[bool, typer.Option(help="Replace a map already in NAME.")] = False,
+    timeout: Annotated[float, typer.Option(min=0.1, help="Seconds to wait for the service "
+                                                          "to write it.")] = 30.0,
+    connect: ConnectOpt = None,
+    fleet: FleetOpt = None,
+    config: ConfigOpt = None,
+) -> None:
+    """Keep the running offboard service's map: its pose graph, keyframes and grid.
+
+    The service writes the folder NAME (manifest.json, graph.npz, keyframes.npz, map.pgm,
+    map.yaml; docs/mapping.md); a later `convoy offboard` started with `map = "NAME"` in its
+    config localises the leader in it (mode = "localize") or keeps extending it
+    (mode = "map"). NAME is resolved here and written by the service: on another machine,
+    give a path that exists there.
+
+    Examples:
+
+      convoy map save maps/lab
+
+      convoy map save maps/lab --overwrite
+
+      convoy demo --explore --map maps/lab      # plan on the kept map at once
+    """
+    from offboard.service import request_map_save
+
+    try:
+        settings, bus = _connect(config, connect, fleet, "operator-map")
+        try:
+            written = request_map_save(bus, settings.fleet, name, overwrite=overwrite,
+                                       timeout_s=timeout)
+        finally:
+            bus.close()
+    except ConvoyError as exc:
+        fail(str(exc), code=3)
+    typer.echo(f"map saved to {written}")
+
+
+@bench_app.command("relocalise")
+def bench_relocalise(
+    maps: Annotated[str, typer.Option(help="Shipped maps, comma separated.")] = "room,lab",
+    samples: Annotated[int, typer.Option(min=1, max=1000, help="Poses tried per map.")] = 40,
+    seed: Annotated[int, typer.Option(help="Seed of the poses and the range noise.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Global relocalisation in kept maps of the shipped worlds: correct, wrong, refused.
+
+    Builds each map's kept map from ray-cast scans along a route, then relocalises one scan
+    at each of SAMPLES random poses near it by the global search, and by registration from
+    a start pose 0.2 m and 0.1 rad off (docs/mapping.md, "Maps that are kept").
+
+    Examples:
+
+      convoy bench relocalise
+
+      convoy bench relocalise --maps room --samples 100 --json
+    """
+    from convoy_runtime.tools.bench.relocalise import (
+        ROUTES,
+        print_relocalise_bench,
+        run_relocalise_bench,
+    )
+
+    names = [m.strip() for m in maps.split(",") if m.strip()]
+    unknown = [m for m in names if m not in ROUTES]
+    if not names or unknown:
+        fail(f"--maps: unknown {', '.join(unknown) or '(none given)'}; choose from "
+             f"{', '.join(ROUTES)}")
+    try:
+        rows = run_relocalise_bench(maps=names, samples=samples, seed=seed)
+    except ConvoyError as exc:
+        fail(str(exc), code=3)
+    if as_json:
+        import json
+
+        typer.echo(json.dumps(rows, indent=2))
+    else:
+        print_relocalise_bench(rows)

@@ -20,7 +20,6 @@ ONE_LETTER_LEFT = {
 }
 CLASS_CLASHES_LEFT = {
     # name: the modules that still define it (each a different thing).
-    "OccupancyGrid": {"protocols/messages.py", "offboard/grid.py"},
     "Reliability": {"protocols/keys.py", "convoy_runtime/tools/operator/ros2/rmw_zenoh.py"},
     "Column": {"protocols/messages.py", "convoy_runtime/tools/sim/scenario.py"},
     "Segment": {"convoy_runtime/tools/sim/scenario.py", "convoy_runtime/tools/sim/world_map.py"},
