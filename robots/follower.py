@@ -20,6 +20,8 @@ import threading
 import time
 from collections.abc import Callable
 
+from pydantic import ValidationError
+
 from convoy_runtime.engine.bus import Bus, Received, Subscription
 from convoy_runtime.engine.clock import ClockMap
 from convoy_runtime.engine.config import AgentSettings
@@ -78,6 +80,9 @@ class FollowerRole:
                                    max_age_s=self.core.controller.guard.limits.body_max_age_s)
         self.gap_m: float | None = None
         """Body-to-body distance to the predecessor at the last tick (None: unknown)."""
+        self.refused_references = 0
+        """Path points not handed down because they were no valid message."""
+        self._refusing = False
         self.reference: PathReference | None = None
         """The point of the path the law steered to at the last :meth:`command` (None: the
         law did not run), which the agent broadcasts with this robot's pose."""
@@ -218,16 +223,34 @@ class FollowerRole:
             mode = self.core.mode
         self.gap_m = None if out.gap_m is None else (
             out.gap_m - 2.0 * self.settings.geometry.radius_m)
-        ref = out.reference
-        self.reference = None if ref is None else PathReference(
-            pose=Pose2D(x_m=ref.x_m, y_m=ref.y_m, yaw_rad=ref.yaw_rad),
-            twist=Twist2D(v_mps=ref.v_mps, omega_radps=ref.omega_radps))
+        self.reference = self._hand_down(out.reference)
         if out.settled and mode is not None:
             rid = self.settings.robot_id
             self._bus.publish(robot_key(self.settings.fleet, rid, "settled"), TopologyRequest(
                 op=TopologyOp.SETTLED, robot=rid, version=version, sender=rid))
             log.info("%s settled (topology v%d)", mode.value, version)
         return out.v_mps, out.omega_radps
+
+    def _hand_down(self, ref: PathPoint | None) -> PathReference | None:
+        """The law's path point as the message the robot behind gets; None when it is not a
+        valid one (a yaw rate past the wire's bound, read off a sharp bend of the path): the
+        robot behind then tracks this robot's pose for that tick."""
+        if ref is None:
+            return None
+        try:
+            out = PathReference(
+                pose=Pose2D(x_m=ref.x_m, y_m=ref.y_m, yaw_rad=ref.yaw_rad),
+                twist=Twist2D(v_mps=ref.v_mps, omega_radps=ref.omega_radps))
+        except ValidationError as exc:
+            self.refused_references += 1
+            if not self._refusing:
+                log.warning("path point not handed down (out of the message's range): %s",
+                            "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}"
+                                      for e in exc.errors()))
+            self._refusing = True
+            return None
+        self._refusing = False
+        return out
 
     def close(self) -> None:
         """Undeclare the predecessor and fleet pose subscriptions."""

@@ -74,3 +74,34 @@ def test_other_faults_do_not_widen_the_gap() -> None:
     v_known, _ = _speed_behind(())
     v_obstacle, margin = _speed_behind(("obstacle:ahead",))
     assert margin == 0.0 and v_obstacle == pytest.approx(v_known, abs=0.02)
+
+
+def test_a_path_point_past_the_wires_range_is_not_handed_down(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A yaw rate of 16.8 rad/s read off a sharp bend once made the Twist2D of the reference
+    raise in the control tick, and the follower's agent exit: now that tick hands nothing down
+    and the next valid point goes down again."""
+    from convoy_runtime.engine.control import PathPoint
+    from convoy_runtime.engine.follower import FollowerCore, FollowerStep
+
+    points = iter([PathPoint(1.0, 0.0, 0.0, 0.2, 16.8), PathPoint(1.0, 0.0, 0.0, 0.2, 0.5)])
+
+    def step(self: FollowerCore, tick: object) -> FollowerStep:
+        return FollowerStep(0.2, 0.0, reference=next(points), gap_m=1.0, held=False,
+                            settled=False)
+
+    monkeypatch.setattr(FollowerCore, "step", step)
+    net = MemoryNetwork()
+    bus = MemoryBus("r2", net)
+    role = FollowerRole(AgentSettings(robot_id="r2", fleet="lab", role="follower"), bus,
+                        lambda stamp, arrival: None)
+    try:
+        me, tw = Pose2D(), Twist2D(v_mps=0.2)
+        assert role.command(me, tw, extra_gap_m=0.0, now_mono_ns=time.monotonic_ns()) == (
+            0.2, 0.0)
+        assert role.reference is None and role.refused_references == 1
+        role.command(me, tw, extra_gap_m=0.0, now_mono_ns=time.monotonic_ns())
+        assert role.reference is not None and role.reference.twist.omega_radps == 0.5
+    finally:
+        role.close()
+        bus.close()
