@@ -39,6 +39,8 @@ truncated, oversized, wrong magic or wrong schema version — raises
 
 from __future__ import annotations
 
+import functools
+import re
 import struct
 import typing
 import zlib
@@ -87,18 +89,67 @@ def encode(msg: Message) -> bytes:
         ProtocolError: a value does not fit its binary field (e.g. an odometry pose beyond
             the 32-bit float range in a scan).
     """
+    if msg.ENCODING != "binary":
+        # The model's own serializer, called directly: the same bytes as
+        # ``model_dump_json()`` without its keyword plumbing or the str → bytes copy (this
+        # runs per published message).
+        return msg.__pydantic_serializer__.to_json(msg)
+    return _encode_binary(msg, msg.stamp_ns, msg.seq, msg.session, msg.sender)
+
+
+def encode_stamped(msg: Message, *, session: int, seq: int, sender: str) -> bytes:
+    """``encode(msg.model_copy(update={"session": session, "seq": seq, "sender": sender}))``,
+    without making the copy.
+
+    This is what a publisher sends for every message (the bus stamps the envelope): the body
+    is encoded as it is, and the header carries the given ``session``, ``seq`` and ``sender``
+    instead of the message's own. The bytes are those of the copy's encoding, exactly.
+
+    Raises:
+        ProtocolError: as :func:`encode`.
+    """
+    if msg.ENCODING == "binary":
+        return _encode_binary(msg, msg.stamp_ns, seq, session, sender)
+    body = msg.__pydantic_serializer__.to_json(msg)
+    # The JSON header is {"schema_version":1,"stamp_ns":N,"seq":N,"sender":"…","session":N
+    # (the base class's fields come first). Only numbers precede "seq", so its first match is
+    # the header's; from there the tail is replaced when both senders need no escapes.
+    new_sender = _plain_json_string(sender) if type(sender) is str else None
+    own_sender = _plain_json_string(msg.sender) if type(msg.sender) is str else None
+    at = body.find(b',"seq":') + 1
+    if (at > 0 and new_sender is not None and own_sender is not None
+            and type(seq) is int and type(session) is int
+            and type(msg.seq) is int and type(msg.session) is int):
+        own = b'"seq":%d,"sender":%s,"session":%d' % (msg.seq, own_sender, msg.session)
+        if body.startswith(own, at):
+            return b'%s"seq":%d,"sender":%s,"session":%d%s' % (
+                body[:at], seq, new_sender, session, body[at + len(own):])
+    # A sender that needs JSON escapes: the copy, as the serializer writes it.
+    return encode(msg.model_copy(update={"session": session, "seq": seq, "sender": sender}))
+
+
+_PLAIN_TEXT = re.compile(r"[\x20\x21\x23-\x5b\x5d-\x7e]*")
+"""Printable ASCII without ``"`` and ``\\``: written in JSON as it is, with no escape."""
+
+
+@functools.lru_cache(maxsize=256)
+def _plain_json_string(text: str) -> bytes | None:
+    """``text`` as a JSON string (quotes included) if it needs no escape, else None."""
+    return b'"%s"' % text.encode() if _PLAIN_TEXT.fullmatch(text) else None
+
+
+def _encode_binary(msg: Message, stamp_ns: int, seq: int, session: int, sender: str) -> bytes:
+    head = (stamp_ns, seq, session, sender)
     try:
         if isinstance(msg, LaserScan):
-            return _encode_scan(msg)
+            return _encode_scan(msg, head)
         if isinstance(msg, OccupancyGrid):
-            return _encode_grid(msg)
+            return _encode_grid(msg, head)
         if isinstance(msg, CameraFrame):
-            return _encode_camera(msg)
+            return _encode_camera(msg, head)
     except (struct.error, OverflowError) as exc:
         raise ProtocolError(f"{msg.KIND}: a value does not fit its wire field: {exc}") from None
-    # The model's own serializer, called directly: the same bytes as ``model_dump_json()``
-    # without its keyword plumbing or the str → bytes copy (this runs per published message).
-    return msg.__pydantic_serializer__.to_json(msg)
+    raise ProtocolError(f"no binary codec for {type(msg).__name__}")
 
 
 def decode(data: bytes | bytearray | memoryview, msg_type: type[M]) -> M:
@@ -205,10 +256,15 @@ def _summarise(exc: ValidationError) -> str:
     return f"{loc}: {first.get('msg', 'invalid')}{more}"
 
 
-def _head(msg: Message, kind: int) -> bytes:
-    sender = msg.sender.encode()
-    return _HEAD.pack(_MAGIC, kind, SCHEMA_VERSION, msg.stamp_ns, msg.seq, msg.session,
-                      len(sender)) + sender
+_Envelope = tuple[int, int, int, str]
+"""The header values a binary payload carries: (stamp_ns, seq, session, sender)."""
+
+
+def _head(kind: int, envelope: _Envelope) -> bytes:
+    stamp_ns, seq, session, sender = envelope
+    sender_bytes = sender.encode()
+    return _HEAD.pack(_MAGIC, kind, SCHEMA_VERSION, stamp_ns, seq, session,
+                      len(sender_bytes)) + sender_bytes
 
 
 def _read_head(raw: bytes, kind: int) -> tuple[dict[str, object], int]:
@@ -228,12 +284,12 @@ def _read_head(raw: bytes, kind: int) -> tuple[dict[str, object], int]:
     return {"stamp_ns": stamp_ns, "seq": seq, "sender": sender, "session": session}, end
 
 
-def _encode_scan(msg: LaserScan) -> bytes:
+def _encode_scan(msg: LaserScan, envelope: _Envelope) -> bytes:
     ranges = [min(65535, max(0, round(r * _MM))) for r in msg.ranges_m]
     o = msg.odom_pose
     body = _SCAN.pack(msg.angle_min_rad, msg.angle_increment_rad, msg.range_min_m,
                       msg.range_max_m, msg.scan_time_s, o.x_m, o.y_m, o.yaw_rad, len(ranges))
-    return _head(msg, _KIND_SCAN) + body + struct.pack(f"<{len(ranges)}H", *ranges)
+    return _head(_KIND_SCAN, envelope) + body + struct.pack(f"<{len(ranges)}H", *ranges)
 
 
 def _decode_scan(raw: bytes) -> LaserScan:
@@ -256,9 +312,9 @@ def _decode_scan(raw: bytes) -> LaserScan:
     )
 
 
-def _encode_grid(msg: OccupancyGrid) -> bytes:
+def _encode_grid(msg: OccupancyGrid, envelope: _Envelope) -> bytes:
     body = _GRID.pack(msg.resolution_m, msg.width, msg.height, msg.origin_x_m, msg.origin_y_m)
-    return _head(msg, _KIND_GRID) + body + zlib.compress(msg.cells, 6)
+    return _head(_KIND_GRID, envelope) + body + zlib.compress(msg.cells, 6)
 
 
 def _decode_grid(raw: bytes) -> OccupancyGrid:
@@ -280,9 +336,9 @@ def _decode_grid(raw: bytes) -> OccupancyGrid:
                          height=height, origin_x_m=ox, origin_y_m=oy, cells=cells)
 
 
-def _encode_camera(msg: CameraFrame) -> bytes:
+def _encode_camera(msg: CameraFrame, envelope: _Envelope) -> bytes:
     body = _CAMERA.pack(_IMAGE_FORMATS[msg.format], msg.width, msg.height, len(msg.data))
-    return _head(msg, _KIND_CAMERA) + body + msg.data
+    return _head(_KIND_CAMERA, envelope) + body + msg.data
 
 
 def _decode_camera(raw: bytes) -> CameraFrame:

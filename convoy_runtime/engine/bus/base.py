@@ -37,7 +37,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Generic, TypeVar
 
-from protocols.codec import decode, decoder_for, encode
+from protocols.codec import decode, decoder_for, encode, encode_stamped
 from protocols.errors import DecodeError, KeySpaceError
 from protocols.keys import QoS, owner_of, qos_for
 from protocols.keys import parse_key as _parse_key
@@ -387,12 +387,21 @@ class Publisher:
 
     def stamp(self, msg: Message) -> Message:
         """``msg`` with the envelope this publisher sends: the bus's ``session``, the next
-        ``seq`` and, when ``msg`` names none, the ``sender`` (see the module docstring)."""
+        ``seq`` and, when ``msg`` names none, the ``sender`` (see the module docstring).
+
+        :meth:`put` sends the encoding of this copy without making it (:meth:`payload`).
+        """
         return msg.model_copy(update={
             "session": self._bus.session_id,
             "seq": self.next_seq(),
             "sender": msg.sender or self._default_sender,
         })
+
+    def payload(self, msg: Message) -> bytes:
+        """The bytes :meth:`put` sends for ``msg``: ``encode(self.stamp(msg))``, built without
+        the copy (:func:`protocols.codec.encode_stamped`); takes the next ``seq``."""
+        return encode_stamped(msg, session=self._bus.session_id, seq=self.next_seq(),
+                              sender=msg.sender or self._default_sender)
 
     @functools.cached_property
     def _default_sender(self) -> str:
@@ -400,7 +409,7 @@ class Publisher:
 
     def put(self, msg: Message) -> None:
         """Stamp, encode and send ``msg``."""
-        self._send(encode(self.stamp(msg)))
+        self._send(self.payload(msg))
         self._bus.stats.count_published()
 
     def _send(self, payload: bytes) -> None:

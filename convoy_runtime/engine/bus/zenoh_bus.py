@@ -22,7 +22,6 @@ from convoy_runtime.engine.bus.base import (
 )
 from convoy_runtime.engine.config import ZenohSettings
 from convoy_runtime.engine.errors import BusError
-from protocols.codec import encode
 from protocols.keys import Congestion, QoS, Reliability
 from protocols.messages import Message
 
@@ -159,7 +158,7 @@ class _ZenohPublisher(Publisher):
     def put(self, msg: Message) -> None:
         # Straight from the codec to the declared publisher: this runs for every sample, and
         # the counter is bumped after the bytes are on their way.
-        self._zpub.put(encode(self.stamp(msg)))
+        self._zpub.put(self.payload(msg))
         self._bus.stats.count_published()
 
     def undeclare(self) -> None:
