@@ -44,7 +44,7 @@ import re
 import struct
 import typing
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from functools import partial
 from typing import TypeVar
 
@@ -80,6 +80,8 @@ _CAMERA = struct.Struct("<BHHI")
 _IMAGE_FORMATS = {"jpeg": 1}
 _IMAGE_FORMAT_NAMES = {code: name for name, code in _IMAGE_FORMATS.items()}
 _MM = 1000.0
+_MM_CLIP = 65535.5
+"""Millimetres from which a range rounds beyond a u16 (and is clipped to 65535)."""
 
 
 def encode(msg: Message) -> bytes:
@@ -111,22 +113,24 @@ def encode_stamped(msg: Message, *, session: int, seq: int, sender: str) -> byte
     if msg.ENCODING == "binary":
         return _encode_binary(msg, msg.stamp_ns, seq, session, sender)
     body = msg.__pydantic_serializer__.to_json(msg)
-    # The JSON header is {"schema_version":1,"stamp_ns":N,"seq":N,"sender":"…","session":N
-    # (the base class's fields come first). Only numbers precede "seq", so its first match is
-    # the header's; from there the tail is replaced when both senders need no escapes.
-    new_sender = _plain_json_string(sender) if type(sender) is str else None
-    own_sender = _plain_json_string(msg.sender) if type(msg.sender) is str else None
-    at = body.find(b',"seq":') + 1
-    if (at > 0 and new_sender is not None and own_sender is not None
-            and type(seq) is int and type(session) is int
-            and type(msg.seq) is int and type(msg.session) is int):
-        own = b'"seq":%d,"sender":%s,"session":%d' % (msg.seq, own_sender, msg.session)
-        if body.startswith(own, at):
-            return b'%s"seq":%d,"sender":%s,"session":%d%s' % (
-                body[:at], seq, new_sender, session, body[at + len(own):])
+    # The JSON header is {"schema_version":1,"stamp_ns":N,"seq":N,"sender":"…","session":N,
+    # (the base class's fields come first). Only numbers precede "seq", and no JSON string
+    # holds a quote that follows a comma unescaped, so the first ,"seq": and the first
+    # ,"session": after it are the header's; an int session's digits end at the next comma.
+    quoted = _plain_json_string(sender) if type(sender) is str else None
+    if (quoted is not None and type(seq) is int and type(session) is int
+            and type(msg.session) is int):
+        at = body.find(b',"seq":', _STAMP_AT)
+        end = body.find(b",", body.find(b',"session":', at) + 11)
+        if at > 0 and end > at:
+            return b'%s,"seq":%d,"sender":%s,"session":%d%s' % (
+                body[:at], seq, quoted, session, body[end:])
     # A sender that needs JSON escapes: the copy, as the serializer writes it.
     return encode(msg.model_copy(update={"session": session, "seq": seq, "sender": sender}))
 
+
+_STAMP_AT = len(b'{"schema_version":1,"stamp_ns":')
+"""Where the digits of ``stamp_ns`` start in a JSON payload."""
 
 _PLAIN_TEXT = re.compile(r"[\x20\x21\x23-\x5b\x5d-\x7e]*")
 """Printable ASCII without ``"`` and ``\\``: written in JSON as it is, with no escape."""
@@ -285,11 +289,17 @@ def _read_head(raw: bytes, kind: int) -> tuple[dict[str, object], int]:
 
 
 def _encode_scan(msg: LaserScan, envelope: _Envelope) -> bytes:
-    ranges = [min(65535, max(0, round(r * _MM))) for r in msg.ranges_m]
+    ranges = msg.ranges_m
+    if ranges and (min(ranges) < 0.0 or max(ranges) * _MM >= _MM_CLIP):
+        millimetres: Iterable[int] = [min(65535, max(0, round(r * _MM))) for r in ranges]
+    else:
+        # Every range rounds into 0..65535 (the product is monotonic in the range): the same
+        # numbers without clipping each, and without a Python frame per beam.
+        millimetres = map(round, map(_MM.__mul__, ranges))
     o = msg.odom_pose
     body = _SCAN.pack(msg.angle_min_rad, msg.angle_increment_rad, msg.range_min_m,
                       msg.range_max_m, msg.scan_time_s, o.x_m, o.y_m, o.yaw_rad, len(ranges))
-    return _head(_KIND_SCAN, envelope) + body + struct.pack(f"<{len(ranges)}H", *ranges)
+    return _head(_KIND_SCAN, envelope) + body + struct.pack(f"<{len(ranges)}H", *millimetres)
 
 
 def _decode_scan(raw: bytes) -> LaserScan:

@@ -62,12 +62,15 @@ def test_json_encoding_is_the_models_own_json(msg_type: type[m.Message],
     assert encode(msg) == msg.model_dump_json().encode()
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning")  # the serializer's, on the odd values
 def test_an_unvalidated_envelope_is_encoded_as_the_copy_would_be() -> None:
     """Values a validated model cannot hold (a bool seq, a float session) take the copy's
     path, so the bytes still say what the serializer says."""
     base = SAMPLES["pose"]
     odd = base.model_copy(update={"seq": True, "session": 2.5})
-    for msg in (base, odd):
+    odder = base.model_copy(update={"seq": 'x,"session":1', "session": "a,b",
+                                    "stamp_ns": 'y,"seq":2', "sender": 'z,"'})
+    for msg in (base, odd, odder):
         for seq, session in ((True, 1), (3, 2.5), (3, 1)):
             assert encode_stamped(msg, session=session, seq=seq, sender="r1") == _copied(
                 msg, session, seq, "r1")  # type: ignore[arg-type]
