@@ -158,43 +158,23 @@ def _encode_binary(msg: Message, stamp_ns: int, seq: int, session: int, sender: 
 
 def decode(data: bytes | bytearray | memoryview, msg_type: type[M]) -> M:
     """Decode ``data`` as a ``msg_type``; raise :class:`DecodeError` on any bad input."""
-    raw = bytes(data)
     try:
-        if msg_type.ENCODING == "binary":
-            if len(raw) > MAX_BINARY_BYTES:
-                raise DecodeError(f"{msg_type.KIND}: {len(raw)} bytes is oversized",
-                                  reason="oversized")
-            if msg_type is LaserScan:
-                return _decode_scan(raw)  # type: ignore[return-value]
-            if msg_type is OccupancyGrid:
-                return _decode_grid(raw)  # type: ignore[return-value]
-            if msg_type is CameraFrame:
-                return _decode_camera(raw)  # type: ignore[return-value]
-            raise DecodeError(f"no binary codec for {msg_type.__name__}", reason="malformed")
-        if len(raw) > MAX_JSON_BYTES:
-            raise DecodeError(f"{msg_type.KIND}: {len(raw)} bytes is oversized",
-                              reason="oversized")
-        # The model's validator, called directly: ``model_validate_json`` with every option at
-        # its default, minus a Python frame on the subscriber's hot path.
-        return msg_type.__pydantic_validator__.validate_json(raw)
-    except DecodeError:
-        raise
-    except ValidationError as exc:
-        raise DecodeError(f"{msg_type.KIND}: {_summarise(exc)}", reason=_reason(exc)) from None
-    except (ValueError, TypeError, struct.error, zlib.error, UnicodeDecodeError,
-            OverflowError) as exc:
-        raise DecodeError(f"{msg_type.KIND}: {exc}", reason="malformed") from None
+        decode_as = _DECODERS[msg_type]
+    except KeyError:
+        decode_as = _DECODERS.setdefault(msg_type, decoder_for(msg_type))
+    return decode_as(data)  # type: ignore[return-value]
 
 
 def decoder_for(msg_type: type[M]) -> Callable[[bytes | bytearray | memoryview], M]:
     """``lambda data: decode(data, msg_type)``, specialised once for a subscriber.
 
-    Same checks and the same :class:`DecodeError` reasons as :func:`decode`. For a JSON type
-    the returned function calls the model's validator with no per-call dispatch on the type:
-    it runs for every sample on the transport's thread, where each Python frame costs latency.
+    Same checks and the same :class:`DecodeError` reasons as :func:`decode` (which keeps one
+    of these per type). For a JSON type the returned function calls the model's validator
+    with no per-call dispatch on the type: it runs for every sample on the transport's
+    thread, where each Python frame costs latency.
     """
     if msg_type.ENCODING == "binary":
-        return partial(_decode_as, msg_type=msg_type)
+        return partial(_decode_binary, msg_type=msg_type)
     kind = msg_type.KIND
     validate_json = msg_type.__pydantic_validator__.validate_json
 
@@ -203,6 +183,8 @@ def decoder_for(msg_type: type[M]) -> Callable[[bytes | bytearray | memoryview],
         if len(raw) > MAX_JSON_BYTES:
             raise DecodeError(f"{kind}: {len(raw)} bytes is oversized", reason="oversized")
         try:
+            # The model's validator, called directly: ``model_validate_json`` with every
+            # option at its default, minus a Python frame.
             return validate_json(raw)
         except ValidationError as exc:
             raise DecodeError(f"{kind}: {_summarise(exc)}", reason=_reason(exc)) from None
@@ -212,8 +194,30 @@ def decoder_for(msg_type: type[M]) -> Callable[[bytes | bytearray | memoryview],
     return decode_json
 
 
-def _decode_as(data: bytes | bytearray | memoryview, *, msg_type: type[M]) -> M:
-    return decode(data, msg_type)
+_DECODERS: dict[type[Message], Callable[[bytes | bytearray | memoryview], Message]] = {}
+""":func:`decoder_for` of every type :func:`decode` has been asked for."""
+
+
+def _decode_binary(data: bytes | bytearray | memoryview, *, msg_type: type[M]) -> M:
+    raw = bytes(data)
+    try:
+        if len(raw) > MAX_BINARY_BYTES:
+            raise DecodeError(f"{msg_type.KIND}: {len(raw)} bytes is oversized",
+                              reason="oversized")
+        if msg_type is LaserScan:
+            return _decode_scan(raw)  # type: ignore[return-value]
+        if msg_type is OccupancyGrid:
+            return _decode_grid(raw)  # type: ignore[return-value]
+        if msg_type is CameraFrame:
+            return _decode_camera(raw)  # type: ignore[return-value]
+        raise DecodeError(f"no binary codec for {msg_type.__name__}", reason="malformed")
+    except DecodeError:
+        raise
+    except ValidationError as exc:
+        raise DecodeError(f"{msg_type.KIND}: {_summarise(exc)}", reason=_reason(exc)) from None
+    except (ValueError, TypeError, struct.error, zlib.error, UnicodeDecodeError,
+            OverflowError) as exc:
+        raise DecodeError(f"{msg_type.KIND}: {exc}", reason="malformed") from None
 
 
 _RANGE_ERRORS = frozenset({"greater_than", "greater_than_equal", "less_than", "less_than_equal"})
