@@ -39,10 +39,12 @@ truncated, oversized, wrong magic or wrong schema version — raises
 
 from __future__ import annotations
 
+import functools
+import re
 import struct
 import typing
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from functools import partial
 from typing import TypeVar
 
@@ -78,6 +80,8 @@ _CAMERA = struct.Struct("<BHHI")
 _IMAGE_FORMATS = {"jpeg": 1}
 _IMAGE_FORMAT_NAMES = {code: name for name, code in _IMAGE_FORMATS.items()}
 _MM = 1000.0
+_MM_CLIP = 65535.5
+"""Millimetres from which a range rounds beyond a u16 (and is clipped to 65535)."""
 
 
 def encode(msg: Message) -> bytes:
@@ -87,59 +91,90 @@ def encode(msg: Message) -> bytes:
         ProtocolError: a value does not fit its binary field (e.g. an odometry pose beyond
             the 32-bit float range in a scan).
     """
+    if msg.ENCODING != "binary":
+        # The model's own serializer, called directly: the same bytes as
+        # ``model_dump_json()`` without its keyword plumbing or the str → bytes copy (this
+        # runs per published message).
+        return msg.__pydantic_serializer__.to_json(msg)
+    return _encode_binary(msg, msg.stamp_ns, msg.seq, msg.session, msg.sender)
+
+
+def encode_stamped(msg: Message, *, session: int, seq: int, sender: str) -> bytes:
+    """``encode(msg.model_copy(update={"session": session, "seq": seq, "sender": sender}))``,
+    without making the copy.
+
+    This is what a publisher sends for every message (the bus stamps the envelope): the body
+    is encoded as it is, and the header carries the given ``session``, ``seq`` and ``sender``
+    instead of the message's own. The bytes are those of the copy's encoding, exactly.
+
+    Raises:
+        ProtocolError: as :func:`encode`.
+    """
+    if msg.ENCODING == "binary":
+        return _encode_binary(msg, msg.stamp_ns, seq, session, sender)
+    body = msg.__pydantic_serializer__.to_json(msg)
+    # The JSON header is {"schema_version":1,"stamp_ns":N,"seq":N,"sender":"…","session":N,
+    # (the base class's fields come first). Only numbers precede "seq", and no JSON string
+    # holds a quote that follows a comma unescaped, so the first ,"seq": and the first
+    # ,"session": after it are the header's; an int session's digits end at the next comma.
+    quoted = _plain_json_string(sender) if type(sender) is str else None
+    if (quoted is not None and type(seq) is int and type(session) is int
+            and type(msg.session) is int):
+        at = body.find(b',"seq":', _STAMP_AT)
+        end = body.find(b",", body.find(b',"session":', at) + 11)
+        if at > 0 and end > at:
+            return b'%s,"seq":%d,"sender":%s,"session":%d%s' % (
+                body[:at], seq, quoted, session, body[end:])
+    # A sender that needs JSON escapes: the copy, as the serializer writes it.
+    return encode(msg.model_copy(update={"session": session, "seq": seq, "sender": sender}))
+
+
+_STAMP_AT = len(b'{"schema_version":1,"stamp_ns":')
+"""Where the digits of ``stamp_ns`` start in a JSON payload."""
+
+_PLAIN_TEXT = re.compile(r"[\x20\x21\x23-\x5b\x5d-\x7e]*")
+"""Printable ASCII without ``"`` and ``\\``: written in JSON as it is, with no escape."""
+
+
+@functools.lru_cache(maxsize=256)
+def _plain_json_string(text: str) -> bytes | None:
+    """``text`` as a JSON string (quotes included) if it needs no escape, else None."""
+    return b'"%s"' % text.encode() if _PLAIN_TEXT.fullmatch(text) else None
+
+
+def _encode_binary(msg: Message, stamp_ns: int, seq: int, session: int, sender: str) -> bytes:
+    head = (stamp_ns, seq, session, sender)
     try:
         if isinstance(msg, LaserScan):
-            return _encode_scan(msg)
+            return _encode_scan(msg, head)
         if isinstance(msg, OccupancyGrid):
-            return _encode_grid(msg)
+            return _encode_grid(msg, head)
         if isinstance(msg, CameraFrame):
-            return _encode_camera(msg)
+            return _encode_camera(msg, head)
     except (struct.error, OverflowError) as exc:
         raise ProtocolError(f"{msg.KIND}: a value does not fit its wire field: {exc}") from None
-    # The model's own serializer, called directly: the same bytes as ``model_dump_json()``
-    # without its keyword plumbing or the str → bytes copy (this runs per published message).
-    return msg.__pydantic_serializer__.to_json(msg)
+    raise ProtocolError(f"no binary codec for {type(msg).__name__}")
 
 
 def decode(data: bytes | bytearray | memoryview, msg_type: type[M]) -> M:
     """Decode ``data`` as a ``msg_type``; raise :class:`DecodeError` on any bad input."""
-    raw = bytes(data)
     try:
-        if msg_type.ENCODING == "binary":
-            if len(raw) > MAX_BINARY_BYTES:
-                raise DecodeError(f"{msg_type.KIND}: {len(raw)} bytes is oversized",
-                                  reason="oversized")
-            if msg_type is LaserScan:
-                return _decode_scan(raw)  # type: ignore[return-value]
-            if msg_type is OccupancyGrid:
-                return _decode_grid(raw)  # type: ignore[return-value]
-            if msg_type is CameraFrame:
-                return _decode_camera(raw)  # type: ignore[return-value]
-            raise DecodeError(f"no binary codec for {msg_type.__name__}", reason="malformed")
-        if len(raw) > MAX_JSON_BYTES:
-            raise DecodeError(f"{msg_type.KIND}: {len(raw)} bytes is oversized",
-                              reason="oversized")
-        # The model's validator, called directly: ``model_validate_json`` with every option at
-        # its default, minus a Python frame on the subscriber's hot path.
-        return msg_type.__pydantic_validator__.validate_json(raw)
-    except DecodeError:
-        raise
-    except ValidationError as exc:
-        raise DecodeError(f"{msg_type.KIND}: {_summarise(exc)}", reason=_reason(exc)) from None
-    except (ValueError, TypeError, struct.error, zlib.error, UnicodeDecodeError,
-            OverflowError) as exc:
-        raise DecodeError(f"{msg_type.KIND}: {exc}", reason="malformed") from None
+        decode_as = _DECODERS[msg_type]
+    except KeyError:
+        decode_as = _DECODERS.setdefault(msg_type, decoder_for(msg_type))
+    return decode_as(data)  # type: ignore[return-value]
 
 
 def decoder_for(msg_type: type[M]) -> Callable[[bytes | bytearray | memoryview], M]:
     """``lambda data: decode(data, msg_type)``, specialised once for a subscriber.
 
-    Same checks and the same :class:`DecodeError` reasons as :func:`decode`. For a JSON type
-    the returned function calls the model's validator with no per-call dispatch on the type:
-    it runs for every sample on the transport's thread, where each Python frame costs latency.
+    Same checks and the same :class:`DecodeError` reasons as :func:`decode` (which keeps one
+    of these per type). For a JSON type the returned function calls the model's validator
+    with no per-call dispatch on the type: it runs for every sample on the transport's
+    thread, where each Python frame costs latency.
     """
     if msg_type.ENCODING == "binary":
-        return partial(_decode_as, msg_type=msg_type)
+        return partial(_decode_binary, msg_type=msg_type)
     kind = msg_type.KIND
     validate_json = msg_type.__pydantic_validator__.validate_json
 
@@ -148,6 +183,8 @@ def decoder_for(msg_type: type[M]) -> Callable[[bytes | bytearray | memoryview],
         if len(raw) > MAX_JSON_BYTES:
             raise DecodeError(f"{kind}: {len(raw)} bytes is oversized", reason="oversized")
         try:
+            # The model's validator, called directly: ``model_validate_json`` with every
+            # option at its default, minus a Python frame.
             return validate_json(raw)
         except ValidationError as exc:
             raise DecodeError(f"{kind}: {_summarise(exc)}", reason=_reason(exc)) from None
@@ -157,8 +194,30 @@ def decoder_for(msg_type: type[M]) -> Callable[[bytes | bytearray | memoryview],
     return decode_json
 
 
-def _decode_as(data: bytes | bytearray | memoryview, *, msg_type: type[M]) -> M:
-    return decode(data, msg_type)
+_DECODERS: dict[type[Message], Callable[[bytes | bytearray | memoryview], Message]] = {}
+""":func:`decoder_for` of every type :func:`decode` has been asked for."""
+
+
+def _decode_binary(data: bytes | bytearray | memoryview, *, msg_type: type[M]) -> M:
+    raw = bytes(data)
+    try:
+        if len(raw) > MAX_BINARY_BYTES:
+            raise DecodeError(f"{msg_type.KIND}: {len(raw)} bytes is oversized",
+                              reason="oversized")
+        if msg_type is LaserScan:
+            return _decode_scan(raw)  # type: ignore[return-value]
+        if msg_type is OccupancyGrid:
+            return _decode_grid(raw)  # type: ignore[return-value]
+        if msg_type is CameraFrame:
+            return _decode_camera(raw)  # type: ignore[return-value]
+        raise DecodeError(f"no binary codec for {msg_type.__name__}", reason="malformed")
+    except DecodeError:
+        raise
+    except ValidationError as exc:
+        raise DecodeError(f"{msg_type.KIND}: {_summarise(exc)}", reason=_reason(exc)) from None
+    except (ValueError, TypeError, struct.error, zlib.error, UnicodeDecodeError,
+            OverflowError) as exc:
+        raise DecodeError(f"{msg_type.KIND}: {exc}", reason="malformed") from None
 
 
 _RANGE_ERRORS = frozenset({"greater_than", "greater_than_equal", "less_than", "less_than_equal"})
@@ -205,10 +264,15 @@ def _summarise(exc: ValidationError) -> str:
     return f"{loc}: {first.get('msg', 'invalid')}{more}"
 
 
-def _head(msg: Message, kind: int) -> bytes:
-    sender = msg.sender.encode()
-    return _HEAD.pack(_MAGIC, kind, SCHEMA_VERSION, msg.stamp_ns, msg.seq, msg.session,
-                      len(sender)) + sender
+_Envelope = tuple[int, int, int, str]
+"""The header values a binary payload carries: (stamp_ns, seq, session, sender)."""
+
+
+def _head(kind: int, envelope: _Envelope) -> bytes:
+    stamp_ns, seq, session, sender = envelope
+    sender_bytes = sender.encode()
+    return _HEAD.pack(_MAGIC, kind, SCHEMA_VERSION, stamp_ns, seq, session,
+                      len(sender_bytes)) + sender_bytes
 
 
 def _read_head(raw: bytes, kind: int) -> tuple[dict[str, object], int]:
@@ -228,12 +292,18 @@ def _read_head(raw: bytes, kind: int) -> tuple[dict[str, object], int]:
     return {"stamp_ns": stamp_ns, "seq": seq, "sender": sender, "session": session}, end
 
 
-def _encode_scan(msg: LaserScan) -> bytes:
-    ranges = [min(65535, max(0, round(r * _MM))) for r in msg.ranges_m]
+def _encode_scan(msg: LaserScan, envelope: _Envelope) -> bytes:
+    ranges = msg.ranges_m
+    if ranges and (min(ranges) < 0.0 or max(ranges) * _MM >= _MM_CLIP):
+        millimetres: Iterable[int] = [min(65535, max(0, round(r * _MM))) for r in ranges]
+    else:
+        # Every range rounds into 0..65535 (the product is monotonic in the range): the same
+        # numbers without clipping each, and without a Python frame per beam.
+        millimetres = map(round, map(_MM.__mul__, ranges))
     o = msg.odom_pose
     body = _SCAN.pack(msg.angle_min_rad, msg.angle_increment_rad, msg.range_min_m,
                       msg.range_max_m, msg.scan_time_s, o.x_m, o.y_m, o.yaw_rad, len(ranges))
-    return _head(msg, _KIND_SCAN) + body + struct.pack(f"<{len(ranges)}H", *ranges)
+    return _head(_KIND_SCAN, envelope) + body + struct.pack(f"<{len(ranges)}H", *millimetres)
 
 
 def _decode_scan(raw: bytes) -> LaserScan:
@@ -256,9 +326,9 @@ def _decode_scan(raw: bytes) -> LaserScan:
     )
 
 
-def _encode_grid(msg: OccupancyGrid) -> bytes:
+def _encode_grid(msg: OccupancyGrid, envelope: _Envelope) -> bytes:
     body = _GRID.pack(msg.resolution_m, msg.width, msg.height, msg.origin_x_m, msg.origin_y_m)
-    return _head(msg, _KIND_GRID) + body + zlib.compress(msg.cells, 6)
+    return _head(_KIND_GRID, envelope) + body + zlib.compress(msg.cells, 6)
 
 
 def _decode_grid(raw: bytes) -> OccupancyGrid:
@@ -280,9 +350,9 @@ def _decode_grid(raw: bytes) -> OccupancyGrid:
                          height=height, origin_x_m=ox, origin_y_m=oy, cells=cells)
 
 
-def _encode_camera(msg: CameraFrame) -> bytes:
+def _encode_camera(msg: CameraFrame, envelope: _Envelope) -> bytes:
     body = _CAMERA.pack(_IMAGE_FORMATS[msg.format], msg.width, msg.height, len(msg.data))
-    return _head(msg, _KIND_CAMERA) + body + msg.data
+    return _head(_KIND_CAMERA, envelope) + body + msg.data
 
 
 def _decode_camera(raw: bytes) -> CameraFrame:
