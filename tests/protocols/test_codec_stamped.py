@@ -14,7 +14,7 @@ from convoy_runtime.tools.bench.bus import sample_messages
 from protocols import keys
 from protocols import messages as m
 from protocols.codec import decode, encode, encode_stamped
-from tests.test_messages import STRATEGIES
+from tests.protocols.test_messages import STRATEGIES
 
 pytestmark = pytest.mark.timeout(120)
 
