@@ -8,21 +8,16 @@ topology lockstep alike; and none of the three builds a controller or runs a man
 from __future__ import annotations
 
 import ast
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from convoy_runtime.engine.bus import MemoryBus, MemoryNetwork
-from convoy_runtime.engine.config import AgentSettings
 from convoy_runtime.engine.follower import FollowerCore, FollowerStep, FollowerTick
 from convoy_runtime.tools.sim.lockstep import run_lockstep
 from convoy_runtime.tools.sim.scenario import Scenario
 from convoy_runtime.tools.sim.topology_lockstep import run_topology_lockstep
-from protocols.keys import robot_key
-from protocols.messages import Pose2D, PoseEstimate, Twist2D
-from robots.follower import FollowerRole
+from tests.follower_run import follower_behind, speed_after_two_ticks
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -48,35 +43,10 @@ def frozen_core(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[FollowerTick]]
     yield seen
 
 
-def _pose(x: float, v: float, stamp_ns: int, sender: str) -> PoseEstimate:
-    return PoseEstimate(stamp_ns=stamp_ns, sender=sender, pose=Pose2D(x_m=x),
-                        twist=Twist2D(v_mps=v))
-
-
 def _agent_speed() -> float:
     """r2's follower, 1.5 m behind r1 driving at 0.2 m/s: its speed after two ticks."""
-    net = MemoryNetwork()
-    bus, r1 = MemoryBus("r2", net), MemoryBus("r1", net)
-    role = FollowerRole(AgentSettings(robot_id="r2", fleet="lab", role="follower"), bus,
-                        lambda stamp, arrival: None)
-    try:
-        role.retarget("r1")
-        now_ns = time.time_ns()
-        for k in range(80, -1, -1):
-            r1.publish(robot_key("lab", "r1", "pose"),
-                       _pose(1.5 - 0.01 * k, 0.2, now_ns - k * 50_000_000, "r1"))
-        deadline = time.monotonic() + 5.0
-        while role.predecessor_age_s(time.monotonic_ns()) > 1.0 and time.monotonic() < deadline:
-            time.sleep(0.01)
-        role.reset_guard(0.2)
-        me, tw = Pose2D(), Twist2D(v_mps=0.2)
-        role.command(me, tw, extra_gap_m=0.0, now_mono_ns=time.monotonic_ns())
-        v, _ = role.command(me, tw, extra_gap_m=0.0, now_mono_ns=time.monotonic_ns() + 10**8)
-        return v
-    finally:
-        role.close()
-        r1.close()
-        bus.close()
+    with follower_behind(ahead_m=1.5, v_mps=0.2) as (role, _):
+        return speed_after_two_ticks(role, 0.2)
 
 
 def _short_scenario() -> Scenario:

@@ -16,7 +16,6 @@ from convoy_runtime.engine.config import AgentSettings
 from protocols.keys import robot_key
 from protocols.messages import (
     Pose2D,
-    PoseEstimate,
     RobotState,
     RobotStatus,
     Role,
@@ -25,6 +24,7 @@ from protocols.messages import (
 from robots.follower import FollowerRole
 from robots.pose_store import POSE_PREDICTED, PREDICTED_GAP_MARGIN_M
 from tests.conftest import wait_until
+from tests.follower_run import follower_behind, speed_after_two_ticks
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -33,33 +33,13 @@ def _speed_behind(r1_faults: tuple[str, ...]) -> tuple[float, float]:
     """r2's speed two ticks after it sees r1 0.6 m ahead (centres) at 0.1 m/s, where the
     distance guard limits it, with r1's status reporting ``r1_faults``; and the margin r2
     keeps to r1."""
-    net = MemoryNetwork()
-    bus, r1 = MemoryBus("r2", net), MemoryBus("r1", net)
-    role = FollowerRole(AgentSettings(robot_id="r2", fleet="lab", role="follower"), bus,
-                        lambda stamp, arrival: None)
-    try:
-        role.retarget("r1")
-        now_ns = time.time_ns()
-        for k in range(80, -1, -1):
-            r1.publish(robot_key("lab", "r1", "pose"), PoseEstimate(
-                stamp_ns=now_ns - k * 50_000_000, sender="r1",
-                pose=Pose2D(x_m=0.6 - 0.005 * k), twist=Twist2D(v_mps=0.1)))
+    with follower_behind(ahead_m=0.6, v_mps=0.1) as (role, r1):
         r1.publish(robot_key("lab", "r1", "status"), RobotStatus(
             robot_id="r1", role=Role.FOLLOWER, state=RobotState.RUNNING, faults=r1_faults,
             sender="r1"))
-        assert wait_until(lambda: role.predecessor_age_s(time.monotonic_ns()) < 1.0,
-                          timeout_s=5.0)
         expected = PREDICTED_GAP_MARGIN_M if POSE_PREDICTED in r1_faults else 0.0
         assert wait_until(lambda: role._predecessor_margin_m == expected, timeout_s=5.0)
-        role.reset_guard(0.3)
-        me, tw = Pose2D(), Twist2D(v_mps=0.3)
-        role.command(me, tw, extra_gap_m=0.0, now_mono_ns=time.monotonic_ns())
-        v, _ = role.command(me, tw, extra_gap_m=0.0, now_mono_ns=time.monotonic_ns() + 10**8)
-        return v, role._predecessor_margin_m
-    finally:
-        role.close()
-        r1.close()
-        bus.close()
+        return speed_after_two_ticks(role, 0.3), role._predecessor_margin_m
 
 
 def test_a_predecessor_with_a_predicted_pose_is_kept_further_off() -> None:
