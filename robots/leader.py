@@ -80,6 +80,9 @@ class CorrectionBlender:
         self._to = (0.0, 0.0, 0.0)
         self._t0_s = -math.inf
         self.updates = 0
+        self._last: tuple[tuple[float, float, float], Pose2D] = (self._to, Pose2D())
+        """The latest value handed out: once a blend is done (on a follower, always: it gets no
+        correction) the same message is handed out again, not built every tick."""
 
     def _value(self, now_s: float) -> tuple[float, float, float]:
         if self._blend_s <= 0.0:
@@ -100,8 +103,10 @@ class CorrectionBlender:
     def value(self, now_s: float) -> Pose2D:
         """The correction to apply at ``now_s`` (monotonic seconds)."""
         with self._lock:
-            x, y, yaw = self._value(now_s)
-        return Pose2D(x_m=x, y_m=y, yaw_rad=yaw)
+            value = self._value(now_s)
+            if value != self._last[0]:
+                self._last = (value, Pose2D(x_m=value[0], y_m=value[1], yaw_rad=value[2]))
+            return self._last[1]
 
     @property
     def target(self) -> Pose2D:

@@ -300,3 +300,16 @@ def test_the_course_clock_through_its_start_delay_at_a_low_rate_and_behind_an_ob
     assert at(15.4) == (0.15, 0.5)  # clear again: 8.4 s, still in the turn
     assert leader.course_time_s == pytest.approx(8.4)  # what the status reports
     assert course.command_at(14.4) == (0.0, 0.0)  # where the wall clock would be: a stop
+
+
+def test_a_settled_correction_is_handed_out_without_building_it_again() -> None:
+    """Every tick of every robot asks for the correction; a follower never gets one, and a
+    leader's stands still between blends: the same message is handed out again."""
+    blender = CorrectionBlender(blend_s=1.0)
+    first = blender.value(0.0)
+    assert blender.value(5.0) is first and first == Pose2D()
+    blender.update(Pose2D(x_m=1.0), 10.0)
+    moving = blender.value(10.5)
+    assert moving.x_m == pytest.approx(0.5) and blender.value(10.6) is not moving
+    done = blender.value(11.0)
+    assert done.x_m == pytest.approx(1.0) and blender.value(12.0) is done
