@@ -21,7 +21,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
-import tomlkit
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -451,6 +450,8 @@ def dump_default_toml(
     environment is not read: the dump shows what a file would hold. Written with tomlkit,
     which keeps the comments and escapes every string; the result is parsed back as a check.
     """
+    import tomlkit  # only where a file is written: a robot that reads its config never loads it
+
     doc = tomlkit.document()
     if header:
         for line in header.splitlines():
@@ -483,6 +484,8 @@ def _without_environment(cls: type[BaseModel]) -> type[BaseModel]:
 
 def _dump_section(model: BaseModel, container: Any) -> None:
     """Add ``model``'s fields to a tomlkit document or table: scalars, then tables, arrays."""
+    import tomlkit
+
     fields = type(model).model_fields
 
     def kind(name: str) -> str:
@@ -514,6 +517,8 @@ def _dump_section(model: BaseModel, container: Any) -> None:
 
 
 def _section_table(model: BaseModel) -> Any:
+    import tomlkit
+
     table = tomlkit.table()
     doc = (type(model).__doc__ or "").strip().splitlines()
     if doc:
@@ -528,6 +533,8 @@ def to_toml(data: Mapping[str, Any]) -> str:
     Used to write the config files a launcher generates (demo, tests); the result is checked
     by parsing it back.
     """
+    import tomlkit
+
     text = tomlkit.dumps(_plain(data)).strip() + "\n"
     tomllib.loads(text)
     return text

@@ -81,6 +81,23 @@ def test_a_lockstep_scenario_file_is_a_course() -> None:
     assert course.duration_s > 0
 
 
+def test_a_robot_reading_its_config_loads_no_toml_writer(tmp_path: Path) -> None:
+    """tomlkit (about 1 MB of a robot's memory) is for writing config files on the laptop."""
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text('robot_id = "r1"\n[control]\ndelay_s = 2.5\n')
+    code = textwrap.dedent(f"""
+        import sys
+        import robots.agent
+        from convoy_runtime.engine.config import AgentSettings, load_settings
+        assert load_settings(AgentSettings, {str(cfg)!r}).control.delay_s == 2.5
+        assert "tomlkit" not in sys.modules, "tomlkit loaded"
+        print("ok")
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=REPO, timeout=60, check=False)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
 def test_agent_runs_without_numpy() -> None:
     """The robot side must import and run with numpy absent (no armv7 wheel on PyPI)."""
     code = textwrap.dedent("""
