@@ -263,6 +263,10 @@ def test_a_board_that_falls_behind_real_time_is_a_fault() -> None:
         client.send(SetWheels(2000, 2000, 300))
         time.sleep(0.1)
         assert board.armed
+        # A fresh command, so that it is still in force when the board stops (its ttl is 300
+        # ms, the stop 0.2 s): on a loaded machine the one above could expire first, and a
+        # board whose watchdog stopped the motors is rightly no fault.
+        client.send(SetWheels(2000, 2000, 300))
         os.kill(board.pid, signal.SIGSTOP)  # armed and driving: the host cannot run it 0.2 s
         time.sleep(0.2)
         os.kill(board.pid, signal.SIGCONT)
