@@ -28,7 +28,7 @@ grid, pose graph, kept maps) and :class:`offboard.planner.Planner`:
 A liveliness token on ``offboard/alive`` tells the leader the service is up. Everything is
 stopped and joined by :meth:`OffboardService.close`; :func:`run_offboard` is the process.
 
-Over 600 lines because the two threads and the transport callbacks share one lock and the
+Size: over 600 lines because the two threads and the transport callbacks share one lock and the
 state it guards (snapshot, goals, path, counters, save requests); the pure parts live in
 their own modules, and the planner thread would be the next to move out with its state.
 ``MappingCore``, ``LocalisationError`` and ``scan_points_xy`` are re-exported from
