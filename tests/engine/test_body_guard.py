@@ -23,6 +23,7 @@ from protocols.keys import robot_key
 from protocols.messages import Pose2D, PoseEstimate, Twist2D
 from robots.bodies import FleetBodies
 from robots.follower import FollowerRole
+from tests.conftest import wait_until
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -159,15 +160,6 @@ def _pose(x: float, y: float, v: float, stamp_ns: int, sender: str) -> PoseEstim
                         stamp_ns=stamp_ns, sender=sender)
 
 
-def _wait(pred, timeout_s: float = 3.0) -> bool:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
-
-
 def test_fleet_bodies_holds_every_other_robot_by_its_key_and_forgets_old_poses() -> None:
     net = MemoryNetwork()
     own = MemoryBus("r2", net)
@@ -180,10 +172,10 @@ def test_fleet_bodies_holds_every_other_robot_by_its_key_and_forgets_old_poses()
         # no body is made of it, under either name.
         others["r7"].publish(robot_key("lab", "r7", "pose"), _pose(2.0, 1.0, 0.0, now, "r1"))
         others["r1"].publish(robot_key("lab", "r1", "pose"), _pose(1.0, 0.0, 0.2, now, "r1"))
-        assert _wait(lambda: len(bodies.bodies(time.monotonic_ns())) == 1)
+        assert wait_until(lambda: len(bodies.bodies(time.monotonic_ns())) == 1, timeout_s=3.0)
         assert own.stats.snapshot().get("pose:sender", 0) >= 1
         others["r7"].publish(robot_key("lab", "r7", "pose"), _pose(2.0, 1.0, 0.0, now, "r7"))
-        assert _wait(lambda: len(bodies.bodies(time.monotonic_ns())) == 2)
+        assert wait_until(lambda: len(bodies.bodies(time.monotonic_ns())) == 2, timeout_s=3.0)
         got = sorted(bodies.bodies(time.monotonic_ns()))
         assert [(b.x_m, b.y_m) for b in got] == [(1.0, 0.0), (2.0, 1.0)]
         assert all(0.0 <= b.age_s < 0.5 for b in got)
@@ -210,14 +202,15 @@ def test_the_follower_stops_for_a_robot_that_is_not_its_predecessor() -> None:
                        _pose(1.5 - 0.01 * k, 0.0, 0.2, now_ns - k * 50_000_000, "r1"))
         r9.publish(robot_key("lab", "r9", "pose"), _pose(0.4, 0.0, 0.0, now_ns, "r9"))
         me, tw = Pose2D(x_m=0.0, y_m=0.0, yaw_rad=0.0), Twist2D(v_mps=0.2)
-        assert _wait(lambda: len(role._bodies.bodies(time.monotonic_ns())) == 2)
+        assert wait_until(lambda: len(role._bodies.bodies(time.monotonic_ns())) == 2, timeout_s=3.0)
         role.reset_guard(0.2)
         v, _ = role.command(me, tw, extra_gap_m=0.0, now_mono_ns=time.monotonic_ns())
         v, _ = role.command(me, tw, extra_gap_m=0.0, now_mono_ns=time.monotonic_ns() + 10**8)
         assert v < 0.2 * 0.5, v
         # r9 drives off the path.
         r9.publish(robot_key("lab", "r9", "pose"), _pose(0.4, 2.0, 0.0, time.time_ns(), "r9"))
-        assert _wait(lambda: any(b.y_m == 2.0 for b in role._bodies.bodies(time.monotonic_ns())))
+        assert wait_until(lambda: any(b.y_m == 2.0 for b in role._bodies.bodies(time.monotonic_ns())),
+                          timeout_s=3.0)
         role.reset_guard(0.2)
         v, _ = role.command(me, tw, extra_gap_m=0.0, now_mono_ns=time.monotonic_ns())
         v, _ = role.command(me, tw, extra_gap_m=0.0, now_mono_ns=time.monotonic_ns() + 10**8)

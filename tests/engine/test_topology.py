@@ -48,6 +48,7 @@ from protocols.messages import (
 )
 from robots.agent import Agent
 from robots.follower import FollowerRole
+from tests.conftest import wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -280,7 +281,7 @@ def test_manager_resumes_held_robots_whose_target_a_change_replaces() -> None:
                 robot_id=r, role=Role.FOLLOWER, state=RobotState.HOLD, faults=faults))
         time.sleep(0.1)
         mgr.leave("r2", "clear")  # r3 re-targets to r1; r4 keeps r3
-        assert _wait(lambda: bool(ops))
+        assert wait_until(lambda: bool(ops), timeout_s=3.0)
         assert ops[0].action is OperatorAction.RESUME_INPUTS and ops[0].targets == ("r3",)
         # Split in front of r1: it now leads, but its hold is an operator's, so it stays held.
         ops.clear()
@@ -336,15 +337,6 @@ def test_agent_skips_a_leaving_robot_and_takes_its_mode() -> None:
     agent.follower.close()
 
 
-def _wait(pred, timeout_s: float = 3.0) -> bool:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
-
-
 def test_manager_ignores_stale_and_duplicated_topologies_and_adopts_newer() -> None:
     net = MemoryNetwork()
     other = MemoryBus("other", net)
@@ -362,7 +354,7 @@ def test_manager_ignores_stale_and_duplicated_topologies_and_adopts_newer() -> N
                 version=version, columns=(Column(robots=("r2", "r1", "r0")),), sender="other"))
         assert mgr.topology().version == v
         assert mgr.topology().columns[0].robots == ("r0", "r1", "r2")
-        assert _wait(lambda: any(t.version == v for t in seen))
+        assert wait_until(lambda: any(t.version == v for t in seen), timeout_s=3.0)
         other.publish(fleet_key("lab", "topology"), ConvoyTopology(
             version=v + 10, columns=(Column(robots=("r1", "r0")),), sender="other"))
         assert mgr.topology().version == v + 10
@@ -414,7 +406,7 @@ def test_lost_robot_holds_until_confirm_then_resumes_only_held_robots() -> None:
         assert ops == []  # nothing applied without the operator
         mgr.confirm("r1")
         assert mgr.topology().columns[0].robots == ("r0", "r2", "r3")
-        assert _wait(lambda: bool(ops))
+        assert wait_until(lambda: bool(ops), timeout_s=3.0)
         # r3 is in ESTOP: an emergency stop is never cleared by the manager.
         assert ops[0].action is OperatorAction.RESUME_INPUTS and ops[0].targets == ("r2",)
     finally:
@@ -546,7 +538,7 @@ def test_a_change_never_lifts_an_operator_hold_or_an_estop() -> None:
         time.sleep(0.05)
         convoy_b = mgr.split("r2")
         mgr.merge(convoy_b, behind="main")
-        assert _wait(lambda: bool(ops))
+        assert wait_until(lambda: bool(ops), timeout_s=3.0)
         assert [(o.action, o.targets) for o in ops] == [(OperatorAction.RESUME_INPUTS, ("r2",))]
     finally:
         mgr.close()
