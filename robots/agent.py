@@ -39,8 +39,9 @@ from typing import TYPE_CHECKING, Any, cast
 from convoy_runtime.engine.bus import Bus, Received
 from convoy_runtime.engine.config import AgentSettings, load_settings
 from convoy_runtime.engine.errors import ConvoyError
+from convoy_runtime.engine.presence import watch_robots
 from convoy_runtime.engine.safety import SafetyInputs
-from protocols.keys import fleet_key, robot_of, robot_wildcard
+from protocols.keys import fleet_key
 from protocols.messages import (
     ConvoyTopology,
     MapCorrection,
@@ -151,7 +152,7 @@ class Agent:
                             self._on_operator)
         roles_bus.subscribe(self.reports.key("correction"), MapCorrection, self._on_correction)
         roles_bus.serve(self.reports.key("history"), self.reports.history)
-        roles_bus.watch_presence(robot_wildcard(self.fleet, "alive"), self._on_presence)
+        watch_robots(roles_bus, self.fleet, self._on_presence)
 
     # -- callbacks (transport threads: keep short) -------------------------------------------
 
@@ -178,10 +179,7 @@ class Agent:
             self._new_pose = True
             self._wake.notify()
 
-    def _on_presence(self, key: str, alive: bool) -> None:
-        robot = robot_of(key)
-        if robot is None:
-            return  # the world's or the offboard service's token: not a robot
+    def _on_presence(self, robot: str, alive: bool) -> None:
         with self._lock:
             if alive:
                 self._present.add(robot)

@@ -478,6 +478,7 @@ class TopologyManager:
 
     def start(self) -> None:
         """Adopt the newest topology on the bus, subscribe, start the publishing thread."""
+        from convoy_runtime.engine.presence import watch_robots
         from protocols.keys import robot_wildcard
 
         bus = self.bus
@@ -492,8 +493,7 @@ class TopologyManager:
                                         self._on_settled))
         self._subs.append(bus.subscribe(robot_wildcard(self.fleet, "status"), RobotStatus,
                                         self._on_status))
-        self._subs.append(bus.watch_presence(robot_wildcard(self.fleet, "alive"),
-                                             self._on_presence))
+        self._subs.append(watch_robots(bus, self.fleet, self._on_presence))
         with self._lock:
             if self.core.version == 0:
                 self.core.version = 1
@@ -586,10 +586,7 @@ class TopologyManager:
         with self._lock:
             self._status[rec.msg.robot_id] = rec.msg
 
-    def _on_presence(self, key: str, alive: bool) -> None:
-        robot = robot_of(key)
-        if robot is None:
-            return  # the world's or the offboard service's token: not a robot
+    def _on_presence(self, robot: str, alive: bool) -> None:
         with self._lock:
             if alive:
                 self.core.present.add(robot)
