@@ -166,3 +166,15 @@ def stop_on_signals() -> threading.Event:
     stop = threading.Event()
     install_stop_signals(stop)
     return stop
+
+
+def run_process(cls: type[Any], config: Path | None, run: Callable[..., _T]) -> _T:
+    """What ``run(settings, stop=stop)`` returns, for a long-running process: its settings from
+    ``config`` (:func:`load_process_settings`), ``stop`` set by SIGINT or SIGTERM. A
+    :class:`ConvoyError` while it runs is a one-line error and exit 3."""
+    settings = load_process_settings(cls, config)
+    stop = stop_on_signals()
+    try:
+        return run(settings, stop=stop)
+    except ConvoyError as exc:
+        fail(str(exc), code=3)

@@ -17,10 +17,9 @@ from convoy_runtime.cli.app import (
     app,
     bench_app,
     fail,
-    load_process_settings,
     print_result,
+    run_process,
     setup_logging,
-    stop_on_signals,
     with_progress,
 )
 from convoy_runtime.engine.errors import ConvoyError
@@ -48,12 +47,7 @@ def world(
     from convoy_runtime.tools.sim.world_config import WorldSettings
     from convoy_runtime.tools.sim.world_runner import run_world
 
-    settings = load_process_settings(WorldSettings, config)
-    stop = stop_on_signals()
-    try:
-        run_world(settings, stop=stop)
-    except ConvoyError as exc:
-        fail(str(exc), code=3)
+    run_process(WorldSettings, config, run_world)
 
 
 @app.command(rich_help_panel=RUN)

@@ -13,16 +13,14 @@ from typing import Annotated, Any
 
 import typer
 
-from convoy_runtime.cli.app import (
-    RUN,
-    app,
-    bench_app,
-    fail,
-    load_process_settings,
-    print_result,
-    stop_on_signals,
-)
+from convoy_runtime.cli.app import RUN, app, bench_app, fail, print_result, run_process
 from convoy_runtime.engine.errors import ConvoyError
+
+
+def _run_offboard(settings: Any, *, stop: Any) -> Any:
+    from offboard.service import run_offboard  # numpy, kiss-icp: once the settings are good
+
+    return run_offboard(settings, stop=stop)
 
 
 @app.command(rich_help_panel=RUN)
@@ -41,16 +39,9 @@ def offboard(
     """
     from offboard.settings import OffboardSettings
 
-    settings = load_process_settings(OffboardSettings, config)
-    stop = stop_on_signals()
-    try:
-        from offboard.service import run_offboard
-
-        stats = run_offboard(settings, stop=stop)
-        if stats_out is not None:
-            stats_out.write_text(json.dumps(dataclasses.asdict(stats), indent=2) + "\n")
-    except ConvoyError as exc:
-        fail(str(exc), code=3)
+    stats = run_process(OffboardSettings, config, _run_offboard)
+    if stats_out is not None:
+        stats_out.write_text(json.dumps(dataclasses.asdict(stats), indent=2) + "\n")
 
 
 @bench_app.command("mapper")
