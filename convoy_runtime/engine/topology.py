@@ -37,7 +37,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -65,11 +65,21 @@ __all__ = [
     "TopologyEvent",
     "TopologyManager",
     "Transition",
+    "fixed_topology",
     "run_topology_script",
 ]
 
 OUT = "OUT"
 """The state of a robot that is in no column (before a join, after a leave)."""
+
+
+def fixed_topology(columns: Sequence[Sequence[str]], *, version: int,
+                   sender: str) -> ConvoyTopology:
+    """The topology a launcher that is its own authority publishes: ``columns`` in order, the
+    first called ``main`` and the others ``c1``, ``c2``, ... (every robot in its default mode)."""
+    return ConvoyTopology(version=version, sender=sender, columns=tuple(
+        Column(convoy_id="main" if i == 0 else f"c{i}", robots=tuple(robots))
+        for i, robots in enumerate(columns)))
 
 
 class TopologyError(ConvoyError):

@@ -35,10 +35,10 @@ from convoy_runtime.engine.proc import (
     tcp_port_or_free,
     wait_for_port,
 )
+from convoy_runtime.engine.topology import fixed_topology
 from convoy_runtime.tools.report import Track
 from protocols.keys import fleet_key, robot_wildcard, sim_events_key, sim_truth_wildcard
 from protocols.messages import (
-    Column,
     ConvoyTopology,
     GroundTruth,
     RobotStatus,
@@ -431,10 +431,7 @@ class Fleet(Lifecycle):
         topo = getattr(self, "_topology", None)
         if topo is None or [list(c.robots) for c in topo.columns] != cols:
             self.topology_version += 1
-            topo = ConvoyTopology(
-                version=self.topology_version, sender="launcher",
-                columns=tuple(Column(convoy_id="main" if i == 0 else f"c{i}", robots=tuple(c))
-                              for i, c in enumerate(cols)))
+            topo = fixed_topology(cols, version=self.topology_version, sender="launcher")
             self._topology = topo
         self.bus.publish(fleet_key(self.plan.options.fleet, "topology"), topo)
         return topo

@@ -26,6 +26,7 @@ from convoy_runtime.engine.topology import (
     TopologyCore,
     TopologyError,
     TopologyManager,
+    fixed_topology,
 )
 from convoy_runtime.tools.sim.topology_lockstep import (
     TOPOLOGY_SCENARIOS,
@@ -61,6 +62,14 @@ def columns(core: TopologyCore) -> dict[str, list[str]]:
 
 
 # -- the state table ---------------------------------------------------------------------------
+
+
+def test_a_fixed_topology_names_its_columns_main_c1_and_keeps_their_order() -> None:
+    topo = fixed_topology([["r0", "r1"], ["r2", "r3"]], version=3, sender="launcher")
+    assert [(c.convoy_id, c.robots) for c in topo.columns] == [
+        ("main", ("r0", "r1")), ("c1", ("r2", "r3"))]
+    assert (topo.version, topo.sender, topo.modes) == (3, "launcher", {})
+    assert [topo.target_of(r)[0] for r in ("r0", "r1", "r2", "r3")] == [None, "r0", None, "r2"]
 
 
 def test_docs_state_table_is_the_code_row_for_row() -> None:

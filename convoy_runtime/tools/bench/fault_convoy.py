@@ -34,10 +34,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from convoy_runtime.engine.proc import Lifecycle
+from convoy_runtime.engine.topology import fixed_topology
 from protocols.keys import fleet_key, robot_wildcard, sim_control_key
 from protocols.messages import (
-    Column,
-    ConvoyTopology,
     OperatorAction,
     OperatorCommand,
     RobotState,
@@ -415,9 +414,7 @@ class FaultConvoy(Lifecycle):
             return {rid: sum(st.rejected.values()) for rid, (st, _) in self._status.items()}
 
     def _topology_loop(self) -> None:
-        topology = ConvoyTopology(version=1, columns=(Column(convoy_id="main",
-                                                             robots=tuple(self.robot_ids)),),
-                                  sender="bench")
+        topology = fixed_topology([self.robot_ids], version=1, sender="bench")
         while not self._stop.wait(0.5):
             bus = self.bus
             if bus is None:
