@@ -10,18 +10,32 @@ import copy
 import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from typing import Generic, Protocol, TypeVar
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
 
 from protocols.arduino_link import TelemetryFlags
 
-__all__ = ["BoardHostSide"]
+__all__ = ["BoardHostSide", "BoardStats"]
 
 
-class _BoardStats(Protocol):
-    rejected: dict[str, int]
+@dataclass
+class BoardStats:
+    """The counters every simulated board keeps (the world logs them when it stops)."""
+
+    boots: int = 0
+    """Times the board started (power-on and every reset)."""
+    acks_sent: int = 0
+    nacks_sent: int = 0
+    telemetry_sent: int = 0
+    watchdog_trips: int = 0
+    """Motor watchdog trips."""
+    rejected: dict[str, int] = field(default_factory=dict)
+    """Frames refused by the board's link decoder, by reason: the host's frames on the Python
+    model, the board's own output (read back by the host side) on the firmware board, where it
+    should stay empty."""
 
 
-StatsT = TypeVar("StatsT", bound=_BoardStats)
+StatsT = TypeVar("StatsT", bound=BoardStats)
 
 
 class BoardHostSide(ABC, Generic[StatsT]):
@@ -31,7 +45,7 @@ class BoardHostSide(ABC, Generic[StatsT]):
     lock.
 
     A board sets ``_lock``, ``_out``, ``_sink``, ``_now_s``, ``_booted`` (HELLO sent since the
-    last reset) and ``_stats`` (a dataclass with a ``rejected`` dict), and says in
+    last reset) and ``_stats`` (its :class:`BoardStats`), and says in
     :meth:`_host_flags` which of ARMED, WATCHDOG_TRIPPED and ESTOP_LATCHED hold.
     """
 

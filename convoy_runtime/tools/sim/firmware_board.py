@@ -35,12 +35,12 @@ import subprocess
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import robots
 from convoy_runtime.engine.errors import ConfigError, DeviceError
-from convoy_runtime.tools.sim.board_host import BoardHostSide
+from convoy_runtime.tools.sim.board_host import BoardHostSide, BoardStats
 from protocols.arduino_link import (
     Ack,
     FrameDecoder,
@@ -142,18 +142,12 @@ def symbol_address(elf: Path, name: str) -> int:
 
 
 @dataclass
-class FirmwareBoardStats:
-    """Counters of a firmware board since its bridge started."""
+class FirmwareBoardStats(BoardStats):
+    """Counters of a firmware board since its bridge started (``boots`` counts the AVR's
+    watchdog resets too; ``watchdog_trips`` are read from telemetry, WATCHDOG_TRIPPED rising)."""
 
-    boots: int = 0
-    """Times the firmware started (power-on, resets, watchdog resets)."""
     watchdog_resets: int = 0
     """Resets by the AVR's hardware watchdog."""
-    watchdog_trips: int = 0
-    """Motor watchdog trips seen in telemetry (WATCHDOG_TRIPPED rising)."""
-    nacks_sent: int = 0
-    acks_sent: int = 0
-    telemetry_sent: int = 0
     bytes_in: int = 0
     """Bytes the AVR's UART received."""
     bytes_out: int = 0
@@ -164,8 +158,6 @@ class FirmwareBoardStats:
     """How far the AVR's clock is behind the wall clock now (s)."""
     max_lag_s: float = 0.0
     """The worst lag so far (s)."""
-    rejected: dict[str, int] = field(default_factory=dict)
-    """Frames the host-side decoder of the board's output rejected (should stay empty)."""
 
 
 @dataclass(frozen=True)

@@ -27,10 +27,10 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
-from convoy_runtime.tools.sim.board_host import BoardHostSide
+from convoy_runtime.tools.sim.board_host import BoardHostSide, BoardStats
 from convoy_runtime.tools.sim.net import TcpServer
 from protocols.arduino_link import (
     MAX_TTL_MS,
@@ -73,18 +73,12 @@ def _wrap_int32(value: int) -> int:
 
 
 @dataclass
-class VirtualArduinoStats:
+class VirtualArduinoStats(BoardStats):
     """Counters of a virtual Arduino since construction (not cleared by a reset)."""
 
-    boots: int = 0
     frames_received: int = 0
-    acks_sent: int = 0
-    nacks_sent: int = 0
-    telemetry_sent: int = 0
-    watchdog_trips: int = 0
     estops: int = 0
     bytes_discarded_while_booting: int = 0
-    rejected: dict[str, int] = field(default_factory=dict)
 
 
 class VirtualArduino(BoardHostSide[VirtualArduinoStats]):
