@@ -36,7 +36,7 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -44,6 +44,7 @@ from pydantic import ValidationError
 
 from convoy_runtime.engine.bus import Bus
 from convoy_runtime.engine.config import CameraSettings
+from convoy_runtime.engine.counters import LockedCounters
 from convoy_runtime.engine.errors import ConvoyError, DeviceError
 from protocols import camera_link
 from protocols.errors import DecodeError
@@ -392,9 +393,7 @@ class CameraStreamer:
         self._lock = threading.Lock()
         self._ready = threading.Condition(self._lock)
         self._mailbox: tuple[int, Image] | None = None
-        self._counts = {"grabbed": 0, "published": 0, "dropped": 0, "errors": 0,
-                        "reconnects": 0}
-        self._last_error = ""
+        self._counters = LockedCounters(CameraStats())
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
 
@@ -427,16 +426,12 @@ class CameraStreamer:
     @property
     def stats(self) -> CameraStats:
         """The counters so far."""
-        with self._lock:
-            return CameraStats(**self._counts, last_error=self._last_error)
+        return self._counters.snapshot()
 
     # -- threads ------------------------------------------------------------------------------
 
-    def _count(self, name: str, error: str = "") -> None:
-        with self._lock:
-            self._counts[name] += 1
-            if error:
-                self._last_error = error
+    def _error(self, error: str) -> None:
+        self._counters.update(lambda s: replace(s, errors=s.errors + 1, last_error=error))
 
     def _grab_loop(self) -> None:
         period_s = 1.0 / self.rate_hz
@@ -454,7 +449,7 @@ class CameraStreamer:
                         continue
                     opened = True
                     if failing:
-                        self._count("reconnects")
+                        self._counters.add(reconnects=1)
                 try:
                     stamp_ns = self._stamp_ns()
                     image = self.source.grab(self.timeout_s)
@@ -477,7 +472,7 @@ class CameraStreamer:
             self.source.close()
 
     def _failed(self, error: str, failing: bool) -> bool:
-        self._count("errors", error)
+        self._error(error)
         # One warning per outage; the retries of a camera that stays away go to debug.
         if failing:
             log.debug("camera %s: %s", self.source.name, error)
@@ -488,11 +483,10 @@ class CameraStreamer:
 
     def _post(self, stamp_ns: int, image: Image) -> None:
         with self._ready:
-            self._counts["grabbed"] += 1
-            if self._mailbox is not None:
-                self._counts["dropped"] += 1
+            replaced = self._mailbox is not None
             self._mailbox = (stamp_ns, image)
             self._ready.notify()
+        self._counters.add(grabbed=1, dropped=int(replaced))
 
     def _send_loop(self) -> None:
         while not self._stop.is_set():
@@ -507,15 +501,15 @@ class CameraStreamer:
                 frame = CameraFrame(width=image.width, height=image.height, data=image.data,
                                     stamp_ns=stamp_ns, sender=self.sender)
             except ValidationError as exc:
-                self._count("errors", f"bad image: {exc.errors()[0].get('msg', exc)}")
+                self._error(f"bad image: {exc.errors()[0].get('msg', exc)}")
                 continue
             try:
                 self._publisher.put(frame)
             except ConvoyError as exc:
-                self._count("errors", f"publish: {exc}")
+                self._error(f"publish: {exc}")
                 log.debug("camera frame not published: %s", exc)
                 continue
-            self._count("published")
+            self._counters.add(published=1)
 
 
 def start_camera(settings: CameraSettings, bus: Bus, *, fleet: str, robot_id: str,

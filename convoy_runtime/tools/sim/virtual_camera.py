@@ -27,12 +27,12 @@ import logging
 import math
 import selectors
 import socket
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from convoy_runtime.engine.counters import LockedCounters
 from convoy_runtime.engine.errors import DeviceError
 from convoy_runtime.tools.sim.net import TcpServer
 from convoy_runtime.tools.sim.raycast import Circle, Segment, cast_rays
@@ -214,10 +214,7 @@ class VirtualCameraServer(TcpServer):
         self._render = render
         self.rate_hz = rate_hz
         self._clients: list[socket.socket] = []
-        self._lock = threading.Lock()
-        self._counts = {"frames": 0, "sent": 0, "connections": 0, "dropped_clients": 0,
-                        "render_errors": 0}
-        self._render_cpu_s = 0.0
+        self._counters = LockedCounters(CameraServerStats())
 
     @property
     def url(self) -> str:
@@ -227,8 +224,7 @@ class VirtualCameraServer(TcpServer):
     @property
     def stats(self) -> CameraServerStats:
         """The counters so far."""
-        with self._lock:
-            return CameraServerStats(**self._counts, render_cpu_s=self._render_cpu_s)
+        return self._counters.snapshot()
 
     what = "virtual camera"
     backlog = MAX_CLIENTS
@@ -237,10 +233,6 @@ class VirtualCameraServer(TcpServer):
         for client in self._clients:
             client.close()
         self._clients.clear()
-
-    def _count(self, name: str, n: int = 1) -> None:
-        with self._lock:
-            self._counts[name] += n
 
     def _serve(self, selector: selectors.BaseSelector) -> None:
         period_s = 1.0 / self.rate_hz
@@ -269,7 +261,7 @@ class VirtualCameraServer(TcpServer):
         client.settimeout(SEND_TIMEOUT_S)
         self._clients.append(client)
         selector.register(client, selectors.EVENT_READ, "client")
-        self._count("connections")
+        self._counters.add(connections=1)
 
     def _read(self, selector: selectors.BaseSelector, client: socket.socket) -> None:
         # Nothing is expected from a client; reading only notices that it has gone.
@@ -286,7 +278,7 @@ class VirtualCameraServer(TcpServer):
         self._clients.remove(client)
         client.close()
         if dropped:
-            self._count("dropped_clients")
+            self._counters.add(dropped_clients=1)
 
     def _broadcast(self, selector: selectors.BaseSelector) -> None:
         started_s = time.thread_time()
@@ -294,16 +286,15 @@ class VirtualCameraServer(TcpServer):
             payload = camera_link.frame(self._render())
         except Exception:  # a rendering bug must not kill the server thread: count it
             log.exception("virtual camera: rendering failed")
-            self._count("render_errors")
+            self._counters.add(render_errors=1)
             return
         finally:
-            with self._lock:
-                self._render_cpu_s += time.thread_time() - started_s
-        self._count("frames")
+            self._counters.add(render_cpu_s=time.thread_time() - started_s)
+        self._counters.add(frames=1)
         for client in list(self._clients):
             try:
                 client.sendall(payload)
             except OSError:  # includes the send timeout: a client that cannot keep up
                 self._drop(selector, client, dropped=True)
                 continue
-            self._count("sent")
+            self._counters.add(sent=1)

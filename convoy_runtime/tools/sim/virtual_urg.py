@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from convoy_runtime.engine.counters import LockedCounters
 from convoy_runtime.tools.sim.net import TcpServer
 from protocols import scip
 
@@ -72,11 +73,11 @@ def square_room_ranges(*, half_size_m: float = 2.0) -> RangeFn:
 class VirtualUrgStats:
     """Counters of a :class:`VirtualUrg` (a snapshot)."""
 
-    commands: int
-    scans_sent: int
-    scans_corrupted: int
-    scans_failed: int
-    lines_discarded: int
+    commands: int = 0
+    scans_sent: int = 0
+    scans_corrupted: int = 0
+    scans_failed: int = 0
+    lines_discarded: int = 0
 
 
 @dataclass(slots=True)
@@ -157,11 +158,7 @@ class VirtualUrg:
         self._pending_raw = bytearray()
         self._corrupt_next = 0
         self._stalled = False
-        self._commands = 0
-        self._scans_sent = 0
-        self._scans_corrupted = 0
-        self._scans_failed = 0
-        self._lines_discarded = 0
+        self._counters = LockedCounters(VirtualUrgStats())
         self._boot_s = time.monotonic() if now_s is None else now_s
         self._laser_on = False
         self._laser_on_s = self._boot_s
@@ -194,14 +191,7 @@ class VirtualUrg:
 
     def stats(self) -> VirtualUrgStats:
         """A snapshot of the device's counters."""
-        with self._lock:
-            return VirtualUrgStats(
-                commands=self._commands,
-                scans_sent=self._scans_sent,
-                scans_corrupted=self._scans_corrupted,
-                scans_failed=self._scans_failed,
-                lines_discarded=self._lines_discarded,
-            )
+        return self._counters.snapshot()
 
     def time_of_stamp(self, stamp_ms: int) -> float:
         """When (s, in the ``now_s`` clock) the timer read ``stamp_ms`` since the last power-on.
@@ -253,7 +243,7 @@ class VirtualUrg:
                     self._line.clear()
                 elif len(self._line) >= _MAX_LINE_BYTES:
                     self._line.clear()
-                    self._lines_discarded += 1
+                    self._counters.add(lines_discarded=1)
                 else:
                     self._line.append(byte)
             out += self._take_raw()
@@ -325,7 +315,7 @@ class VirtualUrg:
             self._laser_on_s = now_s
 
     def _handle(self, line: bytes, now_s: float) -> bytes:
-        self._commands += 1
+        self._counters.add(commands=1)
         code = line[:2]
         if code == b"TM":
             return self._handle_tm(line, now_s)
@@ -530,7 +520,7 @@ class VirtualUrg:
         try:
             ranges = self._measure(start_s, *steps, encoding_chars)
         except Exception:
-            self._scans_failed += 1
+            self._counters.add(scans_failed=1)
             _log.exception("virtual URG: range source failed, GD not answered with data")
             return scip.encode_reply(line, "0A")
         return scip.encode_scan_reply(
@@ -561,7 +551,7 @@ class VirtualUrg:
             )
         except Exception:
             # A faulty range source (the world's ray-caster) costs this scan, not the device.
-            self._scans_failed += 1
+            self._counters.add(scans_failed=1)
             _log.exception("virtual URG: range source failed, scan skipped")
             return b""
         echo = (
@@ -574,10 +564,10 @@ class VirtualUrg:
             ranges,
             encoding_chars=stream.encoding_chars,
         )
-        self._scans_sent += 1
+        self._counters.add(scans_sent=1)
         if self._corrupt_next > 0:
             self._corrupt_next -= 1
-            self._scans_corrupted += 1
+            self._counters.add(scans_corrupted=1)
             raw = self._corrupt(raw)
         return raw
 
