@@ -42,7 +42,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path as PathType
 from typing import Any
 from urllib.parse import quote, unquote
@@ -261,13 +261,11 @@ class OffboardService:
     def stats(self) -> OffboardStats:
         """A snapshot of the counters."""
         with self._lock:
-            snap = OffboardStats(**{k: v for k, v in self._stats.__dict__.items()
-                                    if k not in ("goal_events", "localisation")})
-            snap.goal_events = list(self._stats.goal_events)
-            snap.localisation = dict(self._stats.localisation)
-            if self._ring is not None:
-                snap.scans_skipped += self._ring.dropped
-            return snap
+            stats = self._stats
+            dropped = 0 if self._ring is None else self._ring.dropped
+            return replace(stats, goal_events=list(stats.goal_events),
+                           localisation=dict(stats.localisation),
+                           scans_skipped=stats.scans_skipped + dropped)
 
     def latest_grid(self) -> OccupancyGrid | None:
         """The last grid published (None before the first)."""

@@ -22,7 +22,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from convoy_runtime.engine.bus.base import Bus, Received, Subscription
@@ -355,10 +355,8 @@ class WorldRunner:
     def stats(self) -> RunnerStats:
         """A snapshot of the runner's counters."""
         with self._lock:
-            snapshot = RunnerStats(**self._stats.__dict__)
-            snapshot.collisions = self.world.collision_count
-            snapshot.sim_time_s = self.world.sim_time_s
-            return snapshot
+            return replace(self._stats, collisions=self.world.collision_count,
+                           sim_time_s=self.world.sim_time_s)
 
     def late_between(self, t0_s: float, t1_s: float) -> float:
         """Worst lateness (s) of a tick that began in [t0_s, t1_s] (monotonic s); 0 if none.
