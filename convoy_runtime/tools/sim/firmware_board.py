@@ -41,6 +41,7 @@ from pathlib import Path
 import robots
 from convoy_runtime.engine.errors import ConfigError, DeviceError
 from convoy_runtime.tools.sim.board_host import BoardHostSide, BoardStats
+from convoy_runtime.tools.sim.net import TcpEndpoint
 from protocols.arduino_link import (
     Ack,
     FrameDecoder,
@@ -592,11 +593,12 @@ class FirmwareBoard(BoardHostSide[FirmwareBoardStats]):
 
 
 
-class FirmwareServer:
+class FirmwareServer(TcpEndpoint):
     """The TCP port of a :class:`FirmwareBoard`, served by its bridge directly.
 
     The same interface as :class:`~convoy_runtime.tools.sim.virtual_arduino.VirtualArduinoServer`
-    (``start``, ``close``, ``port``, ``url``, ``drop_client``, ``poll_input``), but the bytes
+    (a :class:`~convoy_runtime.tools.sim.net.TcpEndpoint` with ``drop_client`` and
+    ``poll_input``), but the bytes
     do not pass through Python: the bridge, which runs the AVR in real time, accepts the
     client, resets the MCU on each new connection (DTR) and moves the UART's bytes itself. On
     a loaded machine a relay through the world's process would delay the host's commands on
@@ -608,21 +610,12 @@ class FirmwareServer:
         port: TCP port, 0 for a free one; kept across ``close``/``start`` (a replug).
     """
 
+    what = "firmware board"
+
     def __init__(self, board: FirmwareBoard, *, host: str = "127.0.0.1", port: int = 0) -> None:
+        super().__init__(host=host, port=port)
         self._board = board
-        self._host = host
-        self._port = port
         self._listening = False
-
-    @property
-    def port(self) -> int:
-        """The TCP port served (assigned by ``start`` when constructed with 0)."""
-        return self._port
-
-    @property
-    def url(self) -> str:
-        """The pyserial URL a driver opens: ``socket://HOST:PORT``."""
-        return f"socket://{self._host}:{self._port}"
 
     @property
     def connections(self) -> int:
@@ -658,10 +651,3 @@ class FirmwareServer:
 
     def poll_input(self) -> None:
         """Nothing to do: the bridge reads its client as the bytes arrive."""
-
-    def __enter__(self) -> FirmwareServer:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

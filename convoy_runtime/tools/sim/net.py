@@ -1,5 +1,7 @@
 """TCP plumbing shared by the simulator's virtual devices and the fault proxy.
 
+:class:`TcpEndpoint` is what a client sees of any device the simulator serves on a TCP port:
+its address, the pyserial URL to open, ``start`` / ``close`` and use as a context manager.
 :class:`TcpServer` is the life cycle every one of them has: a listening socket, a serving
 thread, a wake-up socket pair so another thread can interrupt a ``select``, ``start`` /
 ``close`` and use as a context manager. A subclass writes only what it does with its clients,
@@ -19,7 +21,7 @@ from typing import ClassVar, Self
 
 from convoy_runtime.engine.errors import DeviceError
 
-__all__ = ["TcpServer", "listen_tcp"]
+__all__ = ["TcpEndpoint", "TcpServer", "listen_tcp"]
 
 
 def listen_tcp(host: str, port: int, *, backlog: int, what: str) -> socket.socket:
@@ -40,30 +42,21 @@ def listen_tcp(host: str, port: int, *, backlog: int, what: str) -> socket.socke
     return listener
 
 
-class TcpServer(abc.ABC):
-    """A TCP device served on its own thread (the base of the virtual devices and the proxy).
+class TcpEndpoint(abc.ABC):
+    """A device served on a TCP port: its address and life cycle, whoever does the serving.
 
-    The serving thread runs :meth:`_serve` with a selector on which the listening socket is
-    registered with data ``"accept"`` and the wake-up socket with data ``"wake"`` (drain it
-    with :meth:`_drain_wake`); it returns when :attr:`_stop` is set. The port chosen for port
-    0 is kept across ``close`` / ``start``, so a device that is unplugged and plugged in again
+    ``port=0`` asks for a free port; :meth:`start` sets :attr:`_port` to the one bound and
+    keeps it across ``close`` / ``start``, so a device that is unplugged and plugged in again
     comes back at the same address.
     """
 
     what: ClassVar[str] = "TCP server"
     """What the device is called in errors and thread names."""
-    backlog: ClassVar[int] = 2
-    """Connections the listening socket queues."""
 
     def __init__(self, *, host: str = "127.0.0.1", port: int = 0) -> None:
-        """Prepare the server; nothing is bound until :meth:`start`. ``port=0``: a free port."""
+        """Prepare the endpoint; nothing is bound until :meth:`start`. ``port=0``: a free port."""
         self._host = host
         self._port = port
-        self._listener: socket.socket | None = None
-        self._wake_r: socket.socket | None = None
-        self._wake_w: socket.socket | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
 
     @property
     def host(self) -> str:
@@ -85,6 +78,46 @@ class TcpServer(abc.ABC):
     def url(self) -> str:
         """The pyserial URL a driver opens: ``socket://HOST:PORT``."""
         return f"socket://{self._host}:{self.port}"
+
+    @abc.abstractmethod
+    def start(self) -> None:
+        """Bind and serve (does nothing while it runs).
+
+        Raises:
+            DeviceError: the port cannot be bound.
+        """
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Stop serving and close the port and its clients (does nothing when not started)."""
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+class TcpServer(TcpEndpoint):
+    """A TCP device served on its own thread (the base of the virtual devices and the proxy).
+
+    The serving thread runs :meth:`_serve` with a selector on which the listening socket is
+    registered with data ``"accept"`` and the wake-up socket with data ``"wake"`` (drain it
+    with :meth:`_drain_wake`); it returns when :attr:`_stop` is set.
+    """
+
+    backlog: ClassVar[int] = 2
+    """Connections the listening socket queues."""
+
+    def __init__(self, *, host: str = "127.0.0.1", port: int = 0) -> None:
+        """Prepare the server; nothing is bound until :meth:`start`. ``port=0``: a free port."""
+        super().__init__(host=host, port=port)
+        self._listener: socket.socket | None = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
 
     @property
     def listening(self) -> bool:
@@ -134,19 +167,12 @@ class TcpServer(abc.ABC):
             with contextlib.suppress(BlockingIOError, OSError):
                 wake_w.send(b"\x01")
 
-    def __enter__(self) -> Self:
-        self.start()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
     # -- for subclasses ---------------------------------------------------------------------
 
-    def _on_start(self) -> None:  # noqa: B027 - an optional hook, empty by default
+    def _on_start(self) -> None:
         """Called by :meth:`start` after binding, before the thread starts."""
 
-    def _on_close(self) -> None:  # noqa: B027 - an optional hook, empty by default
+    def _on_close(self) -> None:
         """Called by :meth:`close` after the thread has ended: close the clients here."""
 
     @abc.abstractmethod
