@@ -21,7 +21,7 @@ grid, pose graph, kept maps) and :class:`offboard.planner.Planner`:
 
 - **Kept maps.** With ``map = PATH`` the service starts in a kept map
   (:mod:`offboard.saved_map`): its grid is published and planned on before the first scan,
-  and no plan goes out until the leader is localised in it (:class:`MappingCore`). A query
+  and until the leader is localised in it (:class:`MappingCore`) the plan is an empty path. A query
   on ``offboard/map_save?path=P`` (``convoy map save``, :func:`request_map_save`) makes the
   mapper thread write the map as a kept-map folder, between two scans.
 
@@ -492,9 +492,14 @@ class OffboardService:
             if goal is None:
                 self._publish_path(np.zeros((0, 2)), "")
                 continue
-            if xy is None or not self._localised.is_set():
-                # No fresh leader pose, or not yet localised in the kept map (the pose is
-                # not in its frame): let the plan age, the leader slows and stops.
+            if not self._localised.is_set():
+                # Not yet localised in the kept map (the pose is not in its frame): an empty
+                # path, so the leader stands still but stays supervised while the search goes
+                # on (it may take longer than the leader's planner silence limit).
+                self._publish_path(np.zeros((0, 2)), goal.name)
+                continue
+            if xy is None:
+                # No fresh leader pose: let the plan age, the leader slows and stops.
                 continue
             grid = snapshot if snapshot is not None else GridExport(
                 data=np.full((1, 1), -1, dtype=np.int8), origin_xy_m=(xy[0], xy[1]),

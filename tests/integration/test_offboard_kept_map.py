@@ -23,7 +23,17 @@ from offboard.service import OffboardService, request_map_save
 from offboard.settings import OffboardSettings
 from protocols.geometry import compose, inverse
 from protocols.keys import fleet_key, robot_key
-from protocols.messages import GoalState, GoalStatus, MapCorrection, OccupancyGrid
+from protocols.messages import (
+    Goal,
+    GoalList,
+    GoalState,
+    GoalStatus,
+    MapCorrection,
+    OccupancyGrid,
+    Pose2D,
+    PoseEstimate,
+)
+from protocols.messages import Path as PlanPath
 from tests.conftest import RouterProcess, subprocess_env, wait_until, zenoh_settings
 
 pytest.importorskip("kiss_icp")
@@ -109,6 +119,31 @@ def test_a_loaded_service_localises_the_leader_in_the_kept_map(
     last = corrections[-1].map_from_odom
     assert math.hypot(last.x_m - want[0], last.y_m - want[1]) < 0.03
     assert abs(last.yaw_rad - want[2]) < 0.02
+
+
+def test_the_leader_is_held_on_an_empty_path_until_it_is_localised(
+        kept_folder: Path, memory_network: MemoryNetwork) -> None:
+    # The search for the leader in the kept map can take longer than the leader's planner
+    # silence limit (a first ambiguous attempt and the next, 2 s apart): meanwhile the service
+    # sends empty paths, so the leader stands still but does not latch a HOLD.
+    operator = MemoryBus("operator", memory_network)
+    plans: list[PlanPath] = []
+    operator.subscribe(fleet_key(FLEET, "plan"), PlanPath, lambda rec: plans.append(rec.msg))
+    settings = OffboardSettings(fleet=FLEET, map=kept_folder, mode="localize")
+    service = OffboardService(settings, bus=MemoryBus("offboard", memory_network))
+    with service:
+        operator.publish(fleet_key(FLEET, "goals"), GoalList(
+            goals=(Goal(name="A", x_m=5.0, y_m=1.0),), sender="operator"))
+        pose_key = robot_key(FLEET, "r0", "pose")
+
+        def planned() -> bool:
+            # The leader's pose in its odometry frame, fresh; no scan, so no localisation.
+            operator.publish(pose_key, PoseEstimate(pose=Pose2D(), frame="odom", sender="r0"))
+            return sum(p.goal_name == "A" for p in plans) >= 3
+
+        assert wait_until(planned, timeout_s=10.0)
+        assert not service.stats.localisation
+    assert all(p.poses == () for p in plans), plans
 
 
 def test_the_config_names_what_cannot_work(tmp_path: Path) -> None:
