@@ -88,6 +88,10 @@ def demo(
         bool, typer.Option(help="The unknown room: the leader maps it and passes goals A-D "
                            "through the offboard service.")
     ] = False,
+    world: Annotated[
+        str, typer.Option(help="--explore's world: room (all in view from the start), office "
+                          "(a partition hides goal A), or a map file.")
+    ] = "room",
     kept_map: Annotated[
         Path | None, typer.Option("--map", help="--explore in a kept map (convoy map save, or "
                                   "OUT/kept-map of an earlier run): localise in it and plan "
@@ -123,6 +127,8 @@ def demo(
 
       convoy demo --explore --map /tmp/run1/kept-map   # again, in the map kept by run 1
 
+      convoy demo --explore --world office --out /tmp/o1   # goal A hidden behind a partition
+
       convoy demo --firmware --headless   # the boards run the real firmware in simavr
       convoy demo --record --out /tmp/run1    # also /tmp/run1/run.mcap
     """
@@ -138,6 +144,8 @@ def demo(
         fail("--firmware runs the course demo; --explore keeps the Python boards")
     if kept_map is not None and not explore:
         fail("--map is a kept map for --explore")
+    if world != "room" and not explore:
+        fail("--world is the world of --explore")
     if topology and followers < 3:
         fail("--topology needs at least 3 followers")
     opts = DemoOptions(followers=followers, duration_s=duration, headless=headless, out_dir=out,
@@ -151,7 +159,7 @@ def demo(
 
             report = run_explore(ExploreOptions(
                 followers=followers, out_dir=out, seed=seed, controller=controller,
-                headless=headless, record=record, kept_map=kept_map), stop=stop)
+                headless=headless, record=record, kept_map=kept_map, map_name=world), stop=stop)
         else:
             report = run_demo(opts, stop=stop)
     except (ConvoyError, RuntimeError) as exc:

@@ -1,8 +1,10 @@
 """``convoy demo --explore``: the paper's experiment A with the convoy behind the leader.
 
 The fleet comes from the shared launcher (:mod:`convoy_runtime.tools.launch`): router, world (the
-unknown ``room`` map; the leader carries a virtual URG-04LX), the offboard service (mapper +
-planner) and one agent per robot, as separate processes on loopback. The leader's source is
+unknown ``room`` map, or another with a ``[start]``, e.g. ``office``
+(:attr:`ExploreOptions.map_name`, ``--world``); the leader carries a virtual URG-04LX), the
+offboard service (mapper + planner) and one agent per robot, as separate processes on
+loopback. The leader's source is
 ``planner``: it tracks the offboard path while the operator's goals A, B, C, D (the map's
 ``[[goal]]`` entries) are sent once the convoy is up; the followers keep the convoy behind it.
 The run ends when every goal is reported reached or unreachable (or at the time cap). It
@@ -15,7 +17,8 @@ the offboard service starts in that kept map, localise-only: the goals are plann
 whole room at once, nothing is explored; ``report.json``'s ``run`` compares the runs
 (``goals_s`` from the goals sent to the last one settled, ``leader_distance_m``,
 ``replans_blocked``, ``first_map_known_m2`` and ``last_map_known_m2``: the known area of the
-first grid the run saw and of the last).
+first grid the run saw and of the last). ``mapper``'s ``leader_pose_error_rms_m`` / ``_max_m``
+compare each of the leader's estimates with the ground truth at the estimate's time stamp.
 
 Entry point: :func:`run_explore` (``convoy demo --explore`` calls it).
 """
@@ -32,6 +35,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from convoy_runtime.engine.errors import ConfigError
 from convoy_runtime.tools.demo import (
     DEMO_ROUTER_PORT,
     DemoRecording,
@@ -45,11 +49,12 @@ from convoy_runtime.tools.launch import ROBOT_RADIUS_M, Fleet, FleetOptions, Fle
 from convoy_runtime.tools.report import Track, build_report, write_report
 from convoy_runtime.tools.report import plot_map as report_plot_map
 from convoy_runtime.tools.sim.world_map import WorldMap, load_map, shipped_maps
-from protocols.keys import fleet_key, robot_key
+from protocols.keys import fleet_key, robot_key, sim_truth_key
 from protocols.messages import (
     GoalList,
     GoalState,
     GoalStatus,
+    GroundTruth,
     OccupancyGrid,
     PoseEstimate,
     RobotState,
@@ -71,14 +76,16 @@ class ExploreOptions:
     out_dir: Path | None = None
     fleet: str = "demo"
     map_name: str = "room"
+    """The world: a shipped map (``room``, ``office``) or a map file's path."""
     goals: tuple[str, ...] = ("A", "B", "C", "D")
-    start_xy_m: tuple[float, float] = (2.4, 0.6)
+    start_xy_m: tuple[float, float] | None = None
+    """The leader's start (heading +x); None: the map's ``[start]``."""
     spacing_m: float = 0.45
     delay_s: float = 2.0
     cruise_mps: float = 0.2
     controller: str = "default"
     seed: int = 0
-    max_duration_s: float = 170.0
+    max_duration_s: float = 240.0
     headless: bool = True
     """No live table; a progress line every 5 s."""
     router_port: int | None = DEMO_ROUTER_PORT
@@ -94,23 +101,43 @@ class ExploreOptions:
     save_map: bool = True
     """Without ``kept_map``: keep the map at the end of the run in ``<out>/kept-map``."""
 
+    def world_map(self) -> WorldMap:
+        """The world's map (:attr:`map_name`)."""
+        return load_map(shipped_maps().get(self.map_name, Path(self.map_name)))
+
+    def start(self) -> tuple[float, float]:
+        """Where the leader starts: :attr:`start_xy_m`, else the map's ``[start]``.
+
+        Raises:
+            ConfigError: neither is given.
+        """
+        if self.start_xy_m is not None:
+            return self.start_xy_m
+        world_map = self.world_map()
+        if world_map.start_xy_m is None:
+            raise ConfigError(f"map {world_map.source} has no [start] table: give the "
+                              "explore demo the leader's start")
+        return world_map.start_xy_m
+
     def offboard_overrides(self) -> dict[str, Any]:
         """The offboard service's config beyond the fleet's: the kept map, if any."""
         if self.kept_map is None:
             return {}
         out: dict[str, Any] = {"map": str(self.kept_map.resolve()), "mode": "localize"}
         if self.kept_map_start_known:
-            out["start_pose"] = [self.start_xy_m[0], self.start_xy_m[1], 0.0]
+            x_m, y_m = self.start()
+            out["start_pose"] = [x_m, y_m, 0.0]
         return out
 
     def fleet_options(self) -> FleetOptions:
         """The fleet this demo starts: the leader with a scanner tracking the planner, the
         offboard service, the followers behind on a straight line."""
+        start_x_m, start_y_m = self.start()
         return FleetOptions(
             offboard_overrides=self.offboard_overrides(),
             followers=self.followers, controller=self.controller, delay_s=self.delay_s,
             fleet=self.fleet, seed=self.seed, map_file=self.map_name,
-            start_x_m=self.start_xy_m[0], start_y_m=self.start_xy_m[1],
+            start_x_m=start_x_m, start_y_m=start_y_m,
             spacing_m=self.spacing_m, lidar=True, offboard=True,
             robot_overrides={"r0": {"leader": {"source": "planner",
                                                "cruise_mps": self.cruise_mps}}},
@@ -128,7 +155,10 @@ class _GoalView:
     goal_events: list[tuple[str, str, str]] = field(default_factory=list)
     """(goal name, state, reason) in arrival order."""
     grid: OccupancyGrid | None = None
-    pose_errors_m: list[float] = field(default_factory=list)
+    leader_poses: list[tuple[int, float, float]] = field(default_factory=list)
+    """The leader's estimates: (stamp_ns, x_m, y_m)."""
+    leader_truth: list[tuple[int, float, float]] = field(default_factory=list)
+    """The leader's ground truth: (stamp_ns, x_m, y_m)."""
     goals_sent_s: float | None = None
     """Monotonic time the goals went out."""
     settled_s: float | None = None
@@ -149,13 +179,32 @@ class _GoalView:
 
     def on_leader_pose(self, rec: Any) -> None:
         m: PoseEstimate = rec.msg
-        with self.fleet.lock:
-            track = self.fleet.tracks.get(self.leader)
-            truth = (track.x_m[-1], track.y_m[-1]) if track and track.t_s else None
-        if truth is None:
-            return
         with self.lock:
-            self.pose_errors_m.append(math.hypot(m.pose.x_m - truth[0], m.pose.y_m - truth[1]))
+            self.leader_poses.append((m.stamp_ns, m.pose.x_m, m.pose.y_m))
+
+    def on_leader_truth(self, rec: Any) -> None:
+        m: GroundTruth = rec.msg
+        with self.lock:
+            self.leader_truth.append((m.stamp_ns, m.pose.x_m, m.pose.y_m))
+
+    def pose_errors_m(self) -> list[float]:
+        """The leader's position error: each estimate against the ground truth at the
+        estimate's own time stamp (both the machine's wall clock), interpolated between truth
+        samples; estimates outside the truth's time span are left out. Matched by stamp, not
+        by arrival, so late delivery on a loaded machine is not counted as error."""
+        import numpy as np
+
+        with self.lock:
+            poses = np.asarray(self.leader_poses, dtype=np.float64).reshape(-1, 3)
+            truth = np.asarray(sorted(self.leader_truth), dtype=np.float64).reshape(-1, 3)
+        if len(truth) < 2 or not len(poses):
+            return []
+        t0 = truth[0, 0]
+        tt, tp = truth[:, 0] - t0, poses[:, 0] - t0
+        inside = (tp >= tt[0]) & (tp <= tt[-1])
+        x = np.interp(tp[inside], tt, truth[:, 1])
+        y = np.interp(tp[inside], tt, truth[:, 2])
+        return np.hypot(poses[inside, 1] - x, poses[inside, 2] - y).tolist()
 
     def settled(self) -> set[str]:
         """Goals reported reached or unreachable."""
@@ -233,7 +282,7 @@ def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any
 
     console = Console()
     out_dir = opts.out_dir or Path.cwd() / f"convoy-explore-{datetime.now():%Y%m%d-%H%M%S}"
-    world_map = load_map(shipped_maps().get(opts.map_name, Path(opts.map_name)))
+    world_map = opts.world_map()
     if opts.kept_map is not None:
         from offboard.saved_map import load_saved_map
 
@@ -256,6 +305,7 @@ def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any
         fleet.bus.subscribe(fleet_key(f, "goal_status"), GoalStatus, seen.on_goal)
         fleet.bus.subscribe(fleet_key(f, "map"), OccupancyGrid, seen.on_grid)
         fleet.bus.subscribe(robot_key(f, ids[0], "pose"), PoseEstimate, seen.on_leader_pose)
+        fleet.bus.subscribe(sim_truth_key(f, ids[0]), GroundTruth, seen.on_leader_truth)
         display = None if opts.headless else Live(console=console, refresh_per_second=4)
         if display is not None:
             display.start()
@@ -361,7 +411,7 @@ def _finish(opts: ExploreOptions, ids: list[str], view: FleetView, seen: _GoalVi
         events = list(seen.goal_events)
         grid = seen.grid
         first_grid = seen.first_grid
-        errors_m = list(seen.pose_errors_m)
+    errors_m = seen.pose_errors_m()
     reached = [name for name, state, _ in events if state == GoalState.REACHED.value]
     mapper: dict[str, Any] = {}
     if stats_path is not None and stats_path.exists():

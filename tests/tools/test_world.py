@@ -302,6 +302,18 @@ def test_shipped_maps_load() -> None:
     world = World(room)
     for goal in room.goals:
         world.add_robot(f"g{goal.name}", x_m=goal.x_m, y_m=goal.y_m)
+    assert room.start_xy_m == (2.4, 0.6) and lab.start_xy_m is None
+    office = load_map(maps["office"])
+    assert [g.name for g in office.goals] == ["A", "B", "C", "D"]
+    assert office.measure("L1").true_length_m == pytest.approx(8.0)
+    world = World(office)
+    for goal in office.goals:
+        world.add_robot(f"g{goal.name}", x_m=goal.x_m, y_m=goal.y_m)
+    # The explore demo's convoy fits behind the start: the leader and 4 followers, 0.45 m.
+    assert office.start_xy_m is not None
+    x_m, y_m = office.start_xy_m
+    for i in range(5):
+        world.add_robot(f"r{i}", x_m=x_m - 0.45 * i, y_m=y_m)
 
 
 def _write(tmp_path: Path, text: str) -> Path:
@@ -333,6 +345,8 @@ def test_map_bad_values_are_errors(tmp_path: Path) -> None:
         "[[goal]]\nname = 'A'\nx_m = 1\ny_m = 1\n[[goal]]\nname = 'A'\nx_m = 2\ny_m = 1\n":
             "goal names appear more than once",
         "[[wall]]\nx1_m = 'a'\ny1_m = 0\nx2_m = 1\ny2_m = 0\n": r"'wall\[0\]\.x1_m' = 'a'",
+        "[start]\nx_m = 1.0\n": r"'start\.y_m': missing",
+        "[start]\nx_m = 1.0\ny_m = 1.0\nyaw_rad = 0.5\n": r"unknown key 'start\.yaw_rad'",
     }
     for text, pattern in cases.items():
         with pytest.raises(ConfigError, match=pattern):

@@ -41,6 +41,10 @@ A map is a TOML file (format in ``docs/world.md``; shipped maps in
     x_m = 5.0
     y_m = 1.0
 
+    [start]                      # the explore demo's leader, heading +x (followers behind)
+    x_m = 2.4
+    y_m = 0.6
+
 Pure data, no numpy: the mapper benchmark and the planner's goal lookup read maps too.
 """
 
@@ -128,6 +132,8 @@ class WorldMap:
     circles: tuple[CircleObstacle, ...] = ()
     measures: tuple[MeasureSegment, ...] = ()
     goals: tuple[Goal, ...] = ()
+    start_xy_m: tuple[float, float] | None = None
+    """The ``[start]`` table: where the explore demo's leader starts, heading +x."""
     source: Path | None = field(default=None, compare=False)
 
     def goal(self, name: str) -> Goal:
@@ -250,6 +256,11 @@ class _Goal(_Strict):
     tolerance_m: Finite = Field(0.2, gt=0)
 
 
+class _Start(_Strict):
+    x_m: Finite
+    y_m: Finite
+
+
 class _MapFile(_Strict):
     name: str = ""
     description: str = ""
@@ -259,6 +270,7 @@ class _MapFile(_Strict):
     circle: list[_Circle] = Field(default_factory=list)
     measure: list[_Measure] = Field(default_factory=list)
     goal: list[_Goal] = Field(default_factory=list)
+    start: _Start | None = None
 
     @model_validator(mode="after")
     def _unique_names(self) -> _MapFile:
@@ -348,5 +360,6 @@ def load_map(path: Path | str) -> WorldMap:
         measures=measures,
         goals=tuple(Goal(name=g.name, x_m=g.x_m, y_m=g.y_m, tolerance_m=g.tolerance_m)
                     for g in parsed.goal),
+        start_xy_m=(parsed.start.x_m, parsed.start.y_m) if parsed.start is not None else None,
         source=path,
     )
