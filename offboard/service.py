@@ -64,6 +64,7 @@ from protocols.messages import (
     GoalStatus,
     LaserScan,
     MapCorrection,
+    MapSaveReply,
     OccupancyGrid,
     Path,
     Pose2D,
@@ -305,12 +306,13 @@ class OffboardService:
         grid = self.latest_grid()
         return [] if grid is None else [(self._map_key, grid)]
 
-    def _on_save_query(self, key: str, params: dict[str, str]) -> list[tuple[str, GoalStatus]]:
+    def _on_save_query(self, key: str,
+                       params: dict[str, str]) -> list[tuple[str, MapSaveReply]]:
         """``offboard/map_save?path=P[;overwrite=1]``: the mapper thread writes the map."""
         path = unquote(params.get("path", ""))
         if not path or not PathType(path).is_absolute():
-            return [(self._save_key, self._save_reply(False, f"the folder must be an absolute "
-                                                             f"path, got {path!r}"))]
+            return [(self._save_key, self._save_reply(path, f"the folder must be an absolute "
+                                                            f"path, got {path!r}"))]
         request = _SaveRequest(PathType(path), params.get("overwrite", "") in ("1", "true"))
         with self._lock:
             self._save_requests.append(request)
@@ -318,15 +320,14 @@ class OffboardService:
             with self._lock:
                 if request in self._save_requests:  # not started: it will not be
                     self._save_requests.remove(request)
-            return [(self._save_key, self._save_reply(False, "the mapper did not save within "
-                                                             f"{_SAVE_TIMEOUT_S:g} s"))]
-        return [(self._save_key, self._save_reply(request.error == "", request.error
-                                                  or str(request.path)))]
+            return [(self._save_key, self._save_reply(path, "the mapper did not save within "
+                                                            f"{_SAVE_TIMEOUT_S:g} s"))]
+        return [(self._save_key, self._save_reply(str(request.path), request.error))]
 
-    def _save_reply(self, ok: bool, reason: str) -> GoalStatus:
-        return GoalStatus(goal_name="map_save",
-                          state=GoalState.REACHED if ok else GoalState.UNREACHABLE,
-                          reason=reason[:256], sender=self._bus.node_id)
+    def _save_reply(self, folder: str, error: str) -> MapSaveReply:
+        """The reply: written to ``folder`` when ``error`` is empty, else not, and why."""
+        return MapSaveReply(ok=not error, folder=folder[:4096], reason=error[:256],
+                            sender=self._bus.node_id)
 
     def save_map(self, folder: str | PathType, *, overwrite: bool = False) -> PathType:
         """Write the map as a kept-map folder (call from the mapper thread, or when stopped).
@@ -591,14 +592,14 @@ def request_map_save(bus: Bus, fleet: str, folder: PathType, *, overwrite: bool 
     selector = f"{key}?path={quote(str(folder.resolve()), safe='/')}"
     if overwrite:
         selector += ";overwrite=1"
-    replies = bus.query(selector, GoalStatus, timeout_s=timeout_s)
+    replies = bus.query(selector, MapSaveReply, timeout_s=timeout_s)
     if not replies:
         raise MapperError(f"no answer on {key} within {timeout_s:g} s: is `convoy offboard` "
                           f"running for fleet {fleet!r}?")
     reply = replies[-1]
-    if reply.state is not GoalState.REACHED:
+    if not reply.ok:
         raise MapperError(f"the offboard service did not save the map: {reply.reason}")
-    return reply.reason
+    return reply.folder
 
 
 def run_offboard(settings: OffboardSettings, *, stop: threading.Event,

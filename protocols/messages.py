@@ -300,6 +300,19 @@ class GoalStatus(Message):
     reason: str = Field(default="", max_length=256)
 
 
+class MapSaveReply(Message):
+    """The offboard service's answer to an ``offboard/map_save`` query: the kept map written,
+    or why not."""
+
+    KIND: ClassVar[str] = "map_save"
+
+    ok: bool
+    folder: str = Field(default="", max_length=4096)
+    """The folder written (``ok``), else the one asked for (may be empty)."""
+    reason: str = Field(default="", max_length=256)
+    """Why the map was not written; empty when ``ok``."""
+
+
 class MapCorrection(Message):
     """The mapper's map→odom transform for one robot: ``map_pose = correction ∘ odom_pose``."""
 
@@ -626,6 +639,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     Path,
     GoalList,
     GoalStatus,
+    MapSaveReply,
     MapCorrection,
     RobotStatus,
     ConvoyTopology,

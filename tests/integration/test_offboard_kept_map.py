@@ -26,9 +26,8 @@ from protocols.keys import fleet_key, robot_key
 from protocols.messages import (
     Goal,
     GoalList,
-    GoalState,
-    GoalStatus,
     MapCorrection,
+    MapSaveReply,
     OccupancyGrid,
     Pose2D,
     PoseEstimate,
@@ -88,8 +87,9 @@ def test_a_relative_folder_is_refused(memory_network: MemoryNetwork) -> None:
                               bus=MemoryBus("offboard", memory_network))
     with service:
         reply = MemoryBus("operator", memory_network).query(
-            fleet_key(FLEET, "offboard/map_save") + "?path=maps/lab", GoalStatus, timeout_s=5.0)
-    assert reply and reply[0].state is GoalState.UNREACHABLE
+            fleet_key(FLEET, "offboard/map_save") + "?path=maps/lab", MapSaveReply,
+            timeout_s=5.0)
+    assert reply and not reply[0].ok and reply[0].folder == "maps/lab"
     assert "absolute path" in reply[0].reason
 
 

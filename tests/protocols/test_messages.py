@@ -115,6 +115,8 @@ STRATEGIES: dict[type[m.Message], st.SearchStrategy[m.Message]] = {
     m.GoalStatus: st.builds(m.GoalStatus, goal_name=short_text,
                             state=st.sampled_from(m.GoalState),
                             reason=st.text(max_size=256), **header()),
+    m.MapSaveReply: st.builds(m.MapSaveReply, ok=st.booleans(), folder=st.text(max_size=4096),
+                              reason=st.text(max_size=256), **header()),
     m.MapCorrection: st.builds(m.MapCorrection, map_from_odom=pose2d,
                                odom_stamp_ns=st.integers(0, 2**63 - 1), **header()),
     m.RobotStatus: st.builds(

@@ -90,6 +90,7 @@ def sample_messages() -> dict[str, m.Message]:
         m.GoalList(goals=tuple(m.Goal(name=n, x_m=float(i), y_m=-float(i))
                                for i, n in enumerate("ABCD")), **header),
         m.GoalStatus(goal_name="B", state=m.GoalState.REACHED, **header),
+        m.MapSaveReply(ok=True, folder="/home/lab/maps/office", **header),
         m.MapCorrection(map_from_odom=pose, odom_stamp_ns=1_700_000_000_000_000_000, **header),
         m.RobotStatus(robot_id="r1", role=m.Role.FOLLOWER, state=m.RobotState.RUNNING, index=1,
                       predecessor="r0", convoy_id="main", topology_version=3,
