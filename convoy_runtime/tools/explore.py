@@ -115,8 +115,8 @@ class ExploreOptions:
             return self.start_xy_m
         world_map = self.world_map()
         if world_map.start_xy_m is None:
-            raise ConfigError(f"map {world_map.source} has no [start] table: give the "
-                              "explore demo the leader's start")
+            raise ConfigError(f"map {world_map.source} has no start table (x_m, y_m: where "
+                              "the explore demo's leader starts, docs/world.md)")
         return world_map.start_xy_m
 
     def offboard_overrides(self) -> dict[str, Any]:
@@ -275,6 +275,8 @@ def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any
     report (also written as ``report.json``, with ``map.png``, in the output folder).
 
     Raises:
+        ConfigError: the world's map is missing or broken, has no ``[start]`` (and none is
+            given) or lacks one of the goals; nothing was started.
         RuntimeError: a process did not come up (its log is named).
     """
     from rich.console import Console
@@ -283,6 +285,12 @@ def run_explore(opts: ExploreOptions, *, stop: threading.Event) -> dict[str, Any
     console = Console()
     out_dir = opts.out_dir or Path.cwd() / f"convoy-explore-{datetime.now():%Y%m%d-%H%M%S}"
     world_map = opts.world_map()
+    opts.start()  # a world without a [start] is named here, before any process
+    known = [g.name for g in world_map.goals]
+    missing = [name for name in opts.goals if name not in known]
+    if missing:
+        raise ConfigError(f"map {world_map.source} has no goal {', '.join(missing)} (its goals: "
+                          f"{', '.join(known) or 'none'})")
     if opts.kept_map is not None:
         from offboard.saved_map import load_saved_map
 

@@ -53,8 +53,16 @@ def test_the_world_gives_the_start_and_a_world_without_one_is_named(tmp_path: Pa
     assert world.map_file == "office"
     assert [(r.x_m, r.y_m) for r in world.robots] == [(4.0, 0.6), (3.55, 0.6), (3.1, 0.6)]
     assert ExploreOptions(map_name="office", start_xy_m=(5.0, 1.0)).start() == (5.0, 1.0)
-    with pytest.raises(ConfigError, match=r"lab\.toml has no \[start\] table"):
+    with pytest.raises(ConfigError, match=r"lab\.toml has no start table"):
         ExploreOptions(map_name="lab").fleet_options()
+    no_goals = tmp_path / "hall.toml"
+    no_goals.write_text("[start]\nx_m = 1.0\ny_m = 1.0\n[[goal]]\nname = 'A'\nx_m = 2.0\n"
+                        "y_m = 1.0\n")
+    out = tmp_path / "run"
+    with pytest.raises(ConfigError, match=r"hall\.toml has no goal B, C, D \(its goals: A\)"):
+        run_explore(ExploreOptions(map_name=str(no_goals), out_dir=out),
+                    stop=threading.Event())
+    assert not out.exists()
 
 
 def test_the_demo_names_a_wrong_world_before_starting_anything(tmp_path: Path) -> None:
@@ -70,6 +78,10 @@ def test_the_demo_names_a_wrong_world_before_starting_anything(tmp_path: Path) -
                                   "--world", "nowhere"])
     assert missing.exit_code == 3, missing.output
     assert "map file nowhere does not exist (shipped maps: lab, office, room)" in missing.output
+    assert not out.exists()
+    lab = runner.invoke(app, ["demo", "--explore", "--headless", "--out", str(out),
+                              "--world", "lab"])
+    assert lab.exit_code == 3 and "lab.toml has no start table" in lab.output, lab.output
     assert not out.exists()
 
 
