@@ -89,18 +89,24 @@ class CarmenOdom:
 
 
 def beam_angles_rad(
-    n_beams: int, *, fov_rad: float = math.pi, endpoints: bool = False
+    n_beams: int, *, fov_rad: float = math.pi, endpoints: bool | None = None
 ) -> tuple[float, ...]:
     """Bearings (radians) of ``n_beams`` beams over ``fov_rad``, the first at ``-fov_rad / 2``.
 
-    By default the beams are ``fov_rad / n_beams`` apart (180 beams: 1°, 360 beams: 0.5°, as the
-    logs' laser resolution states), so the last beam is one step short of ``+fov_rad / 2``.
     With ``endpoints`` the step is ``fov_rad / (n_beams - 1)`` and the last beam is at
-    ``+fov_rad / 2``. On the Intel log the first convention registers far better (final drift
-    0.12 m against 2.2 m with the same mapper), so it is the default.
+    ``+fov_rad / 2``; without, the beams are ``fov_rad / n_beams`` apart and the last is one
+    step short of ``+fov_rad / 2``. ``None`` (the default) decides by the count: an odd count
+    has a beam at each end and one straight ahead (a SICK LMS over 180°: 181 beams at 1°,
+    361 at 0.5°), an even count is one of those with its last beam dropped (180 at 1°, 360 at
+    0.5°). Registered against their neighbours on the reference poses, the shared logs' scans
+    fit better so (orebro, 181 beams: median correction 1.93 → 1.58 cm and 0.0035 → 0.0024
+    rad; on the Intel log, 180 beams, the endpoint spacing leaves the mapper with 2.2 m of
+    final drift against 0.12 m).
     """
     if n_beams == 1:
         return (0.0,)
+    if endpoints is None:
+        endpoints = n_beams % 2 == 1
     step = fov_rad / (n_beams - 1) if endpoints else fov_rad / n_beams
     return tuple(-fov_rad / 2 + i * step for i in range(n_beams))
 
@@ -123,7 +129,7 @@ class CarmenReader:
     skip_malformed: bool = False
     no_return_range_m: float = DEFAULT_NO_RETURN_RANGE_M
     fov_rad: float = math.pi
-    endpoints: bool = False
+    endpoints: bool | None = None
     malformed_lines: int = 0
     malformed_line_nos: list[int] = field(default_factory=list)
     params: dict[str, str] = field(default_factory=dict)

@@ -8,7 +8,14 @@ from pathlib import Path
 
 import pytest
 
-from offboard.carmen import CarmenFormatError, CarmenOdom, CarmenReader, CarmenScan, read_scans
+from offboard.carmen import (
+    CarmenFormatError,
+    CarmenOdom,
+    CarmenReader,
+    CarmenScan,
+    beam_angles_rad,
+    read_scans,
+)
 from protocols.errors import ConvoyError
 
 pytestmark = pytest.mark.timeout(30)
@@ -64,6 +71,25 @@ def test_endpoint_convention_reaches_plus_90(tmp_path: Path) -> None:
     scan = next(iter(reader.scans()))
     assert scan.angles_rad[-1] == pytest.approx(math.pi / 2)
     assert scans[0].angles_rad[-1] == pytest.approx(math.pi / 4)
+
+
+def test_beam_spacing_follows_the_beam_count() -> None:
+    # An odd count spans the field of view end to end (181 beams: 1° steps, one straight
+    # ahead); an even count is one beam short of it (180 beams: 1° steps, -90° .. +89°).
+    odd = beam_angles_rad(181)
+    assert odd[1] - odd[0] == pytest.approx(math.radians(1.0))
+    assert odd[90] == pytest.approx(0.0, abs=1e-12)
+    assert odd[-1] == pytest.approx(math.pi / 2)
+    even = beam_angles_rad(180)
+    assert even[1] - even[0] == pytest.approx(math.radians(1.0))
+    assert even[-1] == pytest.approx(math.radians(89.0))
+    assert beam_angles_rad(361)[-1] == pytest.approx(math.pi / 2)
+    assert beam_angles_rad(361, endpoints=False)[-1] < math.pi / 2 - 1e-3
+
+
+def test_reader_spaces_an_odd_scan_end_to_end(tmp_path: Path) -> None:
+    scans, _ = read_scans(_write(tmp_path, GOOD))
+    assert scans[1].angles_rad == pytest.approx((-math.pi / 2, 0.0, math.pi / 2))
 
 
 @pytest.mark.parametrize(
