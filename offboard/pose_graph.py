@@ -289,6 +289,48 @@ class PoseGraphMapper:
         kf = self.keyframes[keyframe]
         return se2_compose(self._poses[keyframe], se2_between(kf.front_pose, front_pose))
 
+    def bridged_scan_poses(self, keyframe_of: ArrayLike, odom_poses: ArrayLike) -> FloatArray:
+        """Final map poses of every scan processed, bridged between optimised keyframes by the
+        wheel odometry.
+
+        Scan ``s`` (``keyframe_of[s]``: the newest keyframe when it was processed, its
+        ``odom_poses[s]``) is placed on that keyframe's optimised pose by the odometry since
+        it; what the odometry then misses of the next optimised keyframe is spread along the
+        way by distance travelled, so the scan just before the next keyframe meets it. Over
+        the few decimetres between keyframes the wheel odometry is locally the better of the
+        two inputs (on freiburg-079, 9 cm between scans, keyframes 0.3 m apart: RPE@1 m 3.77
+        cm bridged by the front end, 2.32 cm so), and the keyframes carry both. Scans after
+        the last keyframe follow the odometry from it. A keyframe's own scan is its pose.
+
+        Returns ``(N, 3)`` poses, map frame. Raises MapperError: arrays that do not match.
+        """
+        self.flush()
+        kof = np.asarray(keyframe_of, dtype=np.int64).reshape(-1)
+        odom = np.asarray(odom_poses, dtype=np.float64).reshape(-1, 3)
+        if len(kof) != len(odom) or (len(kof) and not (
+                kof.min() >= 0 and kof.max() < len(self.keyframes))):
+            raise MapperError(f"need one keyframe index (0..{len(self.keyframes) - 1}) per "
+                              f"odometry pose, got {len(kof)} for {len(odom)}")
+        k_odom = np.array([k.odom_pose for k in self.keyframes]).reshape(-1, 3)
+        k_scan = np.array([k.scan_index for k in self.keyframes], dtype=np.int64)
+        travel = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(odom[:, :2], axis=0).T))])
+        base = self._poses[kof]
+        poses = se2_compose(base, se2_between(k_odom[kof], odom))
+        nxt = np.minimum(kof + 1, len(self.keyframes) - 1)
+        bridge = (nxt > kof) & (k_scan[kof] >= 0) & (k_scan[nxt] < len(odom))
+        if bridge.any():
+            i, n = kof[bridge], nxt[bridge]
+            predicted = se2_compose(base[bridge], se2_between(k_odom[i], k_odom[n]))
+            missed = se2_between(predicted, self._poses[n])
+            start, end = travel[k_scan[i]], travel[k_scan[n]]
+            span = end - start
+            t = np.where(span > 1e-9, (travel[bridge] - start) / np.maximum(span, 1e-9), 1.0)
+            # The share t of the miss, applied where the prediction is, moves the scan.
+            shift = se2_compose(se2_compose(predicted, t[:, None] * missed),
+                                se2_inverse(predicted))
+            poses[bridge] = se2_compose(shift, poses[bridge])
+        return poses
+
     # -- processing -------------------------------------------------------------------------
 
     def process(

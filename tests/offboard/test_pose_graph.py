@@ -79,6 +79,33 @@ def test_second_lap_closes_loops_that_match_the_truth() -> None:
     assert absolute_trajectory_error_m(final, truth) < 0.05
 
 
+def test_scans_between_keyframes_are_bridged_by_the_odometry() -> None:
+    # Dense scans (~5 cm apart), keyframes 0.4 m apart: the scans between keyframes are placed
+    # by the odometry from their keyframe, the miss at the next one spread along the way.
+    truth = _trajectory(160)
+    odom = noisy_odometry(truth, seed=4, noise=OdometryNoise(
+        forward_scale_sigma=0.01, lateral_sigma_frac=0.005, lateral_sigma_m=0.0005,
+        heading_scale_sigma=0.01, heading_sigma_rad=0.001))
+    graph = PoseGraphMapper(MapperConfig(), PoseGraphConfig(loop_closure=False,
+                                                            keyframe_distance_m=0.4))
+    _, keyframe_of, front = _run(graph, truth, odom)
+    assert len(graph.keyframes) < len(truth) // 4
+    bridged = graph.bridged_scan_poses(keyframe_of, odom)
+    on_front = np.array([graph.scan_pose(keyframe_of[k], front[k]) for k in range(len(truth))])
+    # A keyframe's scan sits on its optimised pose.
+    kscans = [kf.scan_index for kf in graph.keyframes]
+    assert np.allclose(bridged[kscans], graph.keyframe_poses())
+    # The scan before a keyframe meets it: the bridge has no jump at the keyframes.
+    gaps = np.hypot(*np.diff(bridged[:, :2], axis=0).T)
+    true_gaps = np.hypot(*np.diff(truth[:, :2], axis=0).T)
+    assert float(np.max(np.abs(gaps - true_gaps))) < 0.02
+    # Between keyframes the (good) odometry beats the front end's scan-to-map jitter.
+    assert (relative_pose_error(bridged, truth, delta_m=0.2).trans_m
+            < relative_pose_error(on_front, truth, delta_m=0.2).trans_m)
+    with pytest.raises(MapperError, match="one keyframe index"):
+        graph.bridged_scan_poses(keyframe_of[:-1], odom)
+
+
 def test_without_loop_closure_no_loop_is_searched() -> None:
     truth = _two_laps(150)[:330]
     odom = noisy_odometry(truth, seed=1)

@@ -126,9 +126,10 @@ def run_mapper_bench_log(
             as the mapper did before it had a back end.
         graph: pose graph parameters (default :class:`~offboard.pose_graph.PoseGraphConfig`).
 
-    With loop closure the poses scored are the final ones (every scan re-placed on its
-    optimised keyframe at the end), and the grid is built from them once at the end, inside
-    the timed part (one ray trace per scan either way, as the front end alone does online).
+    With loop closure the poses scored are the final ones (every scan re-placed at the end
+    between its optimised keyframe and the next,
+    :meth:`~offboard.pose_graph.PoseGraphMapper.bridged_scan_poses`), and the grid is built
+    from them once at the end, inside the timed part (one ray trace per scan either way, as the front end alone does online).
 
     Returns a JSON-ready dict: ``scans``, ``travel_m``, ``scans_per_s`` (mapper, graph and
     grid, amortised; ``scans_per_cpu_s`` the same per second of this process's CPU time,
@@ -168,7 +169,6 @@ def run_mapper_bench_log(
         for r, a, nr in polar
     ]
     estimate = np.empty_like(reference)
-    front = np.empty_like(reference)
     keyframe_of = np.zeros(len(scans), dtype=np.int64)
     total = len(scans)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -177,7 +177,6 @@ def run_mapper_bench_log(
         estimate[k] = result.pose_xyyaw
         if isinstance(mapper, PoseGraphMapper):
             # The grid is built once, from the final poses, below.
-            front[k] = mapper.front.pose_xyyaw or odom[k]
             keyframe_of[k] = len(mapper.keyframes) - 1
             if progress is not None and ((k + 1) % 100 == 0 or k + 1 == total):
                 progress(k + 1, total)
@@ -194,10 +193,10 @@ def run_mapper_bench_log(
         if progress is not None and ((k + 1) % 100 == 0 or k + 1 == total):
             progress(k + 1, total)
     if isinstance(mapper, PoseGraphMapper):
-        # The final map: every scan on its optimised keyframe, the grid rebuilt from them.
+        # The final map: every scan on its optimised keyframe, bridged to the next by the
+        # odometry; the grid rebuilt from them.
         mapper.flush()
-        for k in range(total):
-            estimate[k] = mapper.scan_pose(int(keyframe_of[k]), front[k])
+        estimate = mapper.bridged_scan_poses(keyframe_of, odom)
         grid = new_grid()
         for k in range(total):
             r, a, nr = polar[k]
