@@ -204,18 +204,20 @@ class GridMap:
         flat_l = self.log_odds.reshape(-1)
         flat_k = self.known.reshape(-1)
         if total:
-            beam = np.repeat(np.arange(len(pts)), n_samples)
             first = np.cumsum(n_samples) - n_samples
             k = np.arange(total) - np.repeat(first, n_samples)
             dist = np.minimum(k * step, np.repeat(stop, n_samples))
             dirs_world = unit @ rot.T
-            sx = pose[0] + dirs_world[beam, 0] * dist
-            sy = pose[1] + dirs_world[beam, 1] * dist
-            rc = self.world_to_cell(np.stack([sx, sy], axis=-1))
-            idx = rc[:, 0] * cols + rc[:, 1]
-            flat_l[idx] += self.l_free
+            # The cells of world_to_cell, without its intermediate arrays: row and column
+            # are whole numbers, so the flat index is exact in float64.
+            ox, oy = self.origin_xy_m
+            col = np.floor((pose[0] + np.repeat(dirs_world[:, 0], n_samples) * dist - ox) / res)
+            row = np.floor((pose[1] + np.repeat(dirs_world[:, 1], n_samples) * dist - oy) / res)
+            idx = (row * cols + col).astype(np.int64)
+            # A cell crossed by several samples or beams is updated once, as fancy indexing
+            # assigns duplicates once.
+            flat_l[idx] = np.maximum(flat_l[idx] + self.l_free, self.l_min)
             flat_k[idx] = True
-            flat_l[idx] = np.maximum(flat_l[idx], self.l_min)
         if hits.any():
             rc = self.world_to_cell(ends_world[hits])
             ok = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
