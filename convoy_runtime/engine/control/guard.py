@@ -65,6 +65,8 @@ _CROSSING_SIN = math.sin(math.radians(15.0))
 _MOVING_MPS = 0.01
 # Below this |curvature| (1/m) the predicted arc is taken as a straight line.
 _STRAIGHT_PER_M = 1e-6
+# Distances are compared against the horizon with this much to spare for rounding (m).
+_ROUNDING_M = 1e-6
 
 
 class Body(NamedTuple):
@@ -220,8 +222,16 @@ class SafetyGuard:
         straight = abs(k) < _STRAIGHT_PER_M
         rho = 0.0 if straight else 1.0 / k
         best = math.inf
+        horizon = self._horizon_m
+        # Past this distance of the robot (plus a rounding margin) a point lies beyond the
+        # horizon for every arc.
+        far = reach + _ROUNDING_M
+        far2 = far * far
         max_age_s = lim.body_max_age_s
         ext_s = lim.body_extrapolation_s
+        inf = math.inf
+        sqrt = math.sqrt
+        forward = v_mps > 0.0
         for bx, by, byaw, bv, bw, age in bodies:
             if not age <= max_age_s:
                 continue
@@ -230,40 +240,54 @@ class SafetyGuard:
             dx = bx - x_m
             dy = by - y_m
             d2 = dx * dx + dy * dy
-            if not d2 < math.inf:
+            if not d2 < inf:
                 continue  # a pose that is not finite is no body (the models reject them)
-            vb = bv if bv >= 0.0 else -bv
             near = d2 <= reach2
-            if vb > _MOVING_MPS and d2 >= keep2 and v_mps > 0.0 and (
-                    near or math.sqrt(d2) - reach < vb * look_s):
-                # Relative motion at constant velocities: would the two come within D + m of
-                # each other ahead of this robot within the look-ahead? Then the body's own
-                # path over the look-ahead counts as occupied, so the robot stops short of
-                # where it is going to pass. (A body farther than the horizon plus that path
-                # cannot reach the arc.)
-                wx = bv * math.cos(byaw) - vx
-                wy = bv * math.sin(byaw) - vy
-                pw = dx * wx + dy * wy
-                if pw < 0.0:
-                    ww = wx * wx + wy * wy
-                    disc = pw * pw - ww * (d2 - keep2)
-                    if disc > 0.0:
-                        tc = (-pw - math.sqrt(disc)) / ww
-                        if tc <= look_s and c * (dx + wx * tc) + s * (dy + wy * tc) > 0.0:
-                            swept = self._path_hit(bx, by, byaw, bv, bw, look_s, x_m, y_m, c,
-                                                   s, straight, rho)
-                            if swept < best:
-                                best = swept
-            if d2 >= keep2 and c * dx + s * dy > 0.0 and c * dy - s * dx < 0.0 and (
-                    math.sin(byaw - yaw_rad) > _CROSSING_SIN):
-                # Right of way: a body ahead on the right, headed across this robot's way,
-                # goes first, moving or not; its straight way ahead (up to the horizon past
-                # this robot) counts as occupied, so two robots meeting at a crossing never
-                # both creep in and lock.
-                ray = self._path_hit(bx, by, byaw, 1.0, 0.0, math.sqrt(d2) + reach, x_m, y_m, c,
-                                     s, straight, rho)
-                if ray < best:
-                    best = ray
+            # The body in this robot's frame: a ahead, b to the left.
+            a = c * dx + s * dy
+            b = c * dy - s * dx
+            if d2 >= keep2:
+                vb = bv if bv >= 0.0 else -bv
+                if vb > _MOVING_MPS and forward and (near or sqrt(d2) - reach < vb * look_s):
+                    # Relative motion at constant velocities: would the two come within D + m
+                    # of each other ahead of this robot within the look-ahead? Then the body's
+                    # own path over the look-ahead counts as occupied, so the robot stops
+                    # short of where it is going to pass. (A body farther than the horizon
+                    # plus that path cannot reach the arc.)
+                    wx = bv * math.cos(byaw) - vx
+                    wy = bv * math.sin(byaw) - vy
+                    pw = dx * wx + dy * wy
+                    if pw < 0.0:
+                        ww = wx * wx + wy * wy
+                        disc = pw * pw - ww * (d2 - keep2)
+                        if disc > 0.0:
+                            tc = (-pw - sqrt(disc)) / ww
+                            if tc <= look_s and c * (dx + wx * tc) + s * (dy + wy * tc) > 0.0:
+                                swept = self._path_hit(bx, by, byaw, bv, bw, look_s, x_m, y_m,
+                                                       c, s, straight, rho)
+                                if swept < best:
+                                    best = swept
+                if a > 0.0 and b < 0.0 and math.sin(byaw - yaw_rad) > _CROSSING_SIN:
+                    # Right of way: a body ahead on the right, headed across this robot's
+                    # way, goes first, moving or not; its straight way ahead (up to the
+                    # horizon past this robot) counts as occupied, so two robots meeting at a
+                    # crossing never both creep in and lock.
+                    length = sqrt(d2) + reach
+                    cb = math.cos(byaw)
+                    sb = math.sin(byaw)
+                    # No point of that way comes nearer than its segment's distance to the
+                    # robot, and no arc reaches within D + m of a point sooner than its
+                    # distance less D + m: a way that passes farther than the horizon plus
+                    # D + m cannot count.
+                    along = -(dx * cb + dy * sb)
+                    along = 0.0 if along < 0.0 else (length if along > length else along)
+                    ox = dx + along * cb
+                    oy = dy + along * sb
+                    if ox * ox + oy * oy < far2:
+                        ray = self._path_hit(bx, by, byaw, 1.0, 0.0, length, x_m, y_m, c, s,
+                                             straight, rho)
+                        if ray < best:
+                            best = ray
             if not near:
                 continue
             # Stop half the margin (along the arc) short of D + m/2 from the body, or of the
@@ -271,16 +295,14 @@ class SafetyGuard:
             if d2 >= floor2:
                 r = floor
             else:
-                r = math.sqrt(d2) - _APPROACH_M
+                r = sqrt(d2) - _APPROACH_M
                 if r <= 0.0:
                     continue
-            a = c * dx + s * dy
-            b = c * dy - s * dx
             if straight:
                 q = r * r - b * b
                 if q <= 0.0:
                     continue
-                root = math.sqrt(q)
+                root = sqrt(q)
                 if a + root <= 0.0:
                     continue
                 hit = max(0.0, a - root)
@@ -289,7 +311,7 @@ class SafetyGuard:
             free = hit - less
             if free < best:
                 best = free
-        return best
+        return best if best < horizon else math.inf
 
     def _path_hit(self, bx: float, by: float, yaw_b: float, v_mps: float, omega_radps: float,
                   duration_s: float, x_m: float, y_m: float, c: float, s: float,
