@@ -111,6 +111,7 @@ class PoseHistory:
         "_sk",
         "_sm_centre",
         "_sm_end",
+        "_sm_fit",
         "_sm_half",
         "_sm_half_s",
         "_sm_origin",
@@ -187,6 +188,7 @@ class PoseHistory:
         # the newest smoothed sample, centre and origin of the window sums, slides since the
         # last re-sum, and the sums themselves (see _smooth_newest).
         self._sm_half = 0
+        self._sm_fit: tuple[int, int, float, float, float] = (0, 1, 0.0, 0.0, 0.0)
         self._sm_end = 0
         self._sm_centre = -1
         self._sm_origin = (0.0, 0.0, 0.0)
@@ -261,10 +263,11 @@ class PoseHistory:
         t = self._t
         if len(t) > self._head:
             dt = t_s - t[-1]
-            v0 = self._v[-1]
-            s = self._s[-1] + 0.5 * (abs(v0) + abs(v)) * dt
+            speed = 0.5 * (abs(self._v[-1]) + abs(v))
+            s = self._s[-1] + speed * dt
             wi = self._wi[-1] + 0.5 * (self._w[-1] + w) * dt
-            m = self._m[-1] + dt * min(1.0, 0.5 * (abs(v0) + abs(v)) / self._moving_speed_mps)
+            rate = speed / self._moving_speed_mps
+            m = self._m[-1] + dt * (rate if rate < 1.0 else 1.0)
         else:
             s = wi = m = 0.0
         t.append(t_s)
@@ -392,10 +395,14 @@ class PoseHistory:
     def _write_centre(self, c: int, sums: list[float]) -> None:
         """Store the quadratic fit's centre point, direction and curvature for sample ``c``."""
         half = self._sm_half
-        n_w = 2 * half + 1
-        s2 = half * (half + 1) * n_w / 3.0
-        s4 = s2 * (3 * half * half + 3 * half - 1) / 5.0
-        det = n_w * s4 - s2 * s2
+        fit = self._sm_fit
+        if fit[0] != half:
+            # The fit's moments depend on the window alone: computed once per window.
+            n_w = 2 * half + 1
+            s2 = half * (half + 1) * n_w / 3.0
+            s4 = s2 * (3 * half * half + 3 * half - 1) / 5.0
+            fit = self._sm_fit = (half, n_w, s2, s4, n_w * s4 - s2 * s2)
+        _, n_w, s2, s4, det = fit
         _, bt, _, ax, bx, cx, ay, by, cy = sums
         _, x0, y0 = self._sm_origin
         self._sx[c] = x0 + (s4 * ax - s2 * cx) / det
@@ -424,21 +431,33 @@ class PoseHistory:
         if self._sm_centre == c - 1 and self._sm_slides < _RESUM_EVERY:
             # Slide the window one sample: drop sample c-1-half, add sample n-1, and shift the
             # offsets k by one (Σ(k-1)z = Σkz - Σz, Σ(k-1)²z = Σk²z - 2Σkz + Σz).
+            # Written out per channel (a loop over the three costs more than the sums); Σk²t
+            # is never read, so it is not slid.
             sums = self._sm_sums
             t0, x0, y0 = self._sm_origin
             old = c - 1 - half
             hh = half * half
-            for off, zo, zn in (
-                (0, self._t[old] - t0, self._t[-1] - t0),
-                (3, self._x[old] - x0, self._x[-1] - x0),
-                (6, self._y[old] - y0, self._y[-1] - y0),
-            ):
-                a, b, cc = sums[off], sums[off + 1], sums[off + 2]
-                a_rest = a - zo
-                b_rest = b + half * zo
-                sums[off] = a_rest + zn
-                sums[off + 1] = b_rest - a_rest + half * zn
-                sums[off + 2] = cc - hh * zo - 2.0 * b_rest + a_rest + hh * zn
+            at, bt, _, ax, bx, cx, ay, by, cy = sums
+            zo = self._t[old] - t0
+            zn = self._t[-1] - t0
+            a_rest = at - zo
+            b_rest = bt + half * zo
+            sums[0] = a_rest + zn
+            sums[1] = b_rest - a_rest + half * zn
+            zo = self._x[old] - x0
+            zn = self._x[-1] - x0
+            a_rest = ax - zo
+            b_rest = bx + half * zo
+            sums[3] = a_rest + zn
+            sums[4] = b_rest - a_rest + half * zn
+            sums[5] = cx - hh * zo - 2.0 * b_rest + a_rest + hh * zn
+            zo = self._y[old] - y0
+            zn = self._y[-1] - y0
+            a_rest = ay - zo
+            b_rest = by + half * zo
+            sums[6] = a_rest + zn
+            sums[7] = b_rest - a_rest + half * zn
+            sums[8] = cy - hh * zo - 2.0 * b_rest + a_rest + hh * zn
             self._sm_slides += 1
         else:
             self._sm_sums = self._window_sums(c)

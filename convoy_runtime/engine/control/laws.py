@@ -254,21 +254,15 @@ class TrackingLaw(FollowerLaw):
         t_ff = history.time_at_moving_time(m_ref + self.preview_s)
         half = 0.5 * self.ff_window_s
         v_r, _ = history.mean_rates(t_ff - half, t_ff + half)
-        # The reference point's own speed (no preview): what the robot behind reads as this
-        # robot's path speed, so its moving time stops where this reference stopped.
-        v_at_ref, _ = history.mean_rates(t_ref - half, t_ref + half)
-        # Yaw rate fed forward from the smoothed path's curvature, consistent with the path the
-        # follower tracks (the broadcast yaw rate carries the predecessor's own corrections).
-        w_r = history.smoothed_at(t_ff).curvature_per_m * v_r
         # The reference point runs through the predecessor's past at (moving rate now) /
         # (moving rate back then) of real time: it halts when the predecessor halts, even
         # though the predecessor was at full speed where the reference stands.
+        v_ff = v_r  # unscaled, for the yaw rate fed forward at t_ff (below)
         rate_ref = history.moving_rate(v_r)
         scale = 1.0
         if rate_ref > 0.0:
             scale = min(1.0, history.moving_rate(history.newest_v_mps) / rate_ref)
             v_r *= scale
-            w_r *= scale
         yaw = own.yaw_rad
         c = math.cos(yaw)
         s = math.sin(yaw)
@@ -278,6 +272,7 @@ class TrackingLaw(FollowerLaw):
         ey = c * dy - s * dx
         eth = wrap_angle(ref.yaw_rad - yaw)
         abreast = False
+        w_r: float | None = None  # the feed-forward yaw rate, where the robot steers to
         if self.project:
             near, s_ref, s_near = self._project(history, own, ref, t_ref)
             ndx = near.x_m - own.x_m
@@ -292,6 +287,13 @@ class TrackingLaw(FollowerLaw):
                     s_ff = s_near + max(v_r, 0.0) * self.preview_s
                     w_r = history.smoothed_at(
                         history.time_at_distance(s_ff)).curvature_per_m * v_r
+        if w_r is None:
+            # Yaw rate fed forward from the smoothed path's curvature, consistent with the
+            # path the follower tracks (the broadcast yaw rate carries the predecessor's own
+            # corrections); scaled as the speed is.
+            w_r = history.smoothed_at(t_ff).curvature_per_m * v_ff
+            if rate_ref > 0.0:
+                w_r *= scale
         v = v_r * math.cos(eth) + self.kx_per_s * ex
         w = w_r + self._wn2 * v_r / (v_r * v_r + self._v0_sq) * ey + self._kth * math.sin(eth)
         if abreast:
@@ -300,6 +302,9 @@ class TrackingLaw(FollowerLaw):
             v_pt = own.v_mps
             point = PathPoint(near.x_m, near.y_m, near.yaw_rad, v_pt, near.curvature_per_m * v_pt)
         else:
+            # The reference point's own speed (no preview): what the robot behind reads as
+            # this robot's path speed, so its moving time stops where this reference stopped.
+            v_at_ref, _ = history.mean_rates(t_ref - half, t_ref + half)
             v_pt = v_at_ref * scale
             point = PathPoint(ref.x_m, ref.y_m, ref.yaw_rad, v_pt, ref.curvature_per_m * v_pt)
         return LawOutput(v, w, ref.coverage, point, abreast)
