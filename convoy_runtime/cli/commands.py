@@ -179,8 +179,8 @@ def bench_bus(
 def bench_control(
     scenario: Annotated[
         str, typer.Option(help="A shipped scenario (figure8, figure8-noisy, corner, s-bend, "
-                          "stop-and-go, hairpin, parked, crossing) or a path to a scenario "
-                          "TOML file.")
+                          "stop-and-go, hairpin, parked, crossing, column-30) or a path to a "
+                          "scenario TOML file.")
     ] = "figure8",
     controller: Annotated[
         str, typer.Option(help="default, paper, direct, or all (side-by-side table).")

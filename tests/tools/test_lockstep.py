@@ -22,6 +22,11 @@ def test_shipped_scenarios_load() -> None:
     fig8 = load_scenario("figure8")
     assert fig8.followers == 10 and fig8.delay_s == 1.0
     assert fig8.duration_s == pytest.approx(185.66)
+    # The long column of the follower core's benchmark: the figure-eight with 30 followers.
+    column = load_scenario("column-30")
+    assert column.name == "column-30" and column.followers == 30
+    assert column.model_copy(update={"name": "figure8", "description": fig8.description,
+                                     "followers": 10}) == fig8
 
 
 def test_deterministic_for_a_seed() -> None:
