@@ -126,6 +126,20 @@ def test_right_of_way_at_a_crossing_goes_to_the_body_on_the_right() -> None:
     assert _v(*a, 0.05, 0.0, Body(0.0, -0.45, -math.pi / 2, 0.0)) == math.inf
 
 
+def test_a_way_or_a_clearance_beyond_the_horizon_never_counts() -> None:
+    """A crossing body far ahead on the right: its way crosses the robot's 3 m ahead, past
+    the guard's horizon (0.235 m here), so it is not swept and the clearance is inf (not
+    the 2.6 m to that way); the same body 0.5 m ahead is swept and holds the robot."""
+    g = SafetyGuard(LIM)
+    far = Body(3.0, -3.0, math.pi / 2, 0.0)
+    assert g.arc_clearance_m(0, 0, 0, 0.3, 0.0, [far]) == math.inf
+    near = Body(0.5, -3.0, math.pi / 2, 0.0)
+    assert 0.0 < g.arc_clearance_m(0, 0, 0, 0.3, 0.0, [near]) < 0.235
+    assert g.arc_clearance_m(0, 0, 0, 0.3, 0.0, [far, near]) == g.arc_clearance_m(
+        0, 0, 0, 0.3, 0.0, [near])
+    assert _v(0, 0, 0, 0.3, 0.0, far) == math.inf
+
+
 def test_stale_bodies_are_moved_on_then_forgotten() -> None:
     # A body 0.4 m ahead driving away at 0.3 m/s: its pose 0.2 s old, it is taken 6 cm
     # farther on; 1 s or 3 s old, 15 cm (the 0.5 s extrapolation cap: its board stops it).
