@@ -148,7 +148,7 @@ class GuardOutput(NamedTuple):
 class SafetyGuard:
     """Distance guard plus saturation with acceleration limits; stateful (last command)."""
 
-    __slots__ = ("_horizon_m", "_last_t_s", "_last_v", "_last_w", "limits")
+    __slots__ = ("_arc", "_horizon_m", "_last_t_s", "_last_v", "_last_w", "limits")
 
     def __init__(self, limits: GuardLimits | None = None) -> None:
         """Create a guard. ``limits`` defaults to :class:`GuardLimits` defaults."""
@@ -159,6 +159,19 @@ class SafetyGuard:
         v = lim.v_max_mps
         self._horizon_m = (max(v * v / (2.0 * lim.a_max_mps2), v / lim.gap_gain_per_s)
                            + lim.stop_margin_m + _CREEP_M)
+        safety = lim.safety_distance_m
+        margin = lim.stop_margin_m
+        # Bodies that pass beside the arc within the stop margin count too: poses carry noise.
+        keep = safety + margin
+        # Inside the margin an arc may still pass a body at half the margin or more.
+        floor = safety + 0.5 * margin
+        reach = self._horizon_m + keep
+        # Past this distance of the robot (plus a rounding margin) a point lies beyond the
+        # horizon for every arc.
+        far = reach + _ROUNDING_M
+        # What arc_clearance_m needs of the limits, computed once.
+        self._arc = (floor, floor * floor, keep - floor, reach, keep * keep, reach * reach,
+                     far * far)
         self.reset()
 
     def reset(self, *, v_mps: float = 0.0, omega_radps: float = 0.0) -> None:
@@ -202,31 +215,17 @@ class SafetyGuard:
           creep in and lock each other.
         """
         lim = self.limits
-        safety = lim.safety_distance_m
-        margin = lim.stop_margin_m
-        # Bodies that pass beside the arc within the stop margin count too: poses carry noise.
-        keep = safety + margin
-        # Inside the margin an arc may still pass a body at half the margin or more.
-        floor = safety + 0.5 * margin
-        floor2 = floor * floor
-        less = keep - floor
-        reach = self._horizon_m + keep
+        floor, floor2, less, reach, keep2, reach2, far2 = self._arc
         c = math.cos(yaw_rad)
         s = math.sin(yaw_rad)
         k = omega_radps / v_mps if v_mps > 1e-9 else 0.0
         vx = v_mps * c
         vy = v_mps * s
-        keep2 = keep * keep
-        reach2 = reach * reach
         look_s = lim.body_lookahead_s
         straight = abs(k) < _STRAIGHT_PER_M
         rho = 0.0 if straight else 1.0 / k
         best = math.inf
         horizon = self._horizon_m
-        # Past this distance of the robot (plus a rounding margin) a point lies beyond the
-        # horizon for every arc.
-        far = reach + _ROUNDING_M
-        far2 = far * far
         max_age_s = lim.body_max_age_s
         ext_s = lim.body_extrapolation_s
         inf = math.inf
