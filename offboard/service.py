@@ -618,7 +618,7 @@ def run_offboard(settings: OffboardSettings, *, stop: threading.Event,
     if bus is None:
         from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
 
-        bus = ZenohBus(settings.zenoh, node_id="offboard")
+        bus = ZenohBus(settings.zenoh, node_id="offboard", stop=stop)
     try:
         service = OffboardService(settings, bus=bus)
         service.start()

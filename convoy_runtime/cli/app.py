@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Annotated, Any, NoReturn, TypeVar
 import typer
 
 from convoy_runtime import __version__
-from convoy_runtime.engine.errors import ConvoyError
+from convoy_runtime.engine.errors import BusError, ConvoyError
 
 if TYPE_CHECKING:
     from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
@@ -171,10 +171,16 @@ def stop_on_signals() -> threading.Event:
 def run_process(cls: type[Any], config: Path | None, run: Callable[..., _T]) -> _T:
     """What ``run(settings, stop=stop)`` returns, for a long-running process: its settings from
     ``config`` (:func:`load_process_settings`), ``stop`` set by SIGINT or SIGTERM. A
-    :class:`ConvoyError` while it runs is a one-line error and exit 3."""
+    :class:`ConvoyError` while it runs is a one-line error and exit 3, except a bus that a
+    signal stopped while it waited for its router: that is a clean stop, exit 0."""
     settings = load_process_settings(cls, config)
     stop = stop_on_signals()
     try:
         return run(settings, stop=stop)
+    except BusError as exc:
+        if stop.is_set():  # a signal ended the wait for its router: a clean stop
+            logging.getLogger(__name__).info("%s", exc)
+            raise typer.Exit(0) from None
+        fail(str(exc), code=3)
     except ConvoyError as exc:
         fail(str(exc), code=3)

@@ -179,3 +179,30 @@ def test_agent_waiting_for_its_router_exits_0_on_sigterm(tmp_path: Path,
     text = log_path.read_text()
     assert code == 0, text
     assert text.count("no Zenoh router") == 1, text
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("command", ["world", "offboard"])
+def test_a_laptop_service_waiting_for_its_router_exits_0_on_sigterm(
+        command: str, tmp_path: Path, processes: ProcessGroup) -> None:
+    """`convoy world` and `convoy offboard` stop cleanly (exit 0) while no router answers yet:
+    the signal ends the wait instead of being held until a router comes."""
+    cfg = tmp_path / f"{command}.toml"
+    cfg.write_text(textwrap.dedent(f"""
+        fleet = "waiting"
+        [zenoh]
+        connect = ["tcp/127.0.0.1:{free_port()}"]
+    """))
+    log_path = tmp_path / f"{command}.log"
+    service = processes.start([sys.executable, "-m", "convoy_runtime.cli", command,
+                               "--config", str(cfg)], log_path=log_path)
+    assert wait_until(lambda: "no Zenoh router" in log_path.read_text()
+                      or service.poll() is not None, timeout_s=40), log_path.read_text()
+    time.sleep(0.5)  # inside the retry loop, between or during attempts
+    stopped_at = time.monotonic()
+    code = stop_process(service, grace_s=10.0)
+    text = log_path.read_text()
+    assert code == 0, text
+    assert time.monotonic() - stopped_at < 5.0, text
+    assert text.count("no Zenoh router") == 1, text

@@ -748,7 +748,7 @@ def run_world(settings: WorldSettings, *, stop: threading.Event, bus: Bus | None
     if bus is None:
         from convoy_runtime.engine.bus.zenoh_bus import ZenohBus
 
-        bus = ZenohBus(settings.zenoh, node_id="world")
+        bus = ZenohBus(settings.zenoh, node_id="world", stop=stop)
     cpu_start_s = time.process_time()
     wall_start_s = time.monotonic()
     try:
