@@ -6,7 +6,11 @@ environment: ``CONVOY_ZENOH__CONNECT='["tcp/10.0.0.1:7447"]'`` overrides ``[zeno
 JSON.
 
 Unknown keys and bad values are errors: :class:`ConfigError` names the key, the value and
-where it came from (the file, or the environment variable).
+where it came from (the file, or the environment variable). ``CONVOY_`` variables whose first
+part names no setting (``CONVOY_TEST_CLOCK_OFFSET_S``) are not settings and are left alone.
+
+The environment is read here, with the standard library and plain pydantic models: a robot
+that reads its config loads no settings framework (about 5 MB of resident memory on the Pi).
 
 ::
 
@@ -15,8 +19,11 @@ where it came from (the file, or the environment variable).
 
 from __future__ import annotations
 
+import json
 import os
 import tomllib
+import types
+import typing
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
@@ -28,12 +35,6 @@ from pydantic import (
     Field,
     ValidationError,
     field_validator,
-)
-from pydantic_settings import (
-    BaseSettings,
-    PydanticBaseSettingsSource,
-    SettingsConfigDict,
-    SettingsError,
 )
 
 from convoy_runtime.engine.errors import ConfigError
@@ -320,35 +321,18 @@ class CameraSettings(Section):
         return value
 
 
-class ProcessSettings(BaseSettings):
-    """Settings every process shares: the fleet it belongs to, its Zenoh link, logging."""
+class ProcessSettings(BaseModel):
+    """Settings every process shares: the fleet it belongs to, its Zenoh link, logging.
 
-    model_config = SettingsConfigDict(
-        env_prefix=ENV_PREFIX,
-        env_nested_delimiter=ENV_DELIMITER,
-        extra="forbid",
-        validate_default=True,
-        case_sensitive=False,
-    )
+    Built from values only; :func:`load_settings` adds the file and the environment."""
+
+    model_config = ConfigDict(extra="forbid", validate_default=True)
 
     fleet: FleetId = Field("demo", description="Fleet id: the <fleet> chunk of every key.")
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(
         "INFO", description="Logging threshold (logs go to stderr, one line per event)."
     )
-
-    @classmethod
-    def settings_customise_sources(
-        cls,
-        settings_cls: type[BaseSettings],
-        init_settings: PydanticBaseSettingsSource,
-        env_settings: PydanticBaseSettingsSource,
-        dotenv_settings: PydanticBaseSettingsSource,
-        file_secret_settings: PydanticBaseSettingsSource,
-    ) -> tuple[PydanticBaseSettingsSource, ...]:
-        # load_settings passes the TOML file's content as init values; the environment must
-        # beat the file, so it comes first.
-        return (env_settings, init_settings)
 
 
 class AgentSettings(ProcessSettings):
@@ -419,6 +403,85 @@ def _describe(exc: ValidationError, path: Path | None, environ: Mapping[str, str
     return "invalid configuration:\n  " + "\n  ".join(lines)
 
 
+class _EnvironmentError(Exception):
+    """A ``CONVOY_`` variable of a list or table setting is not JSON."""
+
+
+def _is_complex(annotation: Any) -> bool:
+    """A list, tuple, set, table or section: its environment value is JSON."""
+    origin = typing.get_origin(annotation)
+    if origin is Annotated:
+        return _is_complex(typing.get_args(annotation)[0])
+    if origin is typing.Union or origin is types.UnionType:
+        return any(_is_complex(arg) for arg in typing.get_args(annotation))
+    target = origin or annotation
+    return isinstance(target, type) and (
+        issubclass(target, BaseModel | Mapping) or target in (list, tuple, set, frozenset))
+
+
+def _section_of(annotation: Any) -> type[BaseModel] | None:
+    """The section (model) type of a field, if it is one (``X`` or ``X | None``)."""
+    origin = typing.get_origin(annotation)
+    if origin is Annotated:
+        return _section_of(typing.get_args(annotation)[0])
+    if origin is typing.Union or origin is types.UnionType:
+        found = [t for t in map(_section_of, typing.get_args(annotation)) if t is not None]
+        return found[0] if len(found) == 1 else None
+    return annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+
+
+def _environment(cls: type[BaseModel], environ: Mapping[str, str]) -> dict[str, Any]:
+    """The values the ``CONVOY_`` variables give ``cls``, nested as the file's are.
+
+    Names are case-insensitive; ``__`` descends into a section; the value of a list, table or
+    section is JSON, any other is the string itself (pydantic converts it). A variable whose
+    first part names no field of ``cls`` is not a setting and is ignored; an unknown key
+    inside a section is kept, so validation reports it.
+
+    Raises:
+        _EnvironmentError: a list, table or section value is not JSON.
+    """
+    prefix = ENV_PREFIX.lower()
+    named = []
+    for name, raw in environ.items():
+        if not name.lower().startswith(prefix):
+            continue
+        path = name.lower()[len(prefix):].split(ENV_DELIMITER)
+        if all(path) and path[0] in cls.model_fields:
+            named.append((path, name, raw))
+    values: dict[str, Any] = {}
+    # Shorter paths first, so CONVOY_ZENOH__LEASE_MS refines a CONVOY_ZENOH table.
+    for path, name, raw in sorted(named, key=lambda item: len(item[0])):
+        table = values
+        section: type[BaseModel] | None = cls
+        for part in path[:-1]:
+            info = section.model_fields.get(part) if section is not None else None
+            section = _section_of(info.annotation) if info is not None else None
+            inner = table.get(part)
+            if not isinstance(inner, dict):
+                inner = table[part] = {}
+            table = inner
+        info = section.model_fields.get(path[-1]) if section is not None else None
+        value: Any = raw
+        if info is not None and raw and _is_complex(info.annotation):
+            try:
+                value = json.loads(raw)
+            except json.JSONDecodeError as exc:
+                raise _EnvironmentError(f"{name} is not JSON ({exc})") from None
+        table[path[-1]] = _merged(table.get(path[-1]), value)
+    return values
+
+
+def _merged(base: Any, update: Any) -> Any:
+    """``update`` over ``base``; tables are merged key by key, at every depth."""
+    if isinstance(base, dict) and isinstance(update, dict):
+        merged = dict(base)
+        for key, value in update.items():
+            merged[key] = _merged(merged.get(key), value)
+        return merged
+    return update
+
+
 def load_settings(cls: type[S], path: Path | str | None = None) -> S:
     """Load ``cls`` from the TOML file ``path`` (optional) and the ``CONVOY_`` environment.
 
@@ -429,16 +492,18 @@ def load_settings(cls: type[S], path: Path | str | None = None) -> S:
     file_path = Path(path) if path is not None else None
     data = _read_toml(file_path) if file_path is not None else {}
     try:
-        return cls(**data)
-    except ValidationError as exc:
-        raise ConfigError(_describe(exc, file_path, os.environ)) from None
-    except SettingsError as exc:
+        data = _merged(data, _environment(cls, os.environ))
+    except _EnvironmentError as exc:
         names = sorted(n for n in os.environ if n.upper().startswith(ENV_PREFIX))
         raise ConfigError(
             f"invalid configuration in the environment ({', '.join(names) or 'none set'}): "
-            f"{exc.__cause__ or exc}; lists and tables must be JSON, e.g. "
+            f"{exc}; lists and tables must be JSON, e.g. "
             "CONVOY_ZENOH__CONNECT='[\"tcp/192.168.1.10:7447\"]'"
         ) from None
+    try:
+        return cls.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_describe(exc, file_path, os.environ)) from None
 
 
 def dump_default_toml(
@@ -457,29 +522,11 @@ def dump_default_toml(
         for line in header.splitlines():
             doc.add(tomlkit.comment(line))
         doc.add(tomlkit.nl())
-    instance = _without_environment(cls).model_validate(dict(overrides or {}))
+    instance = cls.model_validate(dict(overrides or {}))
     _dump_section(instance, doc)
     text = tomlkit.dumps(doc).rstrip() + "\n"
     tomllib.loads(text)
     return text
-
-
-def _without_environment(cls: type[BaseModel]) -> type[BaseModel]:
-    """``cls`` reading only the values it is given: a dump shows what a file would hold."""
-    if not issubclass(cls, BaseSettings):
-        return cls
-
-    class FileOnly(cls):  # type: ignore[valid-type,misc]
-        @classmethod
-        def settings_customise_sources(cls, settings_cls: type[BaseSettings],
-                                       init_settings: PydanticBaseSettingsSource,
-                                       *_others: PydanticBaseSettingsSource,
-                                       **_named: PydanticBaseSettingsSource,
-                                       ) -> tuple[PydanticBaseSettingsSource, ...]:
-            return (init_settings,)
-
-    FileOnly.__doc__ = cls.__doc__
-    return FileOnly
 
 
 def _dump_section(model: BaseModel, container: Any) -> None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -19,6 +21,7 @@ from convoy_runtime.engine.config import (
     to_toml,
 )
 from convoy_runtime.engine.errors import ConfigError
+from tests.conftest import subprocess_env
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -99,6 +102,47 @@ def test_json_lists_in_the_environment(tmp_path: Path, monkeypatch: pytest.Monke
 def test_json_tables_in_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("CONVOY_ZENOH__EXTRA", '{"transport/unicast/max_links": 2}')
     assert load_settings(AgentSettings).zenoh.extra == {"transport/unicast/max_links": 2}
+
+
+def test_variables_that_name_no_setting_are_left_alone(monkeypatch: pytest.MonkeyPatch) -> None:
+    # CONVOY_TEST_CLOCK_OFFSET_S is read by the agent itself; CONVOY_ARMHF_ROOTFS by a test.
+    monkeypatch.setenv("CONVOY_TEST_CLOCK_OFFSET_S", "0.2")
+    monkeypatch.setenv("CONVOY_NOT_A_SECTION__KEY", "x")
+    assert load_settings(AgentSettings) == AgentSettings()
+
+
+def test_a_json_section_is_refined_by_its_nested_variables(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("CONVOY_ZENOH", '{"lease_ms": 5000, "keep_alive": 2}')
+    monkeypatch.setenv("CONVOY_ZENOH__KEEP_ALIVE", "3")
+    monkeypatch.setenv("CONVOY_ZENOH__TLS__ENABLED", "true")
+    settings = load_settings(AgentSettings, _write(tmp_path, AGENT_TOML))
+    assert (settings.zenoh.lease_ms, settings.zenoh.keep_alive) == (5000, 3)
+    assert settings.zenoh.tls.enabled is True
+    assert settings.zenoh.connect == ["tcp/10.0.0.1:7447"]  # from the file
+
+
+def test_settings_built_from_values_do_not_read_the_environment(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("CONVOY_FLEET", "field")
+    assert AgentSettings().fleet == "demo"
+    assert load_settings(AgentSettings).fleet == "field"
+
+
+def test_reading_a_robot_config_loads_no_settings_framework(tmp_path: Path) -> None:
+    # About 5 MB of resident memory on the robot (docs/performance.md).
+    path = _write(tmp_path, AGENT_TOML)
+    code = ("import sys; import robots.agent; "
+            "from convoy_runtime.engine.config import AgentSettings, load_settings; "
+            f"s = load_settings(AgentSettings, {str(path)!r}); assert s.robot_id == 'r2'; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('pydantic_settings', 'dotenv', 'tomlkit')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, env=subprocess_env())
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
 
 
 # ------------------------------------------------------------------------------ errors
