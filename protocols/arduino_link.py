@@ -52,6 +52,7 @@ __all__ = [
     "crc16_ccitt_false",
     "decode_frame",
     "encode_frame",
+    "encode_set_wheels",
     "frame_from_fields",
     "frame_to_fields",
 ]
@@ -165,11 +166,15 @@ class Frame:
 @dataclass(frozen=True)
 class _Layout:
     """What a frame class's ``LAYOUT`` implies, worked out once per class (frames are built
-    and parsed 70 times a second on the robot's reader and control threads)."""
+    and parsed 70 times a second on the robot's reader and control threads).
+
+    ``raw`` is the whole un-encoded frame: type, seq, the payload and the CRC.
+    """
 
     struct: struct.Struct
     names: tuple[str, ...]
     checks: tuple[tuple[str, int, int], ...]
+    raw: struct.Struct
 
 
 _LAYOUTS: dict[type[Frame], _Layout] = {}
@@ -183,7 +188,8 @@ def _layout(cls: type[Frame]) -> _Layout:
             raise ValueError(f"{cls.__name__}: LAYOUT {cls.LAYOUT!r} does not match its fields")
         checks = tuple((name, *_RANGES[code]) for name, code in zip(names, cls.LAYOUT,
                                                                    strict=True))
-        layout = _Layout(struct.Struct("<" + cls.LAYOUT), names, checks)
+        layout = _Layout(struct.Struct("<" + cls.LAYOUT), names, checks,
+                         struct.Struct("<BB" + cls.LAYOUT + "H"))
         _LAYOUTS[cls] = layout
     return layout
 
@@ -386,6 +392,38 @@ def cobs_decode(data: bytes | bytearray) -> bytes:
     Raises:
         DecodeError: reason ``"cobs"`` if a code byte is zero or points past the end.
     """
+    return bytes(_cobs_decode(data))
+
+
+def _cobs_decode(data: bytes | bytearray) -> bytearray:
+    """:func:`cobs_decode` into a new bytearray."""
+    if len(data) > MAX_ENCODED_FRAME_BYTES:
+        return _cobs_decode_blocks(data)
+    return _cobs_decode_frame(data)
+
+
+def _cobs_decode_frame(data: bytes | bytearray) -> bytearray:
+    """Decode a frame's COBS (at most :data:`MAX_ENCODED_FRAME_BYTES`) walking the code
+    bytes only: every code byte but the first stands where the decoded data has a zero, so
+    each is overwritten with 0 and the first dropped. (A 255 block, the one that adds no zero,
+    is 254 bytes long: in a frame this short it runs past the end, an error either way.)"""
+    if 0 in data:
+        raise DecodeError("zero byte inside a COBS frame", reason="cobs")
+    out = bytearray(data)
+    n = len(out)
+    i = 0
+    code = 0
+    while i < n:
+        code = out[i]
+        out[i] = 0
+        i += code
+    if i > n:
+        raise DecodeError(f"COBS block of {code} runs past the frame end", reason="cobs")
+    del out[:1]
+    return out
+
+
+def _cobs_decode_blocks(data: bytes | bytearray) -> bytearray:
     out = bytearray()
     i = 0
     n = len(data)
@@ -403,15 +441,42 @@ def cobs_decode(data: bytes | bytearray) -> bytes:
         i = end
         if code != 255 and i < n:
             out.append(0)
-    return bytes(out)
+    return out
 
 
 def encode_frame(frame: Frame, seq: int) -> bytes:
     """Encode ``frame`` with sequence number ``seq`` (0..255) into wire bytes, delimiter included."""
     _check_range("seq", seq, 0, 0xFF)
-    raw = bytes((frame.TYPE, seq)) + frame.payload()
-    raw += struct.pack("<H", crc16_ccitt_false(raw))
-    return cobs_encode(raw) + b"\x00"
+    layout = _layout(type(frame))
+    return _wire(layout.raw, frame.TYPE, seq, *(getattr(frame, name) for name in layout.names))
+
+
+_SET_WHEELS_RAW = _layout(SetWheels).raw
+
+
+def encode_set_wheels(left_mradps: int, right_mradps: int, ttl_ms: int, seq: int) -> bytes:
+    """``encode_frame(SetWheels(left_mradps, right_mradps, ttl_ms), seq)`` without building
+    the frame (the control loop sends one every tick).
+
+    Raises:
+        FrameValueError: a value outside its wire range.
+    """
+    try:
+        return _wire(_SET_WHEELS_RAW, FrameType.SET_WHEELS, seq, left_mradps, right_mradps,
+                     ttl_ms)
+    except struct.error:
+        SetWheels(left_mradps, right_mradps, ttl_ms)  # raises, naming the field
+        _check_range("seq", seq, 0, 0xFF)
+        raise
+
+
+def _wire(raw: struct.Struct, *values: int) -> bytes:
+    """COBS(type, seq, payload, CRC) and the delimiter; ``values`` without the CRC."""
+    frame = bytearray(raw.pack(*values, 0))
+    crc = binascii.crc_hqx(memoryview(frame)[:-2], 0xFFFF)
+    frame[-2] = crc & 0xFF
+    frame[-1] = crc >> 8
+    return cobs_encode(frame) + b"\x00"
 
 
 def decode_frame(data: bytes | bytearray) -> ReceivedFrame:
@@ -421,26 +486,32 @@ def decode_frame(data: bytes | bytearray) -> ReceivedFrame:
         DecodeError: with reason ``"oversized"``, ``"cobs"``, ``"truncated"``, ``"crc"``,
             ``"unknown_type"`` or ``"length"``.
     """
-    body = bytes(data[:-1]) if data[-1:] == b"\x00" else bytes(data)
+    body = data[:-1] if data[-1:] == b"\x00" else data
     if len(body) > MAX_ENCODED_FRAME_BYTES:
         raise DecodeError(f"frame of {len(body)} encoded bytes is too long", reason="oversized")
-    raw = cobs_decode(body)
+    raw = _cobs_decode_frame(body)
     if len(raw) < 4:
         raise DecodeError(f"frame of {len(raw)} bytes is shorter than 4", reason="truncated")
-    (crc,) = struct.unpack_from("<H", raw, len(raw) - 2)
-    if crc != crc16_ccitt_false(raw[:-2]):
+    if raw[-2] | raw[-1] << 8 != binascii.crc_hqx(memoryview(raw)[:-2], 0xFFFF):
         raise DecodeError("frame CRC mismatch", reason="crc")
     cls = _FRAME_CLASSES.get(raw[0])
     if cls is None:
         raise DecodeError(f"unknown frame type 0x{raw[0]:02x}", reason="unknown_type")
-    payload = raw[2:-2]
     layout = _layout(cls)
-    if len(payload) != layout.struct.size:
+    if len(raw) != layout.raw.size:
         raise DecodeError(
-            f"{cls.TYPE.name} payload of {len(payload)} bytes, expected {layout.struct.size}",
+            f"{cls.TYPE.name} payload of {len(raw) - 4} bytes, expected {layout.struct.size}",
             reason="length",
         )
-    return ReceivedFrame(seq=raw[1], frame=cls(*layout.struct.unpack(payload)))
+    _, seq, *values, _ = layout.raw.unpack(raw)
+    # Unpacked with the layout's own codes, every value is in its wire range: the frame is
+    # filled in without the range check of __post_init__ (and the two objects without the
+    # per-field setattr of a frozen dataclass).
+    frame = object.__new__(cls)
+    frame.__dict__.update(zip(layout.names, values, strict=True))
+    received = object.__new__(ReceivedFrame)
+    received.__dict__.update(seq=seq, frame=frame)
+    return received
 
 
 def frame_to_fields(frame: Frame) -> dict[str, int]:

@@ -303,7 +303,7 @@ class Agent:
         assert leader is not None and follower is not None
         health = self.health
         st = link.status
-        board_reset = health.board_reset(link.stats.board_resets)
+        board_reset = health.board_reset(link.board_resets)
         pose, twist, odo = self._own_pose()
         stamp_ns = self.reports.stamp_ns()
         pose_known, moved = self.robot_pose.known_and_moved(odo)

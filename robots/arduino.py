@@ -26,16 +26,18 @@ import contextlib
 import enum
 import logging
 import math
+import os
 import select
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from types import TracebackType
 from typing import Any
 
 import serial
+from serial.urlhandler.protocol_socket import Serial as SocketPort
 
 from convoy_runtime.engine.errors import DeviceError
 from protocols.arduino_link import (
@@ -51,9 +53,9 @@ from protocols.arduino_link import (
     NackStatus,
     Ping,
     SetParams,
-    SetWheels,
     Telemetry,
     encode_frame,
+    encode_set_wheels,
 )
 from protocols.geometry import wrap_angle
 
@@ -67,6 +69,9 @@ __all__ = [
 ]
 
 _log = logging.getLogger(__name__)
+
+_RAW_PORT_TYPES = (serial.Serial, SocketPort)
+"""Ports whose descriptor carries the line's bytes unchanged."""
 
 FrameSentCallback = Callable[[FrameType, int, int], None]
 """``on_frame_sent(frame_type, seq, t_ns)``: called right after a frame was written to the port,
@@ -282,7 +287,11 @@ class ArduinoLink:
         self._telemetry_mono_s: float | None = None
         self._prev_telemetry: Telemetry | None = None
         self._last_board_seq: int | None = None
-        self._odometry = WheelOdometry()
+        self._odometry: WheelOdometry | None = WheelOdometry()
+        """The latest odometry as handed out; None: built from ``_odometry_state`` when read."""
+        self._odometry_state = _odometry_fields(WheelOdometry())
+        """The odometry's fields (WheelOdometry's order), updated on every telemetry frame; the
+        frame rate is above the control rate, so the snapshot object is built only when read."""
         self._frames_lost = 0
         self._frames_sent = 0
         self._nacks: dict[str, int] = {}
@@ -291,6 +300,8 @@ class ArduinoLink:
         self._reconnects = 0
         self._count_from_boot = False
         """After a reset while the link was up: count the new boot's first frame from zero."""
+        self._fd: int | None = None
+        """The open port's descriptor (None: an in-memory port such as ``loop://``)."""
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -370,10 +381,10 @@ class ArduinoLink:
             raise ValueError(f"wheel speeds must be finite, got {left_radps}, {right_radps}")
         ttl = max(0, min(MAX_TTL_MS, int(ttl_ms)))
 
-        def mrad(speed_radps: float) -> int:
-            return max(-_INT16_MAX, min(_INT16_MAX, round(speed_radps * 1000.0)))
-
-        return self._write_frame(SetWheels(mrad(left_radps), mrad(right_radps), ttl))
+        left = max(-_INT16_MAX, min(_INT16_MAX, round(left_radps * 1000.0)))
+        right = max(-_INT16_MAX, min(_INT16_MAX, round(right_radps * 1000.0)))
+        return self._write(FrameType.SET_WHEELS,
+                           lambda seq: encode_set_wheels(left, right, ttl, seq))
 
     def set_velocity(self, v_mps: float, omega_radps: float, *, ttl_ms: int = MAX_TTL_MS) -> int:
         """Command a body velocity (m/s forward, rad/s counter-clockwise) via wheel speeds.
@@ -436,7 +447,16 @@ class ArduinoLink:
     def odometry(self) -> WheelOdometry:
         """A snapshot of the wheel odometry."""
         with self._state_lock:
-            return self._odometry
+            odo = self._odometry
+            if odo is None:
+                odo = self._odometry = WheelOdometry(*self._odometry_state)
+            return odo
+
+    @property
+    def board_resets(self) -> int:
+        """``stats.board_resets`` without the rest of the snapshot (read every control tick)."""
+        with self._state_lock:
+            return self._board_resets
 
     @property
     def status(self) -> LinkStatus:
@@ -487,6 +507,11 @@ class ArduinoLink:
             raise DeviceError(f"cannot open the Arduino port {self._url}: {error}") from error
 
     def _write_frame(self, frame: Frame, waiter: _Waiter | None = None) -> int:
+        return self._write(frame.TYPE, lambda seq: encode_frame(frame, seq), waiter)
+
+    def _write(self, frame_type: FrameType, wire: Callable[[int], bytes],
+               waiter: _Waiter | None = None) -> int:
+        """Write the frame ``wire(seq)`` gives for the next sequence number; returns it."""
         with self._write_lock:
             port = self._port
             if port is None:
@@ -496,7 +521,17 @@ class ArduinoLink:
             if waiter is not None:
                 self._waiters[seq] = waiter
             try:
-                port.write(encode_frame(frame, seq))
+                data = wire(seq)
+                # Straight to the descriptor when it takes the whole frame at once (it has
+                # room: a frame is a few bytes); anything else goes through pyserial, which
+                # waits for room up to the write timeout.
+                fd = self._fd
+                written = 0
+                if fd is not None:
+                    with contextlib.suppress(BlockingIOError, InterruptedError):
+                        written = os.write(fd, data)
+                if written < len(data):
+                    port.write(data[written:])
             except (serial.SerialException, OSError) as error:
                 self._waiters.pop(seq, None)
                 raise DeviceError(f"write to the Arduino on {self._url} failed: {error}") from error
@@ -505,7 +540,7 @@ class ArduinoLink:
             self._frames_sent += 1
         if self._on_frame_sent is not None:
             try:
-                self._on_frame_sent(frame.TYPE, seq, sent_ns)
+                self._on_frame_sent(frame_type, seq, sent_ns)
             except Exception:
                 # A faulty observer must not break the command path or the reader thread.
                 _log.exception("on_frame_sent callback failed")
@@ -537,6 +572,8 @@ class ArduinoLink:
 
     def _on_port_opened(self) -> None:
         self._decoder.reset()
+        with self._write_lock:
+            self._fd = _descriptor(self._port)
         with self._state_lock:
             self._state = LinkState.CONNECTING
             self._connected = False
@@ -551,6 +588,7 @@ class ArduinoLink:
     def _drop_port(self, state: LinkState) -> None:
         with self._write_lock:
             port, self._port = self._port, None
+            self._fd = None
             waiters = list(self._waiters.values())
             self._waiters.clear()
         for waiter in waiters:
@@ -563,17 +601,28 @@ class ArduinoLink:
             self._connected = False
             self._prev_telemetry = None
 
-    def _wait_readable(self, port: Any, timeout_s: float) -> None:
-        try:
-            fd = port.fileno()
-        except (AttributeError, serial.SerialException, OSError, ValueError):
-            fd = None
+    def _read(self, port: Any, fd: int | None, timeout_s: float) -> bytes:
+        """What the port has, waiting up to ``timeout_s`` for the first byte (b"": nothing).
+
+        With a descriptor (a tty, a socket) the thread blocks in ``select`` and takes all that
+        is there with one ``os.read``: no per-read objects of pyserial's. Readable with nothing
+        to read is a vanished device (or a closed socket).
+        """
         if fd is None:
             # loop:// and other in-memory ports have no descriptor: poll briefly.
             if not port.in_waiting:
                 self._stop.wait(min(timeout_s, 0.005))
-            return
-        select.select([fd], [], [], timeout_s)
+            return bytes(port.read(4096))
+        if not select.select((fd,), (), (), timeout_s)[0]:
+            return b""
+        try:
+            data = os.read(fd, 4096)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        if not data:
+            raise serial.SerialException("the port reports data but returned none (device "
+                                         "disconnected or the connection closed?)")
+        return data
 
     def _run(self) -> None:
         backoff_s = self._backoff_s
@@ -596,8 +645,7 @@ class ArduinoLink:
                     self._reconnects += 1
                 continue
             try:
-                self._wait_readable(port, 0.05)
-                data = port.read(4096)
+                data = self._read(port, self._fd, 0.05)
             except (serial.SerialException, OSError, ValueError, TypeError) as error:
                 # pyserial raises these when the device vanishes or the socket closes.
                 _log.warning("Arduino on %s lost: %s", self._url, error)
@@ -618,12 +666,16 @@ class ArduinoLink:
     def _process(self, data: bytes) -> None:
         for received in self._decoder.feed(data):
             frame = received.frame
+            if type(frame) is Telemetry:
+                # 50 a second: the sequence check under the telemetry's own lock.
+                self._on_telemetry(frame, received.seq)
+                continue
             with self._state_lock:
                 if self._last_board_seq is not None and not isinstance(frame, Hello):
                     self._frames_lost += (received.seq - self._last_board_seq - 1) & 0xFF
                 self._last_board_seq = received.seq
             if isinstance(frame, Telemetry):
-                self._on_telemetry(frame)
+                self._on_telemetry(frame, None)
             elif isinstance(frame, Hello):
                 self._on_hello(frame)
             elif isinstance(frame, Ack | Nack):
@@ -672,10 +724,16 @@ class ArduinoLink:
         if is_arm and isinstance(reply, Ack):
             self._ready.set()
 
-    def _on_telemetry(self, tel: Telemetry) -> None:
+    def _on_telemetry(self, tel: Telemetry, seq: int | None) -> None:
+        """A TELEMETRY frame; ``seq`` its sequence number when not counted yet."""
         now_ns = time.monotonic_ns()
         reboot = False
         with self._state_lock:
+            if seq is not None:
+                last = self._last_board_seq
+                if last is not None:
+                    self._frames_lost += (seq - last - 1) & 0xFF
+                self._last_board_seq = seq
             prev = self._prev_telemetry
             if prev is not None and (tel.millis_ms - prev.millis_ms) % _U32_MOD > _U32_MOD // 2:
                 # The board's clock went back without a HELLO we could read: it rebooted, and
@@ -708,10 +766,10 @@ class ArduinoLink:
         d_right_m = _wrap_int32(tel.right_count - prev.right_count) * self._m_per_tick
         ds_m = (d_left_m + d_right_m) / 2.0
         dyaw_rad = (d_right_m - d_left_m) / self._wheel_base_m
-        odo = self._odometry
-        mid_yaw = odo.yaw_rad + dyaw_rad / 2.0
-        left_m = odo.left_m + d_left_m
-        right_m = odo.right_m + d_right_m
+        _, _, x_m, y_m, yaw_rad, _, _, left_m, right_m, _, _ = self._odometry_state
+        mid_yaw = yaw_rad + dyaw_rad / 2.0
+        left_m += d_left_m
+        right_m += d_right_m
         window = self._velocity_window
         board_ms = (window[-1][0] + dt_ms) if window else dt_ms
         window.append((board_ms, left_m, right_m))
@@ -723,19 +781,39 @@ class ArduinoLink:
             right_mps = (right_m - window[0][2]) / span_s
         else:
             left_mps = right_mps = 0.0
-        self._odometry = WheelOdometry(
-            stamp_ns=now_ns,
-            board_millis_ms=tel.millis_ms,
-            x_m=odo.x_m + ds_m * math.cos(mid_yaw),
-            y_m=odo.y_m + ds_m * math.sin(mid_yaw),
-            yaw_rad=wrap_angle(odo.yaw_rad + dyaw_rad),
-            v_mps=(left_mps + right_mps) / 2.0,
-            omega_radps=(right_mps - left_mps) / self._wheel_base_m,
-            left_m=left_m,
-            right_m=right_m,
-            left_radps=left_mps / self._wheel_radius_m,
-            right_radps=right_mps / self._wheel_radius_m,
+        # WheelOdometry's fields, in its order (built into one when read).
+        self._odometry_state = (
+            now_ns,
+            tel.millis_ms,
+            x_m + ds_m * math.cos(mid_yaw),
+            y_m + ds_m * math.sin(mid_yaw),
+            wrap_angle(yaw_rad + dyaw_rad),
+            (left_mps + right_mps) / 2.0,
+            (right_mps - left_mps) / self._wheel_base_m,
+            left_m,
+            right_m,
+            left_mps / self._wheel_radius_m,
+            right_mps / self._wheel_radius_m,
         )
+        self._odometry = None
+
+
+def _odometry_fields(odo: WheelOdometry) -> tuple[Any, ...]:
+    """``odo``'s fields in declaration order (``WheelOdometry(*_odometry_fields(odo)) == odo``)."""
+    return tuple(getattr(odo, f.name) for f in fields(WheelOdometry))
+
+
+def _descriptor(port: Any) -> int | None:
+    """The descriptor the driver reads and writes itself: that of a tty (``/dev/ttyACM0``) or
+    of a ``socket://`` port, whose bytes are the line's; None for any other port (``loop://``,
+    or ``spy://`` and the like, whose own read and write must see every byte)."""
+    if type(port) not in _RAW_PORT_TYPES:
+        return None
+    try:
+        fd = port.fileno()
+    except (serial.SerialException, OSError, ValueError):
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None
 
 
 def _status_name(status: int) -> str:

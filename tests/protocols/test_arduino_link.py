@@ -29,6 +29,7 @@ from protocols.arduino_link import (
     crc16_ccitt_false,
     decode_frame,
     encode_frame,
+    encode_set_wheels,
     frame_from_fields,
     frame_to_fields,
 )
@@ -113,6 +114,78 @@ def test_round_trip_every_frame_type(frame: Frame, seq: int) -> None:
     received = decode_frame(wire)
     assert received.seq == seq and received.frame == frame
     assert FrameDecoder().feed(wire) == [received]
+
+
+def _cobs_decode_reference(data: bytes) -> bytes:
+    """COBS decoded block by block, straight from the definition."""
+    out = bytearray()
+    i = 0
+    while i < len(data):
+        code = data[i]
+        if code == 0 or i + code > len(data) or 0 in data[i + 1:i + code]:
+            raise DecodeError("bad COBS", reason="cobs")
+        out += data[i + 1:i + code]
+        i += code
+        if code != 255 and i < len(data):
+            out.append(0)
+    return bytes(out)
+
+
+@settings(max_examples=400, deadline=None)
+@given(data=st.one_of(st.binary(max_size=40),
+                      st.lists(st.sampled_from([b"\x00", b"\x01", b"\xff", bytes(range(1, 255))]),
+                               max_size=6).map(b"".join)))
+def test_cobs_agrees_with_its_definition(data: bytes) -> None:
+    encoded = cobs_encode(data)
+    assert b"\x00" not in encoded
+    assert cobs_decode(encoded) == _cobs_decode_reference(encoded) == data
+
+
+@settings(max_examples=400, deadline=None)
+@given(data=st.binary(max_size=60))
+def test_cobs_decode_refuses_what_the_definition_refuses(data: bytes) -> None:
+    try:
+        expected: bytes | None = _cobs_decode_reference(data)
+    except DecodeError:
+        expected = None
+    if expected is None:
+        with pytest.raises(DecodeError) as info:
+            cobs_decode(data)
+        assert info.value.reason == "cobs"
+    else:
+        assert cobs_decode(data) == expected
+
+
+@settings(max_examples=300, deadline=None)
+@given(left=i16, right=i16, ttl=u16, seq=u8)
+def test_encode_set_wheels_is_the_frames_encoding(left: int, right: int, ttl: int,
+                                                  seq: int) -> None:
+    assert encode_set_wheels(left, right, ttl, seq) == encode_frame(SetWheels(left, right, ttl),
+                                                                    seq)
+
+
+@pytest.mark.parametrize(("left", "right", "ttl", "seq", "named"), [
+    (40000, 0, 100, 0, "left_mradps"), (0, -40000, 100, 0, "right_mradps"),
+    (0, 0, -1, 0, "ttl_ms"), (0, 0, 100, 256, "seq"), (0.5, 0, 100, 0, "left_mradps"),
+])
+def test_encode_set_wheels_names_a_value_out_of_range(left: Any, right: int, ttl: int, seq: int,
+                                                      named: str) -> None:
+    with pytest.raises(FrameValueError, match=named):
+        encode_set_wheels(left, right, ttl, seq)
+
+
+@settings(max_examples=200, deadline=None)
+@given(frame=FRAMES, seq=u8)
+def test_a_decoded_frame_is_the_frame_that_was_sent(frame: Frame, seq: int) -> None:
+    # Decoded frames are filled in without their constructor: they must still be equal,
+    # hash alike, print alike and stay frozen.
+    received = decode_frame(encode_frame(frame, seq))
+    assert type(received.frame) is type(frame)
+    assert received.frame == frame and hash(received.frame) == hash(frame)
+    assert repr(received.frame) == repr(frame)
+    assert frame_to_fields(received.frame) == frame_to_fields(frame)
+    with pytest.raises(AttributeError):
+        received.frame.TYPE_ = 1  # type: ignore[attr-defined]
 
 
 @settings(max_examples=300, deadline=None)

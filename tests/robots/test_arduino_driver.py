@@ -10,11 +10,12 @@ import time
 from collections.abc import Callable, Iterator
 
 import pytest
+import serial
 
 from convoy_runtime.engine.errors import DeviceError
 from convoy_runtime.tools.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from protocols.arduino_link import FrameDecoder, FrameType, Hello, Telemetry
-from robots.arduino import ArduinoLink, LinkState
+from robots.arduino import ArduinoLink, LinkState, _descriptor
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -249,6 +250,7 @@ def test_board_reset_is_detected_and_rearmed_without_pose_jump(
         assert x_before_m > 0.05
         arduino.reset("watchdog")
         assert wait_for(lambda: link.stats.board_resets == 1)
+        assert link.board_resets == 1  # the control loop's cheap read of the same count
         assert wait_for(lambda: arduino.armed)
         hello = link.status.hello
         assert hello is not None and hello.reset_causes == ("watchdog",)
@@ -398,3 +400,26 @@ def test_the_boards_host_side_state_follows_its_frames() -> None:
     stats.rejected.clear()
     stats.estops = 0
     assert board.stats.rejected and board.stats.estops == 1
+
+
+def test_only_ports_whose_descriptor_is_the_line_are_read_raw(
+    board: tuple[VirtualArduino, VirtualArduinoServer],
+) -> None:
+    # The reader takes a tty's or a socket's bytes with os.read; any other port (loop://, or
+    # spy:// and the like, which must see every byte) through pyserial's own read and write.
+    _, server = board
+    sock = serial.serial_for_url(server.url, timeout=0)
+    loop = serial.serial_for_url("loop://", timeout=0)
+
+    class Logging(type(sock)):  # type: ignore[misc]
+        pass
+
+    logging_port = Logging(server.url, timeout=0)
+    try:
+        assert _descriptor(sock) == sock.fileno()
+        assert _descriptor(loop) is None
+        assert _descriptor(logging_port) is None
+    finally:
+        for port in (sock, loop, logging_port):
+            port.close()
+
