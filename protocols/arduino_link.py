@@ -171,10 +171,10 @@ class _Layout:
     ``raw`` is the whole un-encoded frame: type, seq, the payload and the CRC.
     """
 
+    raw: struct.Struct
     struct: struct.Struct
     names: tuple[str, ...]
     checks: tuple[tuple[str, int, int], ...]
-    raw: struct.Struct
 
 
 _LAYOUTS: dict[type[Frame], _Layout] = {}
@@ -188,8 +188,8 @@ def _layout(cls: type[Frame]) -> _Layout:
             raise ValueError(f"{cls.__name__}: LAYOUT {cls.LAYOUT!r} does not match its fields")
         checks = tuple((name, *_RANGES[code]) for name, code in zip(names, cls.LAYOUT,
                                                                    strict=True))
-        layout = _Layout(struct.Struct("<" + cls.LAYOUT), names, checks,
-                         struct.Struct("<BB" + cls.LAYOUT + "H"))
+        layout = _Layout(struct.Struct("<BB" + cls.LAYOUT + "H"), struct.Struct("<" + cls.LAYOUT),
+                         names, checks)
         _LAYOUTS[cls] = layout
     return layout
 
