@@ -21,7 +21,7 @@ import threading
 from convoy_runtime.engine.bus import Bus, Received, Subscription
 from convoy_runtime.engine.control import Body
 from protocols.errors import KeySpaceError
-from protocols.keys import parse_key, robot_wildcard
+from protocols.keys import parse_key, robot_key, robot_wildcard
 from protocols.messages import PoseEstimate
 
 __all__ = ["FleetBodies"]
@@ -42,8 +42,10 @@ class FleetBodies:
         self._max_age_ns = int(max_age_s * 1e9)
         self._lock = threading.Lock()
         self._latest: dict[str, tuple[float, float, float, float, float, int]] = {}
+        # Its own poses come back under the wildcard: dropped before they are decoded.
         self._sub: Subscription | None = bus.subscribe(
-            robot_wildcard(fleet, "pose"), PoseEstimate, self._on_pose)
+            robot_wildcard(fleet, "pose"), PoseEstimate, self._on_pose,
+            skip_keys=(robot_key(fleet, robot_id, "pose"),))
 
     def _on_pose(self, rec: Received[PoseEstimate]) -> None:
         try:

@@ -127,6 +127,19 @@ def test_rejected_payloads_are_counted_by_subject_and_reason(
     assert len(got) == 1
 
 
+def test_skipped_keys_are_dropped_before_decoding(memory_network: MemoryNetwork) -> None:
+    a = MemoryBus("a", memory_network)
+    got: list[Received[PoseEstimate]] = []
+    a.subscribe(keys.robot_wildcard(FLEET, "pose"), PoseEstimate, got.append,
+                skip_keys=(pose_key("r1"),))
+    a.put_raw(pose_key("r1"), b"\x00garbage")  # never decoded, so never rejected
+    a.publish(pose_key("r1"), pose(1.0))
+    a.publish(pose_key("r2"), pose(2.0))
+    assert [rec.key for rec in got] == [pose_key("r2")]
+    assert a.stats.snapshot() == {}
+    assert a.stats.received == 1
+
+
 def test_a_raising_on_reject_callback_is_contained(memory_network: MemoryNetwork) -> None:
     a = MemoryBus("a", memory_network)
 

@@ -33,7 +33,7 @@ import logging
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Collection, Iterable
 from dataclasses import dataclass, field
 from typing import Generic, TypeVar
 
@@ -503,8 +503,12 @@ class Bus(ABC):
         callback: Callable[[Received[M]], None],
         *,
         on_reject: Callable[[str, DecodeError], None] | None = None,
+        skip_keys: Collection[str] = (),
     ) -> Subscription:
         """Call ``callback`` with every message of type ``msg_type`` matching ``key_expr``.
+
+        Samples on one of ``skip_keys`` are dropped before they are decoded (a robot's own
+        key under a fleet-wide wildcard); they are not counted anywhere.
 
         Payloads that fail to decode are counted in :attr:`stats` (and passed to
         ``on_reject``); they never raise into the transport. Messages the subscription's
@@ -530,7 +534,11 @@ class Bus(ABC):
                 except Exception:
                     log.exception("on_reject callback failed for %s", key)
 
+        skipped = frozenset(skip_keys)
+
         def deliver(key: str, payload: bytes) -> None:
+            if key in skipped:
+                return
             recv_ns = time_ns()
             mono_ns = monotonic_ns()
             try:
