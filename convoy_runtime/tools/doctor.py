@@ -17,7 +17,7 @@ from typing import Any
 
 from convoy_runtime import __version__
 
-_PACKAGES = ("eclipse-zenoh", "pydantic", "pydantic-settings", "pyserial", "typer", "rich",
+_PACKAGES = ("eclipse-zenoh", "pydantic", "pyserial", "typer", "rich",
              "numpy", "kiss-icp", "mcap", "foxglove-sdk", "matplotlib")
 _DEVICES = ("/dev/convoy-arduino", "/dev/convoy-lidar")
 ROBOT_CONFIG = Path("/etc/convoy/robot.toml")

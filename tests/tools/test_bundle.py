@@ -82,8 +82,11 @@ def test_bundle_armv7l_from_pypi(tmp_path: Path) -> None:
     names = {parse_wheel_filename(w).name for w in wheels}
     assert not names & set(FORBIDDEN), f"laptop-side packages in the robot set: {names}"
     for required in ("convoy-runtime", "eclipse-zenoh", "pydantic", "pydantic-core",
-                     "pydantic-settings", "pyserial", "typer", "rich"):
+                     "pyserial", "typer", "rich"):
         assert required in names, f"{required} missing from the wheelhouse"
+    # The robot reads its config with pydantic alone (engine/config.py): nothing it never
+    # imports is installed on it.
+    assert "pydantic-settings" not in names, names
     for wheel in wheels:
         tags = parse_wheel_filename(wheel)
         assert tags.pure or incompatibility(tags, ARMV7) is None, wheel
