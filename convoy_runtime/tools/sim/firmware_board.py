@@ -240,6 +240,9 @@ class FirmwareBoard(BoardHostSide[FirmwareBoardStats]):
         self._stats = FirmwareBoardStats()
         self._freq = 16_000_000
         self._duties = (0.0, 0.0)
+        self._driving_lag_peak_s = 0.0
+        """The largest lag a state report gave while the motors were driven, since
+        :meth:`take_driving_lag_peak` last read it."""
         self._powered = True
         self._booting = False
         self._now_s: float | None = None
@@ -347,6 +350,8 @@ class FirmwareBoard(BoardHostSide[FirmwareBoardStats]):
                 if (left, right) != self._duties and self._record:
                     self.events.append(BoardEvent(cycle, "duty", (left, right)))
                 self._duties = (left, right)
+                if self._powered and (left, right) != (0.0, 0.0):
+                    self._driving_lag_peak_s = max(self._driving_lag_peak_s, st.lag_s)
             elif kind == "b":
                 cycle, mcusr = _BOOT.unpack(payload)
                 self._decoder.reset()
@@ -487,6 +492,15 @@ class FirmwareBoard(BoardHostSide[FirmwareBoardStats]):
         """How far the AVR's clock is behind the wall clock (s)."""
         with self._lock:
             return self._stats.lag_s
+
+    def take_driving_lag_peak(self) -> float:
+        """The largest lag reported while the board drove its motors since the last call (s),
+        then 0 again. After a stall the host may read the bridge's reports in one burst, and
+        ``lag_s`` then already shows the board caught up: the peak is what a check between
+        two reads must judge."""
+        with self._lock:
+            peak, self._driving_lag_peak_s = self._driving_lag_peak_s, 0.0
+            return peak
 
     @property
     def pid(self) -> int:

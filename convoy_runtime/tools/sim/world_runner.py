@@ -690,10 +690,13 @@ class WorldRunner:
         reports ``board_fault``. A stall of the whole machine delays the world's own ticks as
         much; that is the world's overrun (counted), not the board's fault. Only a board that
         is armed or driving its motors is judged: a disarmed one with its motors off only
-        answers late while it catches up."""
+        answers late while it catches up. The lag judged is the worst the board reported while it
+        drove its motors since the last check, so a stall whose reports arrive in one burst is
+        not missed."""
         board = slot.arduino
         assert isinstance(board, FirmwareBoard)
-        lag_s = board.lag_s
+        driving_peak_s = board.take_driving_lag_peak()
+        lag_s = max(board.lag_s, driving_peak_s)
         now_s = time.monotonic()
         with self._lock:
             self._stats.board_max_lag_s = max(self._stats.board_max_lag_s, lag_s)
@@ -701,7 +704,7 @@ class WorldRunner:
                                default=0.0)
         if slot.faulted or not slot.plugged:
             return
-        if not board.armed and board.motor_duties == (0.0, 0.0):
+        if not board.armed and board.motor_duties == (0.0, 0.0) and driving_peak_s == 0.0:
             return  # nothing it drives can go wrong: it catches up (a busy start, say)
         limit_s = self.settings.firmware.max_lag_ms / 1000.0
         if lag_s - world_late_s <= limit_s and board.alive:
