@@ -23,6 +23,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, fields
 from typing import ClassVar
 
+from protocols.cobs import cobs_decode, cobs_decode_short, cobs_encode
 from protocols.errors import DecodeError, ProtocolError
 
 __all__ = [
@@ -372,78 +373,6 @@ def crc16_ccitt_false(data: bytes | bytearray | memoryview) -> int:
     return binascii.crc_hqx(data, 0xFFFF)
 
 
-def cobs_encode(data: bytes | bytearray) -> bytes:
-    """Consistent Overhead Byte Stuffing: the result holds no 0x00 (delimiter not added)."""
-    out = bytearray()
-    # Each run between zeros becomes one block (runs of 254+ bytes: 255-code blocks first).
-    for run in bytes(data).split(b"\x00"):
-        while len(run) >= 254:
-            out.append(255)
-            out += run[:254]
-            run = run[254:]
-        out.append(len(run) + 1)
-        out += run
-    return bytes(out)
-
-
-def cobs_decode(data: bytes | bytearray) -> bytes:
-    """Invert :func:`cobs_encode` (input without the 0x00 delimiter).
-
-    Raises:
-        DecodeError: reason ``"cobs"`` if a code byte is zero or points past the end.
-    """
-    return bytes(_cobs_decode(data))
-
-
-def _cobs_decode(data: bytes | bytearray) -> bytearray:
-    """:func:`cobs_decode` into a new bytearray."""
-    if len(data) > MAX_ENCODED_FRAME_BYTES:
-        return _cobs_decode_blocks(data)
-    return _cobs_decode_frame(data)
-
-
-def _cobs_decode_frame(data: bytes | bytearray) -> bytearray:
-    """Decode a frame's COBS (at most :data:`MAX_ENCODED_FRAME_BYTES`) walking the code
-    bytes only: every code byte but the first stands where the decoded data has a zero, so
-    each is overwritten with 0 and the first dropped. (A 255 block, the one that adds no zero,
-    is 254 bytes long: in a frame this short it runs past the end, an error either way.)"""
-    if 0 in data:
-        raise DecodeError("zero byte inside a COBS frame", reason="cobs")
-    out = bytearray(data)
-    n = len(out)
-    i = 0
-    code = 0
-    while i < n:
-        code = out[i]
-        out[i] = 0
-        i += code
-    if i > n:
-        raise DecodeError(f"COBS block of {code} runs past the frame end", reason="cobs")
-    del out[:1]
-    return out
-
-
-def _cobs_decode_blocks(data: bytes | bytearray) -> bytearray:
-    out = bytearray()
-    i = 0
-    n = len(data)
-    while i < n:
-        code = data[i]
-        if code == 0:
-            raise DecodeError("zero byte inside a COBS frame", reason="cobs")
-        end = i + code
-        if end > n:
-            raise DecodeError(f"COBS block of {code} runs past the frame end", reason="cobs")
-        block = data[i + 1 : end]
-        if 0 in block:
-            raise DecodeError("zero byte inside a COBS frame", reason="cobs")
-        out += block
-        i = end
-        if code != 255 and i < n:
-            out.append(0)
-    return out
-
-
 def encode_frame(frame: Frame, seq: int) -> bytes:
     """Encode ``frame`` with sequence number ``seq`` (0..255) into wire bytes, delimiter included."""
     _check_range("seq", seq, 0, 0xFF)
@@ -489,7 +418,7 @@ def decode_frame(data: bytes | bytearray) -> ReceivedFrame:
     body = data[:-1] if data[-1:] == b"\x00" else data
     if len(body) > MAX_ENCODED_FRAME_BYTES:
         raise DecodeError(f"frame of {len(body)} encoded bytes is too long", reason="oversized")
-    raw = _cobs_decode_frame(body)
+    raw = cobs_decode_short(body)
     if len(raw) < 4:
         raise DecodeError(f"frame of {len(raw)} bytes is shorter than 4", reason="truncated")
     if raw[-2] | raw[-1] << 8 != binascii.crc_hqx(memoryview(raw)[:-2], 0xFFFF):
