@@ -56,9 +56,12 @@ OPERATE = "Operate"
 def fail(message: str, *, code: int = 2) -> NoReturn:
     """Print ``message`` as an error on stderr and exit with ``code``."""
     from rich.console import Console
+    from rich.markup import escape
 
     # soft_wrap: one line however narrow the terminal (it wraps it, the text has no breaks).
-    Console(stderr=True).print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    # The message is text, not markup: a value in square brackets is shown as it is.
+    Console(stderr=True).print(f"[bold red]error:[/] {escape(message)}", highlight=False,
+                               soft_wrap=True)
     raise typer.Exit(code)
 
 

@@ -297,6 +297,15 @@ def test_cli_config_check_reports_the_key(tmp_path: Path) -> None:
     assert "Traceback" not in result.output
 
 
+def test_cli_config_check_shows_a_bracketed_value_as_written(tmp_path: Path) -> None:
+    # The error names the value the file holds: text in square brackets is not taken for
+    # console markup (it was dropped, and the message named a value the file does not hold).
+    path = _write(tmp_path, AGENT_TOML.replace('fleet = "lab"', 'fleet = "[bold]lab"'))
+    result = runner.invoke(app, ["config", "check", str(path)])
+    assert result.exit_code == 2
+    assert "invalid fleet id '[bold]lab'" in _flat(result.output)
+
+
 def test_cli_config_check_honours_the_environment(tmp_path: Path) -> None:
     path = _write(tmp_path, AGENT_TOML)
     result = runner.invoke(app, ["config", "check", str(path)], env={"CONVOY_FLEET": "f2"})
