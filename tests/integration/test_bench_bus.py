@@ -66,7 +66,9 @@ def test_run_bus_bench_reports_every_figure() -> None:
     assert all(v > 0 for v in result["encode_us"].values())
     assert all(v > 0 for v in result["decode_us"].values())
     assert result["scan_bytes"] == result["wire_bytes"]["scan"] <= 1600
-    assert result["payload_bytes"] == result["wire_bytes"]["pose"]
+    # The raw path carries the Bus's own stamped pose: the sample's bytes with a 19-digit
+    # session instead of 0 and a small publisher seq instead of the sample's 123456.
+    assert 0 < result["payload_bytes"] - result["wire_bytes"]["pose"] <= 18
     paced = result["pose_codec_paced_us"]
     assert paced["encode_us_p50"] > 0 and paced["decode_us_p50"] > 0
     assert set(result["targets"]) == {"bus_p50_vs_raw_p50", "bus_p99_us", "scan_bytes",

@@ -15,8 +15,9 @@ Latency is ``time.perf_counter_ns()`` taken just before the put and again in the
 ends are in this process, so the clocks agree. One sample is in flight at a time, paced at
 ``rate_hz``, so queueing never inflates the figures.
 
-Targets (issue "Foundation", Benchmark): bus p50 ≤ 1.3 × raw p50 in the same run, bus p99 ≤
-2 ms, a 682-beam scan ≤ 1600 bytes on the wire, pose encode + decode ≤ 30 µs.
+Targets: bus p50 ≤ 1.15 × raw p50 in the same run and pose encode + decode ≤ 5 µs (issue #16,
+the robot-side work); bus p99 ≤ 2 ms and a 682-beam scan ≤ 1600 bytes on the wire (the first
+release's).
 """
 
 from __future__ import annotations
@@ -54,10 +55,10 @@ CODEC_BUDGET_S = 0.25
 """Time spent timing the codec of each message type (at least ``CODEC_MIN_ITERATIONS``)."""
 CODEC_MIN_ITERATIONS = 200
 
-TARGET_RATIO_P50 = 1.3
+TARGET_RATIO_P50 = 1.15
 TARGET_P99_US = 2000.0
 TARGET_SCAN_BYTES = 1600
-TARGET_POSE_CODEC_US = 30.0
+TARGET_POSE_CODEC_US = 5.0
 
 
 def sample_messages() -> dict[str, m.Message]:
@@ -313,7 +314,9 @@ def _measure_latency(pub_bus: ZenohBus, sub_bus: ZenohBus, *, samples: int,
         reliability=getattr(zenoh.Reliability, qos.reliability.name),
     )
     template = sample_messages()["pose"]
-    raw_payload = encode(template)  # same size on the wire as the bus's payloads
+    # The bytes the Bus sends for this message (stamped with its session, a 19-digit number),
+    # so both paths carry payloads of the same size to within the digits of ``seq``.
+    raw_payload = bus_pub.payload(template)
 
     probe = _Probe()
 
