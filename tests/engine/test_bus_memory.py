@@ -6,6 +6,8 @@ import threading
 import time
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from convoy_runtime.engine.bus import (
     LatestChannel,
@@ -458,6 +460,37 @@ def test_a_robot_rebooting_with_its_clock_behind_is_accepted_after_its_silence()
     assert admit(700, 0) is None  # silent 5 s, back with its clock behind: a restart
     assert admit(1000, 2) == "replay"  # the boot it left is over
     assert admit(700, 1) is None
+
+
+_GATE_STEPS = st.lists(st.tuples(
+    st.sampled_from(["r1", "r1", "r1", "r2"]),  # the sender: mostly the key's owner
+    st.sampled_from([0, 500, 700, 1000, 1000, 1000]),  # the session (0: not stamped)
+    st.sampled_from([0, 1, 2, 3, 2**31, 2**32 - 1]),  # the seq, wrapping
+    st.sampled_from([0.0, 0.5, 3.0])), max_size=40)  # time passed since the last sample
+
+
+@given(steps=_GATE_STEPS)
+@settings(max_examples=300)
+def test_the_gate_of_one_key_decides_as_the_general_gate(
+        steps: list[tuple[str, int, int, float]]) -> None:
+    """``SampleGate.admit_on(key)`` (a subscription on one key) agrees with ``admit`` on every
+    sequence of senders, sessions, seqs and silences: the same verdicts, in the same order."""
+    now = [0.0]
+    general = SampleGate(restart_silence_s=2.0, clock=lambda: now[0])
+    specialised = SampleGate(restart_silence_s=2.0, clock=lambda: now[0])
+    key = pose_key("r1")
+    admit_one = specialised.admit_on(key)
+    for sender, session, seq, silence_s in steps:
+        now[0] += silence_s
+        msg = PoseEstimate(pose=Pose2D(), session=session, seq=seq, sender=sender)
+        assert admit_one(msg) == general.admit(key, msg), (sender, session, seq)
+
+
+def test_the_gate_of_a_fleet_key_admits_everything() -> None:
+    admit = SampleGate().admit_on(keys.fleet_key(FLEET, "operator"))
+    for session in (5, 3, 3):
+        assert admit(VelocityCommand(v_mps=0.0, omega_radps=0.0, session=session,
+                                     sender="anyone")) is None
 
 
 def test_every_published_message_is_stamped_with_the_bus_session(

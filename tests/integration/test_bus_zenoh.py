@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -95,8 +95,32 @@ def test_binary_scan_crosses_the_router(pair: tuple[ZenohBus, ZenohBus]) -> None
         a.publish(key, scan)
         received = ring.recv(timeout_s=0.1)
     assert received is not None
+    assert received.key == key
     assert received.msg.ranges_m == scan.ranges_m
     ring.close()
+
+
+def test_a_key_and_a_wildcard_subscription_report_the_samples_key(
+        pair: tuple[ZenohBus, ZenohBus]) -> None:
+    """A subscription on one key hands out that key without reading it off each sample; one
+    on a wildcard hands out each sample's own key."""
+    a, b = pair
+    key = keys.robot_key(FLEET, "r3", "pose")
+    exact: list[str] = []
+    wild: list[str] = []
+    both = threading.Event()
+
+    def on_raw(into: list[str]) -> Callable[[str, bytes], None]:
+        def on_sample(sample_key: str, _payload: bytes) -> None:
+            into.append(sample_key)
+            if exact and wild:
+                both.set()
+        return on_sample
+
+    b.subscribe_raw(key, on_raw(exact))
+    b.subscribe_raw(keys.robot_wildcard(FLEET, "pose"), on_raw(wild))
+    assert _publish_until(a, key, PoseEstimate(pose=Pose2D()), both)
+    assert set(exact) == set(wild) == {key}
 
 
 def test_garbage_is_counted_not_crashing(pair: tuple[ZenohBus, ZenohBus]) -> None:

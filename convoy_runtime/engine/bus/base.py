@@ -62,28 +62,16 @@ class Received(Generic[M]):
     """Payload size in bytes."""
 
 
+# A frozen dataclass's ``__init__`` goes through ``object.__setattr__`` field by field; a
+# subscription sets the slots of each ``Received`` through their descriptors instead, in half
+# the time. The result is an ordinary ``Received`` (equal, hashable, frozen against later
+# assignment).
 _new_object = object.__new__
 _set_key = Received.__dict__["key"].__set__
 _set_msg = Received.__dict__["msg"].__set__
 _set_recv_ns = Received.__dict__["recv_ns"].__set__
 _set_recv_mono_ns = Received.__dict__["recv_mono_ns"].__set__
 _set_size = Received.__dict__["size"].__set__
-
-
-def _received(key: str, msg: M, recv_ns: int, recv_mono_ns: int, size: int) -> Received[M]:
-    """``Received(key, msg, recv_ns, recv_mono_ns, size)``, built in half the time.
-
-    A frozen dataclass's ``__init__`` goes through ``object.__setattr__`` field by field; the
-    slot descriptors set the same fields directly. The result is an ordinary ``Received``
-    (equal, hashable, frozen against later assignment).
-    """
-    item: Received[M] = _new_object(Received)
-    _set_key(item, key)
-    _set_msg(item, msg)
-    _set_recv_ns(item, recv_ns)
-    _set_recv_mono_ns(item, recv_mono_ns)
-    _set_size(item, size)
-    return item
 
 
 class Subscription(ABC):
@@ -162,12 +150,10 @@ _KEY_CACHE = 4096
 """Keys whose owner is remembered, and publishers whose last sample a gate remembers."""
 
 _owner = functools.lru_cache(maxsize=_KEY_CACHE)(owner_of)
+_SEQ_WRAP = 2**32
 _SEQ_HALF = 2**31
-
-
-def _seq_newer(seq: int, last: int) -> bool:
-    """Whether ``seq`` comes after ``last`` on a 32-bit counter that wraps (RFC 1982)."""
-    return 0 < (seq - last) % 2**32 < _SEQ_HALF
+"""``seq`` comes after ``last`` on the 32-bit counter that wraps if
+``0 < (seq - last) % _SEQ_WRAP < _SEQ_HALF`` (RFC 1982 serial number arithmetic)."""
 
 
 RESTART_SILENCE_S = 2.0
@@ -235,14 +221,16 @@ class SampleGate:
         now_s = self._clock()
         with self._lock:
             seen = self._seen.get(key)
-            if seen is None:
+            if seen is not None and session == seen.session:
+                # The usual sample: the next one of the same boot, unless its seq does not
+                # come after the last one's (``_SEQ_HALF``).
+                if not 0 < (seq - seen.seq) % _SEQ_WRAP < _SEQ_HALF:
+                    return "replay"
+            elif seen is None:
                 if len(self._seen) >= _KEY_CACHE:
                     del self._seen[next(iter(self._seen))]
                 self._seen[key] = _Seen(session, seq, now_s)
                 return None
-            if session == seen.session:
-                if not _seq_newer(seq, seen.seq):
-                    return "replay"
             elif session in seen.retired or (
                     session < seen.session
                     and now_s - seen.seen_s < self.restart_silence_s):
@@ -253,6 +241,42 @@ class SampleGate:
             seen.seq = seq
             seen.seen_s = now_s
         return None
+
+    def admit_on(self, key: str) -> Callable[[Message], str | None]:
+        """:meth:`admit` for the samples on ``key``, specialised once (a subscription on one
+        key): ``admit_on(key)(msg) == admit(key, msg)``, with the key's owner looked up once
+        and the usual sample (the next ``seq`` of the session already seen) decided without
+        the general rules, which decide everything else."""
+        owner = _owner(key)
+        if owner is None:
+            return _admit_any
+        admit = self.admit
+        lock = self._lock
+        seen_by_key = self._seen
+        clock = self._clock
+
+        def admit_on_key(msg: Message) -> str | None:
+            if msg.sender != owner:
+                return "sender"
+            session = msg.session
+            if session == 0:
+                return None
+            seq = msg.seq
+            with lock:
+                seen = seen_by_key.get(key)
+                if (seen is not None and session == seen.session
+                        and 0 < (seq - seen.seq) % _SEQ_WRAP < _SEQ_HALF):
+                    seen.seq = seq
+                    seen.seen_s = clock()
+                    return None
+            return admit(key, msg)
+
+        return admit_on_key
+
+
+def _admit_any(_msg: Message) -> None:
+    """The gate of a key no single robot owns: everything passes."""
+    return None
 
 
 class LatestChannel(Generic[M]):
@@ -523,7 +547,11 @@ class Bus(ABC):
         decode_payload = decoder_for(msg_type)
         time_ns = time.time_ns
         monotonic_ns = time.monotonic_ns
-        admit = SampleGate().admit
+        gate = SampleGate()
+        admit = gate.admit
+        # A key expression without wildcards names one key, on which every sample comes.
+        one_key = None if "*" in key_expr or "$" in key_expr else key_expr
+        admit_one = gate.admit_on(key_expr) if one_key is not None else _admit_any
 
         def reject(key: str, size: int, exc: DecodeError) -> None:
             stats.reject(key, exc.reason)
@@ -546,7 +574,7 @@ class Bus(ABC):
             except DecodeError as exc:
                 reject(key, len(payload), exc)
                 return
-            refused = admit(key, msg)
+            refused = admit_one(msg) if key == one_key else admit(key, msg)
             if refused is not None:
                 reject(key, len(payload), DecodeError(
                     f"{msg.KIND} from {msg.sender!r} (session {msg.session}, seq {msg.seq}) "
@@ -554,8 +582,15 @@ class Bus(ABC):
                 return
             with count_lock:
                 stats.received += 1
+            # ``Received(key, msg, recv_ns, mono_ns, len(payload))``, through its slots.
+            item: Received[M] = _new_object(Received)
+            _set_key(item, key)
+            _set_msg(item, msg)
+            _set_recv_ns(item, recv_ns)
+            _set_recv_mono_ns(item, mono_ns)
+            _set_size(item, len(payload))
             try:
-                callback(_received(key, msg, recv_ns, mono_ns, len(payload)))
+                callback(item)
             except Exception:
                 stats.reject(key, "callback")
                 log.exception("subscriber callback failed for %s", key)

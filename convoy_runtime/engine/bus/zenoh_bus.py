@@ -262,8 +262,15 @@ class ZenohBus(Bus):
         return sub
 
     def _subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Subscription:
-        def on_sample(sample: zenoh.Sample) -> None:
-            callback(str(sample.key_expr), sample.payload.to_bytes())
+        key = _single_key(key_expr)
+        if key is None:
+            def on_sample(sample: zenoh.Sample) -> None:
+                callback(str(sample.key_expr), sample.payload.to_bytes())
+        else:
+            # Every sample's key is the one key the expression names: no key object to build
+            # and convert per sample on the transport's thread.
+            def on_sample(sample: zenoh.Sample) -> None:
+                callback(key, sample.payload.to_bytes())
 
         sub = self.session.declare_subscriber(key_expr, on_sample)
         return self._track(_Closer(sub.undeclare))
@@ -336,6 +343,17 @@ class ZenohBus(Bus):
             self.session.close()
         except zenoh.ZError as exc:
             log.debug("session close: %s", exc)
+
+
+def _single_key(key_expr: str) -> str | None:
+    """``key_expr`` if it names one key (no wildcard, already in canonical form), else None."""
+    if "*" in key_expr or "$" in key_expr:
+        return None
+    try:
+        canonical = str(zenoh.KeyExpr(key_expr))
+    except zenoh.ZError:
+        return None  # declaring the subscriber reports it
+    return key_expr if canonical == key_expr else None
 
 
 def open_bus(settings: ZenohSettings, *, node_id: str) -> ZenohBus:
