@@ -406,7 +406,7 @@ class Publisher:
         """The next sequence number of this publisher (wraps at 2**32)."""
         with self._lock:
             seq = self._seq
-            self._seq = (self._seq + 1) % (2**32)
+            self._seq = (seq + 1) % _SEQ_WRAP
             return seq
 
     def stamp(self, msg: Message) -> Message:
@@ -424,7 +424,10 @@ class Publisher:
     def payload(self, msg: Message) -> bytes:
         """The bytes :meth:`put` sends for ``msg``: ``encode(self.stamp(msg))``, built without
         the copy (:func:`protocols.codec.encode_stamped`); takes the next ``seq``."""
-        return encode_stamped(msg, session=self._bus.session_id, seq=self.next_seq(),
+        with self._lock:  # ``next_seq()``, without its frame: this runs for every message
+            seq = self._seq
+            self._seq = (seq + 1) % _SEQ_WRAP
+        return encode_stamped(msg, session=self._bus.session_id, seq=seq,
                               sender=msg.sender or self._default_sender)
 
     @functools.cached_property
