@@ -88,7 +88,7 @@ class Message(BaseModel):
     ``ENCODING`` (``"json"`` or ``"binary"``; see :mod:`protocols.codec`).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid", ser_json_inf_nan="null")
+    model_config = ConfigDict(frozen=True, extra="forbid", ser_json_inf_nan="null", defer_build=True)
 
     KIND: ClassVar[str] = "message"
     ENCODING: ClassVar[Literal["json", "binary"]] = "json"
@@ -110,7 +110,7 @@ class Message(BaseModel):
 class Pose2D(BaseModel):
     """A planar pose."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", defer_build=True)
 
     x_m: Position = 0.0
     y_m: Position = 0.0
@@ -120,7 +120,7 @@ class Pose2D(BaseModel):
 class Twist2D(BaseModel):
     """Body-frame velocity of a unicycle: forward speed and yaw rate."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", defer_build=True)
 
     v_mps: Speed = 0.0
     omega_radps: YawRate = 0.0
@@ -145,7 +145,7 @@ class PathReference(BaseModel):
     """A point of the column's path: where a follower's control law steered it to at the
     message's stamp, with that point's speed and yaw rate along the path."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", defer_build=True)
 
     pose: Pose2D
     twist: Twist2D = Twist2D()
@@ -265,7 +265,7 @@ class Path(Message):
 class Goal(BaseModel):
     """An operator goal: a named point the leader must pass within ``tolerance_m``."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", defer_build=True)
 
     name: str = Field(min_length=1, max_length=64)
     x_m: Position
@@ -377,7 +377,7 @@ class RobotStatus(Message):
 class Column(BaseModel):
     """One convoy: an ordered list of robot ids, index 0 leads."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", defer_build=True)
 
     convoy_id: str = Field(default="main", min_length=1, max_length=64)
     robots: tuple[NodeId, ...] = Field(default=(), max_length=256)
