@@ -126,6 +126,7 @@ class FollowerRole:
             self._retarget_mono_ns = time.monotonic_ns() if switch else None
             self.core.retarget(predecessor)
         if predecessor is None:
+            self._bodies.exclude(None)
             return
         self._sub = self._bus.subscribe(
             robot_key(self.settings.fleet, predecessor, "pose"), PoseEstimate, self._on_pred_pose
@@ -133,6 +134,7 @@ class FollowerRole:
         self._status_sub = self._bus.subscribe(
             robot_key(self.settings.fleet, predecessor, "status"), RobotStatus,
             self._on_pred_status)
+        self._bodies.exclude(predecessor)
         threading.Thread(target=self._backfill, args=(predecessor,), name="backfill",
                          daemon=True).start()
 
@@ -178,6 +180,10 @@ class FollowerRole:
             self._clock.observe(msg.stamp_ns, rec.recv_mono_ns)
             self._last_mono_ns = rec.recv_mono_ns
             self._add(msg)
+            robot = self.predecessor
+        # A body for the guard too (the fleet-wide subscription leaves this robot out).
+        if robot is not None:
+            self._bodies.note(robot, msg, rec.recv_mono_ns)
         self._on_pose(msg.stamp_ns, rec.recv_ns)
 
     def _on_pred_status(self, rec: Received[RobotStatus]) -> None:

@@ -300,3 +300,33 @@ def test_bench_control_reports_all_pairs_gaps_with_and_without_the_body_guard() 
         gaps[flag] = (out["min_gap_all_m"], out["min_gap_pair"])
     assert gaps["--body-guard"][0] >= MIN_GAP_M
     assert gaps["--no-body-guard"][0] < 0.0 and 5 in gaps["--no-body-guard"][1]
+
+
+def test_the_predecessors_pose_is_decoded_once_and_is_a_body_while_followed_and_after() -> None:
+    """The follower's own subscription decodes r1's poses; the fleet-wide one leaves r1 out
+    while r2 follows it, and takes it back once r2 follows another robot."""
+    net = MemoryNetwork()
+    settings = AgentSettings(robot_id="r2", fleet="lab", role="follower")
+    bus = MemoryBus("r2", net)
+    r1 = MemoryBus("r1", net)
+    role = FollowerRole(settings, bus, lambda stamp, arrival: None)
+    try:
+        role.retarget("r1")
+        before = bus.stats.received
+        r1.publish(robot_key("lab", "r1", "pose"), _pose(1.0, 0.0, 0.2, time.time_ns(), "r1"))
+        assert wait_until(lambda: len(role._bodies.bodies(time.monotonic_ns())) == 1,
+                          timeout_s=3.0)
+        # r1's pose reached the history too, through the one subscription that decoded it.
+        assert wait_until(lambda: role.predecessor_age_s(time.monotonic_ns()) < 3.0,
+                          timeout_s=3.0)
+        assert bus.stats.received - before == 1
+        [body] = role._bodies.bodies(time.monotonic_ns())
+        assert (body.x_m, body.y_m, body.v_mps) == (1.0, 0.0, 0.2)
+        role.retarget("r3")
+        before = bus.stats.received
+        r1.publish(robot_key("lab", "r1", "pose"), _pose(3.0, 0.0, 0.0, time.time_ns(), "r1"))
+        assert wait_until(lambda: [b.x_m for b in role._bodies.bodies(time.monotonic_ns())]
+                          == [3.0], timeout_s=3.0)
+        assert bus.stats.received - before == 1
+    finally:
+        role.close()
