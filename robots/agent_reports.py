@@ -37,6 +37,11 @@ if TYPE_CHECKING:
 STATUS_REJECTED_MAX = 128
 """Rejection labels one RobotStatus carries (``RobotStatus.rejected``)."""
 
+_HistoryRow = tuple[int, int, float, float, float, float, float, float, float,
+                    tuple[float, float, float, float, float] | None]
+"""One published pose: stamp_ns, seq, x, y, yaw, v, ω, the x/y and yaw variances, and the
+reference's x, y, yaw, v, ω (None without one)."""
+
 CLOCK_OFFSET_ENV = "CONVOY_TEST_CLOCK_OFFSET_S"
 """Test-only: seconds added to every stamp this agent puts on the bus (its "wall clock").
 
@@ -65,7 +70,10 @@ class Reports:
         self.robot_id = settings.robot_id
         self._clock_offset_ns = clock_offset_ns_from_env()
         self._lock = threading.Lock()
-        self._history: collections.deque[PoseEstimate] = collections.deque(
+        # The poses published, as plain numbers (:data:`_HistoryRow`): a PoseEstimate with its
+        # reference is seven model objects, ~4 KB; a row is a tenth of that, and the history
+        # holds history_s × pose_rate_hz of them. A query rebuilds the messages.
+        self._history: collections.deque[_HistoryRow] = collections.deque(
             maxlen=max(10, int(settings.control.history_s * settings.publish.pose_rate_hz)))
         self._status_seq = 0
         self._bus: Bus | None = None
@@ -106,8 +114,12 @@ class Reports:
             left_m=odo.left_m, right_m=odo.right_m, seq=seq, sender=self.robot_id,
             stamp_ns=msg.stamp_ns,
         ))
+        ref = None if reference is None else (
+            reference.pose.x_m, reference.pose.y_m, reference.pose.yaw_rad,
+            reference.twist.v_mps, reference.twist.omega_radps)
         with self._lock:
-            self._history.append(msg)
+            self._history.append((stamp_ns, seq, pose.x_m, pose.y_m, pose.yaw_rad, twist.v_mps,
+                                  twist.omega_radps, var_xy, var_yaw, ref))
 
     def history(self, key: str, params: dict[str, str]) -> list[tuple[str, PoseEstimate]]:
         """The reply to a history query: this robot's poses of the last ``seconds`` (30)."""
@@ -117,8 +129,22 @@ class Reports:
             seconds = 30.0
         cutoff = self.stamp_ns() - int(seconds * 1e9)
         with self._lock:
-            samples = [m for m in self._history if m.stamp_ns >= cutoff]
-        return [(key, m) for m in samples]
+            rows = [row for row in self._history if row[0] >= cutoff]
+        return [(key, self._history_message(row)) for row in rows]
+
+    def _history_message(self, row: _HistoryRow) -> PoseEstimate:
+        """The PoseEstimate :meth:`pose` published for ``row`` (the same fields, so the
+        same bytes on the wire)."""
+        stamp_ns, seq, x, y, yaw, v, w, var_xy, var_yaw, ref = row
+        reference = None if ref is None else PathReference(
+            pose=Pose2D(x_m=ref[0], y_m=ref[1], yaw_rad=ref[2]),
+            twist=Twist2D(v_mps=ref[3], omega_radps=ref[4]))
+        return PoseEstimate(
+            pose=Pose2D(x_m=x, y_m=y, yaw_rad=yaw), twist=Twist2D(v_mps=v, omega_radps=w),
+            seq=seq, sender=self.robot_id, stamp_ns=stamp_ns,
+            covariance=(var_xy, 0.0, 0.0, 0.0, var_xy, 0.0, 0.0, 0.0, var_yaw),
+            reference=reference,
+        )
 
     def status(self, now_mono_ns: int, pose: Pose2D, twist: Twist2D, *, role: Role,
                state: RobotState, topology: ConvoyTopology | None, faults: tuple[str, ...],
