@@ -337,7 +337,7 @@ class Agent:
         if leading and out.state is RobotState.RUNNING:
             leader.start_course(now_mono_ns * 1e-9)
 
-        reference = None
+        law_ran = False
         if out.estop:
             health.estop_once(link)
             v, w = 0.0, 0.0
@@ -348,7 +348,7 @@ class Agent:
                 extra_gap_m = out.extra_gap_m + self.robot_pose.gap_margin_m
                 v, w = follower.command(pose, twist, extra_gap_m=extra_gap_m,
                                         now_mono_ns=now_mono_ns)
-                reference = follower.reference
+                law_ran = True
             # Scale the turn rate with the speed: the path's curvature is kept, and a scale of 0
             # leaves the wheels at exactly zero rather than turning on the spot.
             v *= out.speed_scale
@@ -384,8 +384,9 @@ class Agent:
         if not leading and pose_known:
             # After the wheels are commanded, so a predecessor pose's arrival → SET_WHEELS
             # path does not wait for two encodes and two puts; the stamp is still the time the
-            # pose was read.
-            self.reports.pose(pose, twist, odo, seq, stamp_ns=stamp_ns, reference=reference)
+            # pose was read. The law's point is made a message here too, after the wheels.
+            self.reports.pose(pose, twist, odo, seq, stamp_ns=stamp_ns,
+                              reference=follower.reference if law_ran else None)
         return pose, twist
 
     def _publish_status(self, now_mono_ns: int, pose: Pose2D, twist: Twist2D) -> None:

@@ -80,12 +80,29 @@ class FollowerRole:
                                    max_age_s=self.core.controller.guard.limits.body_max_age_s)
         self.gap_m: float | None = None
         """Body-to-body distance to the predecessor at the last tick (None: unknown)."""
-        self.refused_references = 0
-        """Path points not handed down because they were no valid message."""
+        self._refused = 0
         self._refusing = False
-        self.reference: PathReference | None = None
+        self._reference: PathReference | None = None
+        # The law's point of the last command, made a message when first asked for: the agent
+        # asks after the tick's SET_WHEELS, so building it never delays the wheels.
+        self._point: PathPoint | None = None
+        self._point_pending = False
+
+    @property
+    def reference(self) -> PathReference | None:
         """The point of the path the law steered to at the last :meth:`command` (None: the
-        law did not run), which the agent broadcasts with this robot's pose."""
+        law did not run, or the point is no valid message), which the agent broadcasts with
+        this robot's pose."""
+        if self._point_pending:
+            self._point_pending = False
+            self._reference = self._hand_down(self._point)
+        return self._reference
+
+    @property
+    def refused_references(self) -> int:
+        """Path points not handed down because they were no valid message."""
+        _ = self.reference
+        return self._refused
 
     @property
     def mode(self) -> TopologyMode | None:
@@ -229,7 +246,7 @@ class FollowerRole:
             mode = self.core.mode
         self.gap_m = None if out.gap_m is None else (
             out.gap_m - 2.0 * self.settings.geometry.radius_m)
-        self.reference = self._hand_down(out.reference)
+        self._point, self._point_pending = out.reference, True
         if out.settled and mode is not None:
             rid = self.settings.robot_id
             self._bus.publish(robot_key(self.settings.fleet, rid, "settled"), TopologyRequest(
@@ -248,7 +265,7 @@ class FollowerRole:
                 pose=Pose2D(x_m=ref.x_m, y_m=ref.y_m, yaw_rad=ref.yaw_rad),
                 twist=Twist2D(v_mps=ref.v_mps, omega_radps=ref.omega_radps))
         except ValidationError as exc:
-            self.refused_references += 1
+            self._refused += 1
             if not self._refusing:
                 log.warning("path point not handed down (out of the message's range): %s",
                             "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}"

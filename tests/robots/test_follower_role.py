@@ -85,3 +85,40 @@ def test_a_path_point_past_the_wires_range_is_not_handed_down(
     finally:
         role.close()
         bus.close()
+
+
+def test_the_path_point_becomes_a_message_after_the_command_when_asked_for(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The agent sends SET_WHEELS before it asks for the tick's reference: the command
+    returns without building the message, which is built once, on the first ask."""
+    import robots.follower as follower_module
+    from convoy_runtime.engine.control import PathPoint
+    from convoy_runtime.engine.follower import FollowerCore, FollowerStep
+
+    def step(self: FollowerCore, tick: object) -> FollowerStep:
+        return FollowerStep(0.2, 0.0, reference=PathPoint(1.0, 0.5, 0.1, 0.2, 0.3), gap_m=1.0,
+                            held=False, settled=False)
+
+    built: list[object] = []
+    real = follower_module.PathReference
+
+    def counting(**kwargs: object) -> object:
+        built.append(kwargs)
+        return real(**kwargs)
+
+    monkeypatch.setattr(FollowerCore, "step", step)
+    monkeypatch.setattr(follower_module, "PathReference", counting)
+    bus = MemoryBus("r2", MemoryNetwork())
+    role = FollowerRole(AgentSettings(robot_id="r2", fleet="lab", role="follower"), bus,
+                        lambda stamp, arrival: None)
+    try:
+        role.command(Pose2D(), Twist2D(v_mps=0.2), extra_gap_m=0.0,
+                     now_mono_ns=time.monotonic_ns())
+        assert built == []
+        ref = role.reference
+        assert ref is not None and (ref.pose.x_m, ref.pose.y_m, ref.twist.omega_radps) == (
+            1.0, 0.5, 0.3)
+        assert role.reference is ref and len(built) == 1 and role.refused_references == 0
+    finally:
+        role.close()
+        bus.close()
