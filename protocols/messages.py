@@ -88,7 +88,7 @@ class Message(BaseModel):
     ``ENCODING`` (``"json"`` or ``"binary"``; see :mod:`protocols.codec`).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid", ser_json_inf_nan="null", defer_build=True)
+    model_config = ConfigDict(frozen=True, extra="forbid", ser_json_inf_nan="null")
 
     KIND: ClassVar[str] = "message"
     ENCODING: ClassVar[Literal["json", "binary"]] = "json"
@@ -110,7 +110,7 @@ class Message(BaseModel):
 class Pose2D(BaseModel):
     """A planar pose."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", defer_build=True)
+    model_config = ConfigDict(frozen=True, extra="forbid")
 
     x_m: Position = 0.0
     y_m: Position = 0.0
@@ -120,7 +120,7 @@ class Pose2D(BaseModel):
 class Twist2D(BaseModel):
     """Body-frame velocity of a unicycle: forward speed and yaw rate."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", defer_build=True)
+    model_config = ConfigDict(frozen=True, extra="forbid")
 
     v_mps: Speed = 0.0
     omega_radps: YawRate = 0.0
@@ -145,7 +145,7 @@ class PathReference(BaseModel):
     """A point of the column's path: where a follower's control law steered it to at the
     message's stamp, with that point's speed and yaw rate along the path."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", defer_build=True)
+    model_config = ConfigDict(frozen=True, extra="forbid")
 
     pose: Pose2D
     twist: Twist2D = Twist2D()
@@ -276,6 +276,8 @@ class Goal(BaseModel):
 class GoalList(Message):
     """The ordered goals the leader must pass; a new list replaces the old one."""
 
+    model_config = ConfigDict(defer_build=True)
+
     KIND: ClassVar[str] = "goals"
 
     goals: tuple[Goal, ...] = Field(default=(), max_length=256)
@@ -293,6 +295,8 @@ class GoalState(StrEnum):
 class GoalStatus(Message):
     """The planner's report on a goal: reached, or unreachable with the reason."""
 
+    model_config = ConfigDict(defer_build=True)
+
     KIND: ClassVar[str] = "goal_status"
 
     goal_name: str = Field(max_length=64)
@@ -303,6 +307,8 @@ class GoalStatus(Message):
 class MapSaveReply(Message):
     """The offboard service's answer to an ``offboard/map_save`` query: the kept map written,
     or why not."""
+
+    model_config = ConfigDict(defer_build=True)
 
     KIND: ClassVar[str] = "map_save"
 
@@ -377,7 +383,7 @@ class RobotStatus(Message):
 class Column(BaseModel):
     """One convoy: an ordered list of robot ids, index 0 leads."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", defer_build=True)
+    model_config = ConfigDict(frozen=True, extra="forbid")
 
     convoy_id: str = Field(default="main", min_length=1, max_length=64)
     robots: tuple[NodeId, ...] = Field(default=(), max_length=256)
@@ -489,6 +495,8 @@ class OccupancyGrid(Message):
     is the compact binary form of :mod:`protocols.codec` (zlib-compressed cells).
     """
 
+    model_config = ConfigDict(defer_build=True)
+
     KIND: ClassVar[str] = "map"
     ENCODING: ClassVar[Literal["json", "binary"]] = "binary"
 
@@ -578,6 +586,8 @@ class TopologyRequest(Message):
 class GroundTruth(Message):
     """Simulation only: a robot's true pose and velocity, published by the world simulator."""
 
+    model_config = ConfigDict(defer_build=True)
+
     KIND: ClassVar[str] = "truth"
 
     robot_id: NodeId
@@ -598,6 +608,8 @@ class SimEventKind(StrEnum):
 
 class SimEvent(Message):
     """Simulation only: a collision (robot–robot or robot–wall) or a lifecycle event."""
+
+    model_config = ConfigDict(defer_build=True)
 
     KIND: ClassVar[str] = "sim_event"
 
@@ -623,6 +635,8 @@ class SimAction(StrEnum):
 
 class SimControl(Message):
     """Simulation only: an order to the world simulator, e.g. unplug a robot's Arduino."""
+
+    model_config = ConfigDict(defer_build=True)
 
     KIND: ClassVar[str] = "sim_control"
 
