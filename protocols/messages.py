@@ -265,7 +265,7 @@ class Path(Message):
 class Goal(BaseModel):
     """An operator goal: a named point the leader must pass within ``tolerance_m``."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", defer_build=True)
 
     name: str = Field(min_length=1, max_length=64)
     x_m: Position
@@ -275,6 +275,8 @@ class Goal(BaseModel):
 
 class GoalList(Message):
     """The ordered goals the leader must pass; a new list replaces the old one."""
+
+    model_config = ConfigDict(defer_build=True)
 
     KIND: ClassVar[str] = "goals"
 
@@ -293,6 +295,8 @@ class GoalState(StrEnum):
 class GoalStatus(Message):
     """The planner's report on a goal: reached, or unreachable with the reason."""
 
+    model_config = ConfigDict(defer_build=True)
+
     KIND: ClassVar[str] = "goal_status"
 
     goal_name: str = Field(max_length=64)
@@ -303,6 +307,8 @@ class GoalStatus(Message):
 class MapSaveReply(Message):
     """The offboard service's answer to an ``offboard/map_save`` query: the kept map written,
     or why not."""
+
+    model_config = ConfigDict(defer_build=True)
 
     KIND: ClassVar[str] = "map_save"
 
@@ -489,6 +495,8 @@ class OccupancyGrid(Message):
     is the compact binary form of :mod:`protocols.codec` (zlib-compressed cells).
     """
 
+    model_config = ConfigDict(defer_build=True)
+
     KIND: ClassVar[str] = "map"
     ENCODING: ClassVar[Literal["json", "binary"]] = "binary"
 
@@ -578,6 +586,8 @@ class TopologyRequest(Message):
 class GroundTruth(Message):
     """Simulation only: a robot's true pose and velocity, published by the world simulator."""
 
+    model_config = ConfigDict(defer_build=True)
+
     KIND: ClassVar[str] = "truth"
 
     robot_id: NodeId
@@ -598,6 +608,8 @@ class SimEventKind(StrEnum):
 
 class SimEvent(Message):
     """Simulation only: a collision (robot–robot or robot–wall) or a lifecycle event."""
+
+    model_config = ConfigDict(defer_build=True)
 
     KIND: ClassVar[str] = "sim_event"
 
@@ -623,6 +635,8 @@ class SimAction(StrEnum):
 
 class SimControl(Message):
     """Simulation only: an order to the world simulator, e.g. unplug a robot's Arduino."""
+
+    model_config = ConfigDict(defer_build=True)
 
     KIND: ClassVar[str] = "sim_control"
 
