@@ -284,57 +284,63 @@ class FollowerCore:
 
     def step(self, tick: FollowerTick) -> FollowerStep:
         """The command for this tick."""
+        # Every follower steps this at every tick: the tick is unpacked once, min()/max() are
+        # written out (`b if b < a else a` is min(a, b)) and the named tuples built
+        # positionally, which costs a third less than by keyword.
+        x_m, y_m, yaw_rad, v_mps, omega_radps, now_s, t_pred, bodies, extra_gap_m = tick
         last = self._last_now_s
-        self._last_now_s = tick.now_s
-        dt_s = 0.0 if last is None else min(MAX_TICK_S, max(0.0, tick.now_s - last))
+        self._last_now_s = now_s
+        if last is None:
+            dt_s = 0.0
+        else:
+            dt_s = now_s - last
+            dt_s = dt_s if dt_s > 0.0 else 0.0
+            dt_s = dt_s if dt_s < MAX_TICK_S else MAX_TICK_S
         ctrl = self.controller
         newest = ctrl.newest_sample
-        if tick.t_s is None or newest is None:
+        if t_pred is None or newest is None:
             v, w = self._brake(tick, dt_s)
-            return FollowerStep(v, w, reference=None, gap_m=None, held=False, settled=False)
-        t_pred = tick.t_s
+            return FollowerStep(v, w, None, None, False, False)
         if self._fresh_guard:
-            ctrl.guard.reset(v_mps=tick.v_mps, omega_radps=tick.omega_radps)
+            ctrl.guard.reset(v_mps=v_mps, omega_radps=omega_radps)
             self._fresh_guard = False
         man = self.manoeuvre
         # The gap is measured on the backfilled history: on the first live poses alone the
         # nearest point would be the predecessor's newest one.
         if self._measure and self.backfilled and len(ctrl.history) >= 2 and (
-                tick.now_s >= self._next_measure_s):
+                now_s >= self._next_measure_s):
             self._take_measure(tick, t_pred)
-        dx = newest[1] - tick.x_m
-        dy = newest[2] - tick.y_m
+        dx = newest[1] - x_m
+        dy = newest[2] - y_m
         centre_m = math.hypot(dx, dy)
         if self._measure:
             # Not on the new predecessor's path yet: stand (and measure again) until it is.
-            ctrl.guard.reset(v_mps=max(0.0, tick.v_mps), omega_radps=tick.omega_radps)
+            ctrl.guard.reset(v_mps=v_mps if v_mps > 0.0 else 0.0, omega_radps=omega_radps)
             v, w = self._brake(tick, dt_s)
-            return FollowerStep(v, w, reference=None, gap_m=centre_m, held=False, settled=False)
+            return FollowerStep(v, w, None, centre_m, False, False)
         if man.hold_s or man.delay_s != man.target_delay_s or (
                 man.offset_m != man.target_offset_m):
             man.step(dt_s)
-        ctrl.law.delay_s = max(man.delay_s, 1e-3)
-        cos_yaw = math.cos(tick.yaw_rad)
-        sin_yaw = math.sin(tick.yaw_rad)
-        ahead = dx * cos_yaw + dy * sin_yaw > 0.0
-        gap_in = centre_m - tick.extra_gap_m if ahead else None
+        delay_s = man.delay_s
+        ctrl.law.delay_s = 1e-3 if delay_s < 1e-3 else delay_s
+        ahead = dx * math.cos(yaw_rad) + dy * math.sin(yaw_rad) > 0.0
+        gap_in = centre_m - extra_gap_m if ahead else None
         offset = man.offset_m
         if offset == 0.0:
-            x, y, yaw = tick.x_m, tick.y_m, tick.yaw_rad
+            x, y, yaw = x_m, y_m, yaw_rad
         else:
             # The law tracks the path shifted by the manoeuvre's lateral offset.
-            x, y, yaw = shifted_pose(tick.x_m, tick.y_m, tick.yaw_rad, offset)
-        cmd = ctrl.step(FollowerInputs(x, y, yaw, tick.v_mps, tick.omega_radps, gap_in), t_pred,
-                        bodies=tick.bodies, pose=(tick.x_m, tick.y_m, tick.yaw_rad))
-        v, w = cmd.v_mps, cmd.omega_radps
+            x, y, yaw = shifted_pose(x_m, y_m, yaw_rad, offset)
+        cmd = ctrl.step(FollowerInputs(x, y, yaw, v_mps, omega_radps, gap_in), t_pred,
+                        bodies=bodies, pose=(x_m, y_m, yaw_rad))
+        v, w, held = cmd.v_mps, cmd.omega_radps, cmd.gap_limited
         # The law saw the pose shifted by the manoeuvre's offset: hand the point down only if
         # the robot itself is on it.
-        ref = cmd.reference if offset == 0.0 else ctrl.near(cmd.reference, tick.x_m, tick.y_m)
+        ref = cmd.reference if offset == 0.0 else ctrl.near(cmd.reference, x_m, y_m)
         if man.stop:
             v, w = self._leave(tick, t_pred, dt_s, v, w, cmd.v_mps)
         settled = self.mode in _MOVING and self._settled_due(tick)
-        return FollowerStep(v, w, reference=ref, gap_m=centre_m, held=cmd.gap_limited,
-                            settled=settled)
+        return FollowerStep(v, w, ref, centre_m, held, settled)
 
     def _brake(self, tick: FollowerTick, dt_s: float) -> tuple[float, float]:
         """The robot's speed ramped down at the guard's deceleration (nothing to track yet)."""

@@ -160,3 +160,25 @@ def test_sliding_sums_match_a_fresh_fit_after_an_out_of_order_sample() -> None:
         assert pa.x_m == pytest.approx(pb.x_m, abs=1e-9)
         assert pa.y_m == pytest.approx(pb.y_m, abs=1e-9)
         assert pa.yaw_rad == pytest.approx(pb.yaw_rad, abs=1e-9)
+
+
+@pytest.mark.parametrize("half_window_s", [0.0, 0.4])
+def test_curvature_and_mean_speed_read_what_the_full_lookups_read(half_window_s: float) -> None:
+    # The law reads only the curvature of some path points and only the mean speed of some
+    # windows: those shortcuts must give exactly the values of the full lookups, everywhere
+    # (before, inside, after the smoothed span; a collapsed window; a non-constant speed).
+    h = PoseHistory(smooth_half_window_s=half_window_s, max_duration_s=100.0,
+                    max_samples=10_000)
+    assert h.curvature_at(1.0) == h.smoothed_at(1.0).curvature_per_m == 0.0
+    assert h.mean_speed(0.0, 1.0) == h.mean_rates(0.0, 1.0)[0] == 0.0
+    for k in range(800):
+        t = k * 0.02
+        v = 2.0 + math.sin(0.7 * t)
+        a = 0.1 * t
+        h.add(t, 30.0 * math.sin(a), 30.0 * (1.0 - math.cos(a)), a, v, 0.3 * math.cos(t))
+    probes = [-1.0, 0.0, 0.013, 3.3, 7.77, 15.5, 15.9, 15.98, 16.05, 17.0]
+    for t in probes:
+        assert h.curvature_at(t) == h.smoothed_at(t).curvature_per_m
+        for span in (0.0, 1e-7, 0.4, 2.0):
+            assert h.mean_speed(t - span, t + span) == h.mean_rates(t - span, t + span)[0]
+    assert h.curvature_at(7.77) != 0.0 and h.mean_speed(7.0, 8.0) > 1.0

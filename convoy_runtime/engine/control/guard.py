@@ -169,9 +169,11 @@ class SafetyGuard:
         # Past this distance of the robot (plus a rounding margin) a point lies beyond the
         # horizon for every arc.
         far = reach + _ROUNDING_M
-        # What arc_clearance_m needs of the limits, computed once.
+        # What arc_clearance_m needs of the limits, computed once (it runs for every body of
+        # the fleet at every tick: one tuple to unpack instead of attribute reads).
         self._arc = (floor, floor * floor, keep - floor, reach, keep * keep, reach * reach,
-                     far * far)
+                     far * far, lim.body_lookahead_s, lim.body_max_age_s,
+                     lim.body_extrapolation_s, self._horizon_m)
         self.reset()
 
     def reset(self, *, v_mps: float = 0.0, omega_radps: float = 0.0) -> None:
@@ -187,7 +189,10 @@ class SafetyGuard:
         free = gap_m - lim.safety_distance_m - lim.stop_margin_m
         if free <= _CREEP_M:
             return 0.0
-        return min(math.sqrt(2.0 * lim.a_max_mps2 * free), lim.gap_gain_per_s * free)
+        # min() written out (every command): the ramp's lower part.
+        v_stop = math.sqrt(2.0 * lim.a_max_mps2 * free)
+        v_ramp = lim.gap_gain_per_s * free
+        return v_ramp if v_ramp < v_stop else v_stop
 
     def arc_clearance_m(self, x_m: float, y_m: float, yaw_rad: float, v_mps: float,
                         omega_radps: float, bodies: Iterable[Body]) -> float:
@@ -214,23 +219,23 @@ class SafetyGuard:
           the robot; it has right of way, so two robots meeting at a crossing never both
           creep in and lock each other.
         """
-        lim = self.limits
-        floor, floor2, less, reach, keep2, reach2, far2 = self._arc
+        (floor, floor2, less, reach, keep2, reach2, far2, look_s, max_age_s, ext_s,
+         horizon) = self._arc
         c = math.cos(yaw_rad)
         s = math.sin(yaw_rad)
         k = omega_radps / v_mps if v_mps > 1e-9 else 0.0
         vx = v_mps * c
         vy = v_mps * s
-        look_s = lim.body_lookahead_s
         straight = abs(k) < _STRAIGHT_PER_M
         rho = 0.0 if straight else 1.0 / k
         best = math.inf
-        horizon = self._horizon_m
-        max_age_s = lim.body_max_age_s
-        ext_s = lim.body_extrapolation_s
         inf = math.inf
         sqrt = math.sqrt
+        sin = math.sin
         forward = v_mps > 0.0
+        # This loop runs for every body of the fleet at every tick (O(N²) over a column), and
+        # most bodies are far: each test below is ordered so that a far body costs as few
+        # operations as possible (the lateral coordinate b only for a body ahead or near).
         for bx, by, byaw, bv, bw, age in bodies:
             if not age <= max_age_s:
                 continue
@@ -244,17 +249,16 @@ class SafetyGuard:
             near = d2 <= reach2
             # The body in this robot's frame: a ahead, b to the left.
             a = c * dx + s * dy
-            b = c * dy - s * dx
             if d2 >= keep2:
                 vb = bv if bv >= 0.0 else -bv
-                if vb > _MOVING_MPS and forward and (near or sqrt(d2) - reach < vb * look_s):
+                if forward and vb > _MOVING_MPS and (near or sqrt(d2) - reach < vb * look_s):
                     # Relative motion at constant velocities: would the two come within D + m
                     # of each other ahead of this robot within the look-ahead? Then the body's
                     # own path over the look-ahead counts as occupied, so the robot stops
                     # short of where it is going to pass. (A body farther than the horizon
                     # plus that path cannot reach the arc.)
                     wx = bv * math.cos(byaw) - vx
-                    wy = bv * math.sin(byaw) - vy
+                    wy = bv * sin(byaw) - vy
                     pw = dx * wx + dy * wy
                     if pw < 0.0:
                         ww = wx * wx + wy * wy
@@ -266,14 +270,14 @@ class SafetyGuard:
                                                        c, s, straight, rho)
                                 if swept < best:
                                     best = swept
-                if a > 0.0 and b < 0.0 and math.sin(byaw - yaw_rad) > _CROSSING_SIN:
+                if a > 0.0 and c * dy - s * dx < 0.0 and sin(byaw - yaw_rad) > _CROSSING_SIN:
                     # Right of way: a body ahead on the right, headed across this robot's
                     # way, goes first, moving or not; its straight way ahead (up to the
                     # horizon past this robot) counts as occupied, so two robots meeting at a
                     # crossing never both creep in and lock.
                     length = sqrt(d2) + reach
                     cb = math.cos(byaw)
-                    sb = math.sin(byaw)
+                    sb = sin(byaw)
                     # No point of that way comes nearer than its segment's distance to the
                     # robot, and no arc reaches within D + m of a point sooner than its
                     # distance less D + m: a way that passes farther than the horizon plus
@@ -289,6 +293,7 @@ class SafetyGuard:
                             best = ray
             if not near:
                 continue
+            b = c * dy - s * dx
             # Stop half the margin (along the arc) short of D + m/2 from the body, or of the
             # present distance when closer than that already.
             if d2 >= floor2:
@@ -384,7 +389,16 @@ class SafetyGuard:
             bodies: the other robots (their pose ages on this command's time line).
         """
         lim = self.limits
-        dt = 0.0 if self._last_t_s is None else min(max(t_s - self._last_t_s, 0.0), 0.5)
+        # This runs for every command of every follower, so min() and max() are written out:
+        # `b if b < a else a` is min(a, b) and `b if b > a else a` is max(a, b), NaN and
+        # signed zeros alike, without the cost of a call.
+        last_t = self._last_t_s
+        if last_t is None:
+            dt = 0.0
+        else:
+            dt = t_s - last_t
+            dt = 0.0 if dt < 0.0 else dt
+            dt = 0.5 if dt > 0.5 else dt
         self._last_t_s = t_s
         stale = data_age_s > lim.stale_after_s or not (
             math.isfinite(v_mps) and math.isfinite(omega_radps)
@@ -392,11 +406,15 @@ class SafetyGuard:
         if stale:
             v_mps = 0.0
             omega_radps = 0.0
-        v_lo = -lim.v_max_mps if lim.allow_reverse else 0.0
-        v = min(max(v_mps, v_lo), lim.v_max_mps)
-        w = min(max(omega_radps, -lim.omega_max_radps), lim.omega_max_radps)
+        v_hi = lim.v_max_mps
+        w_hi = lim.omega_max_radps
+        v_lo = -v_hi if lim.allow_reverse else 0.0
+        v = v_lo if v_lo > v_mps else v_mps
+        v = v_hi if v_hi < v else v
+        w = -w_hi if -w_hi > omega_radps else omega_radps
+        w = w_hi if w_hi < w else w
         if lim.keep_curvature and v > 0.0 and w != omega_radps:
-            v *= lim.omega_max_radps / abs(omega_radps)
+            v *= w_hi / abs(omega_radps)
         gap_limited = False
         if gap_m is not None:
             v_gap = self.max_speed_for_gap(gap_m)
@@ -405,7 +423,10 @@ class SafetyGuard:
                 gap_limited = True
         body_limited = False
         if pose is not None and bodies and lim.body_guard and v > 0.0:
-            v_body = self.max_speed_for_bodies(pose[0], pose[1], pose[2], v, w, bodies)
+            # max_speed_for_bodies, one call less.
+            free = self.arc_clearance_m(pose[0], pose[1], pose[2], v, w, bodies)
+            v_body = math.inf if free == math.inf else self.max_speed_for_gap(
+                free + lim.safety_distance_m + lim.stop_margin_m)
             if v > v_body:
                 # Keep the curvature checked: the robot drives that arc, more slowly. Held to
                 # a stand, it may turn in place (its centre stays) and so aim at a free arc.
@@ -416,16 +437,22 @@ class SafetyGuard:
         if dt > 0.0:
             dv = lim.a_max_mps2 * dt
             dw = lim.alpha_max_radps2 * dt
-            v_hi = self._last_v + dv
-            v_low = self._last_v - dv
+            last_v = self._last_v
+            last_w = self._last_w
+            v_hi = last_v + dv
+            v_low = last_v - dv
             if gap_limited or body_limited:
                 # Braking for the robot ahead may use twice the nominal deceleration: the gap
                 # limit already assumes nominal braking, the extra covers the command lag.
-                v_low = self._last_v - 2.0 * dv
-            v = min(max(v, v_low), v_hi)
+                v_low = last_v - 2.0 * dv
+            v = v_low if v_low > v else v
+            v = v_hi if v_hi < v else v
             if not lim.allow_reverse and v < 0.0:
                 v = 0.0
-            w = min(max(w, self._last_w - dw), self._last_w + dw)
+            w_low = last_w - dw
+            w_hi = last_w + dw
+            w = w_low if w_low > w else w
+            w = w_hi if w_hi < w else w
         self._last_v = v
         self._last_w = w
         return GuardOutput(v, w, gap_limited, stale, body_limited)

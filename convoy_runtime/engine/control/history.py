@@ -68,6 +68,8 @@ class PathLookup(NamedTuple):
 
 
 _EMPTY_PATH = PathLookup(Coverage.EMPTY, 0.0, 0.0, 0.0, 0.0)
+_remainder = math.remainder
+_TAU = math.tau
 # Re-sum the sliding smoother's window from scratch this often, so rounding cannot drift.
 _RESUM_EVERY = 1000
 
@@ -536,14 +538,41 @@ class PoseHistory:
         j = bisect_right(t, t_s, head, end)
         i = j - 1
         a = (t_s - t[i]) / (t[j] - t[i])
-        dyaw = wrap_angle(syaw[j] - syaw[i])
+        # wrap_angle written out (two lookups a tick): the stored directions are finite, so
+        # its test for a non-finite angle is left out.
+        dyaw = _remainder(syaw[j] - syaw[i], _TAU)
+        if dyaw == -math.pi:
+            dyaw = math.pi
+        yaw = _remainder(syaw[i] + a * dyaw, _TAU)
         return PathLookup(
             Coverage.INSIDE,
             sx[i] + a * (sx[j] - sx[i]),
             sy[i] + a * (sy[j] - sy[i]),
-            wrap_angle(syaw[i] + a * dyaw),
+            math.pi if yaw == -math.pi else yaw,
             sk[i] + a * (sk[j] - sk[i]),
         )
+
+    def curvature_at(self, t_s: float) -> float:
+        """``smoothed_at(t_s).curvature_per_m``, without the rest of the point (1/m)."""
+        t = self._t
+        head = self._head
+        if len(t) == head:
+            return 0.0
+        end = self._sm_end
+        if end <= head:
+            raw = self.at(t_s)
+            v = raw.v_mps
+            return raw.omega_radps / v if abs(v) > self._moving_speed_mps else 0.0
+        sk = self._sk
+        last = end - 1
+        if t_s >= t[last]:
+            return sk[last]
+        if t_s <= t[head]:
+            return sk[head]
+        j = bisect_right(t, t_s, head, end)
+        i = j - 1
+        a = (t_s - t[i]) / (t[j] - t[i])
+        return sk[i] + a * (sk[j] - sk[i])
 
     # ------------------------------------------------------------------ lookups
 
@@ -622,7 +651,10 @@ class PoseHistory:
         head = self._head
         n = len(t)
         if t_s >= t[-1]:
-            return channel[-1] + rate * min(t_s - t[-1], self._max_extrapolation_s)
+            # min(t_s - t[-1], max_extrapolation_s), written out (several lookups a tick).
+            dt = t_s - t[-1]
+            ext_s = self._max_extrapolation_s
+            return channel[-1] + rate * (ext_s if ext_s < dt else dt)
         if t_s <= t[head]:
             return channel[head]
         i = bisect_right(t, t_s, head, n) - 1
@@ -676,14 +708,15 @@ class PoseHistory:
 
     def moving_rate(self, v_mps: float) -> float:
         """Rate at which moving time advances at speed ``v_mps``: ``min(1, |v| / moving_speed)``."""
-        return min(1.0, abs(v_mps) / self._moving_speed_mps)
+        rate = abs(v_mps) / self._moving_speed_mps
+        return rate if rate < 1.0 else 1.0  # min(), written out (twice a tick)
 
     def moving_time_at(self, t_s: float) -> float:
         """Moving time at ``t_s`` (s): time counted only while the predecessor moves."""
         if len(self._t) == self._head:
             return 0.0
-        rate = min(1.0, abs(self._v[-1]) / self._moving_speed_mps)
-        return self._channel_at(self._m, t_s, rate)
+        rate = abs(self._v[-1]) / self._moving_speed_mps
+        return self._channel_at(self._m, t_s, rate if rate < 1.0 else 1.0)
 
     def time_at_moving_time(self, m_s: float) -> float:
         """Earliest stored time whose moving time reached ``m_s`` (s), clamped to the span.
@@ -702,8 +735,7 @@ class PoseHistory:
         t = self._t
         if len(t) == self._head:
             return 0.0, 0.0
-        lo = max(t0_s, t[self._head])
-        hi = min(t1_s, t[-1] + self._max_extrapolation_s)
+        lo, hi = self._window(t0_s, t1_s)
         if hi - lo < 1e-6:
             sample = self.at(t0_s)
             return sample.v_mps, sample.omega_radps
@@ -712,6 +744,26 @@ class PoseHistory:
         span = hi - lo
         return (s1 - s0) / span, (wi1 - wi0) / span
 
+    def mean_speed(self, t0_s: float, t1_s: float) -> float:
+        """``mean_rates(t0_s, t1_s)[0]``, without the yaw rate (m/s)."""
+        t = self._t
+        if len(t) == self._head:
+            return 0.0
+        lo, hi = self._window(t0_s, t1_s)
+        if hi - lo < 1e-6:
+            return self.at(t0_s).v_mps
+        s = self._s
+        rate = abs(self._v[-1])
+        return (self._channel_at(s, hi, rate) - self._channel_at(s, lo, rate)) / (hi - lo)
+
+    def _window(self, t0_s: float, t1_s: float) -> tuple[float, float]:
+        """``[t0_s, t1_s]`` clipped to the stored span plus the extrapolation bound (not empty)."""
+        # max() and min() written out (twice a tick): `b if b > a else a` is max(a, b).
+        t = self._t
+        oldest = t[self._head]
+        newest = t[-1] + self._max_extrapolation_s
+        return (oldest if oldest > t0_s else t0_s), (newest if newest < t1_s else t1_s)
+
     def _pair_at(self, t_s: float) -> tuple[float, float]:
         """Distance and heading integral at ``t_s`` with one search (extrapolated after the
         newest sample with its speed and yaw rate)."""
@@ -719,7 +771,9 @@ class PoseHistory:
         s = self._s
         wi = self._wi
         if t_s >= t[-1]:
-            dt = min(t_s - t[-1], self._max_extrapolation_s)
+            dt = t_s - t[-1]
+            ext_s = self._max_extrapolation_s
+            dt = ext_s if ext_s < dt else dt
             return s[-1] + abs(self._v[-1]) * dt, wi[-1] + self._w[-1] * dt
         head = self._head
         if t_s <= t[head]:

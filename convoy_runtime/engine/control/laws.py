@@ -248,12 +248,16 @@ class TrackingLaw(FollowerLaw):
         self._v0_sq = self.v_schedule_mps**2
 
     def command(self, history: PoseHistory, own: FollowerInputs, t_s: float) -> LawOutput:
+        # This runs at every tick of every follower: the inputs and the reference point are
+        # unpacked once, min()/max() are written out (`b if b < a else a` is min(a, b)), and
+        # of the feed-forward point only the curvature is read.
+        x_own, y_own, yaw, v_own, _, _ = own
         m_ref = history.moving_time_at(t_s) - self.delay_s
         t_ref = history.time_at_moving_time(m_ref)
         ref = history.smoothed_at(t_ref)
         t_ff = history.time_at_moving_time(m_ref + self.preview_s)
         half = 0.5 * self.ff_window_s
-        v_r, _ = history.mean_rates(t_ff - half, t_ff + half)
+        v_r = history.mean_speed(t_ff - half, t_ff + half)
         # The reference point runs through the predecessor's past at (moving rate now) /
         # (moving rate back then) of real time: it halts when the predecessor halts, even
         # though the predecessor was at full speed where the reference stands.
@@ -261,22 +265,23 @@ class TrackingLaw(FollowerLaw):
         rate_ref = history.moving_rate(v_r)
         scale = 1.0
         if rate_ref > 0.0:
-            scale = min(1.0, history.moving_rate(history.newest_v_mps) / rate_ref)
+            scale = history.moving_rate(history.newest_v_mps) / rate_ref
+            scale = scale if scale < 1.0 else 1.0
             v_r *= scale
-        yaw = own.yaw_rad
+        coverage, ref_x, ref_y, ref_yaw, ref_k = ref
         c = math.cos(yaw)
         s = math.sin(yaw)
-        dx = ref.x_m - own.x_m
-        dy = ref.y_m - own.y_m
+        dx = ref_x - x_own
+        dy = ref_y - y_own
         ex = c * dx + s * dy
         ey = c * dy - s * dx
-        eth = wrap_angle(ref.yaw_rad - yaw)
+        eth = wrap_angle(ref_yaw - yaw)
         abreast = False
         w_r: float | None = None  # the feed-forward yaw rate, where the robot steers to
         if self.project:
-            near, s_ref, s_near = self._project(history, own, ref, t_ref)
-            ndx = near.x_m - own.x_m
-            ndy = near.y_m - own.y_m
+            near, s_ref, s_near = self._project(history, x_own, y_own, ref, t_ref)
+            ndx = near.x_m - x_own
+            ndy = near.y_m - y_own
             if ndx * ndx + ndy * ndy <= dx * dx + dy * dy:
                 # Steer to the path where the robot is; the scheduled point sets the speed only.
                 abreast = True
@@ -284,14 +289,13 @@ class TrackingLaw(FollowerLaw):
                     ex = s_ref - s_near + c * ndx + s * ndy
                     ey = c * ndy - s * ndx
                     eth = wrap_angle(near.yaw_rad - yaw)
-                    s_ff = s_near + max(v_r, 0.0) * self.preview_s
-                    w_r = history.smoothed_at(
-                        history.time_at_distance(s_ff)).curvature_per_m * v_r
+                    s_ff = s_near + (0.0 if v_r < 0.0 else v_r) * self.preview_s
+                    w_r = history.curvature_at(history.time_at_distance(s_ff)) * v_r
         if w_r is None:
             # Yaw rate fed forward from the smoothed path's curvature, consistent with the
             # path the follower tracks (the broadcast yaw rate carries the predecessor's own
             # corrections); scaled as the speed is.
-            w_r = history.smoothed_at(t_ff).curvature_per_m * v_ff
+            w_r = history.curvature_at(t_ff) * v_ff
             if rate_ref > 0.0:
                 w_r *= scale
         v = v_r * math.cos(eth) + self.kx_per_s * ex
@@ -299,29 +303,28 @@ class TrackingLaw(FollowerLaw):
         if abreast:
             # Handed down: where this robot is on the path and how fast it moves along it, so
             # the robot behind keeps its time gap to this robot, not to this robot's schedule.
-            v_pt = own.v_mps
-            point = PathPoint(near.x_m, near.y_m, near.yaw_rad, v_pt, near.curvature_per_m * v_pt)
+            point = PathPoint(near.x_m, near.y_m, near.yaw_rad, v_own,
+                              near.curvature_per_m * v_own)
         else:
             # The reference point's own speed (no preview): what the robot behind reads as
             # this robot's path speed, so its moving time stops where this reference stopped.
-            v_at_ref, _ = history.mean_rates(t_ref - half, t_ref + half)
-            v_pt = v_at_ref * scale
-            point = PathPoint(ref.x_m, ref.y_m, ref.yaw_rad, v_pt, ref.curvature_per_m * v_pt)
-        return LawOutput(v, w, ref.coverage, point, abreast)
+            v_pt = history.mean_speed(t_ref - half, t_ref + half) * scale
+            point = PathPoint(ref_x, ref_y, ref_yaw, v_pt, ref_k * v_pt)
+        return LawOutput(v, w, coverage, point, abreast)
 
     @staticmethod
-    def _project(history: PoseHistory, own: FollowerInputs, ref: PathLookup,
+    def _project(history: PoseHistory, x_m: float, y_m: float, ref: PathLookup,
                  t_ref: float) -> tuple[PathLookup, float, float]:
-        """The point of the smoothed path abreast of the robot, searched from the
-        scheduled point ``ref`` (at ``t_ref``) along the distance travelled, with the distance
-        travelled at ``ref`` and at that point (m). ``ref`` itself when the robot is level
-        with it."""
+        """The point of the smoothed path abreast of the robot at ``(x_m, y_m)``, searched
+        from the scheduled point ``ref`` (at ``t_ref``) along the distance travelled, with the
+        distance travelled at ``ref`` and at that point (m). ``ref`` itself when the robot is
+        level with it."""
         s_ref = history.distance_at(t_ref)
         s_p = s_ref
         near = ref
         for _ in range(_PROJECT_STEPS):
-            along = (math.cos(near.yaw_rad) * (own.x_m - near.x_m)
-                     + math.sin(near.yaw_rad) * (own.y_m - near.y_m))
+            _, near_x, near_y, near_yaw, _ = near
+            along = math.cos(near_yaw) * (x_m - near_x) + math.sin(near_yaw) * (y_m - near_y)
             s_next = s_p + along
             if abs(s_next - s_p) < _PROJECT_TOL_M:
                 break
@@ -407,7 +410,11 @@ class FollowerController:
             pred = self.history.at(t_s)
             return pred.x_m, pred.y_m
         t0, x, y, yaw, v = newest
-        ds = v * min(max(t_s - t0, 0.0), self.history.max_extrapolation_s)
+        # min(max(t_s - t0, 0.0), max_extrapolation_s), written out (every tick).
+        dt = t_s - t0
+        dt = 0.0 if dt < 0.0 else dt
+        ext_s = self.history.max_extrapolation_s
+        ds = v * (ext_s if ext_s < dt else dt)
         return x + ds * math.cos(yaw), y + ds * math.sin(yaw)
 
     @property
@@ -443,29 +450,27 @@ class FollowerController:
             return FollowerCommand(out.v_mps, 0.0, gap_limited=out.gap_limited, stale=True,
                                    coverage=Coverage.EMPTY, raw_v_mps=0.0, raw_omega_radps=0.0)
         v_raw, w_raw, coverage, reference, abreast = self.law.command(history, inputs, t_s)
-        gap_m = inputs.gap_m
+        x, y, yaw, _, _, gap_m = inputs
         if gap_m is None:
             px, py = self._predecessor_xy(t_s)
-            dx = px - inputs.x_m
-            dy = py - inputs.y_m
+            dx = px - x
+            dy = py - y
             # Only a robot in front limits forward speed.
-            if dx * math.cos(inputs.yaw_rad) + dy * math.sin(inputs.yaw_rad) > 0.0:
+            if dx * math.cos(yaw) + dy * math.sin(yaw) > 0.0:
                 gap_m = math.hypot(dx, dy)
         if bodies and pose is None:
-            pose = (inputs.x_m, inputs.y_m, inputs.yaw_rad)
-        out = self.guard.apply(
+            pose = (x, y, yaw)
+        v, w, gap_limited, stale, body_limited = self.guard.apply(
             v_raw, w_raw, t_s=t_s, gap_m=gap_m, data_age_s=t_s - newest_t_s, pose=pose,
             bodies=bodies,
         )
-        held = out.gap_limited or out.body_limited
-        if out.stale or (held and not abreast):
+        held = gap_limited or body_limited
+        if stale or (held and not abreast):
             # A point the robot was asked to reach but is held back from is not its path.
             reference = None
-        return FollowerCommand(
-            out.v_mps, out.omega_radps, gap_limited=held, stale=out.stale, coverage=coverage,
-            raw_v_mps=v_raw, raw_omega_radps=w_raw,
-            reference=self.near(reference, inputs.x_m, inputs.y_m),
-        )
+        # Positional: a named tuple built by keyword costs half as much again (every tick).
+        return FollowerCommand(v, w, held, stale, coverage, v_raw, w_raw,
+                               self.near(reference, x, y))
 
 
 _FOLLOWS = ("path", "pose")
