@@ -236,13 +236,14 @@ class PoseHistory:
             x_m, y_m: position (m). yaw_rad: heading (rad, any branch).
             v_mps: forward speed (m/s). omega_radps: yaw rate (rad/s).
         """
+        isfinite = math.isfinite
         if not (
-            math.isfinite(t_s)
-            and math.isfinite(x_m)
-            and math.isfinite(y_m)
-            and math.isfinite(yaw_rad)
-            and math.isfinite(v_mps)
-            and math.isfinite(omega_radps)
+            isfinite(t_s)
+            and isfinite(x_m)
+            and isfinite(y_m)
+            and isfinite(yaw_rad)
+            and isfinite(v_mps)
+            and isfinite(omega_radps)
         ):
             return False
         t = self._t
@@ -423,10 +424,13 @@ class PoseHistory:
 
     def _smooth_newest(self) -> None:
         """After an append: smooth the sample whose window the new sample completes."""
-        half = self._smooth_half_samples()
+        # Every sample of every follower's history comes through here: the window once known
+        # is read without a call, and the channels are bound to locals.
+        half = self._sm_half or self._smooth_half_samples()
         if half == 0:
             return
-        n = len(self._t)
+        t, x, y = self._t, self._x, self._y
+        n = len(t)
         c = n - 1 - half
         if c - half < self._head:
             return
@@ -440,21 +444,21 @@ class PoseHistory:
             old = c - 1 - half
             hh = half * half
             at, bt, _, ax, bx, cx, ay, by, cy = sums
-            zo = self._t[old] - t0
-            zn = self._t[-1] - t0
+            zo = t[old] - t0
+            zn = t[-1] - t0
             a_rest = at - zo
             b_rest = bt + half * zo
             sums[0] = a_rest + zn
             sums[1] = b_rest - a_rest + half * zn
-            zo = self._x[old] - x0
-            zn = self._x[-1] - x0
+            zo = x[old] - x0
+            zn = x[-1] - x0
             a_rest = ax - zo
             b_rest = bx + half * zo
             sums[3] = a_rest + zn
             sums[4] = b_rest - a_rest + half * zn
             sums[5] = cx - hh * zo - 2.0 * b_rest + a_rest + hh * zn
-            zo = self._y[old] - y0
-            zn = self._y[-1] - y0
+            zo = y[old] - y0
+            zn = y[-1] - y0
             a_rest = ay - zo
             b_rest = by + half * zo
             sums[6] = a_rest + zn
@@ -466,7 +470,8 @@ class PoseHistory:
             self._sm_slides = 0
         self._sm_centre = c
         self._write_centre(c, self._sm_sums)
-        j = c - max(1, half // 4)
+        d = half // 4
+        j = c - (d if d > 1 else 1)
         if j - (c - j) >= self._head:
             self._write_heading(j, c - j)
             self._sm_end = j + 1

@@ -232,6 +232,10 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
     v_hi = lim.v_max_mps
     v_lo = -lim.v_max_mps if lim.allow_reverse else 0.0
     w_hi = lim.omega_max_radps
+    # The bounds' negatives once, not per robot and step.
+    w_lo = -w_hi
+    dv_min = -dv_max
+    dw_min = -dw_max
     cos = math.cos
     sin = math.sin
     clock = time.process_time
@@ -261,32 +265,37 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
         t = k * dt
         if k % pose_every == 0:
             p = k // pose_every
+            nx = pn_x[p] if pn_x else None
+            ny = pn_y[p] if pn_y else None
+            nyaw = pn_yaw[p] if pn_yaw else None
+            nv = od_v[p] if od_v else None
+            nw = od_w[p] if od_w else None
             bcast = [
                 Body(
-                    xs[j] + (pn_x[p][j] if pn_x else 0.0),
-                    ys[j] + (pn_y[p][j] if pn_y else 0.0),
-                    yaws[j] + (pn_yaw[p][j] if pn_yaw else 0.0),
-                    vs[j] * (1.0 + od_v[p][j]) if od_v else vs[j],
-                    ws[j] + (od_w[p][j] if od_w else 0.0),
+                    xs[j] + (nx[j] if nx else 0.0),
+                    ys[j] + (ny[j] if ny else 0.0),
+                    yaws[j] + (nyaw[j] if nyaw else 0.0),
+                    vs[j] * (1.0 + nv[j]) if nv else vs[j],
+                    ws[j] + (nw[j] if nw else 0.0),
                 )
                 for j in robots
             ]
             bcast_t = t
             for i, core in followers:
                 j = pred[i]
-                core.add(t, *bcast[j][:5], refs[j], ref_t[j])
+                bx, by, byaw, bv, bw, _ = bcast[j]
+                core.add(t, bx, by, byaw, bv, bw, refs[j], ref_t[j])
         if k % ctrl_every == 0:
             c0 = clock()
             age = t - bcast_t
             seen = bcast if age <= 0.0 else [b._replace(age_s=age) for b in bcast]
             for i, core in followers:
-                out = core.step(FollowerTick(xs[i], ys[i], yaws[i], vs[i], ws[i], t, t,
-                                             seen[:i] + seen[i + 1:]))
-                refs[i] = out.reference
+                v, w, refs[i], _, h, _ = core.step(FollowerTick(
+                    xs[i], ys[i], yaws[i], vs[i], ws[i], t, t, seen[:i] + seen[i + 1:]))
                 ref_t[i] = t
-                cmd_v[i] = out.v_mps
-                cmd_w[i] = out.omega_radps
-                held += out.held
+                cmd_v[i] = v
+                cmd_w[i] = w
+                held += h
             control_s += clock() - c0
             control_calls += len(followers)
         for i, v_prof, w_prof in leaders:
@@ -300,17 +309,18 @@ def run_lockstep(scenario: Scenario, controller: str, **overrides: Any) -> Locks
             vc = cmd_v[i] + av[i] if av else cmd_v[i]
             wc = cmd_w[i] + aw[i] if aw else cmd_w[i]
             vc = v_hi if vc > v_hi else (v_lo if vc < v_lo else vc)
-            wc = w_hi if wc > w_hi else (-w_hi if wc < -w_hi else wc)
+            wc = w_hi if wc > w_hi else (w_lo if wc < w_lo else wc)
             v = vs[i]
             w = ws[i]
             dv = (vc - v) * gain
             dw = (wc - w) * gain
-            v += dv_max if dv > dv_max else (-dv_max if dv < -dv_max else dv)
-            w += dw_max if dw > dw_max else (-dw_max if dw < -dw_max else dw)
+            v += dv_max if dv > dv_max else (dv_min if dv < dv_min else dv)
+            w += dw_max if dw > dw_max else (dw_min if dw < dw_min else dw)
             yaw = yaws[i]
             mid = yaw + 0.5 * w * dt
-            xs[i] += v * dt * cos(mid)
-            ys[i] += v * dt * sin(mid)
+            ds = v * dt
+            xs[i] += ds * cos(mid)
+            ys[i] += ds * sin(mid)
             yaws[i] = yaw + w * dt
             vs[i] = v
             ws[i] = w
