@@ -68,6 +68,11 @@ class PathLookup(NamedTuple):
 
 
 _EMPTY_PATH = PathLookup(Coverage.EMPTY, 0.0, 0.0, 0.0, 0.0)
+# The lookups (every tick) read their coverage from these: an attribute of an enum class
+# costs about ten times a module name.
+_INSIDE = Coverage.INSIDE
+_BEFORE = Coverage.BEFORE
+_AFTER = Coverage.AFTER
 _remainder = math.remainder
 _TAU = math.tau
 # Re-sum the sliding smoother's window from scratch this often, so rounding cannot drift.
@@ -535,10 +540,10 @@ class PoseHistory:
         sx, sy, syaw, sk = self._sx, self._sy, self._syaw, self._sk
         last = end - 1
         if t_s >= t[last]:
-            cov = Coverage.AFTER if t_s > t[last] else Coverage.INSIDE
+            cov = _AFTER if t_s > t[last] else _INSIDE
             return PathLookup(cov, sx[last], sy[last], syaw[last], sk[last])
         if t_s <= t[head]:
-            cov = Coverage.BEFORE if t_s < t[head] else Coverage.INSIDE
+            cov = _BEFORE if t_s < t[head] else _INSIDE
             return PathLookup(cov, sx[head], sy[head], syaw[head], sk[head])
         j = bisect_right(t, t_s, head, end)
         i = j - 1
@@ -550,7 +555,7 @@ class PoseHistory:
             dyaw = math.pi
         yaw = _remainder(syaw[i] + a * dyaw, _TAU)
         return PathLookup(
-            Coverage.INSIDE,
+            _INSIDE,
             sx[i] + a * (sx[j] - sx[i]),
             sy[i] + a * (sy[j] - sy[i]),
             math.pi if yaw == -math.pi else yaw,
@@ -597,7 +602,7 @@ class PoseHistory:
         """The newest stored sample (coverage INSIDE), or an EMPTY lookup."""
         if len(self._t) == self._head:
             return _EMPTY
-        return self._sample(len(self._t) - 1, Coverage.INSIDE)
+        return self._sample(len(self._t) - 1, _INSIDE)
 
     def at(self, t_s: float) -> HistoryLookup:
         """Pose at time ``t_s`` (s, predecessor time line).
@@ -614,14 +619,14 @@ class PoseHistory:
             return _EMPTY
         if t_s >= t[-1]:
             if t_s == t[-1]:
-                return self._sample(n - 1, Coverage.INSIDE)
+                return self._sample(n - 1, _INSIDE)
             dt = min(t_s - t[-1], self._max_extrapolation_s)
             v = self._v[-1]
             w = self._w[-1]
             yaw = self._yaw[-1]
             mid = yaw + 0.5 * w * dt
             return HistoryLookup(
-                Coverage.AFTER,
+                _AFTER,
                 t[-1] + dt,
                 self._x[-1] + v * dt * math.cos(mid),
                 self._y[-1] + v * dt * math.sin(mid),
@@ -631,7 +636,7 @@ class PoseHistory:
                 self._s[-1] + abs(v) * dt,
             )
         if t_s <= t[head]:
-            return self._sample(head, Coverage.BEFORE if t_s < t[head] else Coverage.INSIDE)
+            return self._sample(head, _BEFORE if t_s < t[head] else _INSIDE)
         i = bisect_right(t, t_s, head, n)
         return self._interp(i - 1, (t_s - t[i - 1]) / (t[i] - t[i - 1]), t_s)
 
@@ -640,7 +645,7 @@ class PoseHistory:
         x, y, yaw, v, w, s = self._x, self._y, self._yaw, self._v, self._w, self._s
         dyaw = wrap_angle(yaw[j] - yaw[i])
         return HistoryLookup(
-            Coverage.INSIDE,
+            _INSIDE,
             t_s,
             x[i] + a * (x[j] - x[i]),
             y[i] + a * (y[j] - y[i]),
@@ -740,7 +745,8 @@ class PoseHistory:
         t = self._t
         if len(t) == self._head:
             return 0.0, 0.0
-        lo, hi = self._window(t0_s, t1_s)
+        lo = max(t0_s, t[self._head])
+        hi = min(t1_s, t[-1] + self._max_extrapolation_s)
         if hi - lo < 1e-6:
             sample = self.at(t0_s)
             return sample.v_mps, sample.omega_radps
@@ -754,20 +760,17 @@ class PoseHistory:
         t = self._t
         if len(t) == self._head:
             return 0.0
-        lo, hi = self._window(t0_s, t1_s)
+        # The window clipped as mean_rates clips it, max() and min() written out (twice a
+        # tick): `b if b > a else a` is max(a, b).
+        lo = t[self._head]
+        lo = lo if lo > t0_s else t0_s
+        hi = t[-1] + self._max_extrapolation_s
+        hi = hi if hi < t1_s else t1_s
         if hi - lo < 1e-6:
             return self.at(t0_s).v_mps
         s = self._s
         rate = abs(self._v[-1])
         return (self._channel_at(s, hi, rate) - self._channel_at(s, lo, rate)) / (hi - lo)
-
-    def _window(self, t0_s: float, t1_s: float) -> tuple[float, float]:
-        """``[t0_s, t1_s]`` clipped to the stored span plus the extrapolation bound (not empty)."""
-        # max() and min() written out (twice a tick): `b if b > a else a` is max(a, b).
-        t = self._t
-        oldest = t[self._head]
-        newest = t[-1] + self._max_extrapolation_s
-        return (oldest if oldest > t0_s else t0_s), (newest if newest < t1_s else t1_s)
 
     def _pair_at(self, t_s: float) -> tuple[float, float]:
         """Distance and heading integral at ``t_s`` with one search (extrapolated after the
