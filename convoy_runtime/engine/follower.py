@@ -182,6 +182,9 @@ class FollowerStep(NamedTuple):
 
 
 _MOVING = (TopologyMode.JOINING, TopologyMode.LEAVING)
+# The named tuples built at every tick are built with tuple.__new__ and all their fields in
+# order: a named tuple's own constructor is a Python function, which costs about as much again.
+_new = tuple.__new__
 
 
 class FollowerCore:
@@ -285,8 +288,9 @@ class FollowerCore:
     def step(self, tick: FollowerTick) -> FollowerStep:
         """The command for this tick."""
         # Every follower steps this at every tick: the tick is unpacked once, min()/max() are
-        # written out (`b if b < a else a` is min(a, b)) and the named tuples built
-        # positionally, which costs a third less than by keyword.
+        # written out (`b if b < a else a` is min(a, b)) and the named tuples are built
+        # positionally (by keyword costs half as much again), the ones of a driving tick
+        # with _new.
         x_m, y_m, yaw_rad, v_mps, omega_radps, now_s, t_pred, bodies, extra_gap_m = tick
         last = self._last_now_s
         self._last_now_s = now_s
@@ -331,7 +335,7 @@ class FollowerCore:
         else:
             # The law tracks the path shifted by the manoeuvre's lateral offset.
             x, y, yaw = shifted_pose(x_m, y_m, yaw_rad, offset)
-        cmd = ctrl.step(FollowerInputs(x, y, yaw, v_mps, omega_radps, gap_in), t_pred,
+        cmd = ctrl.step(_new(FollowerInputs, (x, y, yaw, v_mps, omega_radps, gap_in)), t_pred,
                         bodies=bodies, pose=(x_m, y_m, yaw_rad))
         v, w, held = cmd.v_mps, cmd.omega_radps, cmd.gap_limited
         # The law saw the pose shifted by the manoeuvre's offset: hand the point down only if
@@ -340,7 +344,7 @@ class FollowerCore:
         if man.stop:
             v, w = self._leave(tick, t_pred, dt_s, v, w, cmd.v_mps)
         settled = self.mode in _MOVING and self._settled_due(tick)
-        return FollowerStep(v, w, ref, centre_m, held, settled)
+        return _new(FollowerStep, (v, w, ref, centre_m, held, settled))
 
     def _brake(self, tick: FollowerTick, dt_s: float) -> tuple[float, float]:
         """The robot's speed ramped down at the guard's deceleration (nothing to track yet)."""

@@ -67,6 +67,9 @@ _MOVING_MPS = 0.01
 _STRAIGHT_PER_M = 1e-6
 # Distances are compared against the horizon with this much to spare for rounding (m).
 _ROUNDING_M = 1e-6
+# The named tuples built at every tick are built with tuple.__new__ and all their fields in
+# order: a named tuple's own constructor is a Python function, which costs about as much again.
+_new = tuple.__new__
 
 
 class Body(NamedTuple):
@@ -455,7 +458,7 @@ class SafetyGuard:
             w = w_hi if w_hi < w else w
         self._last_v = v
         self._last_w = w
-        return GuardOutput(v, w, gap_limited, stale, body_limited)
+        return _new(GuardOutput, (v, w, gap_limited, stale, body_limited))
 
 
 def _advance(x_m: float, y_m: float, yaw_rad: float, v_mps: float, omega_radps: float,

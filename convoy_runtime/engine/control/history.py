@@ -73,6 +73,9 @@ _EMPTY_PATH = PathLookup(Coverage.EMPTY, 0.0, 0.0, 0.0, 0.0)
 _INSIDE = Coverage.INSIDE
 _BEFORE = Coverage.BEFORE
 _AFTER = Coverage.AFTER
+# The named tuples built at every tick are built with tuple.__new__ and all their fields in
+# order: a named tuple's own constructor is a Python function, which costs about as much again.
+_new = tuple.__new__
 _remainder = math.remainder
 _TAU = math.tau
 # Re-sum the sliding smoother's window from scratch this often, so rounding cannot drift.
@@ -554,13 +557,13 @@ class PoseHistory:
         if dyaw == -math.pi:
             dyaw = math.pi
         yaw = _remainder(syaw[i] + a * dyaw, _TAU)
-        return PathLookup(
+        return _new(PathLookup, (
             _INSIDE,
             sx[i] + a * (sx[j] - sx[i]),
             sy[i] + a * (sy[j] - sy[i]),
             math.pi if yaw == -math.pi else yaw,
             sk[i] + a * (sk[j] - sk[i]),
-        )
+        ))
 
     def curvature_at(self, t_s: float) -> float:
         """``smoothed_at(t_s).curvature_per_m``, without the rest of the point (1/m)."""

@@ -74,6 +74,11 @@ __all__ = [
 ]
 
 
+# The named tuples built at every tick are built with tuple.__new__ and all their fields in
+# order: a named tuple's own constructor is a Python function, which costs about as much again.
+_new = tuple.__new__
+
+
 class FollowerInputs(NamedTuple):
     """What a follower knows about itself at one control tick."""
 
@@ -303,14 +308,14 @@ class TrackingLaw(FollowerLaw):
         if abreast:
             # Handed down: where this robot is on the path and how fast it moves along it, so
             # the robot behind keeps its time gap to this robot, not to this robot's schedule.
-            point = PathPoint(near.x_m, near.y_m, near.yaw_rad, v_own,
-                              near.curvature_per_m * v_own)
+            point = _new(PathPoint, (near.x_m, near.y_m, near.yaw_rad, v_own,
+                                     near.curvature_per_m * v_own))
         else:
             # The reference point's own speed (no preview): what the robot behind reads as
             # this robot's path speed, so its moving time stops where this reference stopped.
             v_pt = history.mean_speed(t_ref - half, t_ref + half) * scale
-            point = PathPoint(ref_x, ref_y, ref_yaw, v_pt, ref_k * v_pt)
-        return LawOutput(v, w, coverage, point, abreast)
+            point = _new(PathPoint, (ref_x, ref_y, ref_yaw, v_pt, ref_k * v_pt))
+        return _new(LawOutput, (v, w, coverage, point, abreast))
 
     @staticmethod
     def _project(history: PoseHistory, x_m: float, y_m: float, ref: PathLookup,
@@ -468,9 +473,8 @@ class FollowerController:
         if stale or (held and not abreast):
             # A point the robot was asked to reach but is held back from is not its path.
             reference = None
-        # Positional: a named tuple built by keyword costs half as much again (every tick).
-        return FollowerCommand(v, w, held, stale, coverage, v_raw, w_raw,
-                               self.near(reference, x, y))
+        return _new(FollowerCommand, (v, w, held, stale, coverage, v_raw, w_raw,
+                                      self.near(reference, x, y)))
 
 
 _FOLLOWS = ("path", "pose")
