@@ -68,6 +68,16 @@ class PathLookup(NamedTuple):
 
 
 _EMPTY_PATH = PathLookup(Coverage.EMPTY, 0.0, 0.0, 0.0, 0.0)
+# The lookups (every tick) read their coverage from these: an attribute of an enum class
+# costs about ten times a module name.
+_INSIDE = Coverage.INSIDE
+_BEFORE = Coverage.BEFORE
+_AFTER = Coverage.AFTER
+# The named tuples built at every tick are built with tuple.__new__ and all their fields in
+# order: a named tuple's own constructor is a Python function, which costs about as much again.
+_new = tuple.__new__
+_remainder = math.remainder
+_TAU = math.tau
 # Re-sum the sliding smoother's window from scratch this often, so rounding cannot drift.
 _RESUM_EVERY = 1000
 
@@ -234,13 +244,14 @@ class PoseHistory:
             x_m, y_m: position (m). yaw_rad: heading (rad, any branch).
             v_mps: forward speed (m/s). omega_radps: yaw rate (rad/s).
         """
+        isfinite = math.isfinite
         if not (
-            math.isfinite(t_s)
-            and math.isfinite(x_m)
-            and math.isfinite(y_m)
-            and math.isfinite(yaw_rad)
-            and math.isfinite(v_mps)
-            and math.isfinite(omega_radps)
+            isfinite(t_s)
+            and isfinite(x_m)
+            and isfinite(y_m)
+            and isfinite(yaw_rad)
+            and isfinite(v_mps)
+            and isfinite(omega_radps)
         ):
             return False
         t = self._t
@@ -421,10 +432,13 @@ class PoseHistory:
 
     def _smooth_newest(self) -> None:
         """After an append: smooth the sample whose window the new sample completes."""
-        half = self._smooth_half_samples()
+        # Every sample of every follower's history comes through here: the window once known
+        # is read without a call, and the channels are bound to locals.
+        half = self._sm_half or self._smooth_half_samples()
         if half == 0:
             return
-        n = len(self._t)
+        t, x, y = self._t, self._x, self._y
+        n = len(t)
         c = n - 1 - half
         if c - half < self._head:
             return
@@ -438,21 +452,21 @@ class PoseHistory:
             old = c - 1 - half
             hh = half * half
             at, bt, _, ax, bx, cx, ay, by, cy = sums
-            zo = self._t[old] - t0
-            zn = self._t[-1] - t0
+            zo = t[old] - t0
+            zn = t[-1] - t0
             a_rest = at - zo
             b_rest = bt + half * zo
             sums[0] = a_rest + zn
             sums[1] = b_rest - a_rest + half * zn
-            zo = self._x[old] - x0
-            zn = self._x[-1] - x0
+            zo = x[old] - x0
+            zn = x[-1] - x0
             a_rest = ax - zo
             b_rest = bx + half * zo
             sums[3] = a_rest + zn
             sums[4] = b_rest - a_rest + half * zn
             sums[5] = cx - hh * zo - 2.0 * b_rest + a_rest + hh * zn
-            zo = self._y[old] - y0
-            zn = self._y[-1] - y0
+            zo = y[old] - y0
+            zn = y[-1] - y0
             a_rest = ay - zo
             b_rest = by + half * zo
             sums[6] = a_rest + zn
@@ -464,7 +478,8 @@ class PoseHistory:
             self._sm_slides = 0
         self._sm_centre = c
         self._write_centre(c, self._sm_sums)
-        j = c - max(1, half // 4)
+        d = half // 4
+        j = c - (d if d > 1 else 1)
         if j - (c - j) >= self._head:
             self._write_heading(j, c - j)
             self._sm_end = j + 1
@@ -528,22 +543,49 @@ class PoseHistory:
         sx, sy, syaw, sk = self._sx, self._sy, self._syaw, self._sk
         last = end - 1
         if t_s >= t[last]:
-            cov = Coverage.AFTER if t_s > t[last] else Coverage.INSIDE
+            cov = _AFTER if t_s > t[last] else _INSIDE
             return PathLookup(cov, sx[last], sy[last], syaw[last], sk[last])
         if t_s <= t[head]:
-            cov = Coverage.BEFORE if t_s < t[head] else Coverage.INSIDE
+            cov = _BEFORE if t_s < t[head] else _INSIDE
             return PathLookup(cov, sx[head], sy[head], syaw[head], sk[head])
         j = bisect_right(t, t_s, head, end)
         i = j - 1
         a = (t_s - t[i]) / (t[j] - t[i])
-        dyaw = wrap_angle(syaw[j] - syaw[i])
-        return PathLookup(
-            Coverage.INSIDE,
+        # wrap_angle written out (two lookups a tick): the stored directions are finite, so
+        # its test for a non-finite angle is left out.
+        dyaw = _remainder(syaw[j] - syaw[i], _TAU)
+        if dyaw == -math.pi:
+            dyaw = math.pi
+        yaw = _remainder(syaw[i] + a * dyaw, _TAU)
+        return _new(PathLookup, (
+            _INSIDE,
             sx[i] + a * (sx[j] - sx[i]),
             sy[i] + a * (sy[j] - sy[i]),
-            wrap_angle(syaw[i] + a * dyaw),
+            math.pi if yaw == -math.pi else yaw,
             sk[i] + a * (sk[j] - sk[i]),
-        )
+        ))
+
+    def curvature_at(self, t_s: float) -> float:
+        """``smoothed_at(t_s).curvature_per_m``, without the rest of the point (1/m)."""
+        t = self._t
+        head = self._head
+        if len(t) == head:
+            return 0.0
+        end = self._sm_end
+        if end <= head:
+            raw = self.at(t_s)
+            v = raw.v_mps
+            return raw.omega_radps / v if abs(v) > self._moving_speed_mps else 0.0
+        sk = self._sk
+        last = end - 1
+        if t_s >= t[last]:
+            return sk[last]
+        if t_s <= t[head]:
+            return sk[head]
+        j = bisect_right(t, t_s, head, end)
+        i = j - 1
+        a = (t_s - t[i]) / (t[j] - t[i])
+        return sk[i] + a * (sk[j] - sk[i])
 
     # ------------------------------------------------------------------ lookups
 
@@ -563,7 +605,7 @@ class PoseHistory:
         """The newest stored sample (coverage INSIDE), or an EMPTY lookup."""
         if len(self._t) == self._head:
             return _EMPTY
-        return self._sample(len(self._t) - 1, Coverage.INSIDE)
+        return self._sample(len(self._t) - 1, _INSIDE)
 
     def at(self, t_s: float) -> HistoryLookup:
         """Pose at time ``t_s`` (s, predecessor time line).
@@ -580,14 +622,14 @@ class PoseHistory:
             return _EMPTY
         if t_s >= t[-1]:
             if t_s == t[-1]:
-                return self._sample(n - 1, Coverage.INSIDE)
+                return self._sample(n - 1, _INSIDE)
             dt = min(t_s - t[-1], self._max_extrapolation_s)
             v = self._v[-1]
             w = self._w[-1]
             yaw = self._yaw[-1]
             mid = yaw + 0.5 * w * dt
             return HistoryLookup(
-                Coverage.AFTER,
+                _AFTER,
                 t[-1] + dt,
                 self._x[-1] + v * dt * math.cos(mid),
                 self._y[-1] + v * dt * math.sin(mid),
@@ -597,7 +639,7 @@ class PoseHistory:
                 self._s[-1] + abs(v) * dt,
             )
         if t_s <= t[head]:
-            return self._sample(head, Coverage.BEFORE if t_s < t[head] else Coverage.INSIDE)
+            return self._sample(head, _BEFORE if t_s < t[head] else _INSIDE)
         i = bisect_right(t, t_s, head, n)
         return self._interp(i - 1, (t_s - t[i - 1]) / (t[i] - t[i - 1]), t_s)
 
@@ -606,7 +648,7 @@ class PoseHistory:
         x, y, yaw, v, w, s = self._x, self._y, self._yaw, self._v, self._w, self._s
         dyaw = wrap_angle(yaw[j] - yaw[i])
         return HistoryLookup(
-            Coverage.INSIDE,
+            _INSIDE,
             t_s,
             x[i] + a * (x[j] - x[i]),
             y[i] + a * (y[j] - y[i]),
@@ -622,7 +664,10 @@ class PoseHistory:
         head = self._head
         n = len(t)
         if t_s >= t[-1]:
-            return channel[-1] + rate * min(t_s - t[-1], self._max_extrapolation_s)
+            # min(t_s - t[-1], max_extrapolation_s), written out (several lookups a tick).
+            dt = t_s - t[-1]
+            ext_s = self._max_extrapolation_s
+            return channel[-1] + rate * (ext_s if ext_s < dt else dt)
         if t_s <= t[head]:
             return channel[head]
         i = bisect_right(t, t_s, head, n) - 1
@@ -676,14 +721,15 @@ class PoseHistory:
 
     def moving_rate(self, v_mps: float) -> float:
         """Rate at which moving time advances at speed ``v_mps``: ``min(1, |v| / moving_speed)``."""
-        return min(1.0, abs(v_mps) / self._moving_speed_mps)
+        rate = abs(v_mps) / self._moving_speed_mps
+        return rate if rate < 1.0 else 1.0  # min(), written out (twice a tick)
 
     def moving_time_at(self, t_s: float) -> float:
         """Moving time at ``t_s`` (s): time counted only while the predecessor moves."""
         if len(self._t) == self._head:
             return 0.0
-        rate = min(1.0, abs(self._v[-1]) / self._moving_speed_mps)
-        return self._channel_at(self._m, t_s, rate)
+        rate = abs(self._v[-1]) / self._moving_speed_mps
+        return self._channel_at(self._m, t_s, rate if rate < 1.0 else 1.0)
 
     def time_at_moving_time(self, m_s: float) -> float:
         """Earliest stored time whose moving time reached ``m_s`` (s), clamped to the span.
@@ -712,6 +758,23 @@ class PoseHistory:
         span = hi - lo
         return (s1 - s0) / span, (wi1 - wi0) / span
 
+    def mean_speed(self, t0_s: float, t1_s: float) -> float:
+        """``mean_rates(t0_s, t1_s)[0]``, without the yaw rate (m/s)."""
+        t = self._t
+        if len(t) == self._head:
+            return 0.0
+        # The window clipped as mean_rates clips it, max() and min() written out (twice a
+        # tick): `b if b > a else a` is max(a, b).
+        lo = t[self._head]
+        lo = lo if lo > t0_s else t0_s
+        hi = t[-1] + self._max_extrapolation_s
+        hi = hi if hi < t1_s else t1_s
+        if hi - lo < 1e-6:
+            return self.at(t0_s).v_mps
+        s = self._s
+        rate = abs(self._v[-1])
+        return (self._channel_at(s, hi, rate) - self._channel_at(s, lo, rate)) / (hi - lo)
+
     def _pair_at(self, t_s: float) -> tuple[float, float]:
         """Distance and heading integral at ``t_s`` with one search (extrapolated after the
         newest sample with its speed and yaw rate)."""
@@ -719,7 +782,9 @@ class PoseHistory:
         s = self._s
         wi = self._wi
         if t_s >= t[-1]:
-            dt = min(t_s - t[-1], self._max_extrapolation_s)
+            dt = t_s - t[-1]
+            ext_s = self._max_extrapolation_s
+            dt = ext_s if ext_s < dt else dt
             return s[-1] + abs(self._v[-1]) * dt, wi[-1] + self._w[-1] * dt
         head = self._head
         if t_s <= t[head]:
