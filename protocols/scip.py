@@ -24,8 +24,10 @@ cannot drift apart. Each function is short and stands alone.
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Sequence
+import struct
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from protocols.errors import DecodeError
@@ -223,6 +225,18 @@ def decode_values(data: bytes, width: int) -> list[int]:
         DecodeError: the block length is not a multiple of ``width`` (reason ``truncated``)
             or it holds a character outside the encoding (reason ``malformed``).
     """
+    return list(_decode_block(data, width))
+
+
+def _decode_block(data: bytes, width: int) -> tuple[int, ...]:
+    """:func:`decode_values` as a tuple, without a Python step per value.
+
+    The block's characters, each minus 0x30, are read as one big-endian integer in which
+    every value owns ``width`` bytes (a 3-character value padded to 4 bytes); masking out
+    each byte's 6 bits and shifting them together packs every value into the low bits of its
+    own bytes, which ``struct`` then reads. It runs once a scan (682 values at 10 Hz) on a
+    Raspberry Pi 2B, where a Python step per value was the largest part of a scan's cost.
+    """
     if width not in (2, 3):
         raise DecodeError(f"scan data width {width} is not 2 or 3", reason="malformed")
     if len(data) % width:
@@ -231,13 +245,42 @@ def decode_values(data: bytes, width: int) -> list[int]:
             reason="truncated",
         )
     _check_data_chars(data)
-    # Unrolled per width: this runs 682 times a scan on a Raspberry Pi 2B.
+    count = len(data) // width
+    if not count:
+        return ()
+    digits = data.translate(_MINUS_OFFSET)
+    high, middle, low, unpack = _block_masks(count, width)
     if width == 3:
-        return [
-            ((data[i] - 0x30) << 12) | ((data[i + 1] - 0x30) << 6) | (data[i + 2] - 0x30)
-            for i in range(0, len(data), 3)
-        ]
-    return [((data[i] - 0x30) << 6) | (data[i + 1] - 0x30) for i in range(0, len(data), 2)]
+        # (a, b, c) -> bytes (0, a, b, c): a << 12 | b << 6 | c is then the low 18 bits.
+        padded = bytearray(4 * count)
+        padded[1::4] = digits[0::3]
+        padded[2::4] = digits[1::3]
+        padded[3::4] = digits[2::3]
+        block = int.from_bytes(padded, "big")
+        packed = (block & low) | ((block & middle) >> 2) | ((block & high) >> 4)
+        return unpack(packed.to_bytes(4 * count, "big"))
+    # (a, b) -> a << 6 | b, the low 12 bits of the two bytes.
+    block = int.from_bytes(digits, "big")
+    packed = (block & low) | ((block & high) >> 2)
+    return unpack(packed.to_bytes(2 * count, "big"))
+
+
+_MINUS_OFFSET = bytes((c - _ENCODING_OFFSET) & 0xFF for c in range(256))
+"""A ``bytes.translate`` table taking every data character to its 6-bit value."""
+
+
+@functools.lru_cache(maxsize=8)
+def _block_masks(count: int, width: int) -> tuple[int, int, int, Callable[[bytes], tuple[int, ...]]]:
+    """The masks of :func:`_decode_block` for ``count`` values, and the ``struct`` reading
+    them: (high, middle, low, unpack); for 2-character values ``middle`` is unused."""
+    if width == 3:
+        group = (b"\x00\x3f\x00\x00", b"\x00\x00\x3f\x00", b"\x00\x00\x00\x3f")
+        code = "I"
+    else:
+        group = (b"\x3f\x00", b"\x00\x00", b"\x00\x3f")
+        code = "H"
+    high, middle, low = (int.from_bytes(g * count, "big") for g in group)
+    return high, middle, low, struct.Struct(f">{count}{code}").unpack
 
 
 def encode_timestamp(timestamp_ms: int) -> bytes:
@@ -628,7 +671,7 @@ def decode_scan(reply: Reply) -> ScanReply:
     if data_lines and len(data_lines[-1]) > DATA_LINE_CHARS:
         raise DecodeError("scan data line longer than 64 characters", reason="malformed")
     width = 3 if command[1] == "D" else 2
-    ranges = decode_values(b"".join(data_lines), width)
+    ranges = _decode_block(b"".join(data_lines), width)
     expected = expected_value_count(start_step, end_step, cluster_count)
     if len(ranges) != expected:
         raise DecodeError(
@@ -643,7 +686,7 @@ def decode_scan(reply: Reply) -> ScanReply:
         remaining_scans=remaining,
         tag=echo[fixed:].decode("ascii"),
         timestamp_ms=timestamp_ms,
-        ranges_mm=tuple(ranges),
+        ranges_mm=ranges,
     )
 
 
