@@ -44,7 +44,7 @@ import re
 import struct
 import typing
 import zlib
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from functools import partial
 from typing import TypeVar
 
@@ -80,8 +80,6 @@ _CAMERA = struct.Struct("<BHHI")
 _IMAGE_FORMATS = {"jpeg": 1}
 _IMAGE_FORMAT_NAMES = {code: name for name, code in _IMAGE_FORMATS.items()}
 _MM = 1000.0
-_MM_CLIP = 65535.5
-"""Millimetres from which a range rounds beyond a u16 (and is clipped to 65535)."""
 
 
 def encode(msg: Message) -> bytes:
@@ -294,16 +292,19 @@ def _read_head(raw: bytes, kind: int) -> tuple[dict[str, object], int]:
 
 def _encode_scan(msg: LaserScan, envelope: _Envelope) -> bytes:
     ranges = msg.ranges_m
-    if ranges and (min(ranges) < 0.0 or max(ranges) * _MM >= _MM_CLIP):
-        millimetres: Iterable[int] = [min(65535, max(0, round(r * _MM))) for r in ranges]
-    else:
-        # Every range rounds into 0..65535 (the product is monotonic in the range): the same
-        # numbers without clipping each, and without a Python frame per beam.
-        millimetres = map(round, map(_MM.__mul__, ranges))
     o = msg.odom_pose
     body = _SCAN.pack(msg.angle_min_rad, msg.angle_increment_rad, msg.range_min_m,
                       msg.range_max_m, msg.scan_time_s, o.x_m, o.y_m, o.yaw_rad, len(ranges))
-    return _head(_KIND_SCAN, envelope) + body + struct.pack(f"<{len(ranges)}H", *millimetres)
+    u16s = f"<{len(ranges)}H"
+    try:
+        # Usually every range rounds into 0..65535: round each (``float.__round__`` is
+        # ``round`` of a float without its method lookup), without a Python frame per beam,
+        # and let ``struct`` refuse a scan where one does not fit.
+        millimetres = struct.pack(u16s, *map(float.__round__, map(_MM.__mul__, ranges)))
+    except (struct.error, TypeError, ValueError, OverflowError):
+        # A range beyond the u16 (clipped), or one that is no float: each beam on its own.
+        millimetres = struct.pack(u16s, *[min(65535, max(0, round(r * _MM))) for r in ranges])
+    return _head(_KIND_SCAN, envelope) + body + millimetres
 
 
 def _decode_scan(raw: bytes) -> LaserScan:

@@ -53,3 +53,14 @@ def test_ranges_a_model_cannot_hold_are_clipped_or_refused_the_same() -> None:
     assert _wire_millimetres(negative) == [0, 0, 1000]
     with pytest.raises((ProtocolError, OverflowError)):
         encode(base.model_copy(update={"ranges_m": (1.0, float("inf"))}))
+
+
+def test_ranges_that_are_not_floats_or_not_numbers_take_the_per_beam_formula() -> None:
+    """An int range (built without validation) is encoded as its float; a NaN is refused
+    with the per-beam formula's own error, wherever it sits in the scan."""
+    base = _scan((1.0, 2.0))
+    assert _wire_millimetres(base.model_copy(update={"ranges_m": (1, 2.5, 65536)})) == [
+        1000, 2500, 65535]
+    for ranges in ((float("nan"), 1.0), (1.0, float("nan")), (70.0, float("nan"))):
+        with pytest.raises(ValueError, match="NaN"):
+            encode(base.model_copy(update={"ranges_m": ranges}))
