@@ -190,6 +190,8 @@ class LeaderRole:
             max_omega_radps=settings.geometry.max_omega_radps, decel_mps2=settings.safety.decel_mps2,
         )
         self._beams = BeamTable()
+        self._nearest: tuple[UrgScan | None, float | None] = (None, None)
+        """The scan :meth:`_nearest_ahead` last searched, and what it found."""
         self._urg: UrgDriver | None = None
         self._latest_scan: UrgScan | None = None
         self._scan_mono_ns: int | None = None
@@ -385,13 +387,24 @@ class LeaderRole:
         if scan is None or v_mps <= 0.0:
             return False
         s = self.settings
-        radius = s.geometry.radius_m
         stop_m = v_mps * v_mps / (2.0 * s.safety.decel_mps2) + s.leader.obstacle_margin_m
-        beams = self._beams.get(scan.angle_min_rad, scan.angle_increment_rad, len(scan.ranges_m))
-        hit = obstacle_ahead(scan.ranges_m, beams, mount_x_m=s.lidar.mount_x_m,
-                             half_width_m=radius + s.leader.corridor_margin_m,
-                             reach_m=radius + stop_m, range_min_m=scan.range_min_m)
-        return hit is not None
+        nearest = self._nearest_ahead(scan)
+        # The nearest return in the corridor at any distance is inside the reach exactly when
+        # obstacle_ahead finds one there: the loop runs twice per scan, the search once.
+        return nearest is not None and nearest <= s.geometry.radius_m + stop_m
+
+    def _nearest_ahead(self, scan: UrgScan) -> float | None:
+        """:func:`obstacle_ahead` of ``scan`` without a reach, once per scan (loop thread)."""
+        if self._nearest[0] is not scan:
+            s = self.settings
+            beams = self._beams.get(scan.angle_min_rad, scan.angle_increment_rad,
+                                    len(scan.ranges_m))
+            nearest = obstacle_ahead(
+                scan.ranges_m, beams, mount_x_m=s.lidar.mount_x_m,
+                half_width_m=s.geometry.radius_m + s.leader.corridor_margin_m,
+                reach_m=math.inf, range_min_m=scan.range_min_m)
+            self._nearest = (scan, nearest)
+        return self._nearest[1]
 
     def command(self, pose: Pose2D, *, now_mono_ns: int) -> tuple[float, float]:
         """The (v, ω) the leader wants this tick (before the safety supervisor's scaling)."""

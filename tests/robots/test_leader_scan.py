@@ -16,6 +16,7 @@ from convoy_runtime.engine.control.pursuit import PathTracker
 from convoy_runtime.tools.sim.virtual_urg import VirtualUrg, VirtualUrgServer, square_room_ranges
 from protocols.keys import robot_key
 from protocols.messages import LaserScan, Pose2D, VelocityCommand
+from robots import leader as leader_module
 from robots.leader import CorrectionBlender, LeaderRole, obstacle_ahead
 from tests.conftest import wait_until
 
@@ -192,6 +193,38 @@ def test_a_leader_blocked_before_it_moved_counts_and_says_so() -> None:
     leader._latest_scan = _Scan(tuple(far), a_min, inc)
     assert leader.command(Pose2D(), now_mono_ns=now)[0] == pytest.approx(0.2)
     assert not leader.obstacle_blocked
+
+
+def test_the_obstacle_check_searches_each_scan_once_and_decides_as_obstacle_ahead(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    s = _settings()
+    leader = LeaderRole(s, MemoryBus("r0", MemoryNetwork()))
+    searches: list[float] = []
+
+    def counted(*args: object, **kwargs: float) -> float | None:
+        searches.append(kwargs["reach_m"])
+        return obstacle_ahead(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(leader_module, "obstacle_ahead", counted)
+    half_width = s.geometry.radius_m + s.leader.corridor_margin_m
+    decisions = set()
+    for wall_m in (0.05, 0.12, 0.15, 0.2, 0.24, 0.3, 0.5, 1.0, 3.0):
+        ranges, a_min, inc = _ranges_with_wall_ahead(wall_m)
+        scan = _Scan(tuple(ranges), a_min, inc)
+        leader._latest_scan = scan
+        beams = [(math.cos(a_min + i * inc), math.sin(a_min + i * inc))
+                 for i in range(len(ranges))]
+        for v in (0.05, 0.1, 0.2, 0.3, 0.5, 0.8):
+            reach = s.geometry.radius_m + v * v / (2.0 * s.safety.decel_mps2) + \
+                s.leader.obstacle_margin_m
+            expected = obstacle_ahead(ranges, beams, mount_x_m=s.lidar.mount_x_m,
+                                      half_width_m=half_width, reach_m=reach) is not None
+            assert leader._obstacle_limit(v) == expected, (wall_m, v)
+            decisions.add(expected)
+    # One search per scan, whatever the number of ticks and speeds that read it.
+    assert len(searches) == 9
+    assert decisions == {True, False}
 
 
 def test_path_tracker_drives_a_unicycle_to_the_end_of_the_path() -> None:
