@@ -32,12 +32,15 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import select
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import serial
+from serial.urlhandler.protocol_socket import Serial as SocketPort
 
 from convoy_runtime.engine.errors import DeviceError
 from protocols import scip
@@ -238,6 +241,7 @@ class UrgDriver:
         self._clock_probes = clock_probes
         self._scanner_clock: ScannerClock | None = None
         self._port: serial.SerialBase | None = None
+        self._fd: int | None = None
         self._buffer = bytearray()
         self._version: dict[str, str] = {}
         self._params: scip.SensorParameters | None = None
@@ -384,6 +388,7 @@ class UrgDriver:
         except (serial.SerialException, OSError, ValueError) as exc:
             raise DeviceError(f"cannot open URG on {self._url}: {exc}") from exc
         self._port = port
+        self._fd = _descriptor(port)
         self._buffer.clear()
         try:
             # A URG booting in SCIP 1.1 switches here; one already in 2.0 refuses it, harmlessly.
@@ -470,6 +475,7 @@ class UrgDriver:
 
     def _close_port(self) -> None:
         port, self._port = self._port, None
+        self._fd = None
         if port is not None:
             try:
                 port.close()
@@ -477,11 +483,30 @@ class UrgDriver:
                 _log.debug("URG on %s: error closing port: %s", self._url, exc)
 
     def _read(self) -> bytes:
-        assert self._port is not None
+        """What the port has, waiting up to ``read_timeout_s`` for the first byte (b"": none).
+
+        A tty or a ``socket://`` port is read on its descriptor: ``select`` until bytes
+        arrive, then all there are with one ``os.read``. pyserial's ``read`` of a chunk waits
+        out the whole timeout whenever fewer bytes come (a scan is about 2 KB), selecting
+        again each time some arrive. Readable with nothing to read is a vanished device.
+        """
+        port = self._port
+        assert port is not None
+        fd = self._fd
         try:
-            return bytes(self._port.read(_READ_CHUNK_BYTES))
-        except (serial.SerialException, OSError) as exc:
+            if fd is None:
+                return bytes(port.read(_READ_CHUNK_BYTES))
+            if not select.select((fd,), (), (), self._read_timeout_s)[0]:
+                return b""
+            data = os.read(fd, _READ_CHUNK_BYTES)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except (serial.SerialException, OSError, ValueError) as exc:
             raise DeviceError(f"URG on {self._url}: read failed: {exc}") from exc
+        if not data:
+            raise DeviceError(f"URG on {self._url}: read failed: the port reports data but "
+                              "returned none (device disconnected or connection closed?)")
+        return data
 
     def _write(self, data: bytes) -> None:
         if self._port is None:
@@ -644,3 +669,20 @@ class UrgDriver:
                 with self._lock:
                     self._counters.callback_errors += 1
                 _log.exception("URG on_scan callback failed")
+
+
+_RAW_PORT_TYPES = (serial.Serial, SocketPort)
+"""Ports whose descriptor carries the line's bytes unchanged."""
+
+
+def _descriptor(port: serial.SerialBase) -> int | None:
+    """The descriptor :meth:`UrgDriver._read` reads itself: a tty's or a ``socket://``
+    port's; None for any other port (``loop://``, or ``spy://`` and the like, whose own
+    ``read`` must see every byte)."""
+    if type(port) not in _RAW_PORT_TYPES:
+        return None
+    try:
+        fd = port.fileno()
+    except (serial.SerialException, OSError, ValueError):
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None

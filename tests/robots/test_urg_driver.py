@@ -70,6 +70,23 @@ def test_open_reads_version_and_parameters(server: VirtualUrgServer) -> None:
         driver.close()
 
 
+def test_a_read_returns_what_has_arrived_without_waiting_out_its_timeout(
+    server: VirtualUrgServer,
+) -> None:
+    # The handshake is seven short replies (and ten TM1): a read that waited for a full chunk
+    # until read_timeout_s would take at least 7 s here, one that returns the bytes there are,
+    # a few milliseconds a reply. The margin is for a loaded machine.
+    driver = _driver(server.url, read_timeout_s=1.0)
+    started = time.monotonic()
+    try:
+        driver.open()
+        assert time.monotonic() - started < 3.0
+        driver.start()
+        assert driver.wait_for_scan(timeout_s=WAIT_S) is not None
+    finally:
+        driver.close()
+
+
 def test_parameters_before_open_raise() -> None:
     with pytest.raises(DeviceError):
         _ = UrgDriver("loop://").parameters
