@@ -219,7 +219,9 @@ class UrgDriver:
             timeout_scans: reconnect when no scan arrives for this many scan periods.
             reply_timeout_s: how long to wait for the reply to a command (s).
             reconnect_delay_s: pause between reconnection attempts (s).
-            read_timeout_s: longest a single port read blocks (s); bounds stop latency.
+            read_timeout_s: longest a single read blocks (s) on a port without a descriptor
+                (``loop://``, ``spy://``); a tty or socket is waited on until its next bytes,
+                and :meth:`stop` wakes that wait.
             on_scan: called on the reader thread with every scan; keep it short.
             clock_ns: host clock stamping the scans (ns).
             clock_probes: ``TM1`` readings of the sensor's timer per connection (0: do not use
@@ -242,6 +244,8 @@ class UrgDriver:
         self._scanner_clock: ScannerClock | None = None
         self._port: serial.SerialBase | None = None
         self._fd: int | None = None
+        self._wake_r: int | None = None
+        self._wake_w: int | None = None
         self._buffer = bytearray()
         self._version: dict[str, str] = {}
         self._params: scip.SensorParameters | None = None
@@ -342,17 +346,23 @@ class UrgDriver:
             self._close_port()
             raise
         self._stop.clear()
+        # stop() writes to this pipe: the reader, waiting on the port's descriptor for the next
+        # scan, then wakes at once instead of polling the stop flag.
+        self._wake_r, self._wake_w = os.pipe()
         self._thread = threading.Thread(target=self._run, name="urg-reader", daemon=True)
         self._thread.start()
 
     def stop(self, *, timeout_s: float = 2.0) -> None:
         """Stop the reader thread and the sensor's stream (``QT``); the port stays open."""
         self._stop.set()
+        if self._wake_w is not None:
+            os.write(self._wake_w, b"x")
         if self._thread is not None:
             self._thread.join(timeout=timeout_s)
             if self._thread.is_alive():
                 raise DeviceError(f"URG reader on {self._url} did not stop within {timeout_s} s")
             self._thread = None
+        self._close_wake_pipe()
         if self._port is not None:
             try:
                 self._transact(scip.build_qt(), timeout_s=min(self._reply_timeout_s, 0.5))
@@ -473,6 +483,13 @@ class UrgDriver:
             raise DeviceError(f"URG on {self._url} refused MD: {reply.status} ({meaning})")
         self._last_scan_s = time.monotonic()
 
+    def _close_wake_pipe(self) -> None:
+        wake_r, wake_w = self._wake_r, self._wake_w
+        self._wake_r = self._wake_w = None
+        for fd in (wake_r, wake_w):
+            if fd is not None:
+                os.close(fd)
+
     def _close_port(self) -> None:
         port, self._port = self._port, None
         self._fd = None
@@ -482,13 +499,15 @@ class UrgDriver:
             except (serial.SerialException, OSError) as exc:
                 _log.debug("URG on %s: error closing port: %s", self._url, exc)
 
-    def _read(self) -> bytes:
-        """What the port has, waiting up to ``read_timeout_s`` for the first byte (b"": none).
+    def _read(self, wait_s: float) -> bytes:
+        """What the port has, waiting up to ``wait_s`` for the first byte (b"": none).
 
         A tty or a ``socket://`` port is read on its descriptor: ``select`` until bytes
-        arrive, then all there are with one ``os.read``. pyserial's ``read`` of a chunk waits
-        out the whole timeout whenever fewer bytes come (a scan is about 2 KB), selecting
-        again each time some arrive. Readable with nothing to read is a vanished device.
+        arrive (or :meth:`stop` writes to the wake pipe), then all there are with one
+        ``os.read``; so the reader wakes once a scan, not once a ``read_timeout_s``. pyserial's
+        ``read`` of a chunk waits out the whole timeout whenever fewer bytes come (a scan is
+        about 2 KB); it still reads the ports without a descriptor, each read bounded by
+        ``read_timeout_s``. Readable with nothing to read is a vanished device.
         """
         port = self._port
         assert port is not None
@@ -496,7 +515,10 @@ class UrgDriver:
         try:
             if fd is None:
                 return bytes(port.read(_READ_CHUNK_BYTES))
-            if not select.select((fd,), (), (), self._read_timeout_s)[0]:
+            wake = self._wake_r
+            ready = select.select((fd,) if wake is None else (fd, wake), (), (),
+                                  max(0.0, wait_s))[0]
+            if fd not in ready:
                 return b""
             data = os.read(fd, _READ_CHUNK_BYTES)
         except (BlockingIOError, InterruptedError):
@@ -538,7 +560,7 @@ class UrgDriver:
         while time.monotonic() < deadline:
             if in_reader and self._stop.is_set():
                 raise DeviceError(f"URG on {self._url}: stopping")
-            self._buffer += self._read()
+            self._buffer += self._read(deadline - time.monotonic())
             while (end := scip.find_reply_end(self._buffer)) >= 0:
                 frame = bytes(self._buffer[:end])
                 del self._buffer[:end]
@@ -560,8 +582,10 @@ class UrgDriver:
             if self._port is None:
                 self._reconnect()
                 continue
+            timeout_s = self._timeout_scans * self.parameters.scan_period_s
             try:
-                data = self._read()
+                # Until the next scan, or until it is late enough to reconnect.
+                data = self._read(self._last_scan_s + timeout_s - time.monotonic() + 0.001)
             except DeviceError as exc:
                 _log.warning("%s; reconnecting", exc)
                 with self._lock:
@@ -571,7 +595,6 @@ class UrgDriver:
             if data:
                 self._buffer += data
                 self._drain_frames()
-            timeout_s = self._timeout_scans * self.parameters.scan_period_s
             if time.monotonic() - self._last_scan_s > timeout_s:
                 _log.warning("URG on %s: no scan for %.2f s; reconnecting", self._url, timeout_s)
                 with self._lock:

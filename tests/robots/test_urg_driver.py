@@ -13,6 +13,7 @@ import pytest
 from convoy_runtime.engine.errors import DeviceError
 from convoy_runtime.tools.sim.virtual_urg import VirtualUrg, VirtualUrgServer, square_room_ranges
 from protocols import scip
+from robots import urg as urg_module
 from robots.urg import NO_RETURN_M, UrgDriver, UrgScan
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
@@ -85,6 +86,32 @@ def test_a_read_returns_what_has_arrived_without_waiting_out_its_timeout(
         assert driver.wait_for_scan(timeout_s=WAIT_S) is not None
     finally:
         driver.close()
+
+
+def test_the_reader_wakes_for_the_scans_not_for_its_read_timeout(
+    server: VirtualUrgServer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A reader that woke every read_timeout_s (5 ms here) would wait 200 times a second; it
+    # waits on the socket until a scan's bytes are there (once or twice a scan, 10 a second).
+    waits: list[float] = []
+    real_select = urg_module.select.select
+
+    def counted(*args: object) -> object:
+        waits.append(time.monotonic())
+        return real_select(*args)  # type: ignore[arg-type]
+
+    with _driver(server.url, read_timeout_s=0.005) as driver:
+        first = driver.wait_for_scan(timeout_s=WAIT_S)
+        assert first is not None
+        monkeypatch.setattr(urg_module.select, "select", counted)
+        time.sleep(1.0)
+        monkeypatch.undo()
+        scans = driver.stats().scans_ok - first.seq
+        started = time.monotonic()
+    # close() wakes the reader at once: no read timeout to wait out.
+    assert time.monotonic() - started < 1.0
+    assert scans >= 3
+    assert len(waits) <= 3 * scans + 5, (len(waits), scans)
 
 
 def test_parameters_before_open_raise() -> None:
