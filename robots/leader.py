@@ -155,6 +155,18 @@ def obstacle_ahead(ranges_m: Sequence[float], beams: Sequence[tuple[float, float
     return nearest
 
 
+def _finite_or_zero(ranges_m: tuple[float, ...]) -> tuple[float, ...]:
+    """``ranges_m`` with each non-finite range (no return) as 0.0, the wire's "no return".
+
+    The sum of the ranges is finite only if every range is, so a scan with no return to
+    replace is handed on as it is (a sum that overflows takes the per-range path, which
+    leaves finite ranges alone).
+    """
+    if math.isfinite(sum(ranges_m)):
+        return ranges_m
+    return tuple(r if math.isfinite(r) else 0.0 for r in ranges_m)
+
+
 class LeaderRole:
     """Produces the leader's (v, ω) each tick; runs its scanner; smooths its map correction.
 
@@ -278,7 +290,7 @@ class LeaderRole:
                 angle_min_rad=scan.angle_min_rad, angle_increment_rad=scan.angle_increment_rad,
                 range_min_m=scan.range_min_m, range_max_m=scan.range_max_m,
                 scan_time_s=scan.scan_period_s,
-                ranges_m=tuple(r if math.isfinite(r) else 0.0 for r in scan.ranges_m),
+                ranges_m=_finite_or_zero(scan.ranges_m),
                 odom_pose=Pose2D(x_m=x, y_m=y, yaw_rad=yaw),
                 stamp_ns=max(0, wall_ns), seq=scan.seq % 2**32, sender=self.settings.robot_id,
             )

@@ -54,6 +54,7 @@ _log = logging.getLogger(__name__)
 NO_RETURN_M = math.inf
 
 _READ_CHUNK_BYTES = 4096
+_M_PER_MM = 0.001
 #: A full 682-step MD reply is ~2.2 kB; anything this long without a blank line is garbage.
 _MAX_PENDING_BYTES = 16384
 
@@ -659,7 +660,12 @@ class UrgDriver:
     def _publish(self, decoded: scip.ScanReply) -> None:
         params = self.parameters
         min_mm = max(params.min_range_mm, scip.MIN_VALID_RANGE_MM)
-        ranges_m = tuple(NO_RETURN_M if r < min_mm else r * 0.001 for r in decoded.ranges_mm)
+        readings = decoded.ranges_mm
+        if readings and min(readings) >= min_mm:
+            # No error code in the scan: every reading in metres, without a frame per beam.
+            ranges_m = tuple(map(_M_PER_MM.__rmul__, readings))
+        else:
+            ranges_m = tuple(NO_RETURN_M if r < min_mm else r * _M_PER_MM for r in readings)
         cluster = max(decoded.cluster_count, 1)
         # A clustered reading stands for the middle of its group of steps.
         first_step = decoded.start_step + (cluster - 1) / 2.0

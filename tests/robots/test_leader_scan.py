@@ -227,6 +227,16 @@ def test_the_obstacle_check_searches_each_scan_once_and_decides_as_obstacle_ahea
     assert decisions == {True, False}
 
 
+@pytest.mark.parametrize("ranges", [
+    (), (1.0, 2.5, 0.02), (1.0, math.inf, 2.0), (-math.inf, 1.0), (math.nan, 3.0),
+    (1e308, 1e308, 0.5), (math.inf,) * 682, tuple(0.02 + i * 0.008 for i in range(682)),
+])
+def test_streamed_ranges_carry_zero_for_every_non_finite_range(ranges: tuple[float, ...]) -> None:
+    out = leader_module._finite_or_zero(ranges)
+    assert type(out) is tuple
+    assert out == tuple(r if math.isfinite(r) else 0.0 for r in ranges)
+
+
 def test_path_tracker_drives_a_unicycle_to_the_end_of_the_path() -> None:
     tracker = PathTracker(lookahead_m=0.35, cruise_mps=0.2, max_omega_radps=2.0, decel_mps2=0.5)
     tracker.set_path([(0.0, 0.0), (2.0, 0.0), (2.0, 1.5)])

@@ -114,6 +114,22 @@ def test_the_reader_wakes_for_the_scans_not_for_its_read_timeout(
     assert len(waits) <= 3 * scans + 5, (len(waits), scans)
 
 
+@pytest.mark.parametrize("readings", [
+    tuple(20 + (i * 37) % 5580 for i in range(682)),  # no error code
+    tuple(i % 25 if i % 7 == 0 else 20 + i * 8 for i in range(682)),  # error codes among them
+    (0,), (19, 20, 21), ((1 << 18) - 1, 5600),
+])
+def test_readings_become_metres_and_error_codes_no_return(readings: tuple[int, ...]) -> None:
+    driver = UrgDriver("loop://")
+    driver._params = scip.DEFAULT_PARAMETERS
+    driver._publish(scip.ScanReply(command="MD", start_step=44, end_step=44 + len(readings) - 1,
+                                   cluster_count=1, scan_interval=0, remaining_scans=0, tag="",
+                                   timestamp_ms=0, ranges_mm=readings))
+    scan = driver.latest_scan()
+    assert scan is not None
+    assert scan.ranges_m == tuple(NO_RETURN_M if r < 20 else r * 0.001 for r in readings)
+
+
 def test_parameters_before_open_raise() -> None:
     with pytest.raises(DeviceError):
         _ = UrgDriver("loop://").parameters
