@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import itertools
 import math
+import select
 import socket
 import time
+import types
 from collections.abc import Callable, Iterator
 
 import pytest
@@ -94,7 +96,7 @@ def test_the_reader_wakes_for_the_scans_not_for_its_read_timeout(
     # A reader that woke every read_timeout_s (5 ms here) would wait 200 times a second; it
     # waits on the socket until a scan's bytes are there (once or twice a scan, 10 a second).
     waits: list[float] = []
-    real_select = urg_module.select.select
+    real_select = select.select
 
     def counted(*args: object) -> object:
         waits.append(time.monotonic())
@@ -103,7 +105,8 @@ def test_the_reader_wakes_for_the_scans_not_for_its_read_timeout(
     with _driver(server.url, read_timeout_s=0.005) as driver:
         first = driver.wait_for_scan(timeout_s=WAIT_S)
         assert first is not None
-        monkeypatch.setattr(urg_module.select, "select", counted)
+        # Only the driver's own name for the module: other threads' waits are not counted.
+        monkeypatch.setattr(urg_module, "select", types.SimpleNamespace(select=counted))
         time.sleep(1.0)
         monkeypatch.undo()
         scans = driver.stats().scans_ok - first.seq
