@@ -32,12 +32,15 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import select
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import serial
+from serial.urlhandler.protocol_socket import Serial as SocketPort
 
 from convoy_runtime.engine.errors import DeviceError
 from protocols import scip
@@ -51,6 +54,7 @@ _log = logging.getLogger(__name__)
 NO_RETURN_M = math.inf
 
 _READ_CHUNK_BYTES = 4096
+_M_PER_MM = 0.001
 #: A full 682-step MD reply is ~2.2 kB; anything this long without a blank line is garbage.
 _MAX_PENDING_BYTES = 16384
 
@@ -216,7 +220,9 @@ class UrgDriver:
             timeout_scans: reconnect when no scan arrives for this many scan periods.
             reply_timeout_s: how long to wait for the reply to a command (s).
             reconnect_delay_s: pause between reconnection attempts (s).
-            read_timeout_s: longest a single port read blocks (s); bounds stop latency.
+            read_timeout_s: longest a single read blocks (s) on a port without a descriptor
+                (``loop://``, ``spy://``); a tty or socket is waited on until its next bytes,
+                and :meth:`stop` wakes that wait.
             on_scan: called on the reader thread with every scan; keep it short.
             clock_ns: host clock stamping the scans (ns).
             clock_probes: ``TM1`` readings of the sensor's timer per connection (0: do not use
@@ -238,6 +244,9 @@ class UrgDriver:
         self._clock_probes = clock_probes
         self._scanner_clock: ScannerClock | None = None
         self._port: serial.SerialBase | None = None
+        self._fd: int | None = None
+        self._wake_r: int | None = None
+        self._wake_w: int | None = None
         self._buffer = bytearray()
         self._version: dict[str, str] = {}
         self._params: scip.SensorParameters | None = None
@@ -338,17 +347,23 @@ class UrgDriver:
             self._close_port()
             raise
         self._stop.clear()
+        # stop() writes to this pipe: the reader, waiting on the port's descriptor for the next
+        # scan, then wakes at once instead of polling the stop flag.
+        self._wake_r, self._wake_w = os.pipe()
         self._thread = threading.Thread(target=self._run, name="urg-reader", daemon=True)
         self._thread.start()
 
     def stop(self, *, timeout_s: float = 2.0) -> None:
         """Stop the reader thread and the sensor's stream (``QT``); the port stays open."""
         self._stop.set()
+        if self._wake_w is not None:
+            os.write(self._wake_w, b"x")
         if self._thread is not None:
             self._thread.join(timeout=timeout_s)
             if self._thread.is_alive():
                 raise DeviceError(f"URG reader on {self._url} did not stop within {timeout_s} s")
             self._thread = None
+        self._close_wake_pipe()
         if self._port is not None:
             try:
                 self._transact(scip.build_qt(), timeout_s=min(self._reply_timeout_s, 0.5))
@@ -384,6 +399,7 @@ class UrgDriver:
         except (serial.SerialException, OSError, ValueError) as exc:
             raise DeviceError(f"cannot open URG on {self._url}: {exc}") from exc
         self._port = port
+        self._fd = _descriptor(port)
         self._buffer.clear()
         try:
             # A URG booting in SCIP 1.1 switches here; one already in 2.0 refuses it, harmlessly.
@@ -468,20 +484,52 @@ class UrgDriver:
             raise DeviceError(f"URG on {self._url} refused MD: {reply.status} ({meaning})")
         self._last_scan_s = time.monotonic()
 
+    def _close_wake_pipe(self) -> None:
+        wake_r, wake_w = self._wake_r, self._wake_w
+        self._wake_r = self._wake_w = None
+        for fd in (wake_r, wake_w):
+            if fd is not None:
+                os.close(fd)
+
     def _close_port(self) -> None:
         port, self._port = self._port, None
+        self._fd = None
         if port is not None:
             try:
                 port.close()
             except (serial.SerialException, OSError) as exc:
                 _log.debug("URG on %s: error closing port: %s", self._url, exc)
 
-    def _read(self) -> bytes:
-        assert self._port is not None
+    def _read(self, wait_s: float) -> bytes:
+        """What the port has, waiting up to ``wait_s`` for the first byte (b"": none).
+
+        A tty or a ``socket://`` port is read on its descriptor: ``select`` until bytes
+        arrive (or :meth:`stop` writes to the wake pipe), then all there are with one
+        ``os.read``; so the reader wakes once a scan, not once a ``read_timeout_s``. pyserial's
+        ``read`` of a chunk waits out the whole timeout whenever fewer bytes come (a scan is
+        about 2 KB); it still reads the ports without a descriptor, each read bounded by
+        ``read_timeout_s``. Readable with nothing to read is a vanished device.
+        """
+        port = self._port
+        assert port is not None
+        fd = self._fd
         try:
-            return bytes(self._port.read(_READ_CHUNK_BYTES))
-        except (serial.SerialException, OSError) as exc:
+            if fd is None:
+                return bytes(port.read(_READ_CHUNK_BYTES))
+            wake = self._wake_r
+            ready = select.select((fd,) if wake is None else (fd, wake), (), (),
+                                  max(0.0, wait_s))[0]
+            if fd not in ready:
+                return b""
+            data = os.read(fd, _READ_CHUNK_BYTES)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except (serial.SerialException, OSError, ValueError) as exc:
             raise DeviceError(f"URG on {self._url}: read failed: {exc}") from exc
+        if not data:
+            raise DeviceError(f"URG on {self._url}: read failed: the port reports data but "
+                              "returned none (device disconnected or connection closed?)")
+        return data
 
     def _write(self, data: bytes) -> None:
         if self._port is None:
@@ -513,7 +561,7 @@ class UrgDriver:
         while time.monotonic() < deadline:
             if in_reader and self._stop.is_set():
                 raise DeviceError(f"URG on {self._url}: stopping")
-            self._buffer += self._read()
+            self._buffer += self._read(deadline - time.monotonic())
             while (end := scip.find_reply_end(self._buffer)) >= 0:
                 frame = bytes(self._buffer[:end])
                 del self._buffer[:end]
@@ -535,8 +583,10 @@ class UrgDriver:
             if self._port is None:
                 self._reconnect()
                 continue
+            timeout_s = self._timeout_scans * self.parameters.scan_period_s
             try:
-                data = self._read()
+                # Until the next scan, or until it is late enough to reconnect.
+                data = self._read(self._last_scan_s + timeout_s - time.monotonic() + 0.001)
             except DeviceError as exc:
                 _log.warning("%s; reconnecting", exc)
                 with self._lock:
@@ -546,7 +596,6 @@ class UrgDriver:
             if data:
                 self._buffer += data
                 self._drain_frames()
-            timeout_s = self._timeout_scans * self.parameters.scan_period_s
             if time.monotonic() - self._last_scan_s > timeout_s:
                 _log.warning("URG on %s: no scan for %.2f s; reconnecting", self._url, timeout_s)
                 with self._lock:
@@ -611,7 +660,12 @@ class UrgDriver:
     def _publish(self, decoded: scip.ScanReply) -> None:
         params = self.parameters
         min_mm = max(params.min_range_mm, scip.MIN_VALID_RANGE_MM)
-        ranges_m = tuple(NO_RETURN_M if r < min_mm else r * 0.001 for r in decoded.ranges_mm)
+        readings = decoded.ranges_mm
+        if readings and min(readings) >= min_mm:
+            # No error code in the scan: every reading in metres, without a frame per beam.
+            ranges_m = tuple(map(_M_PER_MM.__rmul__, readings))
+        else:
+            ranges_m = tuple(NO_RETURN_M if r < min_mm else r * _M_PER_MM for r in readings)
         cluster = max(decoded.cluster_count, 1)
         # A clustered reading stands for the middle of its group of steps.
         first_step = decoded.start_step + (cluster - 1) / 2.0
@@ -644,3 +698,20 @@ class UrgDriver:
                 with self._lock:
                     self._counters.callback_errors += 1
                 _log.exception("URG on_scan callback failed")
+
+
+_RAW_PORT_TYPES = (serial.Serial, SocketPort)
+"""Ports whose descriptor carries the line's bytes unchanged."""
+
+
+def _descriptor(port: serial.SerialBase) -> int | None:
+    """The descriptor :meth:`UrgDriver._read` reads itself: a tty's or a ``socket://``
+    port's; None for any other port (``loop://``, or ``spy://`` and the like, whose own
+    ``read`` must see every byte)."""
+    if type(port) not in _RAW_PORT_TYPES:
+        return None
+    try:
+        fd = port.fileno()
+    except (serial.SerialException, OSError, ValueError):
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import itertools
 import math
+import select
 import socket
 import time
+import types
 from collections.abc import Callable, Iterator
 
 import pytest
@@ -13,6 +15,7 @@ import pytest
 from convoy_runtime.engine.errors import DeviceError
 from convoy_runtime.tools.sim.virtual_urg import VirtualUrg, VirtualUrgServer, square_room_ranges
 from protocols import scip
+from robots import urg as urg_module
 from robots.urg import NO_RETURN_M, UrgDriver, UrgScan
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
@@ -68,6 +71,66 @@ def test_open_reads_version_and_parameters(server: VirtualUrgServer) -> None:
         assert params.max_range_mm == 5600
     finally:
         driver.close()
+
+
+def test_a_read_returns_what_has_arrived_without_waiting_out_its_timeout(
+    server: VirtualUrgServer,
+) -> None:
+    # The handshake is seven short replies (and ten TM1): a read that waited for a full chunk
+    # until read_timeout_s would take at least 7 s here, one that returns the bytes there are,
+    # a few milliseconds a reply. The margin is for a loaded machine.
+    driver = _driver(server.url, read_timeout_s=1.0)
+    started = time.monotonic()
+    try:
+        driver.open()
+        assert time.monotonic() - started < 3.0
+        driver.start()
+        assert driver.wait_for_scan(timeout_s=WAIT_S) is not None
+    finally:
+        driver.close()
+
+
+def test_the_reader_wakes_for_the_scans_not_for_its_read_timeout(
+    server: VirtualUrgServer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A reader that woke every read_timeout_s (5 ms here) would wait 200 times a second; it
+    # waits on the socket until a scan's bytes are there (once or twice a scan, 10 a second).
+    waits: list[float] = []
+    real_select = select.select
+
+    def counted(*args: object) -> object:
+        waits.append(time.monotonic())
+        return real_select(*args)  # type: ignore[arg-type]
+
+    with _driver(server.url, read_timeout_s=0.005) as driver:
+        first = driver.wait_for_scan(timeout_s=WAIT_S)
+        assert first is not None
+        # Only the driver's own name for the module: other threads' waits are not counted.
+        monkeypatch.setattr(urg_module, "select", types.SimpleNamespace(select=counted))
+        time.sleep(1.0)
+        monkeypatch.undo()
+        scans = driver.stats().scans_ok - first.seq
+        started = time.monotonic()
+    # close() wakes the reader at once: no read timeout to wait out.
+    assert time.monotonic() - started < 1.0
+    assert scans >= 3
+    assert len(waits) <= 3 * scans + 5, (len(waits), scans)
+
+
+@pytest.mark.parametrize("readings", [
+    tuple(20 + (i * 37) % 5580 for i in range(682)),  # no error code
+    tuple(i % 25 if i % 7 == 0 else 20 + i * 8 for i in range(682)),  # error codes among them
+    (0,), (19, 20, 21), ((1 << 18) - 1, 5600),
+])
+def test_readings_become_metres_and_error_codes_no_return(readings: tuple[int, ...]) -> None:
+    driver = UrgDriver("loop://")
+    driver._params = scip.DEFAULT_PARAMETERS
+    driver._publish(scip.ScanReply(command="MD", start_step=44, end_step=44 + len(readings) - 1,
+                                   cluster_count=1, scan_interval=0, remaining_scans=0, tag="",
+                                   timestamp_ms=0, ranges_mm=readings))
+    scan = driver.latest_scan()
+    assert scan is not None
+    assert scan.ranges_m == tuple(NO_RETURN_M if r < 20 else r * 0.001 for r in readings)
 
 
 def test_parameters_before_open_raise() -> None:
