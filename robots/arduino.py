@@ -37,7 +37,6 @@ from types import TracebackType
 from typing import Any
 
 import serial
-from serial.urlhandler.protocol_socket import Serial as SocketPort
 
 from convoy_runtime.engine.errors import DeviceError
 from protocols.arduino_link import (
@@ -58,6 +57,7 @@ from protocols.arduino_link import (
     encode_set_wheels,
 )
 from protocols.geometry import wrap_angle
+from robots.serial_port import raw_descriptor
 
 __all__ = [
     "ArduinoLink",
@@ -69,9 +69,6 @@ __all__ = [
 ]
 
 _log = logging.getLogger(__name__)
-
-_RAW_PORT_TYPES = (serial.Serial, SocketPort)
-"""Ports whose descriptor carries the line's bytes unchanged."""
 
 FrameSentCallback = Callable[[FrameType, int, int], None]
 """``on_frame_sent(frame_type, seq, t_ns)``: called right after a frame was written to the port,
@@ -573,7 +570,7 @@ class ArduinoLink:
     def _on_port_opened(self) -> None:
         self._decoder.reset()
         with self._write_lock:
-            self._fd = _descriptor(self._port)
+            self._fd = raw_descriptor(self._port)
         with self._state_lock:
             self._state = LinkState.CONNECTING
             self._connected = False
@@ -802,18 +799,6 @@ def _odometry_fields(odo: WheelOdometry) -> tuple[Any, ...]:
     """``odo``'s fields in declaration order (``WheelOdometry(*_odometry_fields(odo)) == odo``)."""
     return tuple(getattr(odo, f.name) for f in fields(WheelOdometry))
 
-
-def _descriptor(port: Any) -> int | None:
-    """The descriptor the driver reads and writes itself: that of a tty (``/dev/ttyACM0``) or
-    of a ``socket://`` port, whose bytes are the line's; None for any other port (``loop://``,
-    or ``spy://`` and the like, whose own read and write must see every byte)."""
-    if type(port) not in _RAW_PORT_TYPES:
-        return None
-    try:
-        fd = port.fileno()
-    except (serial.SerialException, OSError, ValueError):
-        return None
-    return fd if isinstance(fd, int) and fd >= 0 else None
 
 
 def _status_name(status: int) -> str:

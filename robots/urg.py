@@ -40,11 +40,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import serial
-from serial.urlhandler.protocol_socket import Serial as SocketPort
 
 from convoy_runtime.engine.errors import DeviceError
 from protocols import scip
 from protocols.errors import DecodeError
+from robots.serial_port import raw_descriptor
 
 __all__ = ["NO_RETURN_M", "ScannerClock", "UrgDriver", "UrgScan", "UrgStats"]
 
@@ -399,7 +399,7 @@ class UrgDriver:
         except (serial.SerialException, OSError, ValueError) as exc:
             raise DeviceError(f"cannot open URG on {self._url}: {exc}") from exc
         self._port = port
-        self._fd = _descriptor(port)
+        self._fd = raw_descriptor(port)
         self._buffer.clear()
         try:
             # A URG booting in SCIP 1.1 switches here; one already in 2.0 refuses it, harmlessly.
@@ -698,20 +698,3 @@ class UrgDriver:
                 with self._lock:
                     self._counters.callback_errors += 1
                 _log.exception("URG on_scan callback failed")
-
-
-_RAW_PORT_TYPES = (serial.Serial, SocketPort)
-"""Ports whose descriptor carries the line's bytes unchanged."""
-
-
-def _descriptor(port: serial.SerialBase) -> int | None:
-    """The descriptor :meth:`UrgDriver._read` reads itself: a tty's or a ``socket://``
-    port's; None for any other port (``loop://``, or ``spy://`` and the like, whose own
-    ``read`` must see every byte)."""
-    if type(port) not in _RAW_PORT_TYPES:
-        return None
-    try:
-        fd = port.fileno()
-    except (serial.SerialException, OSError, ValueError):
-        return None
-    return fd if isinstance(fd, int) and fd >= 0 else None

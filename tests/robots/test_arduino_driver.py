@@ -15,7 +15,8 @@ import serial
 from convoy_runtime.engine.errors import DeviceError
 from convoy_runtime.tools.sim.virtual_arduino import VirtualArduino, VirtualArduinoServer
 from protocols.arduino_link import FrameDecoder, FrameType, Hello, Telemetry
-from robots.arduino import ArduinoLink, LinkState, _descriptor
+from robots.arduino import ArduinoLink, LinkState
+from robots.serial_port import raw_descriptor
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -416,9 +417,9 @@ def test_only_ports_whose_descriptor_is_the_line_are_read_raw(
 
     logging_port = Logging(server.url, timeout=0)
     try:
-        assert _descriptor(sock) == sock.fileno()
-        assert _descriptor(loop) is None
-        assert _descriptor(logging_port) is None
+        assert raw_descriptor(sock) == sock.fileno()
+        assert raw_descriptor(loop) is None
+        assert raw_descriptor(logging_port) is None
     finally:
         for port in (sock, loop, logging_port):
             port.close()
