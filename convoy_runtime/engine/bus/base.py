@@ -217,7 +217,10 @@ class SampleGate:
         session = msg.session
         if session == 0:
             return None
-        seq = msg.seq
+        return self._admit_seq(key, session, msg.seq)
+
+    def _admit_seq(self, key: str, session: int, seq: int) -> str | None:
+        """:meth:`admit`'s rules for a sample of its key's owner with a non-zero session."""
         now_s = self._clock()
         with self._lock:
             seen = self._seen.get(key)
@@ -250,7 +253,7 @@ class SampleGate:
         owner = _owner(key)
         if owner is None:
             return _admit_any
-        admit = self.admit
+        admit_seq = self._admit_seq
         lock = self._lock
         seen_by_key = self._seen
         clock = self._clock
@@ -269,7 +272,7 @@ class SampleGate:
                     seen.seq = seq
                     seen.seen_s = clock()
                     return None
-            return admit(key, msg)
+            return admit_seq(key, session, seq)
 
         return admit_on_key
 
