@@ -518,17 +518,6 @@ def _strip_checked(line: bytes, *, info: bool) -> bytes:
     return data
 
 
-def _strip_checked_data(line: bytes) -> bytes:
-    """:func:`_strip_checked` of a line that is not an information line (a scan's: 34 of
-    them a scan, so the checksum is computed in place)."""
-    if len(line) < 2:
-        raise DecodeError("SCIP payload line without data and checksum", reason="truncated")
-    data = line[:-1]
-    if (sum(data) & 0x3F) + _ENCODING_OFFSET != line[-1]:
-        raise DecodeError(f"SCIP line checksum mismatch on {line[:16]!r}", reason="checksum")
-    return data
-
-
 def parse_reply(raw: bytes | bytearray) -> Reply:
     """Parse one complete reply (echo, status, payload lines, blank line) and verify checksums.
 
@@ -550,10 +539,8 @@ def parse_reply(raw: bytes | bytearray) -> Reply:
     if checksum(status_line[:2]) != status_line[2]:
         raise DecodeError(f"SCIP status checksum mismatch: {status_line!r}", reason="checksum")
     command = echo[:2].decode("ascii")
-    if command in INFO_COMMANDS:
-        lines = tuple(_strip_checked(line, info=True) for line in payload)
-    else:
-        lines = tuple(map(_strip_checked_data, payload))
+    info = command in INFO_COMMANDS
+    lines = tuple(_strip_checked(line, info=info) for line in payload)
     return Reply(echo=echo, command=command, status=status_line[:2].decode("ascii"), lines=lines)
 
 
